@@ -1,0 +1,28 @@
+import glob
+
+from setuptools import find_packages, setup
+
+package_name = "tvc_estimator"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        # command-line tools on PATH once install/setup.sh is sourced
+        ("bin", sorted(glob.glob("bin/*"))),
+    ],
+    install_requires=["setuptools", "numpy", "scipy", "pyyaml", "rosbags", "matplotlib"],
+    zip_safe=True,
+    maintainer="TVC EMA developers",
+    maintainer_email="dev@tvc-ema.local",
+    description="The paper's estimation experiments, model report and mismatch diagnosis.",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "recorder = tvc_estimator.recorder_node:main",
+        ],
+    },
+)

@@ -1,0 +1,310 @@
+"""Plant parameters in SI, the rig configurations, and the one parameters-file format.
+
+The parameters file is a ROS 2 parameters YAML (``<node>: {ros__parameters: {...}}``), so the
+same file feeds ``ros2 run ... --ros-args --params-file``, the in-process simulation and, later,
+the estimator's output. Section ``tvc_plant_sim`` holds :class:`PlantParameters`, section
+``tvc_controller`` the controller's parameters (read by ``tvc_controller`` itself).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Dict, Mapping
+
+from tvc_plant_sim import paper
+
+PLANT_SECTION = "tvc_plant_sim"
+CONTROLLER_SECTION = "tvc_controller"
+
+#: Rig structures (issue 2): the paper's two-mass rig and a rigid single-axis rig.
+RIGS = ("pendulum", "rigid")
+#: How the actuator meets the pendulum: experiments need all three.
+ATTACHMENTS = ("attached", "detached", "braced")
+
+
+class InvalidParameter(ValueError):
+    """A parameter value that cannot be simulated; the message is one line naming it."""
+
+
+def screw_ratio(n1: float, n2: float, lead: float) -> float:
+    """Nut travel per motor radian, eq. (2): N = n1 l / (2 pi n2)  [m/rad]."""
+    return n1 * lead / (2.0 * math.pi * n2)
+
+
+def actuator_mass(J_m: float, J_g1: float, J_s: float, J_g2: float,
+                  n1: float, n2: float, lead: float) -> float:
+    """Actuator equivalent mass, eq. (1): m1 = (J_m + J_g1)/N^2 + (J_s + J_g2)(2 pi/l)^2 [kg].
+
+    The first term is the motor side of the gears, the second the screw side; the gear-backlash
+    model splits m1 at exactly this point.
+    """
+    N = screw_ratio(n1, n2, lead)
+    return (J_m + J_g1) / N**2 + (J_s + J_g2) * (2.0 * math.pi / lead) ** 2
+
+
+def pendulum_mass(J_p: float, d1: float) -> float:
+    """Pendulum equivalent mass at the actuator's arm, eq. (8): m2 = J_p / d1^2 [kg]."""
+    return J_p / d1**2
+
+
+def gravity_spring(m_p: float, d_cg: float, d1: float, g: float = paper.STANDARD_GRAVITY) -> float:
+    """Pendulum's equivalent spring rate from gravity, eq. (12): k2 = m_p g d_cg / d1^2 [N/m]."""
+    return m_p * g * d_cg / d1**2
+
+
+def motor_force_constant(k_t: float, N: float) -> float:
+    """Force at the nut per ampere, eq. (9): F = k_t I / N, so k_t/N [N/A]."""
+    return k_t / N
+
+
+def hammer_force_at_actuator(F_h: float, d1: float, d2: float) -> float:
+    """Equivalent disturbance force at the actuator's arm, eq. (10) corrected: F_d = F_h d2/d1."""
+    return F_h * d2 / d1
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Everything the plant simulation needs, in SI. Defaults are the paper's rig.
+
+    Nonlinear effects (Fig. 5 and the diagnosis library) are all off by default: a zero width,
+    a zero force, an infinite limit. Each is one field, so a parameters file turns it on.
+    """
+
+    # rig structure
+    rig: str = "pendulum"
+    attachment: str = "attached"
+    # mechanics (paper table), eq. (1), (8)
+    m1: float = paper.si("m_1")
+    m2: float = paper.si("m_2")
+    b1: float = paper.si("b_1")
+    b2: float = paper.si("b_2")
+    spring_rate: float = paper.si("k")
+    spring_damping: float = 0.0          # structural damping of the spring, "quite small"
+    # pendulum geometry (chosen, see paper.CHOSEN); k2 is used only when gravity_spring is on
+    d1: float = paper.chosen("d_1")
+    d2: float = paper.chosen("d_2")
+    m_p: float = paper.chosen("m_p")
+    d_cg: float = paper.chosen("d_cg")
+    gravity_spring: bool = False
+    # a rigid rig's load mass (rig="rigid"): moves with the nut, no spring between
+    load_mass: float = 0.0
+    # motor (paper table)
+    R: float = paper.si("R")
+    L: float = paper.si("L")
+    k_t: float = paper.si("k_t")
+    k_b: float = paper.si("k_b")
+    N: float = paper.si("N")
+    # brace (attachment="braced"): stiffness of the wooden brace holding the pendulum
+    brace_stiffness: float = 5.0e8
+    # --- nonlinear effects, off by default ---
+    gear_backlash: float = 0.0           # total play between motor and screw, as nut travel [m]
+    gear_motor_fraction: float = 0.87    # share of m1 on the motor side of the gears, eq. (1)
+    gear_mesh_stiffness: float = 2.0e9   # gear-mesh contact stiffness, as nut translation [N/m]
+    mount_backlash: float = 0.0          # total play in the spring path [m]
+    coulomb_friction: float = 0.0        # actuator Coulomb (sliding) friction [N]
+    static_friction: float = 0.0         # actuator break-away friction [N]; 0 means = coulomb
+    stick_velocity: float = 1.0e-5       # below this the actuator may stick [m/s]
+    friction_asymmetry: float = 0.0      # viscous b1 is b1 (1 +/- a) for +/- velocity
+    nonlinear_stiffness: float = 0.0     # cubic spring term k3 (x1 - x2)^3 [N/m^3]
+    force_offset: float = 0.0            # load-cell force offset [N]
+    voltage_limit: float = math.inf      # amplifier output limit [V]
+    actuation_delay: float = 0.0         # transport delay on the applied voltage [s]
+    mode_frequency: float = 0.0          # unmodelled structural mode of the pendulum [Hz]; 0 off
+    mode_damping: float = 0.02
+    mode_mass_ratio: float = 0.1         # modal mass as a share of m2
+    hard_stop: float = paper.chosen("hard_stop")   # end of stroke [m]; inf disables
+    hard_stop_stiffness: float = 1.0e9
+    hard_stop_damping: float = 2.0e5
+    # --- sensors ---
+    seed: int = 0
+    current_noise: float = 0.0           # rms [A]
+    current_offset: float = 0.0          # dc offset [A]
+    load_noise: float = 0.0              # rms [N]
+    position_noise: float = 0.0          # string potentiometer rms [m]
+    resolver_bits: int = 0               # bits per screw revolution; 0 = ideal
+    screw_lead: float = 5.08e-3          # [m per screw revolution], for the resolver
+    sensor_delay: float = 0.0            # transport delay on the load cell [s]
+    # --- integration ---
+    substeps: int = 0                    # 0: chosen from the stiffest active element
+
+    # ---------------------------------------------------------------- derived values
+    @property
+    def k2(self) -> float:
+        """Gravity spring, eq. (12), when enabled, else 0."""
+        return gravity_spring(self.m_p, self.d_cg, self.d1) if self.gravity_spring else 0.0
+
+    @property
+    def force_constant(self) -> float:
+        """k_t / N, eq. (9) [N/A]."""
+        return motor_force_constant(self.k_t, self.N)
+
+    @property
+    def J_p(self) -> float:
+        return self.m2 * self.d1**2
+
+    def with_(self, **changes: Any) -> "PlantParameters":
+        """A copy with some fields changed, validated."""
+        out = replace(self, **changes)
+        out.validate()
+        return out
+
+    def validate(self) -> None:
+        """Raise :class:`InvalidParameter` (one line) for values that cannot be simulated."""
+        if self.rig not in RIGS:
+            raise InvalidParameter(f"rig={self.rig!r}: must be one of {', '.join(RIGS)}")
+        if self.attachment not in ATTACHMENTS:
+            raise InvalidParameter(
+                f"attachment={self.attachment!r}: must be one of {', '.join(ATTACHMENTS)}")
+        positive = ("m1", "m2", "R", "L", "k_t", "N", "d1", "d2", "screw_lead",
+                    "gear_mesh_stiffness", "brace_stiffness", "hard_stop_stiffness")
+        nonneg = ("b1", "b2", "spring_rate", "spring_damping", "m_p", "d_cg", "load_mass",
+                  "k_b", "gear_backlash", "mount_backlash", "coulomb_friction",
+                  "static_friction", "stick_velocity", "nonlinear_stiffness", "actuation_delay",
+                  "mode_frequency", "mode_damping", "current_noise", "load_noise",
+                  "position_noise", "sensor_delay", "hard_stop_damping")
+        for name in positive + nonneg:
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or math.isnan(value):
+                raise InvalidParameter(f"{name}={value!r}: must be a number")
+            if name in positive and not value > 0:
+                raise InvalidParameter(f"{name}={value!r}: must be > 0 (SI units)")
+            if name in nonneg and value < 0:
+                raise InvalidParameter(f"{name}={value!r}: must be >= 0 (SI units)")
+        if not 0.0 < self.gear_motor_fraction < 1.0:
+            raise InvalidParameter(
+                f"gear_motor_fraction={self.gear_motor_fraction!r}: must lie in (0, 1)")
+        if not 0.0 <= self.friction_asymmetry < 1.0:
+            raise InvalidParameter(
+                f"friction_asymmetry={self.friction_asymmetry!r}: must lie in [0, 1)")
+        if not 0.0 < self.mode_mass_ratio < 1.0:
+            raise InvalidParameter(f"mode_mass_ratio={self.mode_mass_ratio!r}: must lie in (0, 1)")
+        if self.static_friction and self.static_friction < self.coulomb_friction:
+            raise InvalidParameter(
+                f"static_friction={self.static_friction!r}: must be >= coulomb_friction "
+                f"({self.coulomb_friction!r}) or 0")
+        if not self.voltage_limit > 0:
+            raise InvalidParameter(f"voltage_limit={self.voltage_limit!r}: must be > 0")
+        if not self.hard_stop > 0:
+            raise InvalidParameter(f"hard_stop={self.hard_stop!r}: must be > 0 (inf disables)")
+        if not 0 <= int(self.resolver_bits) <= 32:
+            raise InvalidParameter(f"resolver_bits={self.resolver_bits!r}: must be 0..32")
+        if self.substeps < 0:
+            raise InvalidParameter(f"substeps={self.substeps!r}: must be >= 0")
+
+    # ---------------------------------------------------------------- mapping I/O
+    def to_mapping(self) -> Dict[str, Any]:
+        out = asdict(self)
+        # YAML and ROS parameters have no infinity literal that every reader accepts.
+        return {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in out.items()}
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], where: str = "parameters") -> "PlantParameters":
+        """Build from a mapping; unknown names and wrong types are one-line errors."""
+        known = {f.name: f for f in fields(cls)}
+        kwargs: Dict[str, Any] = {}
+        for name, value in values.items():
+            if name not in known:
+                raise InvalidParameter(f"{where}: unknown plant parameter {name!r}")
+            default = getattr(cls(), name)
+            if value is None and isinstance(default, float):
+                value = math.inf
+            try:
+                if isinstance(default, bool):
+                    if not isinstance(value, bool):
+                        raise TypeError
+                elif isinstance(default, int):
+                    value = int(value)
+                elif isinstance(default, float):
+                    value = float(value)
+                elif isinstance(default, str):
+                    value = str(value)
+            except (TypeError, ValueError):
+                raise InvalidParameter(
+                    f"{where}: {name}={value!r} has the wrong type "
+                    f"(expected {type(default).__name__})") from None
+            kwargs[name] = value
+        out = cls(**kwargs)
+        out.validate()
+        return out
+
+
+def load_params_file(path: str) -> Dict[str, Dict[str, Any]]:
+    """Read a ROS 2 parameters YAML into ``{section: {name: value}}``.
+
+    Raises :class:`InvalidParameter` with the path in the message for unreadable files.
+    """
+    import yaml  # local: only file I/O needs it
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            raw = yaml.safe_load(fh)
+    except OSError as exc:
+        raise InvalidParameter(f"{path}: cannot read parameters file ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        line = getattr(getattr(exc, "problem_mark", None), "line", None)
+        at = f" at line {line + 1}" if line is not None else ""
+        raise InvalidParameter(f"{path}: not valid YAML{at}") from None
+    if not isinstance(raw, dict):
+        raise InvalidParameter(f"{path}: expected a mapping of node names to ros__parameters")
+    out: Dict[str, Dict[str, Any]] = {}
+    for section, body in raw.items():
+        if not isinstance(body, dict) or not isinstance(body.get("ros__parameters", {}), dict):
+            raise InvalidParameter(f"{path}: section {section!r} has no ros__parameters mapping")
+        out[str(section).lstrip("/")] = dict(body.get("ros__parameters") or {})
+    return out
+
+
+def plant_parameters_from_file(path: str) -> PlantParameters:
+    sections = load_params_file(path)
+    return PlantParameters.from_mapping(sections.get(PLANT_SECTION, {}), where=path)
+
+
+def write_params_file(path: str, sections: Mapping[str, Mapping[str, Any]],
+                      header: str = "") -> None:
+    """Write ``{section: {name: value}}`` as a ROS 2 parameters YAML, atomically."""
+    import yaml
+
+    doc = {name: {"ros__parameters": dict(values)} for name, values in sections.items()}
+    text = yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    if header:
+        text = "".join(f"# {line}\n" for line in header.splitlines()) + text
+    atomic_write_text(path, text)
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    """Write a file so that a reader sees the old one or the whole new one, never half."""
+    directory = os.path.dirname(os.path.abspath(path)) or "."
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def paper_controller_values() -> Dict[str, float]:
+    """The paper's control gains in SI, keyed as ``tvc_controller`` parameters."""
+    return {
+        "k_p": paper.si("k_p"), "k_i": paper.si("k_i"), "k_d": paper.si("k_d"),
+        "k_pi": paper.si("k_pi"), "k_ii": paper.si("k_ii"),
+        "k_f": paper.si("k_f"), "p_f": paper.si("p_f"),
+        "current_limit": paper.chosen("current_limit"),
+        "voltage_limit": paper.chosen("voltage_limit"),
+        "stroke_limit": paper.chosen("stroke_limit"),
+        "rate_limit": paper.chosen("rate_limit"),
+    }
+
+
+def paper_params_sections() -> Dict[str, Dict[str, Any]]:
+    """The paper's rig as parameters-file sections (plant and controller)."""
+    return {PLANT_SECTION: PlantParameters().to_mapping(),
+            CONTROLLER_SECTION: paper_controller_values()}

@@ -1,0 +1,267 @@
+"""The plant stepper: one :meth:`PlantSimulator.step` shared by the in-process simulation and
+the plant node.
+
+Each control period ``T`` is split into ``n`` equal sub-steps. Over a sub-step the inputs (motor
+voltage, hammer force, nonlinear-element forces) are held, and the linear part is advanced with
+its exact zero-order-hold discretisation ``x+ = Ad x + Bd u``. With every nonlinear effect off
+one sub-step is exact for piecewise-constant voltage; the sub-step count grows only while an
+element needs its stiffness resolved (``omega h <= 0.2``), e.g. a gear in its backlash gap or
+the nut at its end stop. Deterministic: sensor noise is drawn from one seeded generator.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Deque, Dict, List, Optional, Tuple
+
+import numpy as np
+from scipy.linalg import expm
+
+from tvc_plant_sim.nonlinear import Backlash, CubicStiffness, Element, build_elements
+from tvc_plant_sim.parameters import PlantParameters, hammer_force_at_actuator
+from tvc_plant_sim.structure import Structure, build_structure
+
+#: omega * h at most this for an element that needs resolving.
+_OMEGA_H_MAX = 0.2
+_MAX_SUBSTEPS = 256
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the rig's sensors report at ``t`` (the foundation's signal table, SI).
+
+    ``nan`` marks a sensor the rig does not have (the rigid rig has no load cell or
+    string potentiometer).
+    """
+
+    t: float
+    step: int
+    actuator_position: float     # x1, resolver on the screw [m]
+    actuator_velocity: float     # v1 [m/s]
+    pendulum_position: float     # x2, string potentiometer at arm d1 [m]
+    motor_current: float         # I [A]
+    load_force: float            # Ft, positive in compression [N]
+    hammer_force: float          # Fh at arm d2 [N]
+    motor_voltage: float         # V applied over the step that ended at t [V]
+
+
+def zoh_discretise(A: np.ndarray, B: np.ndarray, h: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation via the block matrix exponential (Van Loan)."""
+    n, m = A.shape[0], B.shape[1]
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A * h
+    M[:n, n:] = B * h
+    E = expm(M)
+    return E[:n, :n], E[:n, n:]
+
+
+class HammerPulse:
+    """A half-sine impulse-hammer force, as a real hammer's contact pulse [N]."""
+
+    def __init__(self, t0: float, peak: float, duration: float):
+        self.t0, self.peak, self.duration = t0, peak, duration
+
+    @property
+    def area(self) -> float:
+        """Impulse [N s] of the half sine: 2 peak duration / pi."""
+        return 2.0 * self.peak * self.duration / math.pi
+
+    def force(self, t: float) -> float:
+        tau = t - self.t0
+        if 0.0 <= tau <= self.duration:
+            return self.peak * math.sin(math.pi * tau / self.duration)
+        return 0.0
+
+
+class PlantSimulator:
+    """The rig: structure + nonlinear elements + sensors, advanced one period per step.
+
+    Parameters
+    ----------
+    params : PlantParameters
+        The rig; validated here.
+    period : float
+        Control period T [s]: the time one :meth:`step` advances.
+    """
+
+    def __init__(self, params: PlantParameters, period: float):
+        params.validate()
+        if not (period > 0 and math.isfinite(period)):
+            raise ValueError(f"period={period!r}: must be a positive number of seconds")
+        self.params = params
+        self.period = float(period)
+        self.structure: Structure = build_structure(params)
+        self._A, self._B = self.structure.state_space()
+        self._disc: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
+        self.elements: List[Element] = build_elements(params, self.structure)
+        self._mount = next((e for e in self.elements if e.name == "mount_backlash"), None)
+        self._cubic = next((e for e in self.elements if isinstance(e, CubicStiffness)), None)
+        self._fixed_substeps = int(params.substeps)
+        self._check_discretisation()
+        self.reset()
+
+    # ------------------------------------------------------------------ public
+    def reset(self, state: Optional[np.ndarray] = None) -> Measurement:
+        s = self.structure
+        self.x = np.zeros(s.n_states) if state is None else np.array(state, dtype=float)
+        self.t = 0.0
+        self.step_index = 0
+        self.rng = np.random.default_rng(self.params.seed)
+        self._hammers: List[HammerPulse] = []
+        self._voltage = 0.0
+        n_delay = int(round(self.params.actuation_delay / self.period))
+        self._v_queue: Deque[float] = deque([0.0] * n_delay)
+        n_sdelay = int(round(self.params.sensor_delay / self.period))
+        self._force_queue: Deque[float] = deque()
+        self._n_sensor_delay = n_sdelay
+        for el in self.elements:
+            if hasattr(el, "stuck"):
+                el.stuck = False
+        self.last = self._measure(0.0)
+        return self.last
+
+    def strike(self, peak: float, duration: float = 2.0e-3, t0: Optional[float] = None) -> HammerPulse:
+        """Schedule an impulse-hammer blow (half sine of ``peak`` N) starting at ``t0``."""
+        if not (math.isfinite(peak) and duration > 0):
+            raise ValueError(f"hammer peak={peak!r}, duration={duration!r}: must be finite, > 0")
+        pulse = HammerPulse(self.t if t0 is None else t0, peak, duration)
+        self._hammers.append(pulse)
+        return pulse
+
+    def hammer_force(self, t: float) -> float:
+        return sum(h.force(t) for h in self._hammers)
+
+    def step(self, voltage: float) -> Measurement:
+        """Apply ``voltage`` over one period and return the sensors at the end of it."""
+        if not math.isfinite(voltage):
+            voltage = 0.0   # an amplifier given garbage outputs nothing
+        p = self.params
+        v = max(-p.voltage_limit, min(p.voltage_limit, float(voltage)))
+        if self._v_queue:
+            self._v_queue.append(v)
+            v = self._v_queue.popleft()
+        self._voltage = v
+        n = self._substeps()
+        Ad, Bd = self._discretisation(n)
+        h = self.period / n
+        s = self.structure
+        u = np.zeros(s.n_inputs)
+        u[0] = v
+        x = self.x
+        for k in range(n):
+            t_mid = self.t + (k + 0.5) * h
+            u[1] = hammer_force_at_actuator(self.hammer_force(t_mid), p.d1, p.d2) \
+                if s.pendulum_body is not None else 0.0
+            f = u[2:]
+            f[:] = 0.0
+            for el in self.elements:
+                el.forces(x, f, self._net_force_fn(x, u))
+            x_new = Ad @ x + Bd @ u
+            for el in self.elements:
+                el.after_substep(x, x_new)
+            x = x_new
+        self.x = x
+        self.step_index += 1
+        self.t = self.step_index * self.period
+        self._hammers = [hp for hp in self._hammers if hp.t0 + hp.duration > self.t]
+        self.last = self._measure(self.t)
+        return self.last
+
+    # ------------------------------------------------------------------ truth
+    def true_load_force(self, x: Optional[np.ndarray] = None) -> float:
+        """Force through the spring path (load cell, before sensor effects)."""
+        x = self.x if x is None else x
+        s = self.structure
+        if s.spring is None:
+            return 0.0 if s.pendulum_body is not None else math.nan
+        c = s.connections[s.spring]
+        if self._mount is not None:
+            force = self._mount.transmitted(x)
+        else:
+            force = c.stiffness * (x[2 * c.a] - x[2 * c.b]) + c.damping * (
+                x[2 * c.a + 1] - x[2 * c.b + 1])
+        if self._cubic is not None:
+            force += self._cubic.k3 * (x[2 * c.a] - x[2 * c.b]) ** 3
+        return force
+
+    def true_signals(self) -> Dict[str, float]:
+        s = self.structure
+        x = self.x
+        out = {"x1": x[2 * s.screw_body], "v1": x[2 * s.screw_body + 1],
+               "x_motor": x[2 * s.motor_body], "I": x[s.current_index],
+               "Ft": self.true_load_force(x)}
+        if s.pendulum_body is not None:
+            out["x2"] = x[2 * s.pendulum_body]
+            out["v2"] = x[2 * s.pendulum_body + 1]
+        return out
+
+    # ------------------------------------------------------------------ internals
+    def _net_force_fn(self, x: np.ndarray, u: np.ndarray):
+        A, B = self._A, self._B
+        structure = self.structure
+
+        def net_force(body: int, f: np.ndarray) -> float:
+            row = 2 * body + 1
+            # u's body forces are f (a view); the element asking has not added its own yet
+            return structure.bodies[body].mass * float(A[row] @ x + B[row] @ u)
+
+        return net_force
+
+    def _substeps(self) -> int:
+        if self._fixed_substeps:
+            return self._fixed_substeps
+        omega = max((el.stiffness(self.x) for el in self.elements), default=0.0)
+        n = 1 if omega == 0.0 else math.ceil(omega * self.period / _OMEGA_H_MAX)
+        if any(el.name == "coulomb_friction" for el in self.elements):
+            n = max(n, 4)   # the stick test needs the reversal resolved within a period
+        return max(1, min(_MAX_SUBSTEPS, n))
+
+    def _discretisation(self, n: int) -> Tuple[np.ndarray, np.ndarray]:
+        if n not in self._disc:
+            self._disc[n] = zoh_discretise(self._A, self._B, self.period / n)
+        return self._disc[n]
+
+    def _check_discretisation(self) -> None:
+        # The linear part is exact at any step, but an element resolved explicitly needs
+        # omega h small; refuse a fixed sub-step count that cannot resolve it.
+        if self._fixed_substeps:
+            omega = max((getattr(el, "_omega", 0.0) for el in self.elements), default=0.0)
+            h = self.period / self._fixed_substeps
+            if omega * h > 1.0:
+                raise ValueError(
+                    f"substeps={self._fixed_substeps}: sub-step {h:.3g} s cannot resolve an "
+                    f"element at {omega:.3g} rad/s (needs omega*h <= 1); raise substeps or use 0")
+
+    def _measure(self, t: float) -> Measurement:
+        p = self.params
+        s = self.structure
+        x = self.x
+        rng = self.rng
+        x1 = x[2 * s.screw_body]
+        if p.resolver_bits:
+            q = p.screw_lead / (1 << int(p.resolver_bits))
+            x1 = q * math.floor(x1 / q + 0.5)
+        current = x[s.current_index] + p.current_offset
+        if p.current_noise:
+            current += p.current_noise * rng.standard_normal()
+        if s.pendulum_body is not None:
+            x2 = x[2 * s.pendulum_body]
+            if p.position_noise:
+                x2 += p.position_noise * rng.standard_normal()
+        else:
+            x2 = math.nan
+        force = self.true_load_force(x)
+        if s.spring is not None or s.pendulum_body is not None:
+            force += p.force_offset
+            if p.load_noise:
+                force += p.load_noise * rng.standard_normal()
+        if self._n_sensor_delay:
+            self._force_queue.append(force)
+            force = self._force_queue.popleft() if len(self._force_queue) > self._n_sensor_delay \
+                else 0.0
+        return Measurement(t=t, step=self.step_index, actuator_position=x1,
+                           actuator_velocity=x[2 * s.screw_body + 1], pendulum_position=x2,
+                           motor_current=current, load_force=force,
+                           hammer_force=self.hammer_force(t), motor_voltage=self._voltage)
