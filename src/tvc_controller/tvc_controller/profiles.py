@@ -9,7 +9,7 @@ Profiles are plain data (JSON-able dicts), e.g.::
     {"kind": "step", "mode": "position", "amplitude": 0.00254, "t_start": 0.1}
     {"kind": "sine", "mode": "position", "amplitude": 0.00254, "frequency": 5.0}
     {"kind": "stepped_sine", "mode": "position", "amplitude": 0.00254,
-     "frequencies": [1, 2, 5], "cycles": 8, "settle_cycles": 3}
+     "frequencies": [1, 2, 5], "cycles": 8, "settle_cycles": 3, "min_settle": 1.5}
     {"kind": "chirp", "mode": "current", "amplitude": 0.5, "f0": 5, "f1": 60, "duration": 4}
     {"kind": "triangle", "mode": "position", "amplitude": 0.01, "speed": 0.02}
     {"kind": "ramp", "mode": "current", "rate": 2.0, "limit": 10.0}
@@ -136,13 +136,16 @@ class Profile:
         cycles = _num(s, "cycles", 8.0, positive=True)
         settle = _num(s, "settle_cycles", 3.0)
         min_time = _num(s, "min_segment", 0.0)
+        # the slowest closed-loop pole (PID integral zero, ~0.3 s) must die out before the
+        # measured cycles begin, however fast the frequency
+        min_settle = _num(s, "min_settle", 0.0)
         t = _num(s, "t_start", 0.0)
         out = []
         for f in freqs:
             f = float(f)
             if not (math.isfinite(f) and f > 0):
                 raise InvalidProfile(f"profile stepped_sine: frequency {f!r} must be > 0")
-            n_settle = math.ceil(settle)
+            n_settle = max(math.ceil(settle), math.ceil(min_settle * f))
             n_meas = max(math.ceil(cycles), math.ceil(min_time * f))
             t_settled = t + n_settle / f
             t_end = t_settled + n_meas / f

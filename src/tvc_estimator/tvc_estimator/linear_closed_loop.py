@@ -171,3 +171,48 @@ def margins(freqs_hz: np.ndarray, L: np.ndarray) -> Dict[str, float]:
                 out["gain_margin_db"] = float(gm)
                 out["phase_crossover_hz"] = float(freqs_hz[i])
     return out
+
+
+def sampled_response(plant: PlantParameters, ctrl: ControllerParameters,
+                     freqs_hz: Sequence[float], output: str,
+                     dff: Optional[bool] = None) -> np.ndarray:
+    """Exact sampled-data closed-loop response ``y/x_c`` of the *digital* controller.
+
+    The plant is discretised with the zero-order hold the lockstep imposes (voltage computed
+    at ``t_k`` held over ``[t_k, t_k+1)``), the controller laws contribute their own discrete
+    transfer functions (:mod:`tvc_controller.laws`). At the sample instants this is what the
+    in-process simulation with every nonlinear effect off must reproduce, to rounding; the
+    continuous :func:`closed_loop` differs from it by the sample-and-hold lag.
+    """
+    from tvc_controller.laws import PID, DFFFilter, PICurrent
+    from tvc_plant_sim.simulator import zoh_discretise
+
+    dff_on = ctrl.dff_enabled if dff is None else dff
+    lp = linear_plant(plant)
+    Ad, Bd = zoh_discretise(lp.A, lp.B, ctrl.period)
+    f = np.asarray(freqs_hz, dtype=float)
+    z = np.exp(2j * np.pi * f * ctrl.period)
+    eye = np.eye(lp.A.shape[0])
+
+    def plant_frf(name: str) -> np.ndarray:
+        if name not in lp.outputs:
+            return np.zeros_like(z)
+        c = lp.C[lp.output_index(name)]
+        return np.array([c @ np.linalg.solve(zi * eye - Ad, Bd[:, 0]) for zi in z])
+
+    def law(num_den) -> np.ndarray:
+        num, den = num_den
+        zi = 1.0 / z
+        return np.polyval(num[::-1], zi) / np.polyval(den[::-1], zi)
+
+    fb_name = "pendulum_position" if ctrl.position_feedback == "pendulum" else "actuator_position"
+    pid = PID(ctrl.k_p, ctrl.k_i, ctrl.k_d, ctrl.period, ctrl.derivative_filter_hz, "error")
+    pi_part = PID(ctrl.k_p, ctrl.k_i, 0.0, ctrl.period, ctrl.derivative_filter_hz, "error")
+    C_fb = law(pid.transfer_function())
+    C_ref = C_fb if ctrl.derivative_on == "error" else law(pi_part.transfer_function())
+    C_cur = law(PICurrent(ctrl.k_pi, ctrl.k_ii, ctrl.period, ctrl.voltage_limit).transfer_function())
+    G_f = law(DFFFilter(ctrl.k_f, ctrl.p_f, ctrl.period, ctrl.dff_form,
+                        ctrl.dff_prewarp_hz).transfer_function()) if dff_on else 0.0
+    P_fb, P_F, P_I = plant_frf(fb_name), plant_frf("load_force"), plant_frf("motor_current")
+    V_over_xc = C_cur * C_ref / (1.0 + C_cur * (C_fb * P_fb + G_f * P_F + P_I))
+    return plant_frf(output) * V_over_xc

@@ -274,14 +274,14 @@ def write_params_file(path: str, sections: Mapping[str, Mapping[str, Any]],
     atomic_write_text(path, text)
 
 
-def atomic_write_text(path: str, text: str) -> None:
+def atomic_write_bytes(path: str, data: bytes) -> None:
     """Write a file so that a reader sees the old one or the whole new one, never half."""
     directory = os.path.dirname(os.path.abspath(path)) or "."
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -291,12 +291,20 @@ def atomic_write_text(path: str, text: str) -> None:
         raise
 
 
+def atomic_write_text(path: str, text: str) -> None:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
 def paper_controller_values() -> Dict[str, float]:
     """The paper's control gains in SI, keyed as ``tvc_controller`` parameters."""
     return {
         "k_p": paper.si("k_p"), "k_i": paper.si("k_i"), "k_d": paper.si("k_d"),
         "k_pi": paper.si("k_pi"), "k_ii": paper.si("k_ii"),
         "k_f": paper.si("k_f"), "p_f": paper.si("p_f"),
+        # the paper's PID gives its stated 5 Hz bandwidth only with the derivative on the
+        # error (model report, design_evidence); see README "Open points decided"
+        "derivative_on": "error",
         "current_limit": paper.chosen("current_limit"),
         "voltage_limit": paper.chosen("voltage_limit"),
         "stroke_limit": paper.chosen("stroke_limit"),

@@ -1,0 +1,148 @@
+"""Command lines of the suite. Each prints one clear line and exits non-zero on bad input."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from typing import List, Optional, Sequence
+
+
+
+class UsageError(ValueError):
+    """Input a command cannot use; the message is the one line the user sees."""
+
+
+def _fail(message: str, code: int = 2) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return code
+
+
+def _json_default(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    raise TypeError(type(obj).__name__)
+
+
+def _clean(obj):
+    """JSON has no inf/nan: write null, as the schema says."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def write_json(path: str, obj) -> None:
+    from tvc_plant_sim.parameters import atomic_write_text
+
+    atomic_write_text(path, json.dumps(_clean(obj), indent=2, sort_keys=False) + "\n")
+
+
+def _load_models(params_file: Optional[str]):
+    from tvc_controller.parameters import ControllerParameters
+    from tvc_plant_sim.parameters import (CONTROLLER_SECTION, PLANT_SECTION, PlantParameters,
+                                          load_params_file, paper_controller_values)
+
+    if params_file is None:
+        return PlantParameters(), ControllerParameters.from_mapping(paper_controller_values())
+    sections = load_params_file(params_file)
+    plant = PlantParameters.from_mapping(sections.get(PLANT_SECTION, {}), where=params_file)
+    ctrl_values = {**paper_controller_values(), **sections.get(CONTROLLER_SECTION, {})}
+    return plant, ControllerParameters.from_mapping(ctrl_values)
+
+
+def model_report_main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="tvc-model-report",
+        description="Reproduce the paper's model results: resonance (eq. 15), closed-loop "
+                    "bandwidth, resonant peak without and with DFF, stability margins, and "
+                    "the same from the in-process simulation (stepped sine). Prints JSON, "
+                    "writes report.json and Bode plots.",
+        epilog="example: tvc-model-report --out out/model   "
+               "(or --params my_rig.yaml --no-sim for the linear figures only)")
+    parser.add_argument("--out", default="out/model", help="output directory (default out/model)")
+    parser.add_argument("--params", help="parameters YAML (ROS 2 params format); default: paper")
+    parser.add_argument("--no-sim", action="store_true",
+                        help="skip the in-process stepped-sine check (faster)")
+    args = parser.parse_args(argv)
+    from tvc_controller.parameters import InvalidParameter as CtrlInvalid
+    from tvc_plant_sim.parameters import InvalidParameter
+
+    try:
+        plant, ctrl = _load_models(args.params)
+    except (InvalidParameter, CtrlInvalid) as exc:
+        return _fail(str(exc))
+    from tvc_estimator.model_report import model_report, plot_report
+
+    report = model_report(plant, ctrl, simulate_check=not args.no_sim)
+    plots = plot_report(report, args.out)
+    curves = report.pop("_curves")
+    write_json(os.path.join(args.out, "report.json"), {**report, "curves": curves})
+    summary = summarise_report(report)
+    print(json.dumps(_clean(summary), indent=2))
+    print(f"wrote {os.path.join(args.out, 'report.json')} and {', '.join(plots)}")
+    return 0
+
+
+def summarise_report(r: dict) -> dict:
+    """The figures a reader compares with the paper, SI with paper units beside."""
+    from tvc_plant_sim.paper import UNIT_TO_SI
+
+    res = r["resonance_eq15"]
+    out = {
+        "resonance_f_n_hz": res["f_n"], "resonance_zeta": res["zeta"],
+        "eq20_k_error_percent": res["eq20_error_percent"],
+        "bandwidth_pendulum_hz": {"no_dff": r["no_dff"]["bandwidth_pendulum_hz"],
+                                  "dff": r["dff"]["bandwidth_pendulum_hz"]},
+        "bandwidth_actuator_hz": {"no_dff": r["no_dff"]["bandwidth_actuator_hz"],
+                                  "dff": r["dff"]["bandwidth_actuator_hz"]},
+        "resonant_peak_no_dff": r["no_dff"]["resonant_peak_pendulum"],
+        "dff_at_that_frequency_db": r["dff"]["pendulum_db_at_no_dff_resonance"],
+        "dff_peak_reduction_db": r["dff_peak_reduction_db"],
+        "phase_margin_deg": {"no_dff": r["no_dff"]["margins"]["phase_margin_deg"],
+                             "dff": r["dff"]["margins"]["phase_margin_deg"]},
+        "gain_margin_db": {"no_dff": r["no_dff"]["margins"]["gain_margin_db"],
+                           "dff": r["dff"]["margins"]["gain_margin_db"]},
+        "paper_claims": r["paper_claims"],
+    }
+    sc = r.get("simulation_check")
+    if sc:
+        out["simulation_check"] = {
+            "max_abs_db_error_vs_sampled_linear": max(sc["no_dff"]["max_abs_db_error"],
+                                                      sc["dff"]["max_abs_db_error"]),
+            "max_abs_deg_error_vs_sampled_linear": max(sc["no_dff"]["max_abs_deg_error"],
+                                                       sc["dff"]["max_abs_deg_error"]),
+            "digital_vs_continuous_max_db": max(
+                sc[k][n]["digital_vs_continuous_max_db"] for k in ("no_dff", "dff")
+                for n in ("pendulum_position",)),
+            "dff_peak_reduction_db": sc["dff_peak_reduction_db"],
+        }
+    return out
+
+
+def demo_main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="tvc-demo",
+        description="The main job: model report, then a demonstration of the closed loop "
+                    "(position step, sine sweep, hammer impulse), each without and with a "
+                    "nonlinear effect (mount backlash and Coulomb friction). Runs over ROS 2 "
+                    "(plant and controller as separate processes, recorded to a bag) unless "
+                    "--in-process is given. Writes plots and prints where they are.",
+        epilog="example: tvc-demo --out out/demo    (tvc-demo --in-process for no ROS)")
+    parser.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
+    parser.add_argument("--in-process", action="store_true",
+                        help="run plant and controller cores in this process, no ROS")
+    parser.add_argument("--skip-report", action="store_true", help="skip the model report")
+    args = parser.parse_args(argv)
+    try:
+        from tvc_estimator.demo import run_demo
+
+        return run_demo(args.out, ros=not args.in_process, report=not args.skip_report)
+    except UsageError as exc:
+        return _fail(str(exc))

@@ -1,0 +1,137 @@
+"""The main job's demonstration: step, sine sweep and hammer impulse, linear and nonlinear.
+
+Each scenario runs on the in-process closed loop (and, when ROS is requested, over ROS 2 with
+plant and controller as separate processes, see :mod:`tvc_estimator.ros_runner`); the plots
+overlay the linear plant and the plant with a nonlinear effect switched on.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Dict, List, Sequence, Tuple
+
+import numpy as np
+
+from tvc_controller.parameters import ControllerParameters
+from tvc_controller.profiles import Profile
+from tvc_estimator.closed_loop import HammerBlow, Trace, simulate
+from tvc_plant_sim import paper
+from tvc_plant_sim.parameters import PlantParameters, paper_controller_values
+
+#: The nonlinear variant of the demonstration (Fig. 5 effects, magnitudes chosen to show).
+NONLINEAR_EFFECTS = {"mount_backlash": 50e-6, "coulomb_friction": 300.0,
+                     "static_friction": 400.0}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    title: str
+    profile: dict
+    duration: float
+    hammer: Tuple[HammerBlow, ...] = ()
+
+
+SCENARIOS = (
+    Scenario("step", "Position step of 0.1 in", {
+        "kind": "step", "mode": "position", "amplitude": 0.1 * paper.INCH, "t_start": 0.05},
+        0.8),
+    Scenario("sweep", "Position sine sweep 1-40 Hz, 0.02 in", {
+        "kind": "chirp", "mode": "position", "amplitude": 0.02 * paper.INCH, "f0": 1.0,
+        "f1": 40.0, "duration": 3.0, "t_start": 0.05}, 3.1),
+    Scenario("hammer", "Hammer impulse, 2 kN peak, 2 ms, position held", {
+        "kind": "hold", "mode": "position"}, 0.5, (HammerBlow(0.05, 2000.0, 2.0e-3),)),
+)
+
+
+def run_in_process(plant: PlantParameters, ctrl: ControllerParameters,
+                   scenario: Scenario) -> Trace:
+    return simulate(plant, ctrl, Profile.from_spec(scenario.profile), scenario.duration,
+                    hammer=scenario.hammer)
+
+
+def plot_scenario(scenario: Scenario, traces: Dict[str, Trace], path: str) -> None:
+    import io
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tvc_plant_sim.parameters import atomic_write_bytes
+
+    fig, axes = plt.subplots(4, 1, sharex=True, figsize=(8, 8))
+    for label, tr in traces.items():
+        axes[0].plot(tr.t, tr["actuator_position"] * 1e3, label=f"x1 {label}")
+        axes[0].plot(tr.t, tr["pendulum_position"] * 1e3, "--", label=f"x2 {label}")
+        axes[1].plot(tr.t, tr["load_force"] * 1e-3, label=label)
+        axes[2].plot(tr.t, tr["motor_current"], label=label)
+        axes[3].plot(tr.t, tr["motor_voltage"], label=label)
+    first = next(iter(traces.values()))
+    axes[0].plot(first.t, first["position_command"] * 1e3, "k:", lw=1, label="command")
+    axes[0].set_ylabel("position [mm]")
+    axes[1].set_ylabel("load force [kN]")
+    axes[2].set_ylabel("current [A]")
+    axes[3].set_ylabel("voltage [V]")
+    axes[3].set_xlabel("time [s]")
+    axes[0].set_title(scenario.title)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def run_demo(out: str, ros: bool = True, report: bool = True) -> int:
+    """The README's first command. Returns the exit code."""
+    from tvc_estimator.cli import summarise_report, write_json
+
+    os.makedirs(out, exist_ok=True)
+    written: List[str] = []
+    t_start = time.monotonic()
+    if report:
+        from tvc_estimator.model_report import model_report, plot_report
+
+        rep = model_report()
+        written += plot_report(rep, out)
+        curves = rep.pop("_curves")
+        write_json(os.path.join(out, "model_report.json"), {**rep, "curves": curves})
+        written.append(os.path.join(out, "model_report.json"))
+        s = summarise_report(rep)
+        print("model report (linear model; simulated stepped sine agrees to "
+              f"{s['simulation_check']['max_abs_db_error_vs_sampled_linear']:.1e} dB):")
+        print(f"  resonance eq. 15: {s['resonance_f_n_hz']:.2f} Hz, zeta {s['resonance_zeta']:.3f}"
+              f"; eq. 20 overestimates k by {s['eq20_k_error_percent']:.1f} %")
+        print(f"  bandwidth x2/xc: {s['bandwidth_pendulum_hz']['no_dff']:.2f} Hz without DFF, "
+              f"{s['bandwidth_pendulum_hz']['dff']:.2f} Hz with (paper: 5 Hz)")
+        print(f"  resonant peak {s['resonant_peak_no_dff']['magnitude_db']:.1f} dB at "
+              f"{s['resonant_peak_no_dff']['frequency_hz']:.1f} Hz; DFF cuts it by "
+              f"{s['dff_peak_reduction_db']:.1f} dB (paper: 20 dB measured)")
+    plant_lin = PlantParameters()
+    plant_nl = plant_lin.with_(**NONLINEAR_EFFECTS)
+    ctrl = ControllerParameters.from_mapping(paper_controller_values())
+    summary: Dict[str, Dict[str, float]] = {}
+    for sc in SCENARIOS:
+        traces = {"linear": run_in_process(plant_lin, ctrl, sc),
+                  "backlash+friction": run_in_process(plant_nl, ctrl, sc)}
+        if ros:
+            from tvc_estimator.ros_runner import run_scenario_over_ros
+
+            bag = os.path.join(out, "bags", sc.name)
+            traces["linear, over ROS"] = run_scenario_over_ros(plant_lin, ctrl, sc, bag)
+            written.append(bag)
+        path = os.path.join(out, f"demo_{sc.name}.png")
+        plot_scenario(sc, traces, path)
+        written.append(path)
+        summary[sc.name] = {label: float(np.max(np.abs(tr["load_force"])))
+                            for label, tr in traces.items()}
+    print("demonstration, peak load-cell force [N]:")
+    for name, peaks in summary.items():
+        print(f"  {name:7s} " + ", ".join(f"{k} {v:.0f}" for k, v in peaks.items()))
+    print(f"wrote ({time.monotonic() - t_start:.0f} s):")
+    for p in written:
+        print(f"  {p}")
+    return 0
