@@ -1,5 +1,6 @@
-# The paper's rig in SI (generated from tvc_plant_sim.paper; test/unit/test_parameters.py checks it).
-# Regenerate: python -m tvc_plant_sim.parameters_file > this file is not needed; see README.
+# The paper's rig in SI, generated from tvc_plant_sim/paper.py (the one table).
+# Regenerate: python -m tvc_plant_sim.parameters src/tvc_plant_sim/config/paper.yaml
+# null = infinity (no limit). Sections are ROS 2 node names: use with --params-file.
 tvc_plant_sim:
   ros__parameters:
     rig: pendulum
@@ -58,6 +59,7 @@ tvc_controller:
     k_ii: 358.14
     k_f: 0.21936856667669752
     p_f: 1633.0
+    derivative_on: error
     current_limit: 30.0
     voltage_limit: 150.0
     stroke_limit: 0.05

@@ -316,3 +316,15 @@ def paper_params_sections() -> Dict[str, Dict[str, Any]]:
     """The paper's rig as parameters-file sections (plant and controller)."""
     return {PLANT_SECTION: PlantParameters().to_mapping(),
             CONTROLLER_SECTION: paper_controller_values()}
+
+
+PAPER_PARAMS_HEADER = (
+    "The paper's rig in SI, generated from tvc_plant_sim/paper.py (the one table).\n"
+    "Regenerate: python -m tvc_plant_sim.parameters src/tvc_plant_sim/config/paper.yaml\n"
+    "null = infinity (no limit). Sections are ROS 2 node names: use with --params-file.")
+
+
+if __name__ == "__main__":  # pragma: no cover - regenerates the shipped file
+    import sys
+
+    write_params_file(sys.argv[1], paper_params_sections(), header=PAPER_PARAMS_HEADER)
