@@ -300,7 +300,7 @@ def test_controller_anti_windup_with_blocked_actuator():
 
 
 def test_switching_modes_resets_laws_that_start_acting():
-    c = Controller(params())
+    c = Controller(params(derivative_on="measurement"))   # no derivative kick to saturate
     for _ in range(100):
         c.step(rest(0.0, 0.0), Setpoint(Mode.POSITION, position=0.01))
     assert c.pid.integral != 0.0
