@@ -109,7 +109,14 @@ def summarise_report(r: dict) -> dict:
                              "dff": r["dff"]["margins"]["phase_margin_deg"]},
         "gain_margin_db": {"no_dff": r["no_dff"]["margins"]["gain_margin_db"],
                            "dff": r["dff"]["margins"]["gain_margin_db"]},
+        "current_loop": {k: r["current_loop"][k] for k in
+                         ("analog_pm_deg", "digital_pm_deg", "analog_crossover_hz")},
+        "spring_rate": {"true_N_per_m": res["true_spring_rate_N_per_m"],
+                        "true_lb_per_in": res["true_spring_rate_N_per_m"] / UNIT_TO_SI["lb/in"],
+                        "eq20_N_per_m": res["eq20_spring_rate_N_per_m"],
+                        "eq20_lb_per_in": res["eq20_spring_rate_N_per_m"] / UNIT_TO_SI["lb/in"]},
         "paper_claims": r["paper_claims"],
+        "note": "null margin = infinite (no phase crossover)",
     }
     sc = r.get("simulation_check")
     if sc:

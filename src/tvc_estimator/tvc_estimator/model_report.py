@@ -182,6 +182,10 @@ def model_report(plant: Optional[PlantParameters] = None,
         freqs, lcl.closed_loop(plant, ctrl, dff=True).response(freqs, "pendulum_position"))
     out["dff_peak_reduction_db"] = (out["no_dff"]["resonant_peak_pendulum"]["magnitude_db"]
                                    - with_dff_at_fr)
+    from tvc_controller.laws import current_loop_phase_margin
+
+    out["current_loop"] = current_loop_phase_margin(ctrl.k_pi, ctrl.k_ii, plant.R, plant.L,
+                                                    ctrl.period)
     out["paper_claims"] = {"position_bandwidth_hz": 5.0, "dff_peak_reduction_db": 20.0,
                            "current_loop_bandwidth_hz": 150.0}
     out["design_evidence"] = design_evidence(plant, ctrl, freqs)
