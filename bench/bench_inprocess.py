@@ -1,0 +1,62 @@
+#!/usr/bin/env python3
+"""Benchmark: in-process closed loop, simulated seconds per wall second.
+
+Reported as ratios against a reference measured in the same run: a bare loop of the same
+number of zero-order-hold matrix-vector steps (``x = Ad @ x + Bd @ u``), the floor any Python
+stepper of this plant pays. Not a test: it asserts nothing about speed.
+
+    python bench/bench_inprocess.py            # prints one JSON line
+"""
+import json
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+for pkg in ("tvc_plant_sim", "tvc_controller", "tvc_estimator"):
+    sys.path.insert(0, os.path.join(ROOT, "src", pkg))
+
+import numpy as np  # noqa: E402
+
+from tvc_controller.parameters import ControllerParameters  # noqa: E402
+from tvc_controller.profiles import Profile  # noqa: E402
+from tvc_estimator.closed_loop import simulate  # noqa: E402
+from tvc_plant_sim.linear_model import linear_plant  # noqa: E402
+from tvc_plant_sim.parameters import PlantParameters, paper_controller_values  # noqa: E402
+from tvc_plant_sim.simulator import zoh_discretise  # noqa: E402
+
+
+def bare_loop(n: int, period: float) -> float:
+    lp = linear_plant(PlantParameters())
+    Ad, Bd = zoh_discretise(lp.A, lp.B, period)
+    x = np.zeros(Ad.shape[0])
+    u = np.array([1.0, 0.0])
+    t0 = time.perf_counter()
+    for _ in range(n):
+        x = Ad @ x + Bd @ u
+    return time.perf_counter() - t0
+
+
+def main() -> int:
+    duration = float(sys.argv[1]) if len(sys.argv) > 1 else 2.0
+    ctrl = ControllerParameters.from_mapping(paper_controller_values())
+    prof = Profile.from_spec({"kind": "sine", "mode": "position", "amplitude": 1e-3,
+                              "frequency": 5.0})
+    n = int(round(duration / ctrl.period))
+    ref = bare_loop(n, ctrl.period)
+    out = {"duration_sim_s": duration, "steps": n, "bare_zoh_loop_wall_s": ref}
+    cases = {"linear": PlantParameters(),
+             "nonlinear": PlantParameters(mount_backlash=50e-6, coulomb_friction=300.0,
+                                          static_friction=400.0, gear_backlash=20e-6)}
+    for name, plant in cases.items():
+        t0 = time.perf_counter()
+        simulate(plant, ctrl, prof, duration)
+        wall = time.perf_counter() - t0
+        out[name] = {"wall_s": wall, "sim_s_per_wall_s": duration / wall,
+                     "steps_per_s": n / wall, "cost_vs_bare_zoh_loop": wall / ref}
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
