@@ -483,3 +483,15 @@ def test_limits_never_exceeded_under_random_setpoints_and_sensors(variant):
         prev = out
     # the fuzz really exercised the fault paths
     assert counts["sensor"] > 20 and counts["refused"] > 20 and counts["position"] > 1000, counts
+
+
+def test_current_mode_hold_gain_pulls_back_to_the_entry_position():
+    c = Controller(params())
+    c.step(rest(x=0.002), Setpoint(Mode.CURRENT, current=0.5, hold_gain=200.0))
+    out = c.step(rest(x=0.003), Setpoint(Mode.CURRENT, current=0.5, hold_gain=200.0))
+    # requested 0.5 A plus 200 A/m * (0.002 - 0.003) m = 0.3 A
+    assert out.current_command == pytest.approx(0.3)
+    plain = Controller(params())
+    plain.step(rest(x=0.002), Setpoint(Mode.CURRENT, current=0.5))
+    assert plain.step(rest(x=0.003), Setpoint(Mode.CURRENT, current=0.5)).current_command \
+        == pytest.approx(0.5)

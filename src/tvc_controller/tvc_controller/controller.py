@@ -108,12 +108,19 @@ class Setpoint:
         Requested current, A (current mode).
     dff_enabled : bool or None
         Override of ``params.dff_enabled``; None keeps the parameter.
+    hold_gain : float
+        Current mode only, A/m: a weak proportional hold of the position the actuator had on
+        entering current mode, added to the requested current. A current sweep (the
+        resonance experiment) otherwise drifts into the end stops on any current-sensor
+        offset; a hold far below the resonance leaves the force/current response there
+        untouched, and the recorded ``current_command`` includes it.
     """
 
     mode: Mode
     position: float = 0.0
     current: float = 0.0
     dff_enabled: Optional[bool] = None
+    hold_gain: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -182,6 +189,7 @@ class Controller:
         self._dff_active = False
         self._held_position = 0.0
         self._held_current = 0.0
+        self._hold_reference = 0.0
         self._last_current_command = 0.0
 
     @property
@@ -240,6 +248,8 @@ class Controller:
             self._rate.reset()
             self._dff_active = False
             self._held_current = self._last_current_command
+            self._hold_reference = float(inputs.actuator_position) \
+                if _finite_or_none(inputs.actuator_position) is not None else 0.0
             if prev is Mode.OFF:
                 self._pi.reset()
         self._mode = mode
@@ -269,6 +279,9 @@ class Controller:
 
         # Sensors this mode needs; nothing is stepped if one is bad.
         needed = [("motor_current", inputs.motor_current)]
+        hold = _finite_or_none(getattr(setpoint, "hold_gain", 0.0)) or 0.0
+        if mode is Mode.CURRENT and hold > 0.0:
+            needed.append(("actuator_position", inputs.actuator_position))
         if mode is Mode.POSITION:
             name = self._feedback_name()
             needed.append((name, getattr(inputs, name)))
@@ -312,6 +325,10 @@ class Controller:
                     self._held_current = clip(req, -p.current_limit, p.current_limit)
                 i_c = self._held_current
                 x_c = 0.0
+                if hold > 0.0:
+                    x_c = self._hold_reference
+                    i_c = clip(i_c + hold * (x_c - float(inputs.actuator_position)),
+                               -p.current_limit, p.current_limit)
                 dff = 0.0
             v = self._pi.step(i_c, float(inputs.motor_current))
         except (NonFiniteInput, OverflowError) as exc:

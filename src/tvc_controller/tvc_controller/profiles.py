@@ -16,7 +16,8 @@ Profiles are plain data (JSON-able dicts), e.g.::
     {"kind": "hold", "mode": "off"}
 
 ``t_start`` delays every profile (setpoint ``offset`` before it); ``offset`` adds a constant;
-``dff`` (true/false) switches dynamic force feedback for the profile's duration.
+``dff`` (true/false) switches dynamic force feedback for the profile's duration;
+``hold_gain`` (A/m, current mode) holds the starting position weakly (see ``Setpoint``).
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ class Profile:
     spec: Dict[str, Any]
     mode: Mode = Mode.POSITION
     dff: Optional[bool] = None
+    hold_gain: float = 0.0
     segments: List[Segment] = field(default_factory=list)
 
     @classmethod
@@ -84,6 +86,9 @@ class Profile:
         if dff is not None and not isinstance(dff, bool):
             raise InvalidProfile(f"profile: dff={dff!r} must be true or false")
         prof = cls(dict(spec), mode, dff)
+        prof.hold_gain = _num(spec, "hold_gain", 0.0)
+        if prof.hold_gain < 0:
+            raise InvalidProfile(f"profile: hold_gain={prof.hold_gain!r} must be >= 0")
         # validate the numbers now, not at the first sample
         prof._value(_num(spec, "t_start", 0.0) + 1e-9)
         if kind == "stepped_sine":
@@ -120,7 +125,8 @@ class Profile:
     def setpoint(self, t: float) -> Setpoint:
         value = self._value(t)
         if self.mode is Mode.CURRENT:
-            return Setpoint(mode=self.mode, current=value, dff_enabled=self.dff)
+            return Setpoint(mode=self.mode, current=value, dff_enabled=self.dff,
+                            hold_gain=self.hold_gain)
         return Setpoint(mode=self.mode, position=value, dff_enabled=self.dff)
 
     # ------------------------------------------------------------------ shapes
