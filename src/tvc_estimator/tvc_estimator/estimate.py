@@ -120,17 +120,25 @@ def analyse_run(run: Run, model: PlantParameters,
 
 
 def analyse_friction(runs: Sequence[Run], model: PlantParameters) -> Dict[str, ExperimentResult]:
-    """Fig. 6, 7 over all triangle runs together; and b2 from the load cell (alternative)."""
+    """Fig. 6, 7 over all triangle runs together; and b2 from the load cell (alternative).
+
+    The gravity spring, when the model has one, is known from design data (eq. 12) and
+    removed as a known load rather than fitted (see ``known_stiffness``).
+    """
     t = [r.trace.t for r in runs]
     x1 = [r.signal("actuator_position") for r in runs]
     cur = [r.signal("motor_current") for r in runs]
-    out = {"friction": friction.friction_from_triangles(t, x1, cur, model.force_constant)}
+    k2 = model.k2
+    out = {"friction": friction.friction_from_triangles(
+        t, x1, cur, model.force_constant, position_correction=False,
+        known_stiffness=k2 / model.force_constant)}
     if all(np.any(np.isfinite(r.trace.signals.get("load_force", np.array([np.nan]))))
            for r in runs):
         v = [friction.velocity_from_position(tt, xx) for tt, xx in zip(t, x1)]
         try:
             out["pendulum_damping_load_cell"] = friction.pendulum_damping_from_load_cell(
-                t, v, [r.signal("load_force") for r in runs], x1=x1)
+                t, v, [r.signal("load_force") for r in runs], x1=x1,
+                position_correction=False, known_stiffness=k2)
         except ExperimentError as exc:
             out["pendulum_damping_load_cell"] = ExperimentResult(
                 "pendulum_damping_load_cell", {}, {}, False, str(exc))

@@ -46,14 +46,15 @@ def friction_protocols(speeds: Sequence[float] = FRICTION_SPEEDS) -> List[Protoc
     """Closed-loop triangular position profiles, one per speed (Fig. 6)."""
     out = []
     for v in speeds:
-        # each half period long enough for the slow closed-loop pole to settle (0.3 s) and then
-        # to average over a steady stretch of ~0.5 s
-        amplitude = max(0.002, 0.45 * v)
+        # legs of ~2 s: the closed loop follows a ramp with a velocity error that decays with
+        # its slowest pole (~0.3 s), and the inertial force of that decay biases a short leg's
+        # friction level (1 % low with 0.9 s legs, 0.1 % with 2 s)
+        amplitude = min(0.045, max(0.002, v))
         period = 4 * amplitude / v
         out.append(Protocol(
-            "friction", f"triangle at {v * 1e3:.0f} mm/s", duration=2 * period + 0.1,
+            "friction", f"triangle at {v * 1e3:.0f} mm/s", duration=period + 0.1,
             profile={"kind": "triangle", "mode": "position", "amplitude": amplitude,
-                     "speed": v, "periods": 2, "t_start": 0.1},
+                     "speed": v, "periods": 1, "t_start": 0.1},
             needs=("actuator_position", "motor_current")))
     return out
 

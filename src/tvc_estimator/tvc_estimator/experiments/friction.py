@@ -246,7 +246,8 @@ def _split_records(t, *signals):
 def friction_points(t, x1, y, *, velocity=None, min_duration: float = 0.2,
                     rel_tol: float = 0.05, trim_start: float = 0.25, trim_end: float = 0.05,
                     speed_match: float = 0.15, position_correction: bool = True,
-                    velocity_window: float = 0.02) -> List[Dict[str, float]]:
+                    velocity_window: float = 0.02, known_stiffness: float = 0.0
+                    ) -> List[Dict[str, float]]:
     """(speed, friction level) points from one or several triangle-profile records.
 
     Parameters
@@ -265,6 +266,13 @@ def friction_points(t, x1, y, *, velocity=None, min_duration: float = 0.2,
         Largest relative speed difference for two segments to form a pair.
     position_correction : bool
         Fit a term linear in x1 over each pair (removes the gravity spring's contribution).
+    known_stiffness : float
+        A position-proportional load known beforehand (the gravity spring k2 of eq. 12, from
+        design data), in units of ``y`` per metre: ``known_stiffness * x1`` is subtracted
+        from ``y``. Prefer it to ``position_correction`` in closed loop: the loop follows a
+        ramp with a slowly decaying velocity error (the PID integral's pole near 3.5 1/s, the
+        paper's "suboptimal" loop), which a fitted position term partly absorbs; on the paper's
+        rig that biased b1 + b2 by +0.4 %, against -0.06 % with the known spring.
 
     Returns
     -------
@@ -282,9 +290,14 @@ def friction_points(t, x1, y, *, velocity=None, min_duration: float = 0.2,
                 raise ExperimentError(
                     "pass x1 or velocity so constant-velocity segments can be found")
             v = velocity_from_position(tr, s["x1"], velocity_window)
+        y_level = s["y"]
+        if known_stiffness:
+            if s["x1"] is None:
+                raise ExperimentError("known_stiffness needs x1")
+            y_level = y_level - known_stiffness * s["x1"]
         segs = steady_segments(tr, v, min_duration=min_duration, rel_tol=rel_tol)
         for a, b in _pair_segments(segs, speed_match):
-            p = _pair_level(a, b, s["y"], s["x1"], v, trim_start, trim_end,
+            p = _pair_level(a, b, y_level, s["x1"], v, trim_start, trim_end,
                             position_correction)
             p["record"] = k
             points.append(p)

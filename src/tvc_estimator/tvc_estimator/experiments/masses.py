@@ -16,12 +16,13 @@ from __future__ import annotations
 import math
 from typing import Callable, Dict, Mapping
 
+from tvc_plant_sim import parameters as _eq
+from tvc_plant_sim.paper import STANDARD_GRAVITY
+
 from .result import Estimate, ExperimentError, ExperimentResult, make_estimate
 
 __all__ = ["screw_ratio", "actuator_mass", "pendulum_mass", "gravity_spring",
            "masses_from_design_data", "STANDARD_GRAVITY"]
-
-STANDARD_GRAVITY = 9.80665
 
 REQUIRED = ("J_m", "J_g1", "J_s", "J_g2", "n1", "n2", "lead", "J_p", "d1")
 OPTIONAL = ("m_p", "d_cg", "g", "k_t")
@@ -43,7 +44,7 @@ def screw_ratio(n1: float, n2: float, lead: float) -> float:
         Screw lead l [m/rev].
     """
     _positive(n1=n1, n2=n2, lead=lead)
-    return n1 * lead / (2.0 * math.pi * n2)
+    return _eq.screw_ratio(n1, n2, lead)
 
 
 def actuator_mass(J_m: float, J_g1: float, J_s: float, J_g2: float, n1: float, n2: float,
@@ -54,20 +55,20 @@ def actuator_mass(J_m: float, J_g1: float, J_s: float, J_g2: float, n1: float, n
     armature and gear 1 turn at motor speed, the screw and gear 2 at screw speed.
     """
     _nonnegative(J_m=J_m, J_g1=J_g1, J_s=J_s, J_g2=J_g2)
-    N = screw_ratio(n1, n2, lead)
-    return (J_m + J_g1) / N ** 2 + (J_s + J_g2) * (2.0 * math.pi / lead) ** 2
+    _positive(n1=n1, n2=n2, lead=lead)
+    return _eq.actuator_mass(J_m, J_g1, J_s, J_g2, n1, n2, lead)
 
 
 def pendulum_mass(J_p: float, d1: float) -> float:
     """Pendulum equivalent translational mass at the actuator arm, eq. (8): ``J_p / d1^2`` [kg]."""
     _positive(J_p=J_p, d1=d1)
-    return J_p / d1 ** 2
+    return _eq.pendulum_mass(J_p, d1)
 
 
 def gravity_spring(m_p: float, d_cg: float, d1: float, g: float = STANDARD_GRAVITY) -> float:
     """Pendulum gravity spring at the actuator arm, eq. (12): ``m_p g d_cg / d1^2`` [N/m]."""
     _positive(m_p=m_p, d_cg=d_cg, d1=d1, g=g)
-    return m_p * g * d_cg / d1 ** 2
+    return _eq.gravity_spring(m_p, d_cg, d1, g)
 
 
 def _check(name, v, allow_zero):

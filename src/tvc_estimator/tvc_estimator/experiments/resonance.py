@@ -47,12 +47,10 @@ def characteristic_coefficients(m1: float, m2: float, b1: float, b2: float, k: f
     ``a2 = (m1 b2 + m2 b1)/(m1 m2)``, ``a1 = (m1 k + m2 k + b1 b2)/(m1 m2)``,
     ``a0 = k (b1 + b2)/(m1 m2)``. Use ``numpy.roots`` on it for the poles.
     """
+    from tvc_plant_sim.linear_model import characteristic_polynomial
+
     p = check_positive(m1=m1, m2=m2, k=k)
-    m1, m2, k = p["m1"], p["m2"], p["k"]
-    b1, b2 = float(b1), float(b2)
-    mm = m1 * m2
-    return np.array([1.0, (m1 * b2 + m2 * b1) / mm, (m1 * k + m2 * k + b1 * b2) / mm,
-                     k * (b1 + b2) / mm])
+    return characteristic_polynomial(p["m1"], p["m2"], float(b1), float(b2), p["k"])
 
 
 @dataclass(frozen=True)
