@@ -60,6 +60,7 @@ class Segment:
     t0: float
     t_settled: float
     t1: float
+    amplitude: float = math.nan
 
 
 @dataclass
@@ -146,8 +147,16 @@ class Profile:
         # measured cycles begin, however fast the frequency
         min_settle = _num(s, "min_settle", 0.0)
         t = _num(s, "t_start", 0.0)
+        # per-frequency amplitudes: the paper reduced the amplitude near the resonance
+        amps = s.get("amplitudes")
+        if amps is not None and (not isinstance(amps, (list, tuple)) or len(amps) != len(freqs)):
+            raise InvalidProfile("profile stepped_sine: 'amplitudes' must be a list as long as "
+                                 "'frequencies'")
         out = []
-        for f in freqs:
+        for i, f in enumerate(freqs):
+            a = float(amps[i]) if amps is not None else _num(s, "amplitude")
+            if not math.isfinite(a):
+                raise InvalidProfile(f"profile stepped_sine: amplitude {a!r} must be finite")
             f = float(f)
             if not (math.isfinite(f) and f > 0):
                 raise InvalidProfile(f"profile stepped_sine: frequency {f!r} must be > 0")
@@ -155,7 +164,7 @@ class Profile:
             n_meas = max(math.ceil(cycles), math.ceil(min_time * f))
             t_settled = t + n_settle / f
             t_end = t_settled + n_meas / f
-            out.append(Segment(f, t, t_settled, t_end))
+            out.append(Segment(f, t, t_settled, t_end, a))
             t = t_end
         return out
 
@@ -183,11 +192,11 @@ class Profile:
             phase = 2 * math.pi * (f0 * tau + 0.5 * (f1 - f0) * tau * tau / T)
             return offset + a * math.sin(phase)
         if kind == "stepped_sine":
-            a = _num(s, "amplitude")
             segs = self.segments or self._stepped_segments()
             for seg in segs:
                 if seg.t0 <= t < seg.t1:
-                    return offset + a * math.sin(2 * math.pi * seg.frequency * (t - seg.t0))
+                    return offset + seg.amplitude * math.sin(
+                        2 * math.pi * seg.frequency * (t - seg.t0))
             return offset
         if kind == "triangle":
             # starts at 0 going up: 0 -> +a -> 0 -> -a -> 0, constant speed

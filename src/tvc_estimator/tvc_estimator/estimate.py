@@ -36,7 +36,7 @@ NEEDS = {
     "friction": ("actuator_position", "motor_current"),
     "decrement": ("pendulum_position",),
     "spring_braced": ("actuator_position", "pendulum_position", "load_force"),
-    "resonance": ("current_command", "load_force"),
+    "resonance": ("motor_current", "load_force"),
     "verification": ("position_command", "pendulum_position"),
     "hammer": ("load_force", "hammer_force"),
     "reversal": ("actuator_position", "load_force"),
@@ -92,8 +92,11 @@ def analyse_run(run: Run, model: PlantParameters,
     t = run.trace.t
     e = run.experiment
     if e == "decrement":
+        # a hammer-excited swing is free only once the last blow is over
+        blows = run.description.get("hammer") or []
+        t_free = max((float(b["t"]) + float(b["duration"]) for b in blows), default=None)
         return decrement.log_decrement(t, run.signal("pendulum_position"),
-                                       est.get("m2", model.m2), _k2(model))
+                                       est.get("m2", model.m2), _k2(model), t_start=t_free)
     if e == "spring_braced":
         return spring_braced.spring_rate_braced(t, run.signal("actuator_position"),
                                                 run.signal("pendulum_position"),
@@ -101,8 +104,11 @@ def analyse_run(run: Run, model: PlantParameters,
     if e == "resonance":
         b1 = est.get("b1", model.b1)
         b2 = est.get("b2", model.b2)
+        # The measured current, not the command: back emf at the resonance disturbs the
+        # current loop, and I/I_c dips there; with the command as input omega_n came out 1.4 %
+        # low (k by eq. 16 2.7 % low), with the measured current +0.2 %.
         return resonance.resonance_from_sweep(
-            t, run.signal("current_command"), run.signal("load_force"),
+            t, run.signal("motor_current"), run.signal("load_force"),
             m1=est.get("m1", model.m1), m2=est.get("m2", model.m2), b1=b1, b2=b2)
     if e == "verification":
         prof = run.description.get("profile") or {}

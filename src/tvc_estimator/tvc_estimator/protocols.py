@@ -84,18 +84,32 @@ def resonance_protocol() -> Protocol:
                     profile={"kind": "chirp", "mode": "current", "amplitude": 1.0,
                              "f0": 5.0, "f1": 80.0, "duration": 6.0, "t_start": 0.1,
                              "hold_gain": 220.0},
-                    needs=("current_command", "load_force"))
+                    needs=("motor_current", "load_force"))
 
 
 VERIFICATION_FREQUENCIES = (1.0, 2.0, 3.0, 5.0, 8.0, 12.0, 18.0, 24.0, 27.0, 30.0, 36.0,
                             50.0)
 
 
-def verification_protocols(freqs: Sequence[float] = VERIFICATION_FREQUENCIES) -> List[Protocol]:
-    """Closed-loop stepped sine, 0.1 in, without and with DFF (Fig. 8, 11)."""
+def verification_protocols(freqs: Sequence[float] = VERIFICATION_FREQUENCIES,
+                           model=None, ctrl=None) -> List[Protocol]:
+    """Closed-loop stepped sine, 0.1 in, without and with DFF (Fig. 8, 11).
+
+    The amplitude is reduced, frequency by frequency, where the prior model predicts that the
+    current command or the command rate would pass half their limits (as the paper reduced
+    it near the resonance to protect the hardware).
+    """
+    from tvc_controller.parameters import ControllerParameters
+    from tvc_estimator.model_report import safe_amplitude
+    from tvc_plant_sim.parameters import PlantParameters, paper_controller_values
+
+    model = model or PlantParameters()
+    ctrl = ctrl or ControllerParameters.from_mapping(paper_controller_values())
     out = []
     for dff in (False, True):
+        amps = [safe_amplitude(model, ctrl, f, dff, 0.1 * paper.INCH) for f in freqs]
         spec = {"kind": "stepped_sine", "mode": "position", "amplitude": 0.1 * paper.INCH,
+                "amplitudes": amps,
                 "frequencies": list(freqs), "cycles": 6, "settle_cycles": 3,
                 "min_settle": 1.0, "min_segment": 0.3, "dff": dff}
         from tvc_controller.profiles import Profile

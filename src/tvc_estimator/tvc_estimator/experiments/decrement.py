@@ -332,6 +332,18 @@ def log_decrement(t, x2, m2: float, k2: float, *, m2_std: float = 0.0, k2_std: f
                                    "propagated")
     flags["k2_over_m2_ratio"] = m2 * omega_n ** 2 / k2
     flags["design_mismatch"] = bool(abs(flags["k2_over_m2_ratio"] - 1.0) > 0.05)
+    if flags["k2_over_m2_ratio"] < 0.25 and len(peaks) <= 3:
+        # A "swing" at less than half the undamped pendulum's frequency, from three peaks or
+        # fewer, is an overdamped creep whose noise or release edge was taken for peaks: a
+        # damped swing keeps omega_d = omega_n sqrt(1 - zeta^2) close to sqrt(k2/m2) for
+        # any zeta the peaks could support.
+        flags["overdamped"] = True
+        return ExperimentResult(
+            "log_decrement", {}, flags, False,
+            f"overdamped: the return is {1 / math.sqrt(flags['k2_over_m2_ratio']):.1f}x slower "
+            "than the pendulum's undamped swing sqrt(k2/m2) and shows no decaying oscillation, "
+            "so no logarithmic decrement exists (eq. 13); estimate b2 from the load cell at "
+            "constant velocity instead", details)
     msg = (f"{len(peaks)} peaks; zeta = {zeta:.4g}, b2 = {est['b2'].value:.4g} N s/m "
            f"({flags['preferred']})")
     if flags["design_mismatch"]:
