@@ -153,3 +153,79 @@ def demo_main(argv: Optional[Sequence[str]] = None) -> int:
         return run_demo(args.out, ros=not args.in_process, report=not args.skip_report)
     except UsageError as exc:
         return _fail(str(exc))
+
+
+def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="tvc-estimate",
+        description="Estimate the model's parameters from recorded experiments (bags or .npz "
+                    "traces), the paper's way: masses from design data, friction from the "
+                    "triangle runs, its split from the decrement or the load cell, the spring "
+                    "rate braced or from the resonance (eq. 16, with eq. 20 beside). Writes "
+                    "params.yaml (loads into the plant sim), summary.json and plots. One line "
+                    "per unusable input on stderr; the others are still used.",
+        epilog="example: tvc-estimate bags/est/*/ --design src/tvc_plant_sim/config/"
+               "rig_design.yaml --out out/estimate")
+    parser.add_argument("recordings", nargs="+", help="bag directories, .mcap or .npz files")
+    parser.add_argument("--out", default="out/estimate", help="output directory")
+    parser.add_argument("--params", help="prior model (parameters YAML); default: the paper's")
+    parser.add_argument("--design", help="design-data YAML for eq. 1, 2, 8 (masses)")
+    parser.add_argument("--mapping", help="mapping YAML for recordings with other topics")
+    args = parser.parse_args(argv)
+    from tvc_controller.parameters import InvalidParameter as CtrlInvalid
+    from tvc_estimator.estimate import Run, estimate_parameters, provenance, updated_model
+    from tvc_estimator.estimate_report import write_outputs
+    from tvc_estimator.experiments.result import ExperimentError
+    from tvc_estimator.recordings import RecordingError, load_recording
+    from tvc_plant_sim.parameters import (CONTROLLER_SECTION, InvalidParameter,
+                                          load_params_file, paper_controller_values)
+
+    try:
+        prior, ctrl = _load_models(args.params)
+        design = None
+        if args.design:
+            import yaml
+
+            try:
+                with open(args.design, encoding="utf-8") as fh:
+                    design = yaml.safe_load(fh)
+            except OSError as exc:
+                return _fail(f"{args.design}: cannot read design data ({exc.strerror})")
+            except yaml.YAMLError:
+                return _fail(f"{args.design}: design data is not valid YAML")
+            if not isinstance(design, dict):
+                return _fail(f"{args.design}: design data must be a mapping of names to values")
+    except (InvalidParameter, CtrlInvalid) as exc:
+        return _fail(str(exc))
+    runs, bad = [], 0
+    for path in args.recordings:
+        try:
+            runs.append(Run(path, load_recording(path, args.mapping)))
+        except RecordingError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            bad += 1
+    if not runs and not design:
+        return _fail("no usable recording", 1)
+    try:
+        rep = estimate_parameters(runs, prior, design)
+    except ExperimentError as exc:
+        return _fail(f"{args.design or 'design data'}: {exc}")
+    for line in rep.errors:
+        print(f"error: {line}", file=sys.stderr)
+    bad += len(rep.errors)
+    updated = updated_model(prior, rep)
+    params_text = open(args.params, encoding="utf-8").read() if args.params else ""
+    prov = provenance([r.source for r in runs], params_text)
+    written = write_outputs(rep, args.out, prior, updated, ctrl.to_mapping(), prov, ctrl)
+    rows = []
+    for name, p in rep.parameters.items():
+        rows.append(f"  {name:18s} {p['value']:12.6g} {p['unit']:6s} "
+                    f"95% [{p['ci95'][0]:.6g}, {p['ci95'][1]:.6g}]  ({p['source']})")
+    print("estimates:")
+    print("\n".join(rows) if rows else "  (none)")
+    for name, results in rep.results.items():
+        for r in results:
+            if not r.ok:
+                print(f"  {name}: {r.message}")
+    print("wrote " + ", ".join(written))
+    return 1 if bad else 0
