@@ -111,7 +111,7 @@ def verification_protocols(freqs: Sequence[float] = VERIFICATION_FREQUENCIES,
         spec = {"kind": "stepped_sine", "mode": "position", "amplitude": 0.1 * paper.INCH,
                 "amplitudes": amps,
                 "frequencies": list(freqs), "cycles": 6, "settle_cycles": 3,
-                "min_settle": 1.0, "min_segment": 0.3, "dff": dff}
+                "min_settle": 1.0, "min_segment": 0.6, "dff": dff}
         from tvc_controller.profiles import Profile
 
         duration = Profile.from_spec(spec).duration
