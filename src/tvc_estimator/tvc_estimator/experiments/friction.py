@@ -23,6 +23,8 @@ attached the load-cell force at constant velocity is the pendulum's friction, gi
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -213,10 +215,25 @@ def _pair_level(a: Segment, b: Segment, y: np.ndarray, x: Optional[np.ndarray],
     fit = linear_fit(X, y[ii])
     f = float(fit.coef[1])
     f_std = float(max(fit.std[1], 0.0))
+    # Steady state is approached, never reached: the level of the late halves of the two legs
+    # differs from that of the whole legs by the remaining transient. That difference is
+    # carried as a systematic uncertainty (and reported as transient_drift), not ignored.
+    late = np.concatenate([ix[ix.size // 2:] for ix in idx])
+    s_late = np.concatenate([sg[sg.size // 2:] for sg in sgn])
+    if late.size > len(cols) + 5 and np.unique(s_late).size == 2:
+        cols_l = [np.ones(late.size), s_late]
+        if use_pos:
+            cols_l.append(x[late] - xm)
+        f_late = float(linear_fit(np.column_stack(cols_l), y[late]).coef[1])
+        drift = 2.0 * abs(f_late - f)   # the whole leg's level lags the late half's by ~half
+    else:
+        drift = 0.0
+    f_std = float(math.hypot(f_std, drift))
     g = float(fit.coef[2]) if use_pos else 0.0
     return {
         "friction": f,
         "friction_std": f_std,
+        "transient_drift": drift,
         # direction-independent level extrapolated to x1 = 0: the sensor's dc offset
         "offset": float(fit.coef[0]) - g * xm,
         "position_gain": g,
@@ -436,6 +453,26 @@ def friction_from_triangles(t, x1, current, k_t_over_N: float, *, velocity=None,
                        level_unit="A", name_b=name_b, name_c=name_c, experiment=experiment)
     res.flags["current_offset_A"] = float(np.mean([p["offset"] for p in pts]))
     res.details["points"] = pts
+    return _with_transient_systematic(res, pts, (name_b, name_b + "_offset_fit"))
+
+
+def _with_transient_systematic(res: ExperimentResult, pts: Sequence[Dict[str, float]],
+                               names: Sequence[str]) -> ExperimentResult:
+    """Widen the slope estimates by the legs' remaining transient (see :func:`_pair_level`).
+
+    The transient biases every point the same way, so the regression's scatter does not see
+    it; its mean relative size is a systematic uncertainty of the slope.
+    """
+    rel = [p.get("transient_drift", 0.0) / abs(p["friction"]) for p in pts if p["friction"]]
+    sys_rel = float(np.mean(rel)) if rel else 0.0
+    res.flags["transient_systematic_rel"] = sys_rel
+    for name in names:
+        e = res.estimates.get(name)
+        if e is None or sys_rel == 0.0:
+            continue
+        std = math.hypot(e.std, sys_rel * abs(e.value))
+        res.estimates[name] = make_estimate(name, e.value, e.unit, std,
+                                            e.method + "+transient")
     return res
 
 
@@ -487,4 +524,4 @@ def pendulum_damping_from_load_cell(t, velocity, load_force, *, x1=None,
                        experiment="pendulum_damping_from_load_cell")
     res.flags["load_cell_offset_N"] = float(np.mean([p["offset"] for p in pts]))
     res.details["points"] = pts
-    return res
+    return _with_transient_systematic(res, pts, ("b2", "b2_offset_fit"))
