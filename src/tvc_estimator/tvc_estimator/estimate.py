@@ -107,9 +107,16 @@ def analyse_run(run: Run, model: PlantParameters,
         # The measured current, not the command: back emf at the resonance disturbs the
         # current loop, and I/I_c dips there; with the command as input omega_n came out 1.4 %
         # low (k by eq. 16 2.7 % low), with the measured current +0.2 %.
+        # search the peak where the sweep is well inside its band: the chirp's ends carry
+        # the start-up and stop transients, and the weak position hold acts at its low end
+        prof = run.description.get("profile") or {}
+        f_range = None
+        if prof.get("kind") == "chirp":
+            f_range = (2.0 * float(prof["f0"]), 0.9 * float(prof["f1"]))
         return resonance.resonance_from_sweep(
             t, run.signal("motor_current"), run.signal("load_force"),
-            m1=est.get("m1", model.m1), m2=est.get("m2", model.m2), b1=b1, b2=b2)
+            m1=est.get("m1", model.m1), m2=est.get("m2", model.m2), b1=b1, b2=b2,
+            f_range=f_range)
     if e == "verification":
         prof = run.description.get("profile") or {}
         return frequency_response.stepped_sine_response(
@@ -135,16 +142,17 @@ def analyse_friction(runs: Sequence[Run], model: PlantParameters) -> Dict[str, E
     x1 = [r.signal("actuator_position") for r in runs]
     cur = [r.signal("motor_current") for r in runs]
     k2 = model.k2
+    # trim half of each leg: the loop's slowest pole (~0.3 s) must have died out
     out = {"friction": friction.friction_from_triangles(
         t, x1, cur, model.force_constant, position_correction=False,
-        known_stiffness=k2 / model.force_constant)}
+        known_stiffness=k2 / model.force_constant, trim_start=0.5)}
     if all(np.any(np.isfinite(r.trace.signals.get("load_force", np.array([np.nan]))))
            for r in runs):
         v = [friction.velocity_from_position(tt, xx) for tt, xx in zip(t, x1)]
         try:
             out["pendulum_damping_load_cell"] = friction.pendulum_damping_from_load_cell(
                 t, v, [r.signal("load_force") for r in runs], x1=x1,
-                position_correction=False, known_stiffness=k2)
+                position_correction=False, known_stiffness=k2, trim_start=0.5)
         except ExperimentError as exc:
             out["pendulum_damping_load_cell"] = ExperimentResult(
                 "pendulum_damping_load_cell", {}, {}, False, str(exc))

@@ -225,7 +225,7 @@ def _pair_level(a: Segment, b: Segment, y: np.ndarray, x: Optional[np.ndarray],
         if use_pos:
             cols_l.append(x[late] - xm)
         f_late = float(linear_fit(np.column_stack(cols_l), y[late]).coef[1])
-        drift = 2.0 * abs(f_late - f)   # the whole leg's level lags the late half's by ~half
+        drift = abs(f_late - f)
     else:
         drift = 0.0
     f_std = float(math.hypot(f_std, drift))
