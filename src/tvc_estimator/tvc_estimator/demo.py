@@ -118,10 +118,21 @@ def run_demo(out: str, ros: bool = True, report: bool = True) -> int:
         traces = {"linear": run_in_process(plant_lin, ctrl, sc),
                   "backlash+friction": run_in_process(plant_nl, ctrl, sc)}
         if ros:
-            from tvc_estimator.ros_runner import run_scenario_over_ros
+            from tvc_estimator.live import run_over_ros
 
             bag = os.path.join(out, "bags", sc.name)
-            traces["linear, over ROS"] = run_scenario_over_ros(plant_lin, ctrl, sc, bag)
+            t0 = time.monotonic()
+            ros_trace = run_over_ros(plant_nl, ctrl, sc.profile, sc.duration, bag,
+                                     sc.hammer, {"experiment": "demo", "scenario": sc.name})
+            wall = time.monotonic() - t0
+            # the ROS path runs the same cores: it must reproduce the in-process run
+            n = min(len(ros_trace.t), len(traces["backlash+friction"].t))
+            diff = float(np.max(np.abs(ros_trace["actuator_position"][:n]
+                                       - traces["backlash+friction"]["actuator_position"][:n])))
+            print(f"  {sc.name}: over ROS (plant, controller, recorder as 3 processes) "
+                  f"{sc.duration:.1f} sim s in {wall:.1f} s; max |x1 ROS - in-process| = "
+                  f"{diff:.1e} m; bag {bag}")
+            traces["backlash+friction, over ROS"] = ros_trace
             written.append(bag)
         path = os.path.join(out, f"demo_{sc.name}.png")
         plot_scenario(sc, traces, path)

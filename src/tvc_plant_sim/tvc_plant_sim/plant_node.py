@@ -174,6 +174,9 @@ NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
     "command_timeout": (0.05, "real time: wall s without a voltage before 0 V is applied",
                         False),
     "stats_file": ("", "write run statistics (JSON) here at exit", True),
+    "hammer_schedule": ("", "JSON list of hammer blows [{t, peak, duration}] in sim time, "
+                            "scheduled before the first sample (deterministic, unlike "
+                            "/tvc/hammer_request, which acts when it arrives)", True),
 }
 
 _FLOAT_FIELDS = tuple(PLANT_RANGES)
@@ -335,6 +338,7 @@ class PlantNode(Node):
             self.sim = PlantSimulator(self.plant_params, self.period)
         except (InvalidParameter, ValueError) as exc:
             raise StartupError(str(exc)) from None
+        self._schedule_hammer(str(self.get_parameter("hammer_schedule").value))
         self.real_time = bool(self.get_parameter("real_time").value)
         self._pending: Optional[Tuple[PlantParameters, PlantSimulator]] = None
 
@@ -386,6 +390,20 @@ class PlantNode(Node):
             f"mode={'real time' if self.real_time else 'lockstep'}")
 
     # ------------------------------------------------------------------ parameters
+    def _schedule_hammer(self, text: str) -> None:
+        if not text.strip():
+            return
+        try:
+            blows = json.loads(text)
+            if not isinstance(blows, list):
+                raise ValueError("not a list")
+            for b in blows:
+                self.sim.strike(float(b["peak"]), float(b.get("duration", 2.0e-3)),
+                                t0=float(b["t"]))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise StartupError(f"hammer_schedule={text!r}: expected a JSON list of "
+                               f"{{\"t\", \"peak\", \"duration\"}} objects ({exc})") from None
+
     def _declare_parameters(self) -> None:
         defaults = PlantParameters()
         given = cli_parameter_overrides(self)
