@@ -223,9 +223,9 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
                     f"95% [{p['ci95'][0]:.6g}, {p['ci95'][1]:.6g}]  ({p['source']})")
     print("estimates:")
     print("\n".join(rows) if rows else "  (none)")
+    print("experiments:")
     for name, results in rep.results.items():
         for r in results:
-            if not r.ok:
-                print(f"  {name}: {r.message}")
+            print(f"  {name}: {'' if r.ok else 'NOT USABLE: '}{r.message}")
     print("wrote " + ", ".join(written))
     return 1 if bad else 0

@@ -40,6 +40,9 @@ NEEDS = {
     "verification": ("position_command", "pendulum_position"),
     "hammer": ("load_force", "hammer_force"),
     "reversal": ("actuator_position", "load_force"),
+    # rigid single-axis rig (no spring, pendulum or load cell): inverse dynamics on the drive
+    # force, which is motor_voltage x drive gain or motor_current x k_t/N
+    "rigid_axis": ("actuator_position",),
 }
 
 
@@ -129,7 +132,41 @@ def analyse_run(run: Run, model: PlantParameters,
     if e == "reversal":
         return reversal.lost_motion(t, run.signal("actuator_position"), run.signal("load_force"),
                                     k=est.get("k", model.spring_rate))
+    if e == "rigid_axis":
+        return analyse_rigid_axis(run, model)
     raise UnusableRun(f"{run.source}: no single-run analysis for {e!r}")
+
+
+def analyse_rigid_axis(run: Run, model: PlantParameters) -> ExperimentResult:
+    """Mass, viscous and Coulomb friction, force offset of a rigid axis (IDIM-LS).
+
+    The block-bootstrap spread is the stated uncertainty: the residuals of a real axis are
+    correlated, and the regression covariance then understates it (EMPS: 2-6x).
+    """
+    from tvc_estimator import rigid_axis
+    from tvc_estimator.experiments.result import make_estimate
+
+    try:
+        rec = rigid_axis.AxisRecording.from_trace(
+            run.trace, run.source, force_constant=run.description.get(
+                "force_constant_N_per_A", model.force_constant))
+    except rigid_axis.AxisError as exc:
+        raise UnusableRun(str(exc)) from None
+    fit = rigid_axis.idim_ls(rec)
+    names = {"M": ("m1", "kg"), "Fv": ("b1", "N s/m"), "Fc": ("coulomb_friction", "N"),
+             "offset": ("force_offset", "N")}
+    est = {}
+    for i, n in enumerate(fit.names):
+        key, unit = names[n]
+        std = float(fit.bootstrap[i]) if np.isfinite(fit.bootstrap[i]) else float(fit.std[i])
+        est[key] = make_estimate(key, float(fit.theta[i]), unit, std, "IDIM-LS, block bootstrap")
+    cover = rigid_axis.sensor_coverage([k for k, v in run.trace.signals.items()
+                                        if np.isfinite(v).any()])
+    missing = [f"{c['experiment']} ({c['why_not']})" for c in cover if not c["assessable"]]
+    return ExperimentResult("rigid_axis", est, {"relative_force_error": fit.relative_error},
+                            True, f"IDIM-LS on {fit.rows} rows, force error "
+                            f"{100 * fit.relative_error:.2f} %; cannot assess: "
+                            + "; ".join(missing), {"sensor_coverage": cover})
 
 
 def analyse_friction(runs: Sequence[Run], model: PlantParameters) -> Dict[str, ExperimentResult]:
@@ -254,6 +291,11 @@ def estimate_parameters(runs: Sequence[Run], model: PlantParameters,
         k_20 = _pick(res, "k_eq20")
         if k_20 is not None:
             keep("spring_rate_eq20", k_20, "resonance, eq. 20")
+    for run in usable.get("rigid_axis", []):
+        res = _safe(run, model, values())
+        rep.results.setdefault("rigid_axis", []).append(res)
+        for key, e in res.estimates.items():
+            keep(key, e, "rigid axis, IDIM-LS")
     for name in ("reversal", "hammer", "verification"):
         for run in usable.get(name, []):
             rep.results.setdefault(name, []).append(_safe(run, model, values()))
@@ -271,9 +313,13 @@ def _safe(run: Run, model: PlantParameters, est: Mapping[str, float]) -> Experim
 
 def updated_model(model: PlantParameters, rep: EstimationReport) -> PlantParameters:
     """The prior model with every estimated parameter replaced: what the plant sim loads."""
-    mapping = {"m1": "m1", "m2": "m2", "b1": "b1", "b2": "b2", "spring_rate": "spring_rate"}
+    mapping = {"m1": "m1", "m2": "m2", "b1": "b1", "b2": "b2", "spring_rate": "spring_rate",
+               "coulomb_friction": "coulomb_friction"}
     changes = {field: rep.parameters[name]["value"] for name, field in mapping.items()
                if name in rep.parameters and rep.parameters[name]["value"] > 0}
+    if rep.results.get("rigid_axis"):
+        # the rigid rig: m1 is the whole moving mass (eq. 1 plus the load)
+        changes.update(rig="rigid", load_mass=0.0)
     return model.with_(**changes)
 
 
