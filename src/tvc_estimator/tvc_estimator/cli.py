@@ -164,9 +164,23 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
                     "rate braced or from the resonance (eq. 16, with eq. 20 beside). Writes "
                     "params.yaml (loads into the plant sim), summary.json and plots. One line "
                     "per unusable input on stderr; the others are still used.",
-        epilog="example: tvc-estimate bags/est/*/ --design src/tvc_plant_sim/config/"
-               "rig_design.yaml --out out/estimate")
-    parser.add_argument("recordings", nargs="+", help="bag directories, .mcap or .npz files")
+        epilog="examples: tvc-estimate bags/est/*/ --design src/tvc_plant_sim/config/"
+               "rig_design.yaml --out out/estimate\n"
+               "          tvc-estimate --live --rig my_rig.yaml --out out/live   "
+               "(runs every experiment over ROS first, one bag each in OUT/bags)",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("recordings", nargs="*", help="bag directories, .mcap or .npz files")
+    parser.add_argument("--live", action="store_true",
+                        help="run the experiments over ROS 2 first (plant, controller and "
+                             "recorder as processes), then estimate from their bags")
+    parser.add_argument("--rig", help="with --live: the simulated rig's parameters YAML "
+                                      "(default: the paper's rig with the issue's sensor "
+                                      "imperfections)")
+    parser.add_argument("--experiments", nargs="+", metavar="NAME",
+                        help="with --live: only these (friction decrement spring_braced "
+                             "resonance verification hammer reversal)")
+    parser.add_argument("--composed", action="store_true",
+                        help="with --live: plant and controller in one process (faster)")
     parser.add_argument("--out", default="out/estimate", help="output directory")
     parser.add_argument("--params", help="prior model (parameters YAML); default: the paper's")
     parser.add_argument("--design", help="design-data YAML for eq. 1, 2, 8 (masses)")
@@ -197,8 +211,16 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
                 return _fail(f"{args.design}: design data must be a mapping of names to values")
     except (InvalidParameter, CtrlInvalid) as exc:
         return _fail(str(exc))
+    if not args.recordings and not args.live:
+        return _fail("give recordings (bags, .npz) or --live; see --help")
+    recordings = list(args.recordings)
+    if args.live:
+        try:
+            recordings += _live_runs(args, ctrl)
+        except Exception as exc:  # a failed run: one line, not a traceback
+            return _fail(f"live run failed: {' '.join(str(exc).split())}", 1)
     runs, bad = [], 0
-    for path in args.recordings:
+    for path in recordings:
         try:
             runs.append(Run(path, load_recording(path, args.mapping)))
         except RecordingError as exc:
@@ -229,3 +251,28 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
             print(f"  {name}: {'' if r.ok else 'NOT USABLE: '}{r.message}")
     print("wrote " + ", ".join(written))
     return 1 if bad else 0
+
+
+#: The issue's sensor imperfections, for a simulated rig run live.
+LIVE_SENSORS = dict(current_noise=0.15, current_offset=0.3, load_noise=40.0, resolver_bits=12,
+                    position_noise=5e-6)
+
+
+def _live_runs(args, ctrl) -> List[str]:
+    from tvc_estimator.live import run_protocols, terminal_progress
+    from tvc_estimator.protocols import all_protocols
+    from tvc_plant_sim.parameters import PlantParameters
+
+    if args.rig:
+        rig, _ = _load_models(args.rig)
+    else:
+        rig = PlantParameters(**LIVE_SENSORS)
+    table = all_protocols()
+    names = args.experiments or list(table)
+    unknown = [n for n in names if n not in table]
+    if unknown:
+        raise UsageError(f"unknown experiment(s) {', '.join(unknown)}; "
+                         f"choose from {', '.join(table)}")
+    protos = [p for n in names for p in table[n]]
+    return run_protocols(protos, os.path.join(args.out, "bags"), rig, ctrl,
+                         composed=args.composed, progress=terminal_progress)
