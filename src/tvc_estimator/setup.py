@@ -23,6 +23,8 @@ setup(
     entry_points={
         "console_scripts": [
             "recorder = tvc_estimator.recorder_node:main",
+            "replay = tvc_estimator.replay_node:main",
+            "estimator_node = tvc_estimator.estimator_node:main",
         ],
     },
 )

@@ -474,7 +474,9 @@ class Recording:
         from ``/tvc/controller_state`` (one sample per change).
     stamps_ns : signal name -> the sample stamps in integer ns (for exact matching).
     events : event topic -> list of ``(t, payload)`` (JSON decoded where possible).
-    info : the recorder's statistics from the metadata (counts, duplicates), if any.
+    info : the recorder's statistics from the metadata (counts, duplicates), if any; a bag
+        recovered by ``tvc-bag-recover`` adds ``incomplete=True``, ``incomplete_reason`` and
+        ``last_stamp_ns``.
     """
 
     path: str
@@ -568,6 +570,11 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
             rec.description = dict(_json_or_text(custom[DESCRIPTION_KEY]) or {})
         if RECORDER_KEY in custom:
             rec.info = dict(_json_or_text(custom[RECORDER_KEY]) or {})
+        if str(custom.get("tvc_incomplete", "")).lower() == "true":   # tvc-bag-recover
+            last = str(custom.get("tvc_last_stamp_ns", ""))
+            rec.info.update(incomplete=True,
+                            incomplete_reason=str(custom.get("tvc_incomplete_reason", "")),
+                            last_stamp_ns=int(last) if last.isdigit() else None)
         by_topic: Dict[str, List[Tuple[str, Any]]] = {}
         for signal, (topic, fpath) in mapping.items():
             by_topic.setdefault(topic, []).append((signal, _compile_path(fpath)))

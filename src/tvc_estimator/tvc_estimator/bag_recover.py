@@ -1,0 +1,579 @@
+"""``tvc-bag-recover BAG``: make a bag whose writer was killed readable again.
+
+A rosbag2 MCAP bag is only readable once its writer closed it: the ``.mcap`` file then ends
+with a summary section and a footer, and ``metadata.yaml`` is written beside it. A writer
+killed mid-run (SIGKILL, power loss) leaves the file without either, maybe with a truncated
+last record, and no ``metadata.yaml``: ``rosbags`` (hence :func:`bag_io.read_bag`) refuses it.
+
+Recovery, without the ``mcap`` package (pure Python, ``rosbags`` for the output):
+
+1. Scan the ``.mcap`` from its start, record by record (magic, then records of opcode (1 byte)
+   + length (uint64 LE) + body): Schema (0x03), Channel (0x04) and Message (0x05) records at
+   top level or inside Chunk records (0x06; uncompressed, zstd or lz4; CRC checked when
+   set). Stop at the first record that is truncated, has an invalid opcode, or whose chunk
+   cannot be decoded: everything before it is complete; a chunk is taken whole or not at all.
+2. Re-write every readable message (raw CDR, same log time, same QoS) into a fresh bag at
+   ``BAG.recovered`` with ``rosbags``' writer: its ``metadata.yaml`` counts what could be read
+   and its ``custom_data`` says ``tvc_incomplete: "true"``, ``tvc_incomplete_reason``,
+   ``tvc_last_stamp_ns`` (log time of the last message recovered) and, when the stream holds
+   one, the run's description (``tvc_description``); ``custom_data`` of an old
+   ``metadata.yaml`` is kept.
+3. Swap atomically (``renameat2(RENAME_EXCHANGE)``; two renames where unsupported): ``BAG``
+   is then the recovered bag and the original is kept, untouched, as ``BAG.broken``.
+
+``read_bag`` then reads ``BAG`` and reports ``info["incomplete"] = True`` with the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import struct
+import sys
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple
+
+MAGIC = b"\x89MCAP0\r\n"
+#: custom_data keys of a recovered bag (read back by bag_io.read_bag)
+INCOMPLETE_KEY = "tvc_incomplete"
+REASON_KEY = "tvc_incomplete_reason"
+LAST_STAMP_KEY = "tvc_last_stamp_ns"
+DESCRIPTION_KEY = "tvc_description"
+DESCRIPTION_TOPIC = "/tvc/description"
+
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_DATA_END = 0x0F
+OP_NAMES = {0x01: "Header", 0x02: "Footer", 0x03: "Schema", 0x04: "Channel", 0x05: "Message",
+            0x06: "Chunk", 0x07: "MessageIndex", 0x08: "ChunkIndex", 0x09: "Attachment",
+            0x0A: "AttachmentIndex", 0x0B: "Statistics", 0x0C: "Metadata",
+            0x0D: "MetadataIndex", 0x0E: "SummaryOffset", 0x0F: "DataEnd"}
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_MSG = struct.Struct("<HIQQ")          # channel id, sequence, log time, publish time
+_CHUNK = struct.Struct("<QQQI")        # start, end, uncompressed size, uncompressed crc
+
+
+class RecoverError(Exception):
+    """A bag that cannot be recovered; the message is one line (what, where, what to do).
+    ``code``: the exit status (2 bad input, 1 nothing recoverable)."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+class _Corrupt(Exception):
+    """Inside a record: the data ends or does not parse (the scan stops before it)."""
+
+
+@dataclass
+class Schema:
+    id: int
+    name: str
+    encoding: str
+    data: bytes
+
+
+@dataclass
+class Channel:
+    id: int
+    schema_id: int
+    topic: str
+    encoding: str
+    metadata: Dict[str, str]
+
+
+@dataclass
+class ScanResult:
+    """What :func:`scan_mcap` found before the first unreadable record."""
+
+    messages: int = 0
+    complete: bool = False        # reached DataEnd / Footer: the data section is whole
+    reason: str = ""              # why the scan stopped (when not complete)
+    stop_offset: int = 0          # byte offset of the first record not taken
+    size: int = 0
+    first_ns: Optional[int] = None
+    last_ns: Optional[int] = None
+    orphans: int = 0              # messages of a channel never defined (skipped)
+    counts: Dict[str, int] = field(default_factory=dict)
+
+
+class _Reader:
+    """Bounds-checked little-endian reads of one record body."""
+
+    def __init__(self, buf: memoryview):
+        self.buf = buf
+        self.pos = 0
+
+    def take(self, n: int) -> memoryview:
+        if n < 0 or self.pos + n > len(self.buf):
+            raise _Corrupt("field runs past the end of its record")
+        out = self.buf[self.pos:self.pos + n]
+        self.pos += n
+        return out
+
+    def u16(self) -> int:
+        return _U16.unpack(self.take(2))[0]
+
+    def u32(self) -> int:
+        return _U32.unpack(self.take(4))[0]
+
+    def u64(self) -> int:
+        return _U64.unpack(self.take(8))[0]
+
+    def string(self) -> str:
+        try:
+            return bytes(self.take(self.u32())).decode("utf-8")
+        except UnicodeDecodeError:
+            raise _Corrupt("string is not UTF-8") from None
+
+    def blob(self) -> bytes:
+        return bytes(self.take(self.u32()))
+
+    def str_map(self) -> Dict[str, str]:
+        sub = _Reader(self.take(self.u32()))
+        out = {}
+        while sub.pos < len(sub.buf):
+            key = sub.string()
+            out[key] = sub.string()
+        return out
+
+
+def _decompress(data: memoryview, compression: str, size: int) -> bytes:
+    if compression == "":
+        return bytes(data)
+    try:
+        if compression == "zstd":
+            try:
+                from compression import zstd  # type: ignore[import-not-found]  # 3.14
+            except ImportError:
+                from backports import zstd  # type: ignore[no-redef]
+            return zstd.decompress(bytes(data))
+        if compression == "lz4":
+            from lz4.frame import decompress  # type: ignore[import-untyped]
+            return decompress(bytes(data))
+    except ImportError:
+        raise _Corrupt(f"no {compression} decompressor installed") from None
+    except Exception as exc:          # zstd/lz4 errors: a damaged chunk
+        raise _Corrupt(f"{compression} data does not decompress ({exc})") from None
+    raise _Corrupt(f"unsupported chunk compression {compression!r}")
+
+
+Sink = Callable[[Channel, Schema, int, bytes], None]
+
+
+def scan_mcap(data: bytes, on_message: Sink) -> ScanResult:
+    """Scan an MCAP file's bytes from the start; call ``on_message(channel, schema, log_ns,
+    raw)`` for every complete message, in file order, until the first unreadable record."""
+    res = ScanResult(size=len(data))
+    if data[:8] != MAGIC:
+        raise _Corrupt("does not start with the MCAP magic")
+    schemas: Dict[int, Schema] = {}
+    channels: Dict[int, Channel] = {}
+    buf = memoryview(data)
+
+    def handle(op: int, body: memoryview, in_chunk: bool) -> None:
+        r = _Reader(body)
+        if op == OP_SCHEMA:
+            sid = r.u16()
+            schemas[sid] = Schema(sid, r.string(), r.string(), r.blob())
+        elif op == OP_CHANNEL:
+            cid = r.u16()
+            channels[cid] = Channel(cid, r.u16(), r.string(), r.string(), r.str_map())
+        elif op == OP_MESSAGE:
+            if len(body) < _MSG.size:
+                raise _Corrupt("message record shorter than its header")
+            cid, _seq, log_ns, _pub = _MSG.unpack_from(body, 0)
+            ch = channels.get(cid)
+            if ch is None:
+                res.orphans += 1
+                return
+            schema = schemas.get(ch.schema_id, Schema(0, "", "", b""))
+            on_message(ch, schema, log_ns, bytes(body[_MSG.size:]))
+            res.messages += 1
+            res.counts[ch.topic] = res.counts.get(ch.topic, 0) + 1
+            if res.first_ns is None or log_ns < res.first_ns:
+                res.first_ns = log_ns
+            if res.last_ns is None or log_ns > res.last_ns:
+                res.last_ns = log_ns
+        elif op == OP_CHUNK and in_chunk:
+            raise _Corrupt("chunk nested in a chunk")
+
+    def records(view: memoryview, base: int, in_chunk: bool):
+        """Yield (offset, op, body) of the complete records of ``view``; raise _Corrupt
+        (with the offset in .args[1]) at the first bad one."""
+        pos = 0
+        n = len(view)
+        while pos < n:
+            if pos + 9 > n:
+                raise _Corrupt("file ends inside a record header", base + pos)
+            op = view[pos]
+            (length,) = _U64.unpack_from(view, pos + 1)
+            if op == 0 or (0x10 < op < 0x80):
+                raise _Corrupt(f"invalid record opcode 0x{op:02x}", base + pos)
+            end = pos + 9 + length
+            if end > n:
+                raise _Corrupt(f"{OP_NAMES.get(op, 'record')} record truncated "
+                               f"({n - pos - 9} of {length} bytes)", base + pos)
+            yield base + pos, op, view[pos + 9:end]
+            pos = end
+
+    pos = 8
+    try:
+        for offset, op, body in records(buf[8:], 8, False):
+            pos = offset
+            if op in (OP_DATA_END, OP_FOOTER):
+                res.complete = True
+                res.stop_offset = offset
+                return res
+            if op == OP_CHUNK:
+                r = _Reader(body)
+                try:
+                    _start, _end, usize, crc = _CHUNK.unpack(r.take(_CHUNK.size))
+                    compression = r.string()
+                    inner = _decompress(r.take(r.u64()), compression, usize)
+                    if len(inner) != usize:
+                        raise _Corrupt(f"chunk holds {len(inner)} bytes, its header says {usize}")
+                    if crc and zlib.crc32(inner) != crc:
+                        raise _Corrupt("chunk fails its CRC")
+                    # a chunk is taken whole: parse it before passing any of it on
+                    pending = [(iop, ibody) for _o, iop, ibody in
+                               records(memoryview(inner), 0, True)]
+                except _Corrupt as exc:
+                    raise _Corrupt(f"chunk at byte {offset} is damaged: {exc.args[0]}",
+                                   offset) from None
+                for iop, ibody in pending:
+                    handle(iop, ibody, True)
+            else:
+                try:
+                    handle(op, body, False)
+                except _Corrupt as exc:
+                    raise _Corrupt(f"{OP_NAMES.get(op, 'record')} record at byte {offset}: "
+                                   f"{exc.args[0]}", offset) from None
+            pos = offset + 9 + len(body)
+    except _Corrupt as exc:
+        res.reason = exc.args[0]
+        res.stop_offset = exc.args[1] if len(exc.args) > 1 else pos
+        return res
+    res.reason = "file ends without its summary (the writer did not close it)"
+    res.stop_offset = len(data)
+    return res
+
+
+# ------------------------------------------------------------------------------------------
+# The bag
+# ------------------------------------------------------------------------------------------
+
+
+def _find_bag(arg: str) -> Tuple[Path, Path]:
+    """(bag directory, its .mcap file) for a bag directory or its .mcap file."""
+    path = Path(arg)
+    if not path.exists():
+        raise RecoverError(f"{arg}: no such bag directory; give the directory the recorder "
+                           "wrote (e.g. bags/run1)")
+    if path.is_file():
+        if path.suffix != ".mcap":
+            raise RecoverError(f"{arg}: not an .mcap file nor a bag directory; give the bag "
+                               "directory (e.g. bags/run1)")
+        others = [p for p in path.parent.iterdir() if p.name not in (path.name, "metadata.yaml")]
+        if others:
+            raise RecoverError(f"{arg}: its folder holds other files, so it is not a bag "
+                               "directory; give the bag directory instead")
+        return path.parent, path
+    if path.name.endswith((".broken", ".recovered")):
+        raise RecoverError(f"{arg}: this is a recovery's by-product; give the bag itself "
+                           f"({path.name.rsplit('.', 1)[0]})")
+    mcaps = sorted(path.glob("*.mcap"))
+    if not mcaps:
+        raise RecoverError(f"{arg}: no .mcap file in this directory; is it a rosbag2 MCAP bag? "
+                           "(sqlite3 .db3 bags are not supported)")
+    if len(mcaps) > 1:
+        raise RecoverError(f"{arg}: {len(mcaps)} .mcap files (a split bag); recover them one "
+                           "at a time into separate directories")
+    return path, mcaps[0]
+
+
+def _old_metadata(bag: Path) -> Dict[str, Any]:
+    meta = bag / "metadata.yaml"
+    if not meta.exists():
+        return {}
+    try:
+        import yaml
+
+        doc = yaml.safe_load(meta.read_text(encoding="utf-8")) or {}
+        return dict(doc.get("rosbag2_bagfile_information") or {})
+    except Exception:
+        return {}
+
+
+def _readable(bag: Path) -> Optional[str]:
+    """None if rosbags opens the bag as it is, else why not."""
+    try:
+        from rosbags.rosbag2 import Reader
+
+        with Reader(bag):
+            return None
+    except Exception as exc:
+        return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux renameat2 RENAME_EXCHANGE); False if unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                   ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    rc = fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    import errno
+
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EPERM, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(a))
+
+
+def _qos_of(channel: Channel):
+    from rosbags.rosbag2.metadata import parse_qos
+
+    text = channel.metadata.get("offered_qos_profiles", "")
+    try:
+        return parse_qos(text) if text else []
+    except Exception:
+        return []
+
+
+class _Rewriter:
+    """Writes recovered messages into a fresh bag with rosbags' writer."""
+
+    def __init__(self, out: Path):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self.out = out
+        self.writer = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
+        self.writer.open()
+        self.conns: Dict[int, Any] = {}
+        self.by_key: Dict[Tuple[str, str], Any] = {}
+        self.description: Optional[Dict[str, Any]] = None
+        self._store = None
+
+    def _typestore(self):
+        if self._store is None:
+            from rosbags.typesys import Stores, get_typestore
+
+            self._store = get_typestore(Stores.ROS2_JAZZY)
+        return self._store
+
+    def _connection(self, ch: Channel, schema: Schema):
+        conn = self.conns.get(ch.id)
+        if conn is not None:
+            return conn
+        msgtype = schema.name or ch.metadata.get("type", "")
+        if not msgtype:
+            raise RecoverError(f"channel {ch.topic} has no message type; cannot re-write it")
+        key = (ch.topic, msgtype)
+        conn = self.by_key.get(key)
+        if conn is None:
+            qos = _qos_of(ch)
+            store = self._typestore()
+            if msgtype in store.types:
+                conn = self.writer.add_connection(ch.topic, msgtype, typestore=store,
+                                                  serialization_format=ch.encoding or "cdr",
+                                                  offered_qos_profiles=qos)
+            else:
+                rihs01 = ch.metadata.get("type_description_hash") or "RIHS01_" + "0" * 64
+                conn = self.writer.add_connection(
+                    ch.topic, msgtype, msgdef=schema.data.decode("utf-8", "replace"),
+                    rihs01=rihs01, serialization_format=ch.encoding or "cdr",
+                    offered_qos_profiles=qos)
+            self.by_key[key] = conn
+        self.conns[ch.id] = conn
+        return conn
+
+    def __call__(self, ch: Channel, schema: Schema, log_ns: int, raw: bytes) -> None:
+        self.writer.write(self._connection(ch, schema), log_ns, raw)
+        if ch.topic == DESCRIPTION_TOPIC:
+            desc = _string_payload(raw)
+            if isinstance(desc, dict):
+                self.description = desc
+
+    def close(self, custom: Dict[str, str]) -> None:
+        for key, value in custom.items():
+            self.writer.set_custom_data(key, value)
+        self.writer.close()
+
+    def abort(self) -> None:
+        import shutil
+
+        try:
+            self.writer.storage.abort() if self.writer.storage else None
+        except Exception:
+            pass
+        shutil.rmtree(self.out, ignore_errors=True)
+
+
+def _string_payload(raw: bytes) -> Any:
+    """JSON payload of a serialized std_msgs/String (None if it is not one)."""
+    try:
+        e = "<" if raw[1] == 1 else ">"
+        (n,) = struct.unpack_from(e + "I", raw, 4)
+        return json.loads(raw[8:8 + n - 1].decode("utf-8"))
+    except Exception:
+        return None
+
+
+def _rename_storage(out: Path, name: str) -> None:
+    """Give the recovered bag's .mcap the original's file name (metadata.yaml updated)."""
+    import yaml
+
+    src = out / f"{out.name}.mcap"
+    if src.name == name:
+        return
+    os.rename(src, out / name)
+    meta = out / "metadata.yaml"
+    doc = yaml.safe_load(meta.read_text(encoding="utf-8"))
+    info = doc["rosbag2_bagfile_information"]
+    info["relative_file_paths"] = [name]
+    for f in info.get("files") or []:
+        f["path"] = name
+    tmp = out / ".metadata.yaml.tmp"
+    tmp.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    os.replace(tmp, meta)
+
+
+@dataclass
+class Recovery:
+    bag: Path
+    broken: Path
+    messages: int
+    topics: Dict[str, int]
+    last_ns: Optional[int]
+    reason: str
+
+
+def recover(arg: str) -> Optional[Recovery]:
+    """Recover the bag ``arg`` in place (see the module docstring). ``None``: the bag is
+    readable as it is, nothing done. Raises :class:`RecoverError` (one line)."""
+    bag, mcap = _find_bag(arg)
+    broken = bag.with_name(bag.name + ".broken")
+    staging = bag.with_name(bag.name + ".recovered")
+    old = _old_metadata(bag)
+    why = None
+    if (bag / "metadata.yaml").exists():
+        why = _readable(bag)
+        if why is None:
+            return None
+    for p in (broken, staging):
+        if os.path.lexists(p):
+            raise RecoverError(f"{p} exists already (an earlier recovery?); move it away and "
+                               "run again")
+    try:
+        data = mcap.read_bytes()
+    except OSError as exc:
+        raise RecoverError(f"{mcap}: cannot read ({exc.strerror})") from None
+    if data[:8] != MAGIC:
+        raise RecoverError(f"{mcap}: not an MCAP file (bad magic); nothing to recover")
+    try:
+        rewriter = _Rewriter(staging)
+    except Exception as exc:
+        raise RecoverError(f"{staging}: cannot create the recovered bag ({exc})") from None
+    try:
+        res = scan_mcap(data, rewriter)
+        if res.messages == 0:
+            raise RecoverError(f"{mcap}: no complete message to recover (the data stops at "
+                               f"byte {res.stop_offset} of {res.size}: "
+                               f"{res.reason or 'empty'}); the bag is left as it was", code=1)
+        if res.complete:
+            reason = f"metadata.yaml missing or unreadable ({why or 'not written'}); " \
+                     "the recording was not closed"
+        else:
+            reason = (f"writer stopped mid-recording: {res.reason}; data kept up to byte "
+                      f"{res.stop_offset} of {res.size}")
+        custom: Dict[str, str] = {str(k): str(v) for k, v in
+                                  (old.get("custom_data") or {}).items()}
+        if rewriter.description is not None and DESCRIPTION_KEY not in custom:
+            custom[DESCRIPTION_KEY] = json.dumps(rewriter.description, sort_keys=True)
+        custom[INCOMPLETE_KEY] = "true"
+        custom[REASON_KEY] = reason
+        custom[LAST_STAMP_KEY] = str(res.last_ns)
+        rewriter.close(custom)
+        _rename_storage(staging, mcap.name)
+    except RecoverError:
+        rewriter.abort()
+        raise
+    except Exception as exc:
+        rewriter.abort()
+        raise RecoverError(f"{bag}: cannot write the recovered bag ({type(exc).__name__}: "
+                           f"{exc}); the bag is left as it was") from None
+    # swap: BAG <-> BAG.recovered atomically, then the original becomes BAG.broken
+    try:
+        if _exchange(staging, bag):
+            os.rename(staging, broken)
+        else:
+            os.rename(bag, broken)
+            try:
+                os.rename(staging, bag)
+            except OSError:
+                os.rename(broken, bag)
+                raise
+    except OSError as exc:
+        raise RecoverError(f"{bag}: cannot swap in the recovered bag ({exc.strerror}); it is "
+                           f"at {staging}") from None
+    return Recovery(bag, broken, res.messages, dict(res.counts), res.last_ns, reason)
+
+
+USAGE_EXAMPLE = """\
+example:
+  tvc-bag-recover bags/run1
+    -> bags/run1 is readable again (read_bag reports info['incomplete'] = True);
+       the original is kept as bags/run1.broken
+
+exit status: 0 recovered (or nothing to do), 1 nothing recoverable, 2 bad input"""
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="tvc-bag-recover",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Make a rosbag2 MCAP bag whose writer was killed readable up to its last "
+                    "complete message, and mark it incomplete (metadata.yaml custom_data "
+                    "tvc_incomplete). The original is kept as BAG.broken.",
+        epilog=USAGE_EXAMPLE)
+    parser.add_argument("bag", metavar="BAG", help="bag directory (or its .mcap file)")
+    args = parser.parse_args(argv)
+    try:
+        rec = recover(args.bag)
+    except RecoverError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.code
+    except KeyboardInterrupt:
+        print(f"error: {args.bag}: interrupted; the bag is left as it was (remove "
+              f"{args.bag}.recovered if present)", file=sys.stderr)
+        return 130
+    if rec is None:
+        bag, _ = _find_bag(args.bag)
+        custom = _old_metadata(bag).get("custom_data") or {}
+        if str(custom.get(INCOMPLETE_KEY, "")).lower() == "true":
+            print(f"{args.bag}: already recovered ({custom.get(REASON_KEY, '')}); "
+                  "nothing to do")
+        else:
+            print(f"{args.bag}: readable as it is; nothing to recover")
+        return 0
+    last = "-" if rec.last_ns is None else f"{rec.last_ns * 1e-9:.6f} s"
+    print(f"{rec.bag}: recovered {rec.messages} messages on {len(rec.topics)} topics up to "
+          f"t = {last} ({rec.reason}); original kept as {rec.broken}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
