@@ -196,8 +196,7 @@ def resolve_executable(package: str, executable: str,
 NODE_MODULES: Dict[str, Optional[tuple]] = {
     "tvc_plant_sim": None,
     "tvc_controller": None,
-    "tvc_estimator": ("recorder_node.py", "bag_io.py", "errors.py", "composed.py",
-                      "__init__.py"),
+    "tvc_estimator": None,
 }
 
 
