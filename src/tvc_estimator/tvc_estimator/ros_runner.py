@@ -191,8 +191,8 @@ def resolve_executable(package: str, executable: str,
     return path
 
 
-#: What the installed nodes run: all of the plant and controller packages, and the
-#: recorder's own modules of the estimator (the rest of it runs from wherever it is imported).
+#: What the installed nodes run (None: every module of the package): the recorder, replay and
+#: estimator node import much of the estimator, so all of it is checked.
 NODE_MODULES: Dict[str, Optional[tuple]] = {
     "tvc_plant_sim": None,
     "tvc_controller": None,
