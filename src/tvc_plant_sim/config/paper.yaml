@@ -16,6 +16,7 @@ tvc_plant_sim:
     m_p: 150.0
     d_cg: 0.6
     gravity_spring: false
+    gravity_spring_rate: 0.0
     load_mass: 0.0
     R: 0.38
     L: 0.00031
@@ -31,6 +32,7 @@ tvc_plant_sim:
     static_friction: 0.0
     stick_velocity: 1.0e-05
     friction_asymmetry: 0.0
+    coulomb_asymmetry: 0.0
     nonlinear_stiffness: 0.0
     force_offset: 0.0
     voltage_limit: null

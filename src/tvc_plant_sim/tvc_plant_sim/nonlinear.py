@@ -139,11 +139,17 @@ class StickSlipFriction(Element):
 
     name = "coulomb_friction"
 
-    def __init__(self, body: int, coulomb: float, static: float, v_stick: float):
+    def __init__(self, body: int, coulomb: float, static: float, v_stick: float,
+                 asymmetry: float = 0.0):
         self.body, self.coulomb = body, coulomb
         self.static = static if static > 0 else coulomb
         self.v_stick = v_stick
+        self.asymmetry = asymmetry      # F (1 + a) moving/pushed +, F (1 - a) moving/pushed -
         self.stuck = False
+
+    def _level(self, force: float, direction: float) -> float:
+        return force * (1.0 + math.copysign(self.asymmetry, direction)) if self.asymmetry \
+            else force
 
     def stiffness(self, x):
         return 0.0
@@ -152,15 +158,15 @@ class StickSlipFriction(Element):
         v = x[2 * self.body + 1]
         if abs(v) >= self.v_stick:
             self.stuck = False
-            f[self.body] -= math.copysign(self.coulomb, v)
+            f[self.body] -= math.copysign(self._level(self.coulomb, v), v)
             return
         other = net_force(self.body, f)
-        if abs(other) <= self.static:
+        if abs(other) <= self._level(self.static, other):
             self.stuck = True
             f[self.body] -= other
         else:
             self.stuck = False
-            f[self.body] -= math.copysign(self.coulomb, other)
+            f[self.body] -= math.copysign(self._level(self.coulomb, other), other)
 
     def after_substep(self, x0, x1):
         i = 2 * self.body + 1
@@ -180,6 +186,7 @@ class AsymmetricViscous(Element):
         self.body, self.extra = body, asymmetry * b1
 
     def forces(self, x, f, net_force):
+        # b1 (1 + a) v for v > 0 and b1 (1 - a) v for v < 0: the extra is a b1 |v|
         f[self.body] -= self.extra * abs(x[2 * self.body + 1])
 
 
@@ -198,9 +205,9 @@ def build_elements(p: PlantParameters, s: Structure) -> List[Element]:
     if math.isfinite(p.hard_stop):
         out.append(HardStop(s, s.screw_body, p.hard_stop, p.hard_stop_stiffness,
                             p.hard_stop_damping))
-    if p.friction_asymmetry > 0:
+    if p.friction_asymmetry != 0:
         out.append(AsymmetricViscous(s.motor_body, p.b1, p.friction_asymmetry))
     if p.coulomb_friction > 0 or p.static_friction > 0:
         out.append(StickSlipFriction(s.motor_body, p.coulomb_friction, p.static_friction,
-                                     p.stick_velocity))
+                                     p.stick_velocity, p.coulomb_asymmetry))
     return out

@@ -89,6 +89,7 @@ class PlantParameters:
     m_p: float = paper.chosen("m_p")
     d_cg: float = paper.chosen("d_cg")
     gravity_spring: bool = False
+    gravity_spring_rate: float = 0.0     # k2 when gravity_spring is on [N/m]; 0: eq. (12)
     # a rigid rig's load mass (rig="rigid"): moves with the nut, no spring between
     load_mass: float = 0.0
     # motor (paper table)
@@ -108,6 +109,7 @@ class PlantParameters:
     static_friction: float = 0.0         # actuator break-away friction [N]; 0 means = coulomb
     stick_velocity: float = 1.0e-5       # below this the actuator may stick [m/s]
     friction_asymmetry: float = 0.0      # viscous b1 is b1 (1 +/- a) for +/- velocity
+    coulomb_asymmetry: float = 0.0       # Coulomb/static friction is F (1 +/- a) for +/- motion
     nonlinear_stiffness: float = 0.0     # cubic spring term k3 (x1 - x2)^3 [N/m^3]
     force_offset: float = 0.0            # load-cell force offset [N]
     voltage_limit: float = math.inf      # amplifier output limit [V]
@@ -133,8 +135,12 @@ class PlantParameters:
     # ---------------------------------------------------------------- derived values
     @property
     def k2(self) -> float:
-        """Gravity spring, eq. (12), when enabled, else 0."""
-        return gravity_spring(self.m_p, self.d_cg, self.d1) if self.gravity_spring else 0.0
+        """Gravity spring when enabled (``gravity_spring_rate``, or eq. (12) if that is 0), else 0."""
+        if not self.gravity_spring:
+            return 0.0
+        if self.gravity_spring_rate > 0:
+            return self.gravity_spring_rate
+        return gravity_spring(self.m_p, self.d_cg, self.d1)
 
     @property
     def force_constant(self) -> float:
@@ -162,8 +168,8 @@ class PlantParameters:
                     "gear_mesh_stiffness", "brace_stiffness", "hard_stop_stiffness")
         nonneg = ("b1", "b2", "spring_rate", "spring_damping", "m_p", "d_cg", "load_mass",
                   "k_b", "gear_backlash", "mount_backlash", "coulomb_friction",
-                  "static_friction", "stick_velocity", "nonlinear_stiffness", "actuation_delay",
-                  "mode_frequency", "mode_damping", "current_noise", "load_noise",
+                  "static_friction", "stick_velocity", "gravity_spring_rate",
+                  "nonlinear_stiffness", "actuation_delay", "mode_frequency", "mode_damping", "current_noise", "load_noise",
                   "position_noise", "sensor_delay", "hard_stop_damping")
         for name in positive + nonneg:
             value = getattr(self, name)
@@ -176,9 +182,11 @@ class PlantParameters:
         if not 0.0 < self.gear_motor_fraction < 1.0:
             raise InvalidParameter(
                 f"gear_motor_fraction={self.gear_motor_fraction!r}: must lie in (0, 1)")
-        if not 0.0 <= self.friction_asymmetry < 1.0:
-            raise InvalidParameter(
-                f"friction_asymmetry={self.friction_asymmetry!r}: must lie in [0, 1)")
+        for name in ("friction_asymmetry", "coulomb_asymmetry"):
+            value = getattr(self, name)
+            # negative: stronger friction retracting than extending
+            if not isinstance(value, (int, float)) or not -1.0 < value < 1.0:
+                raise InvalidParameter(f"{name}={value!r}: must lie in (-1, 1)")
         if not 0.0 < self.mode_mass_ratio < 1.0:
             raise InvalidParameter(f"mode_mass_ratio={self.mode_mass_ratio!r}: must lie in (0, 1)")
         if self.static_friction and self.static_friction < self.coulomb_friction:

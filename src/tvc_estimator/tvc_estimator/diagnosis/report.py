@@ -1,0 +1,489 @@
+"""The diagnosis end to end, and what it hands back: the contract JSON, plots, the updated
+parameters file.
+
+:func:`diagnose` runs: prepare the recordings -> localise the baseline model's residuals
+(subsystem relations, windows, regimes, bands) -> greedy forward selection of effects on
+held-in blocks, judged on held-out blocks -> leftover structure (``unexplained``) ->
+closed-loop re-simulation of every recording with the model before and after, NRMSE per
+signal over the held-out blocks.
+
+Contract (``Diagnosis.contract()``)::
+
+    {"verdict": "consistent" | "mismatch",
+     "located": [{"bag", "subsystem", "signal", "t_start", "t_end", "band_hz", "regime",
+                  "score"}],
+     "effects": [{"name", "where", "parameters": {NAME: {"value", "unit", "ci95"}},
+                  "evidence"}],
+     "fit": {"before": {SIGNAL: nrmse}, "after": {SIGNAL: nrmse}, "held_out": true}}
+
+plus ``diagnostics`` (whiteness, cross-correlation with the inputs, residual spectra peaks,
+ring-down frequency against amplitude, the selection's trials) - extra keys, never in place
+of the contract's.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from tvc_estimator.closed_loop import Trace
+from tvc_estimator.diagnosis import residuals as R
+from tvc_estimator.diagnosis.fit import Context, contract_with_ci
+from tvc_estimator.diagnosis.library import CANDIDATES, Candidate
+from tvc_estimator.diagnosis import select as S
+from tvc_estimator.diagnosis.select import Selection, forward_select, leftover_structure
+
+#: located entries reported at most (highest significance first)
+MAX_LOCATED = 40
+#: a relation's windows are located only when the relation as a whole is this significant
+RELATION_Z = 6.0
+
+
+@dataclass
+class Diagnosis:
+    verdict: str
+    located: List[R.Located]
+    effects: List[Dict[str, Any]]
+    fit: Dict[str, Any]
+    selection: Optional[Selection]
+    plant_before: Any
+    plant_after: Any
+    ctrl_before: Any
+    ctrl_after: Any
+    diagnostics: Dict[str, Any] = field(default_factory=dict)
+    sims: Dict[str, Dict[str, Trace]] = field(default_factory=dict)
+    timings: Dict[str, float] = field(default_factory=dict)
+
+    def contract(self, with_diagnostics: bool = True) -> Dict[str, Any]:
+        out = {"verdict": self.verdict,
+               "located": [w.contract() for w in self.located],
+               "effects": self.effects,
+               "fit": self.fit}
+        if with_diagnostics:
+            out["diagnostics"] = self.diagnostics
+        return out
+
+
+def _noise_tau(subsystem: str, T: float) -> float:
+    """Integrated autocorrelation time of a correct model's residual (samples)."""
+    if subsystem == "actuator_mechanics":
+        rng = np.random.default_rng(1)
+        w = R.lowpass(rng.standard_normal(40000), T)
+        return R.integrated_time(w)
+    if subsystem == "pendulum":
+        return 2.0
+    return 1.0
+
+
+def localise(ctx: Context, plant, ctrl) -> Tuple[List[R.Located], List[Dict[str, Any]]]:
+    """Located windows of the model's relation residuals (all data), and per-relation
+    summaries (whiteness, excess, significance)."""
+    located: List[R.Located] = []
+    summaries: List[Dict[str, Any]] = []
+    for s, rows in ctx.relations(plant, ctrl, ctx.available).items():
+        var = ctx.sigma[s] ** 2
+        tau = _noise_tau(s, ctx.period)
+        for i, rel in rows:
+            pr = ctx.preps[i]
+            # multi-scale: 0.1 s windows; if none stands out alone, 0.5 s; then the whole
+            # recording (an effect spread thinly everywhere, e.g. an offset)
+            summ = None
+            for width in (R.WINDOW, 0.5, max(pr.t[-1] - pr.t[0], 0.5) + pr.T):
+                sc = R.window_scan(pr, rel, var, ctrl, window=width,
+                                   z_min=6.0 * math.sqrt(tau))
+                if summ is None:
+                    summ = sc
+                if sc.windows:
+                    summ.windows = sc.windows
+                    break
+            z = summ.excess_ratio * math.sqrt(summ.n / (2.0 * tau)) if summ.n else 0.0
+            if s == "controller":
+                big = float(np.max(np.abs(rel.r[rel.valid]))) if rel.valid.any() else 0.0
+                z = math.inf if big > 1e-3 else 0.0
+            summaries.append({"bag": pr.name, "subsystem": s, "samples": summ.n,
+                              "rms": math.sqrt(summ.mean_square), "unit": rel.unit,
+                              "noise_rms": math.sqrt(var), "excess_ratio": summ.excess_ratio,
+                              "z": z if math.isfinite(z) else 1e9,
+                              "whiteness": summ.whiteness})
+            if z >= RELATION_Z:
+                located.extend(summ.windows)
+    located = R.merge_windows(located, ctx.period)
+    located.sort(key=lambda w: -w.significance)
+    return located[:MAX_LOCATED], summaries
+
+
+def _signal_nrmse(ctx: Context, sims: Dict[str, Trace]) -> Dict[str, float]:
+    out = {}
+    for sig in R.OUTPUT_SIGNALS:
+        pairs = []
+        for i, pr in enumerate(ctx.preps):
+            meas = pr.trace.signals.get(sig)
+            sim = sims[pr.name].signals.get(sig) if pr.name in sims else None
+            if meas is None or sim is None or not np.all(np.isfinite(meas)):
+                continue
+            _, m_out = ctx.masks(i, pr.t)
+            m_out = m_out.copy()
+            m_out[:pr.skip] = False
+            pairs.append((np.asarray(meas, float), np.asarray(sim, float), m_out))
+        if pairs:
+            v = R.pooled_nrmse(pairs)
+            if math.isfinite(v):
+                out[sig] = round(float(v), 6)
+    return out
+
+
+def _evidence(ctx: Context, sel: Selection, cand: Candidate, located: List[R.Located]) -> str:
+    tr = next((t for t in reversed(sel.trials) if t.candidate.key == cand.key and t.passed),
+              None)
+    parts = []
+    if tr is not None:
+        parts.append(f"held-out residual of {', '.join(tr.fit.extra['subsystems'])} "
+                     f"reduced {100 * tr.gain:.1f}% ({100 * min(tr.share, 9.99):.0f}% of its "
+                     f"excess over the noise; test statistic {tr.stat:.0f} against "
+                     f"{S.STAT_PER_PARAM * tr.n_params + S.STAT_MIN:.0f} for {tr.n_params} "
+                     f"parameter(s))")
+    where = sorted({(w.bag, w.regime) for w in located if w.subsystem in cand.relations})
+    if where:
+        regimes = sorted({r for _, r in where})
+        bags = sorted({b for b, _ in where})
+        parts.append(f"located in {', '.join(regimes)} windows of {', '.join(bags)}")
+    return "; ".join(parts) if parts else "kept by held-out selection"
+
+
+def _revert_unshifted(sel: Selection, plant_before, ctrl_before):
+    """Linked linear parameters return to the model's values unless they shifted
+    significantly (ci95 excludes the model's value)."""
+    fr = sel.final_fit
+    if fr is None:
+        return sel.plant, sel.ctrl, {}
+    changes = {}
+    shifted = {}
+    linked = {p.field for c in fr.candidates for p in c.linked}
+    for j, p in enumerate(fr.params):
+        if p.field not in linked:
+            continue
+        orig = getattr(plant_before, p.field)
+        ci = fr.ci[j]
+        if ci is not None and ci[0] <= orig <= ci[1]:
+            changes[p.field] = orig
+        elif ci is not None:
+            shifted[p.field] = {"from": orig, "to": float(fr.x[j]), "ci95": list(ci)}
+    plant = sel.plant.with_(**changes) if changes else sel.plant
+    return plant, sel.ctrl, shifted
+
+
+def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float = 0.3,
+             holdout: str = "blocks", max_effects: int = 3,
+             candidates: Sequence[Candidate] = CANDIDATES, simulate_fit: bool = True,
+             log: Optional[Callable[[str], None]] = None) -> Diagnosis:
+    """Compare ``recordings`` with the model (``plant``, ``ctrl``); see the module docstring.
+
+    Raises :class:`residuals.UnusableInput` for recordings that cannot be used.
+    """
+    say = log or (lambda s: None)
+    t0 = time.perf_counter()
+    if not recordings:
+        raise R.UnusableInput("no recordings given")
+    preps = [R.prepare(tr, plant, name) for name, tr in recordings]
+    periods = {round(pr.T, 12) for pr in preps}
+    if len(periods) > 1:
+        raise R.UnusableInput(f"recordings have different sample periods: {sorted(periods)}")
+    if abs(preps[0].T - ctrl.period) > 1e-3 * ctrl.period:
+        raise R.UnusableInput(f"recordings are sampled at {preps[0].T:g} s but the model's "
+                              f"control period is {ctrl.period:g} s")
+    ctx = Context(preps, plant, ctrl, block=block, holdout=holdout)
+    timings = {"prepare": time.perf_counter() - t0}
+    say(f"{len(preps)} recordings, relations: {', '.join(ctx.available)}; noise: current "
+        f"{ctx.noise.current:.3g} A, load {ctx.noise.load:.3g} N")
+
+    t1 = time.perf_counter()
+    located, summaries = localise(ctx, plant, ctrl)
+    timings["localise"] = time.perf_counter() - t1
+    say(f"located {len(located)} windows")
+
+    t1 = time.perf_counter()
+    sel = forward_select(ctx, plant, ctrl, candidates, max_effects, log=say)
+    timings["select"] = time.perf_counter() - t1
+
+    plant_after, ctrl_after, shifted = _revert_unshifted(sel, plant, ctrl)
+    effects: List[Dict[str, Any]] = []
+    for cand in sel.kept:
+        params = contract_with_ci(sel.final_fit, cand)
+        if cand.name == "unmodeled_mode":
+            params = {k: v for k, v in params.items()}
+        effects.append({"name": cand.name, "where": cand.where, "parameters": params,
+                        "evidence": _evidence(ctx, sel, cand, located)})
+    # leftover structure no candidate explains
+    left = leftover_structure(ctx, plant_after, ctrl_after)
+    base_z = {(d["bag"], d["subsystem"]): d for d in summaries}
+    unexplained: Dict[str, List[Dict[str, Any]]] = {}
+    kept_rel = {s for c in sel.kept for s in c.relations}
+    for item in left:
+        b = base_z.get((item["bag"], item["subsystem"]))
+        base_excess = b["excess_ratio"] if b else math.inf
+        if item["subsystem"] in kept_rel and item["excess"] < 0.5 * base_excess:
+            continue        # what a kept effect's model leaves: small against what it fixed
+        unexplained.setdefault(item["subsystem"], []).append(item)
+    for sub, items in unexplained.items():
+        bags = ", ".join(sorted({it["bag"] for it in items}))
+        detail = "; ".join(f"{it['bag']}: {it['detail']}" for it in items[:3])
+        effects.append({"name": "unexplained", "where": sub, "parameters": {},
+                        "evidence": f"residual structure left in {sub} ({bags}) that no "
+                                    f"candidate explains: {detail}"})
+    sel.unexplained = [it for items in unexplained.values() for it in items]
+    verdict = "mismatch" if effects else "consistent"
+    if verdict == "consistent":
+        located = []
+
+    # closed loop before / after, NRMSE per signal on the held-out blocks
+    t1 = time.perf_counter()
+    offset = ctx.current_offset(plant)
+    sims: Dict[str, Dict[str, Trace]] = {"before": {}, "after": {}}
+    fit_out: Dict[str, Any] = {"before": {}, "after": {}, "held_out": True}
+    if simulate_fit:
+        for pr in preps:
+            sims["before"][pr.name] = R.resimulate(plant, ctrl, pr.trace, offset, pr.inputs)
+        if sel.kept:
+            offset_after = ctx.current_offset(plant_after)
+            for pr in preps:
+                sims["after"][pr.name] = R.resimulate(plant_after, ctrl_after, pr.trace,
+                                                      offset_after, pr.inputs)
+        else:
+            sims["after"] = sims["before"]
+        fit_out["before"] = _signal_nrmse(ctx, sims["before"])
+        fit_out["after"] = _signal_nrmse(ctx, sims["after"])
+    timings["closed_loop"] = time.perf_counter() - t1
+    timings["total"] = time.perf_counter() - t0
+
+    diagnostics = _diagnostics(ctx, plant, ctrl, plant_after, ctrl_after, summaries, sel,
+                               sims, shifted)
+    diagnostics["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    return Diagnosis(verdict, located, effects, fit_out, sel, plant, plant_after, ctrl,
+                     ctrl_after, diagnostics, sims, timings)
+
+
+def _diagnostics(ctx, plant, ctrl, plant_after, ctrl_after, summaries, sel, sims, shifted
+                 ) -> Dict[str, Any]:
+    out: Dict[str, Any] = {
+        "noise": {"current_A": ctx.noise.current, "load_N": ctx.noise.load,
+                  "current_offset_A": ctx.current_offset(plant)},
+        "holdout": {"kind": ctx.holdout, "block_s": ctx.block},
+        "relations_before": summaries,
+        "trials": [t.summary() for t in sel.trials],
+        "linked_shifts": shifted,
+        "regimes": R.REGIMES,
+    }
+    after = []
+    for s, rows in ctx.relations(plant_after, ctrl_after, ctx.available).items():
+        var = ctx.sigma[s] ** 2
+        for i, rel in rows:
+            r = rel.r[rel.valid]
+            after.append({"bag": ctx.preps[i].name, "subsystem": s,
+                          "rms": float(np.sqrt(np.mean(r * r))) if r.size else None,
+                          "noise_rms": math.sqrt(var),
+                          "whiteness": R.whiteness(r) if r.size > 60 else None})
+    out["relations_after"] = after
+    # cross-correlation of the baseline residuals with the inputs, spectra peaks
+    xc, spec = [], []
+    for s, rows in ctx.relations(plant, ctrl, ctx.available).items():
+        for i, rel in rows:
+            pr = ctx.preps[i]
+            r = np.where(rel.valid, rel.r, 0.0)
+            if not np.any(r):
+                continue
+            inputs = {"motor_voltage": pr.V, "current_command": pr.Ic,
+                      "position_command": pr.trace.signals.get("position_command"),
+                      "hammer_force": pr.Fh if np.any(pr.Fh) else None}
+            row = {"bag": pr.name, "subsystem": s}
+            for name, u in inputs.items():
+                if u is None:
+                    continue
+                row[name] = R.cross_correlation(r, np.asarray(u, float)[:len(r)], pr.T)
+            xc.append(row)
+            f, P = R.spectrum(r, pr.T)
+            if P.size:
+                k = int(np.argmax(P[1:])) + 1 if P.size > 1 else 0
+                spec.append({"bag": pr.name, "subsystem": s, "peak_hz": float(f[k]),
+                             "peak_psd": float(P[k]), "median_psd": float(np.median(P))})
+    out["cross_correlation"] = xc
+    out["spectra"] = spec
+    # ring-down frequency against amplitude: measured, before, after
+    rd = []
+    for pr in ctx.preps:
+        if not pr.inputs.hammer or pr.Ft is None:
+            continue
+        row = {"bag": pr.name, "measured": R.ring_down_frequency(pr)}
+        for k in ("before", "after"):
+            sim = sims.get(k, {}).get(pr.name)
+            if sim is not None:
+                row[k] = R.ring_down_frequency(pr, np.asarray(sim.signals["load_force"]))
+        row["amplitude_dependence"] = _amplitude_slope(row["measured"])
+        rd.append(row)
+    out["ring_down"] = rd
+    return out
+
+
+def _amplitude_slope(rows: List[Dict[str, float]]) -> Optional[Dict[str, float]]:
+    """Slope of ring-down frequency against log10 amplitude (Hz per decade)."""
+    pts = [(math.log10(r["amplitude_N"]), r["frequency_hz"]) for r in rows
+           if r["amplitude_N"] > 0 and 1.0 < r["frequency_hz"] < 500.0]
+    if len(pts) < 4:
+        return None
+    a = np.array(pts)
+    A = np.c_[a[:, 0], np.ones(len(a))]
+    coef, *_ = np.linalg.lstsq(A, a[:, 1], rcond=None)
+    return {"hz_per_decade": float(coef[0]), "points": len(pts)}
+
+
+# ------------------------------------------------------------------------------------------
+# outputs: parameters file, plots
+# ------------------------------------------------------------------------------------------
+
+def write_params(path: str, diag: Diagnosis, controller_values: Dict[str, Any],
+                 source: str = "") -> None:
+    """The updated parameters YAML (plant + controller), with which the plant simulation
+    reproduces the recordings: fitted effects, re-estimated linear parameters where they
+    shifted, and the sensors' estimated noise and current offset."""
+    from tvc_plant_sim.parameters import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
+
+    p = diag.plant_after
+    noise = diag.diagnostics.get("noise", {})
+    changes = {"current_offset": float(noise.get("current_offset_A", p.current_offset)),
+               "current_noise": float(noise.get("current_A", p.current_noise)),
+               "load_noise": float(noise.get("load_N", p.load_noise))}
+    p = p.with_(**changes)
+    ctrl = dict(controller_values)
+    before = diag.ctrl_before.to_mapping()
+    after = diag.ctrl_after.to_mapping()
+    for k, v in after.items():
+        if before.get(k) != v:
+            ctrl[k] = v
+    names = ", ".join(e["name"] for e in diag.effects) or "none"
+    header = (f"Updated by tvc-diagnose from {source or 'the model'}: effects {names}.\n"
+              "Sensor noise and current offset are the values estimated from the recordings.")
+    write_params_file(path, {PLANT_SECTION: p.to_mapping(), CONTROLLER_SECTION: ctrl},
+                      header=header)
+
+
+def plot(diag: Diagnosis, recordings: Sequence[Tuple[str, Trace]], out_dir: str,
+         block: float = 0.3) -> List[str]:
+    """PNG figures: measured vs. simulated before/after per recording (held-out blocks
+    shaded), relation residual rms before/after, restoring-force plots, ring-down."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(out_dir, exist_ok=True)
+    paths = []
+    sigs = ("actuator_position", "motor_current", "load_force")
+    for name, tr in recordings:
+        before = diag.sims.get("before", {}).get(name)
+        after = diag.sims.get("after", {}).get(name)
+        if before is None:
+            continue
+        fig, axes = plt.subplots(len(sigs), 1, figsize=(10, 7), sharex=True)
+        t = tr.t
+        _, held = R.block_masks(t, t[0], block)
+        for ax, sig in zip(axes, sigs):
+            if sig not in tr.signals:
+                continue
+            ax.plot(t, tr.signals[sig], color="0.6", lw=0.6, label="measured")
+            ax.plot(before.t, before.signals[sig], color="tab:red", lw=0.9, label="before")
+            if after is not None and after is not before:
+                ax.plot(after.t, after.signals[sig], color="tab:blue", lw=0.9, ls="--",
+                        label="after")
+            ymin, ymax = ax.get_ylim()
+            ax.fill_between(t, ymin, ymax, where=held, color="tab:green", alpha=0.06, lw=0)
+            ax.set_ylim(ymin, ymax)
+            ax.set_ylabel(sig)
+        for w in diag.located:
+            if w.bag == name:
+                for ax in axes:
+                    ax.axvspan(w.t_start, w.t_end, color="tab:orange", alpha=0.15, lw=0)
+        axes[0].legend(loc="upper right", fontsize=8)
+        axes[-1].set_xlabel("t [s] (green: held-out blocks, orange: located windows)")
+        fig.suptitle(f"{name}: measured and re-simulated, before / after")
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"fit_{_safe(name)}.png")
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        paths.append(path)
+    # relation residuals before/after
+    rb = diag.diagnostics.get("relations_before", [])
+    ra = {(d["bag"], d["subsystem"]): d for d in diag.diagnostics.get("relations_after", [])}
+    if rb:
+        fig, ax = plt.subplots(figsize=(10, 4))
+        labels, b_, a_ = [], [], []
+        for d in rb:
+            a = ra.get((d["bag"], d["subsystem"]))
+            if not d["noise_rms"] or a is None or a["rms"] is None:
+                continue
+            labels.append(f"{d['bag']}\n{d['subsystem'][:10]}")
+            b_.append(d["rms"] / d["noise_rms"])
+            a_.append(a["rms"] / d["noise_rms"])
+        x = np.arange(len(labels))
+        ax.bar(x - 0.2, b_, 0.4, label="before", color="tab:red")
+        ax.bar(x + 0.2, a_, 0.4, label="after", color="tab:blue")
+        ax.axhline(1.0, color="k", lw=0.8)
+        ax.set_yscale("log")
+        ax.set_xticks(x)
+        ax.set_xticklabels(labels, fontsize=6, rotation=90)
+        ax.set_ylabel("relation residual rms / noise rms")
+        ax.legend()
+        fig.tight_layout()
+        path = os.path.join(out_dir, "relations.png")
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        paths.append(path)
+    # restoring force
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name, tr in recordings:
+        pr = R.prepare(tr, diag.plant_before, name)
+        d = R.restoring_force_data(pr, 3000)
+        if "deflection_m" in d:
+            axes[0].plot(np.asarray(d["deflection_m"]) * 1e6, d["load_force_N"], ".", ms=1,
+                         label=name)
+        if "velocity_m_per_s" in d:
+            axes[1].plot(np.asarray(d["velocity_m_per_s"]) * 1e3, d["drive_minus_load_N"],
+                         ".", ms=1, label=name)
+    axes[0].set_xlabel("x1 - x2 [um]")
+    axes[0].set_ylabel("load force [N]")
+    axes[1].set_xlabel("v1 [mm/s]")
+    axes[1].set_ylabel("k_t I / N - F_t [N]")
+    axes[0].legend(fontsize=6, markerscale=5)
+    fig.suptitle("restoring-force plots (measured)")
+    fig.tight_layout()
+    path = os.path.join(out_dir, "restoring_force.png")
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    paths.append(path)
+    # ring-down
+    rd = diag.diagnostics.get("ring_down", [])
+    if rd:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for row in rd:
+            for key, style in (("measured", "o"), ("before", "x"), ("after", "+")):
+                pts = row.get(key) or []
+                if pts:
+                    ax.semilogx([p["amplitude_N"] for p in pts],
+                                [p["frequency_hz"] for p in pts], style, ms=4,
+                                label=f"{row['bag']} {key}")
+        ax.set_xlabel("half-cycle amplitude of load force [N]")
+        ax.set_ylabel("ring-down frequency [Hz]")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = os.path.join(out_dir, "ring_down.png")
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
