@@ -94,27 +94,47 @@ def trace_from_recording(rec, scales: Mapping[str, float] = (),
     return Trace(t=t - t[0], signals=signals, description=desc)
 
 
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if np.isfinite(v) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if hasattr(obj, "__dict__") and not isinstance(obj, type):
+        return _jsonable(obj.__dict__)
+    return obj
+
+
 def save_trace(path: str, trace: Trace) -> None:
-    """Write a trace as ``.npz`` (atomically), its description as JSON inside."""
+    """Save a trace as ``.npz`` (atomically): ``t``, one ``sig__<name>`` array per signal,
+    the description as JSON."""
     import io
 
     from tvc_plant_sim.parameters import atomic_write_bytes
 
     buf = io.BytesIO()
-    np.savez_compressed(buf, t=trace.t, description=json.dumps(trace.description),
-                        **trace.signals)
+    arrays = {f"sig__{k}": np.asarray(v, dtype=float) for k, v in trace.signals.items()}
+    np.savez_compressed(buf, t=np.asarray(trace.t, dtype=float),
+                        description=np.array(json.dumps(_jsonable(trace.description))),
+                        **arrays)
     atomic_write_bytes(path, buf.getvalue())
 
 
 def load_trace(path: str) -> Trace:
+    """Inverse of :func:`save_trace`."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            t = z["t"]
-            desc = json.loads(str(z["description"])) if "description" in z else {}
-            signals = {k: z[k] for k in z.files if k not in ("t", "description")}
+            t = np.asarray(z["t"], dtype=float)
+            signals = {k[5:]: np.asarray(z[k], dtype=float) for k in z.files
+                       if k.startswith("sig__")}
+            desc = json.loads(str(z["description"])) if "description" in z.files else {}
     except (OSError, ValueError, KeyError) as exc:
-        raise RecordingError(f"{path}: not a readable trace file ({exc})") from None
-    return Trace(t=t, signals=signals, description=desc)
+        raise RecordingError(f"{path}: not a trace saved by save_trace ({exc})") from None
+    return Trace(t=t, signals=signals, description=dict(desc or {}))
 
 
 def load_recording(path: str, mapping_file: Optional[str] = None) -> Trace:

@@ -89,44 +89,19 @@ class UnusableInput(ValueError):
 # ------------------------------------------------------------------------------------------
 
 def save_trace(path: str, trace: Trace) -> None:
-    """Save a trace as ``.npz``: ``t``, one array per signal, the description as JSON."""
-    from tvc_plant_sim.parameters import atomic_write_bytes
-    import io
+    """:func:`tvc_estimator.recordings.save_trace` (one format for every tool)."""
+    from tvc_estimator import recordings
 
-    buf = io.BytesIO()
-    arrays = {f"sig__{k}": np.asarray(v, dtype=float) for k, v in trace.signals.items()}
-    np.savez_compressed(buf, t=np.asarray(trace.t, dtype=float),
-                        description=np.array(json.dumps(_jsonable(trace.description))),
-                        **arrays)
-    atomic_write_bytes(path, buf.getvalue())
+    recordings.save_trace(path, trace)
 
 
 def load_trace(path: str) -> Trace:
-    """Inverse of :func:`save_trace`."""
+    from tvc_estimator import recordings
+
     try:
-        with np.load(path, allow_pickle=False) as z:
-            t = np.asarray(z["t"], dtype=float)
-            signals = {k[5:]: np.asarray(z[k], dtype=float) for k in z.files
-                       if k.startswith("sig__")}
-            desc = json.loads(str(z["description"])) if "description" in z.files else {}
-    except (OSError, ValueError, KeyError) as exc:
-        raise UnusableInput(f"{path}: not a recording saved by save_trace ({exc})") from None
-    return Trace(t=t, signals=signals, description=dict(desc or {}))
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if hasattr(obj, "__dict__") and not isinstance(obj, type):
-        return _jsonable(obj.__dict__)
-    return obj
+        return recordings.load_trace(path)
+    except recordings.RecordingError as exc:
+        raise UnusableInput(str(exc)) from None
 
 
 def trace_from_bag(rec, period: Optional[float] = None) -> Trace:
