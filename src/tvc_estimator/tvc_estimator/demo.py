@@ -85,7 +85,55 @@ def plot_scenario(scenario: Scenario, traces: Dict[str, Trace], path: str) -> No
     atomic_write_bytes(path, buf.getvalue())
 
 
-def run_demo(out: str, ros: bool = True, report: bool = True) -> int:
+#: What the main job hides in its rig for the diagnosis to find: concealed magnitudes (the
+#: 0.1 in sweep barely shows 5 um of play or 150 N of friction beside 25 kN peak forces).
+HIDDEN_EFFECTS = {"coulomb_friction": 150.0, "mount_backlash": 5e-6}
+
+
+def run_concealed_diagnosis(out: str, ctrl: ControllerParameters) -> List[str]:
+    """Record the diagnosis suite live over ROS on a rig with concealed effects, then
+    diagnose the bags against the paper's linear model, blind (the effects above are
+    printed only after the verdict)."""
+    import json
+
+    from tvc_estimator.cli import LIVE_SENSORS
+    from tvc_estimator.diagnosis import generator
+    from tvc_estimator.diagnosis.cli import main as diagnose_main
+    from tvc_estimator.live import run_over_ros
+
+    rig = PlantParameters(**LIVE_SENSORS, seed=11).with_(**HIDDEN_EFFECTS)
+    bag_dir = os.path.join(out, "bags", "concealed")
+    bags = []
+    t0 = time.monotonic()
+    for exp in generator.SUITE:
+        bag = os.path.join(bag_dir, exp.name)
+        run_over_ros(rig.with_(**dict(exp.rig)), ctrl, exp.profile, exp.duration, bag,
+                     exp.hammer, exp.describe())
+        bags.append(bag)
+    t_rec = time.monotonic() - t0
+    json_path = os.path.join(out, "diagnosis.json")
+    diag_dir = os.path.join(out, "diagnosis")
+    code = diagnose_main(["--json", json_path, "--out", diag_dir, "--quiet", *bags])
+    if code != 0:
+        raise RuntimeError(f"tvc-diagnose exited {code}")
+    with open(json_path, encoding="utf-8") as fh:
+        d = json.load(fh)
+    print(f"diagnosis of {len(bags)} recordings made over ROS ({t_rec:.0f} s) on a rig with "
+          f"concealed effects, against the paper's linear model:")
+    print(f"  verdict: {d['verdict']}")
+    for e in d["effects"]:
+        pars = ", ".join(f"{k} {v['value']:.4g} {v['unit']} [{v['ci95'][0]:.4g}, "
+                         f"{v['ci95'][1]:.4g}]" for k, v in e["parameters"].items()
+                         if v is not None and v.get("value") is not None)
+        print(f"  effect: {e['name']} at {e['where']}: {pars}")
+    before, after = d["fit"]["before"], d["fit"]["after"]
+    print("  held-out NRMSE before -> after: " + ", ".join(
+        f"{k} {before[k]:.3g} -> {after.get(k, float('nan')):.3g}" for k in before))
+    print(f"  (hidden in the rig: {HIDDEN_EFFECTS})")
+    return [json_path, diag_dir, bag_dir]
+
+
+def run_demo(out: str, ros: bool = True, report: bool = True, diagnose: bool = True) -> int:
     """The README's first command. Returns the exit code."""
     from tvc_estimator.cli import summarise_report, write_json
 
@@ -139,6 +187,8 @@ def run_demo(out: str, ros: bool = True, report: bool = True) -> int:
         written.append(path)
         summary[sc.name] = {label: float(np.max(np.abs(tr["load_force"])))
                             for label, tr in traces.items()}
+    if ros and diagnose:
+        written += run_concealed_diagnosis(out, ctrl)
     print("demonstration, peak load-cell force [N]:")
     for name, peaks in summary.items():
         print(f"  {name:7s} " + ", ".join(f"{k} {v:.0f}" for k, v in peaks.items()))
