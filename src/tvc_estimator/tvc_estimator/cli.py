@@ -7,7 +7,6 @@ import json
 import math
 import os
 import sys
-import time
 from typing import List, Optional, Sequence
 
 
@@ -17,25 +16,30 @@ class UsageError(ValueError):
 
 
 def _fail(message: str, code: int = 2) -> int:
-    print(f"error: {message}", file=sys.stderr)
+    """One line on stderr (whitespace folded), and the exit code."""
+    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
     return code
 
 
-def _json_default(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    raise TypeError(type(obj).__name__)
+def json_safe(obj):
+    """A JSON-able copy: NaN and infinity become null (JSON has neither), numpy scalars and
+    arrays plain numbers and lists, keys strings. Every tool's JSON goes through this."""
+    import numpy as np
 
-
-def _clean(obj):
-    """JSON has no inf/nan: write null, as the schema says."""
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        return json_safe(obj.item())
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
+        return [json_safe(v) for v in obj]
     return obj
+
+
+_clean = json_safe
 
 
 def write_json(path: str, obj) -> None:
@@ -191,8 +195,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     from tvc_estimator.estimate_report import write_outputs
     from tvc_estimator.experiments.result import ExperimentError
     from tvc_estimator.recordings import RecordingError, load_recording
-    from tvc_plant_sim.parameters import (CONTROLLER_SECTION, InvalidParameter,
-                                          load_params_file, paper_controller_values)
+    from tvc_plant_sim.parameters import InvalidParameter
 
     try:
         prior, ctrl = _load_models(args.params)

@@ -226,15 +226,7 @@ def summary_line(results: Mapping[str, Any]) -> str:
     return "; ".join(parts)
 
 
-def _clean(obj: Any) -> Any:
-    """JSON has no NaN/inf: null, as the results (``to_jsonable``) do."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    return obj
+from tvc_estimator.cli import json_safe as _clean  # noqa: E402  (one JSON policy)
 
 
 def write_result(path: str, obj: Mapping[str, Any]) -> None:

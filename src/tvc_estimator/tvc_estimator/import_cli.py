@@ -12,21 +12,9 @@ import sys
 from typing import Any, Dict, List, Optional, Sequence
 
 
-def _fail(message: str, code: int = 2) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return code
 
 
-def _clean(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if hasattr(obj, "item") and getattr(obj, "ndim", 1) == 0:
-        return _clean(obj.item())
-    return obj
+from tvc_estimator.cli import _fail, json_safe as _clean  # noqa: E402  (one policy)
 
 
 # ------------------------------------------------------------------------------------------

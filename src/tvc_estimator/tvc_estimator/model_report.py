@@ -240,8 +240,6 @@ def plot_report(report: Dict[str, object], directory: str) -> List[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tvc_plant_sim.parameters import atomic_write_bytes
-
     os.makedirs(directory, exist_ok=True)
     curves = report["_curves"]
     f = np.asarray(curves["frequency_hz"])

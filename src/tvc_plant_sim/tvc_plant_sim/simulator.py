@@ -19,7 +19,7 @@ from typing import Deque, Dict, List, Optional, Tuple
 import numpy as np
 from scipy.linalg import expm
 
-from tvc_plant_sim.nonlinear import Backlash, CubicStiffness, Element, build_elements
+from tvc_plant_sim.nonlinear import CubicStiffness, Element, build_elements
 from tvc_plant_sim.parameters import PlantParameters, hammer_force_at_actuator
 from tvc_plant_sim.structure import Structure, build_structure
 

@@ -92,7 +92,7 @@ class Structure:
         if self._ss is not None:
             return self._ss
         p = self.params
-        n, nb = self.n_states, self.n_bodies
+        n = self.n_states
         A = np.zeros((n, n))
         B = np.zeros((n, self.n_inputs))
         for i, body in enumerate(self.bodies):

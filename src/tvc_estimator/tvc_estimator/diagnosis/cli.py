@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from typing import List, Optional, Sequence, Tuple
@@ -28,28 +27,9 @@ example:
 """
 
 
-def _fail(message: str, code: int = 2) -> int:
-    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
-    return code
 
 
-def _clean(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    try:
-        import numpy as np
-
-        if isinstance(obj, np.generic):
-            return _clean(obj.item())
-        if isinstance(obj, np.ndarray):
-            return _clean(obj.tolist())
-    except ImportError:  # pragma: no cover
-        pass
-    return obj
+from tvc_estimator.cli import _fail, json_safe as _clean  # noqa: E402  (one policy)
 
 
 def load_model(path: Optional[str]):
