@@ -40,26 +40,10 @@ PROFILE = {"kind": "sine", "mode": "position", "offset": 0.00254, "amplitude": 0
            "frequency": 5.0, "t_start": 0.1}
 
 
-def _stale_estimator_files():
-    """tvc_estimator sources whose installed copy (what the executables run) differs."""
-    root = repo_root()
-    src = root / "src" / "tvc_estimator" / "tvc_estimator"
-    installed = sorted((root / "install" / "tvc_estimator" / "lib").glob(
-        "python3*/site-packages/tvc_estimator"))
-    if not installed:
-        return [str(src)]
-    return [str(f.relative_to(root)) for f in sorted(src.rglob("*.py"))
-            if not (installed[0] / f.relative_to(src)).exists()
-            or (installed[0] / f.relative_to(src)).read_bytes() != f.read_bytes()]
-
-
 @pytest.fixture
-def up_to_date():
-    """The executables must run what is in src/ (else: rebuild), not an older copy."""
-    stale = _stale_estimator_files()
-    if stale:
-        pytest.fail(f"install/ is out of date with src/ ({len(stale)} files, e.g. {stale[0]}): "
-                    "run scripts/setup.sh (colcon build)", pytrace=False)
+def up_to_date(ros_workspace):
+    """The executables must run what is in src/: conftest's ros_workspace fails otherwise
+    (ros_runner.stale_install_files checks every installed module of the three packages)."""
 
 
 def _cli(*args, timeout=60):

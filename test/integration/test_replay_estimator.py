@@ -22,7 +22,7 @@ from tvc_estimator.estimate import Run, analyse_run
 from tvc_estimator.estimator_node import recording_from_messages
 from tvc_estimator.experiments.result import to_jsonable
 from tvc_estimator.recordings import load_recording, trace_from_recording
-from tvc_estimator.ros_runner import LockstepRun, repo_root, resolve_executable
+from tvc_estimator.ros_runner import LockstepRun, resolve_executable
 from tvc_plant_sim.parameters import (CONTROLLER_SECTION, PLANT_SECTION, PlantParameters,
                                       load_params_file, write_params_file)
 
@@ -32,26 +32,10 @@ PKG = "tvc_estimator"
 PERIOD = 2.5e-4
 
 
-def _stale_estimator_files():
-    """tvc_estimator sources whose installed copy (what the executables run) differs."""
-    root = repo_root()
-    src = root / "src" / "tvc_estimator" / "tvc_estimator"
-    installed = sorted((root / "install" / "tvc_estimator" / "lib").glob(
-        "python3*/site-packages/tvc_estimator"))
-    if not installed:
-        return [str(src)]
-    return [str(f.relative_to(root)) for f in sorted(src.rglob("*.py"))
-            if not (installed[0] / f.relative_to(src)).exists()
-            or (installed[0] / f.relative_to(src)).read_bytes() != f.read_bytes()]
-
-
 @pytest.fixture
-def up_to_date():
-    """The executables must run what is in src/ (else: rebuild), not an older copy."""
-    stale = _stale_estimator_files()
-    if stale:
-        pytest.fail(f"install/ is out of date with src/ ({len(stale)} files, e.g. {stale[0]}): "
-                    "run scripts/setup.sh (colcon build)", pytrace=False)
+def up_to_date(ros_workspace):
+    """The executables must run what is in src/: conftest's ros_workspace fails otherwise
+    (ros_runner.stale_install_files checks every installed module of the three packages)."""
 
 
 def _model() -> PlantParameters:
