@@ -241,24 +241,15 @@ def write_result(path: str, obj: Mapping[str, Any]) -> None:
 
 
 def _message_class(msgtype: str):
-    import importlib
+    from tvc_estimator.ros_contract import message_class
 
-    pkg, _, name = msgtype.split("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    return message_class(msgtype)
 
 
 def _reader_qos(profile: str):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from tvc_estimator.ros_contract import contract_qos
 
-    from tvc_estimator.bag_io import QOS_PROFILES
-
-    reliable, transient_local, depth = QOS_PROFILES[profile]
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST,
-                      depth=READER_DEPTH if profile != "latched" else depth,
-                      reliability=ReliabilityPolicy.RELIABLE if reliable
-                      else ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if transient_local
-                      else DurabilityPolicy.VOLATILE)
+    return contract_qos(profile, None if profile == "latched" else READER_DEPTH)
 
 
 def _string_payload(raw: bytes) -> Any:

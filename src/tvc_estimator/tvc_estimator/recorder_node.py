@@ -26,7 +26,6 @@ the stamps, one sample per period expected; logged as a warning, never silent).
 
 from __future__ import annotations
 
-import importlib
 import json
 import signal
 import struct
@@ -38,12 +37,13 @@ import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from tvc_estimator.bag_io import QOS_PROFILES, TOPICS, BagWriter, stamp_ns
+from tvc_estimator.bag_io import TOPICS, BagWriter, stamp_ns
 from tvc_estimator.errors import BagError
+from tvc_estimator.ros_contract import contract_qos, message_class
 
 NODE_NAME = "tvc_recorder"
 #: Reader history depth: how far the recorder may fall behind without losing a sample.
@@ -58,18 +58,12 @@ PARAMETERS = {
 
 
 def _message_class(msgtype: str):
-    pkg, _, name = msgtype.split("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    return message_class(msgtype)
 
 
 def _reader_qos(profile: str) -> QoSProfile:
-    reliable, transient_local, depth = QOS_PROFILES[profile]
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST,
-                      depth=READER_DEPTH if profile in ("lockstep", "state", "event") else depth,
-                      reliability=ReliabilityPolicy.RELIABLE if reliable
-                      else ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if transient_local
-                      else DurabilityPolicy.VOLATILE)
+    return contract_qos(profile, READER_DEPTH if profile in ("lockstep", "state", "event")
+                        else None)
 
 
 class StartupError(Exception):

@@ -30,7 +30,6 @@ subscribers missing or not acknowledging: exit 1.
 
 from __future__ import annotations
 
-import importlib
 import json
 import struct
 import sys
@@ -81,21 +80,15 @@ class ReplayError(Exception):
 
 
 def _message_class(msgtype: str):
-    pkg, _, name = msgtype.split("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    from tvc_estimator.ros_contract import message_class
+
+    return message_class(msgtype)
 
 
 def _writer_qos(profile: str):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from tvc_estimator.ros_contract import contract_qos
 
-    from tvc_estimator.bag_io import QOS_PROFILES
-
-    reliable, transient_local, depth = QOS_PROFILES[profile]
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE if reliable
-                      else ReliabilityPolicy.BEST_EFFORT,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if transient_local
-                      else DurabilityPolicy.VOLATILE)
+    return contract_qos(profile)
 
 
 def _string_payload(raw: bytes) -> Any:
