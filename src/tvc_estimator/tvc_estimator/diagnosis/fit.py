@@ -214,6 +214,7 @@ class Context:
         self.period = self.preps[0].T
         self._ctrl_cache: Dict[Tuple[int, Tuple], np.ndarray] = {}
         self._offset_cache: Dict[Tuple, float] = {}
+        self._noise_cache: Dict[Tuple, float] = {}
         self.available = self._available()
         self.noise = self._noise()
         self.sigma = {k: math.sqrt(max(v, 1e-30)) for k, v in self.noise.variance.items()}
@@ -249,6 +250,14 @@ class Context:
 
     def _noise(self) -> R.NoiseLevels:
         nl = R.noise_levels(self.preps, self.plant)
+        self.pot_fusion = []
+        for pr in self.preps:
+            if (pr.x2 is not None and pr.Ft is not None and pr.attached
+                    and pr.plant.spring_rate * nl.pendulum_position
+                    > R.POT_FUSION_MIN * nl.load):
+                pr.x2_smoothed, sd = R.smoothed_pendulum_position(
+                    pr, pr.plant, nl.pendulum_position, nl.load)
+                self.pot_fusion.append((pr.name, sd))
         # better: from the white residuals of the electrics and transmission relations
         cur, load = [], []
         for pr in self.preps:
@@ -350,6 +359,40 @@ class Context:
                                    else np.ones_like(m_in))
                 chunks.append(rel.r[sel] / sig)
         return np.concatenate(chunks) if chunks else np.zeros(0)
+
+    def noise_correction(self, plant, subsystems: Sequence[str], part: str = "in") -> float:
+        """How much more noise energy (normalised, like :meth:`vector`) the relations of
+        ``subsystems`` carry under ``plant`` than under the same plant without its mode.
+
+        Only a mode changes the filter the noise passes through
+        (:func:`residuals.pendulum_noise_variance`); a fit or a test that compares sums of
+        squares subtracts this, so that no mode is fitted to the noise it shapes.
+        """
+        if "pendulum" not in subsystems or "pendulum" not in self.available:
+            return 0.0
+        total = 0.0
+        sig2 = self.sigma["pendulum"] ** 2
+        for i, pr in enumerate(self.preps):
+            if pr.x2 is None:
+                continue
+            p = R.rig_plant(plant, pr.inputs.rig)
+            if not p.mode_frequency > 0:
+                continue
+            key = (p.mode_frequency, p.mode_damping, p.mode_mass_ratio, p.m2, p.b2, p.k2,
+                   p.attachment, pr.T)
+            if key not in self._noise_cache:
+                sF, sx = self.noise.load, self.noise.pendulum_position
+                v1 = R.pendulum_noise_variance(p, pr.T, sF, sx)
+                v0 = R.pendulum_noise_variance(p, pr.T, sF, sx, (0.0, 0.0, 0.0))
+                self._noise_cache[key] = v1 - v0
+            n = len(pr.t) - 2
+            t = pr.t[1:-1]
+            m_in, m_out = self.masks(i, t)
+            sel = (m_in if part == "in" else m_out).copy()
+            sel[:pr.skip] = False
+            sel[-pr.skip:] = False
+            total += float(sel.sum()) * self._noise_cache[key] / sig2
+        return total
 
     def segments(self, plant, ctrl, subsystems: Sequence[str], part: str = "out"
                  ) -> List[Tuple[str, int, np.ndarray]]:
@@ -530,12 +573,21 @@ def fit(ctx: Context, plant, ctrl, cands: Sequence[Candidate],
             ex["static_friction"] = float(extra_info["static"])
         return apply_params(plant, ctrl, cands, params, x, T, ex)
 
+    # a mode shapes the noise it passes: the cost is the sum of squares less the noise
+    # energy the mode adds (Context.noise_correction), carried by one pseudo-residual
+    pseudo = "unmodeled_mode" in names and "pendulum" in subs
+    pseudo_top = 1e8
+
     def cost_vec(x):
         try:
             p_, c_ = model(x)
         except ValueError:
             return None
-        return ctx.vector(p_, c_, subs, "in")
+        v = ctx.vector(p_, c_, subs, "in")
+        if pseudo:
+            corr = ctx.noise_correction(p_, subs, "in")
+            v = np.r_[v, math.sqrt(max(pseudo_top - corr, 0.0))]
+        return v
 
     # integer parameters and non-smooth ones (widths): grid first
     grid_idx = [j for j, p in enumerate(params) if p.kind == "integer" or (
@@ -647,6 +699,8 @@ def fit(ctx: Context, plant, ctrl, cands: Sequence[Candidate],
             x[j] = _from_u(params[j], z[k] * scale[k] if params[j].kind != "log" else z[k])
         if J is not None:
             r_final = fun(z)
+            if pseudo:
+                r_final = r_final[:-1]
             # the held-in cost is piecewise smooth (stick masks, clip limits switch samples):
             # a Jacobian over finite, not infinitesimal, steps
             Jc = np.empty((len(r_final), len(free)))
@@ -658,7 +712,8 @@ def fit(ctx: Context, plant, ctrl, cands: Sequence[Candidate],
                 zp = np.minimum(zp, zhi)
                 zm = np.maximum(zm, zlo)
                 span = zp[kk] - zm[kk]
-                Jc[:, kk] = (fun(zp) - fun(zm)) / span if span > 0 else 0.0
+                Jc[:, kk] = ((fun(zp) - fun(zm))[:len(r_final)] / span if span > 0
+                             else 0.0)
             J = Jc
             dof = max(1, len(r_final) - len(free))
             s2 = float(r_final @ r_final) / dof
@@ -727,11 +782,19 @@ def _interval(p: Param, value: float, var_u: Optional[float],
 
 
 def _mode_grid(ctx, plant, ctrl, cands, params, x, subs, T, extra):
-    """(f, zeta) grid with the modal mass solved by linear least squares at each point."""
+    """Start values of the mode: a coarse (f, zeta, ratio) grid on the exact relation.
+
+    The relation ``m2 a2 = H f_net`` (:func:`residuals.mode_force_filter`) is evaluated
+    exactly at every grid point: any form linear in the ratio needs a regressor built from
+    the pot's second difference or from the net force, and both share their noise with the
+    residual they would explain (errors in variables: a mode fitted to noise). The low-pass
+    commutes with ``H``, so the forces and accelerations are low-passed once.
+    """
+    from scipy.signal import lfilter
+
     jf = next(j for j, p in enumerate(params) if p.field == "mode_frequency")
     jz = next(j for j, p in enumerate(params) if p.field == "mode_damping")
     jr = next(j for j, p in enumerate(params) if p.field == "mode_mass_ratio")
-    # the regression: r0 = m2 ratio (G - 1) a2, per recording, held-in samples
     base_plant, _ = apply_params(plant, ctrl, [c for c in cands if c.name != "unmodeled_mode"],
                                  [p for p in params if not p.field.startswith("mode_")],
                                  [v for p, v in zip(params, x) if not p.field.startswith("mode_")],
@@ -742,30 +805,43 @@ def _mode_grid(ctx, plant, ctrl, cands, params, x, subs, T, extra):
         tt = R.pendulum_terms(pr, p)
         if tt is None:
             continue
-        t, r0, a2, _ = tt
+        t, _, a2, _, f_net = tt
         m_in, _ = ctx.masks(i, t)
         sel = m_in.copy()
         sel[:pr.skip] = False
-        terms.append((pr, R.lowpass(r0, pr.T, R.PENDULUM_BAND), a2, sel))
+        sel[-pr.skip:] = False
+        terms.append((R.lowpass(f_net, pr.T, R.PENDULUM_BAND),
+                      R.lowpass(p.m2 * a2, pr.T, R.PENDULUM_BAND), sel, p))
     if not terms:
         return x
+    sF, sx = ctx.noise.load, ctx.noise.pendulum_position
+    v0: Dict[Any, float] = {}
+
+    def noise_added(p, f, z, ratio):
+        key = (p.k2, p.attachment)
+        if key not in v0:
+            v0[key] = R.pendulum_noise_variance(p, T, sF, sx, (0.0, 0.0, 0.0))
+        return R.pendulum_noise_variance(p, T, sF, sx, (f, z, ratio)) - v0[key]
+
     best = (math.inf, x[jf], x[jz], x[jr])
-    m2 = plant.m2
-    for f in np.exp(np.linspace(math.log(5.0), math.log(250.0), 50)):
+    fs = 1.0 / T
+    K = 2.0 * fs
+    for f in np.exp(np.linspace(math.log(5.0), math.log(250.0), 40)):
+        w = 2 * math.pi * f
+        wp = 2 * fs * math.tan(w / (2 * fs)) if w / (2 * fs) < 1.5 else w
         for z in (0.006, 0.015, 0.035, 0.08, 0.2):
-            num = den = sse0 = 0.0
-            phis = []
-            for pr, r0, a2, sel in terms:
-                phi = m2 * R.lowpass(R.mode_filter(a2, pr.T, f, z), pr.T, R.PENDULUM_BAND)
-                num += float(phi[sel] @ r0[sel])
-                den += float(phi[sel] @ phi[sel])
-                sse0 += float(r0[sel] @ r0[sel])
-            if den <= 0:
-                continue
-            ratio = num / den
-            sse = sse0 - num * num / den
-            if 1e-4 <= ratio <= 0.9 and sse < best[0]:
-                best = (sse, f, z, ratio)
+            num = [K * K + 2 * z * wp * K + wp * wp, 2 * wp * wp - 2 * K * K,
+                   K * K - 2 * z * wp * K + wp * wp]
+            for ratio in (0.002, 0.006, 0.02, 0.06, 0.15, 0.35, 0.7):
+                m = 1.0 - ratio
+                den = [m * K * K + 2 * z * wp * K + wp * wp, 2 * wp * wp - 2 * m * K * K,
+                       m * K * K - 2 * z * wp * K + wp * wp]
+                sse = 0.0
+                for lf, la, sel, p in terms:
+                    e = (lfilter(num, den, lf) - la)[sel]
+                    sse += float(e @ e) - float(sel.sum()) * noise_added(p, f, z, ratio)
+                if sse < best[0]:
+                    best = (sse, f, z, ratio)
     x = x.copy()
     x[jf], x[jz], x[jr] = best[1], best[2], best[3]
     return x

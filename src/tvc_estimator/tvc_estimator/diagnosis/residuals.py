@@ -379,6 +379,14 @@ class Prepared:
     plant: Any                       # the model with this recording's rig overrides
     velocity_measured: bool = True
     skip: int = 0                    # samples left out at the start
+    #: the pendulum position the transmission relation reads: the string pot fused with the
+    #: pendulum's dynamics (:func:`smoothed_pendulum_position`) where the pot is noisy, else
+    #: the pot itself (None)
+    x2_smoothed: Optional[np.ndarray] = None
+
+    @property
+    def x2_transmission(self) -> Optional[np.ndarray]:
+        return self.x2_smoothed if self.x2_smoothed is not None else self.x2
 
     @property
     def n(self) -> int:
@@ -507,7 +515,8 @@ def true_load_force(pr: Prepared, p) -> np.ndarray:
 
 def transmission_prediction(pr: Prepared, p) -> np.ndarray:
     """Load-cell reading predicted from x1 - x2 (play, cubic term, offset, delay)."""
-    d = pr.x1 - pr.x2
+    x2 = pr.x2_transmission
+    d = pr.x1 - x2
     half = 0.5 * p.mount_backlash
     if half > 0:
         dz = np.where(d > half, d - half, np.where(d < -half, d + half, 0.0))
@@ -515,7 +524,7 @@ def transmission_prediction(pr: Prepared, p) -> np.ndarray:
         dz = d
     F = p.spring_rate * dz
     if p.spring_damping:
-        dv = pr.v1 - np.gradient(pr.x2, pr.T)
+        dv = pr.v1 - np.gradient(x2, pr.T)
         F = F + p.spring_damping * dv * (dz != 0)
     if p.nonlinear_stiffness:
         F = F + p.nonlinear_stiffness * d ** 3
@@ -530,6 +539,86 @@ def transmission(pr: Prepared, p) -> Optional[Relation]:
     valid = np.ones(pr.n, dtype=bool)
     valid[:pr.skip + int(round(p.sensor_delay / pr.T))] = False
     return Relation("transmission", "load_force", pr.t, r, valid, "N")
+
+
+#: The string pot is fused with the pendulum's dynamics only where its noise, seen through
+#: the spring, is a material part of the transmission relation's noise (k sigma_pot against
+#: the load cell's sigma).
+POT_FUSION_MIN = 0.3
+
+
+def smoothed_pendulum_position(pr: Prepared, p, pot_sigma: float, force_sigma: float
+                               ) -> Tuple[np.ndarray, float]:
+    """The pendulum position from the string pot fused with the pendulum's own dynamics.
+
+    Why: the transmission relation ``F_t = k (x1 - x2)`` (eq. 1's spring) puts the pot's
+    noise, times k, beside the load cell's. A play or a cubic term applied to a noisy
+    ``x1 - x2`` then *removes* pot noise where it zeroes the prediction (at rest, inside the
+    play) - an errors-in-variables bias that fits micrometres of play to pure noise. The
+    pendulum is a large mass driven by the measured load-cell and hammer forces, so its
+    position is known far better than the pot says above a few tens of hertz.
+
+    A fixed-interval (Rauch-Tung-Striebel) smoother, steady-state gains, on the pendulum's
+    balance ``m2 x2'' = F_t + F_h d2/d1 - b2 x2' - k2 x2`` (the model's own m2, b2, k2 and
+    brace; eq. 2's mass), the measured forces as input (their noise, ``force_sigma`` per
+    sample, is the process noise) and the pot as the measurement (``pot_sigma``).
+
+    Returns
+    -------
+    x2 : ndarray
+        Smoothed pendulum position at the recording's samples [m].
+    sigma : float
+        Its steady-state standard deviation [m] (from the smoother's covariance).
+    """
+    from scipy.linalg import expm, solve_discrete_are, solve_discrete_lyapunov
+
+    T = pr.T
+    k_ground = p.k2 + (p.brace_stiffness if p.attachment == "braced" else 0.0)
+    Ac = np.array([[0.0, 1.0], [-k_ground / p.m2, -p.b2 / p.m2]])
+    Bc = np.array([[0.0], [1.0 / p.m2]])
+    M = np.zeros((3, 3))
+    M[:2, :2], M[:2, 2:] = Ac * T, Bc * T
+    E = expm(M)
+    A, B = E[:2, :2], E[:2, 2]
+    # the force enters as the mean of its two end samples (second-order hold accuracy);
+    # that mean carries half the white noise's variance
+    q = max(0.5 * force_sigma ** 2, 1.0)
+    Q = np.outer(B, B) * q + np.diag([1e-30, 1e-24])
+    Rm = np.array([[max(pot_sigma, 1e-9) ** 2]])
+    C = np.array([[1.0, 0.0]])
+    P_prior = solve_discrete_are(A.T, C.T, Q, Rm)
+    K = (P_prior @ C.T / (C @ P_prior @ C.T + Rm))[:, 0]
+    P_post = P_prior - np.outer(K, C @ P_prior)
+    J = P_post @ A.T @ np.linalg.inv(P_prior)
+    P_s = solve_discrete_lyapunov(J, P_post - J @ P_prior @ J.T)
+    u = pr.Fh * p.d2 / p.d1
+    if pr.Ft is not None:
+        u = u + pr.Ft - p.force_offset
+    u_mid = np.r_[0.5 * (u[:-1] + u[1:]), u[-1]].tolist()
+    y = np.asarray(pr.x2, dtype=float).tolist()
+    n = len(y)
+    a11, a12, a21, a22 = (float(v) for v in A.ravel())
+    b1, b2 = float(B[0]), float(B[1])
+    k1, k2 = float(K[0]), float(K[1])
+    j11, j12, j21, j22 = (float(v) for v in J.ravel())
+    f0s, f1s, p0s, p1s = [0.0] * n, [0.0] * n, [0.0] * n, [0.0] * n
+    p0, p1 = y[0], 0.0
+    for k in range(n):
+        p0s[k], p1s[k] = p0, p1
+        e = y[k] - p0
+        f0, f1 = p0 + k1 * e, p1 + k2 * e
+        f0s[k], f1s[k] = f0, f1
+        p0 = a11 * f0 + a12 * f1 + b1 * u_mid[k]
+        p1 = a21 * f0 + a22 * f1 + b2 * u_mid[k]
+    xs = [0.0] * n
+    s0, s1 = f0s[-1], f1s[-1]
+    xs[-1] = s0
+    for k in range(n - 2, -1, -1):
+        d0, d1 = s0 - p0s[k + 1], s1 - p1s[k + 1]
+        s0, s1 = f0s[k] + j11 * d0 + j12 * d1, f1s[k] + j21 * d0 + j22 * d1
+        xs[k] = s0
+    xs = np.asarray(xs)
+    return xs, float(math.sqrt(max(P_s[0, 0], 0.0)))
 
 
 @dataclass
@@ -679,7 +768,9 @@ def mechanics(pr: Prepared, p, current_offset: float = 0.0,
     if held.any():
         r = np.where(held, stand_in_noise(pr, len(r)), r)
     valid = ~mt.transition
+    # the zero-phase low-pass rings at both ends of a record: neither end is compared
     valid[:pr.skip] = False
+    valid[-pr.skip:] = False
     width = p.gear_backlash if gear_width is None else gear_width
     if width > 0:
         from tvc_estimator.diagnosis.fit import gear_backlash_residual
@@ -732,8 +823,9 @@ def lowpass_noise_factor(T: float, w0: float = 0.5) -> float:
 
 
 def pendulum_terms(pr: Prepared, p) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                      np.ndarray]]:
-    """(t, r0, a2, x2) of the pendulum balance at samples 1..n-2 (r0 without the mode)."""
+                                                      np.ndarray, np.ndarray]]:
+    """(t, r0, a2, x2, f_net) of the pendulum balance at samples 1..n-2: ``r0 = f_net -
+    m2 a2`` without the mode, ``f_net`` the forces on the pendulum (eq. 2's balance)."""
     if pr.x2 is None:
         return None
     T = pr.T
@@ -748,7 +840,7 @@ def pendulum_terms(pr: Prepared, p) -> Optional[Tuple[np.ndarray, np.ndarray, np
     k_ground = p.k2 + (p.brace_stiffness if p.attachment == "braced" else 0.0)
     rhs = K(Ft + Fd) - p.b2 * v2 - k_ground * K(x2)
     r0 = rhs - p.m2 * a2
-    return pr.t[1:-1], r0, a2, x2[1:-1]
+    return pr.t[1:-1], r0, a2, x2[1:-1], rhs
 
 
 def mode_filter(a2: np.ndarray, T: float, f_hz: float, zeta: float) -> np.ndarray:
@@ -766,17 +858,37 @@ def mode_filter(a2: np.ndarray, T: float, f_hz: float, zeta: float) -> np.ndarra
     return lfilter(b, a, a2)
 
 
+def mode_force_filter(f_net: np.ndarray, T: float, f_hz: float, zeta: float, ratio: float
+                      ) -> np.ndarray:
+    """``m2 x2''`` of a pendulum with a structural mode, from the net force on it.
+
+    The mode (modal mass ``ratio m2`` on a spring-damper tuned to ``f_hz``, ``zeta``, as the
+    plant's :mod:`~tvc_plant_sim.structure` builds it) makes ``f_net = m2 a2 (1 + ratio
+    (G - 1))``, ``G = (2 z w s + w^2) / (s^2 + 2 z w s + w^2)``; so ``m2 a2 = H f_net`` with
+    ``H = (s^2 + 2 z w s + w^2) / ((1 - ratio) s^2 + 2 z w s + w^2)`` (Tustin, prewarped).
+
+    The mode acts on the force side on purpose: a filter applied to the pot's second
+    difference could cancel the pot's own noise (errors in variables) and fit a mode to it.
+    """
+    from scipy.signal import lfilter
+
+    num, den = _mode_force_coefficients(T, f_hz, zeta, ratio)
+    return lfilter(num, den, f_net)
+
+
 def pendulum(pr: Prepared, p) -> Optional[Relation]:
     terms = pendulum_terms(pr, p)
     if terms is None:
         return None
-    t, r0, a2, _ = terms
+    t, r0, a2, _, f_net = terms
     r = r0
     if p.mode_frequency > 0:
-        r = r0 - p.m2 * p.mode_mass_ratio * mode_filter(a2, pr.T, p.mode_frequency,
-                                                        p.mode_damping)
+        r = mode_force_filter(f_net, pr.T, p.mode_frequency, p.mode_damping,
+                              p.mode_mass_ratio) - p.m2 * a2
     valid = np.ones(len(t), dtype=bool)
+    # the zero-phase low-pass rings at both ends of a record: neither end is compared
     valid[:pr.skip] = False
+    valid[-pr.skip:] = False
     r = lowpass(r, pr.T, PENDULUM_BAND)
     return Relation("pendulum", "pendulum_position", t, r, valid, "N")
 
@@ -802,6 +914,63 @@ def pendulum_noise_factors(T: float) -> Tuple[float, float]:
         fd = float(np.var(lowpass(d2, T, PENDULUM_BAND)[1000:-1000]))
         _PEND_FACTOR[T] = (fk, fd)
     return _PEND_FACTOR[T]
+
+
+def _mode_force_coefficients(T: float, f_hz: float, zeta: float, ratio: float
+                             ) -> Tuple[List[float], List[float]]:
+    w = 2 * math.pi * f_hz
+    fs = 1.0 / T
+    wp = 2 * fs * math.tan(w / (2 * fs)) if w / (2 * fs) < 1.5 else w
+    K = 2.0 * fs
+    num = [K * K + 2 * zeta * wp * K + wp * wp, 2 * wp * wp - 2 * K * K,
+           K * K - 2 * zeta * wp * K + wp * wp]
+    m = 1.0 - ratio
+    den = [m * K * K + 2 * zeta * wp * K + wp * wp, 2 * wp * wp - 2 * m * K * K,
+           m * K * K - 2 * zeta * wp * K + wp * wp]
+    return num, den
+
+
+_NOISE_GRID: Dict[float, Tuple[np.ndarray, np.ndarray]] = {}
+
+
+def pendulum_noise_variance(p, T: float, load_sigma: float, pot_sigma: float,
+                            mode: Optional[Tuple[float, float, float]] = None) -> float:
+    """Expected variance per sample of the low-passed pendulum relation when the model is
+    right, for white load-cell and pot noise, with the model's mode (if any) in place.
+
+    Each noise reaches the residual through a linear filter (Numerov kernel, second and
+    central differences, the mode's ``H`` of :func:`mode_force_filter`, the zero-phase
+    low-pass), so its variance is ``sigma^2`` times the mean of ``|filter|^2`` over
+    frequency. A mode changes the filter, hence the noise the residual carries: the fit and
+    the held-out test subtract this expected noise energy, so that a mode is never fitted
+    to how it shapes the noise (:meth:`fit.Context.noise_correction`). ``mode`` = (f_hz,
+    zeta, ratio) replaces the model's mode (f_hz 0: none).
+    """
+    from scipy.signal import sosfreqz
+
+    if T not in _NOISE_GRID:
+        w, hl = sosfreqz(_lowpass_sos(T, PENDULUM_BAND), worN=4096)
+        keep = np.abs(hl) ** 4 > 1e-12          # forward-backward: |L|^2 twice
+        w = w[keep]
+        _NOISE_GRID[T] = {"l2": np.abs(hl[keep]) ** 4, "e1": np.exp(-1j * w),
+                          "e2": np.exp(-2j * w), "kn": (10.0 + 2.0 * np.cos(w)) / 12.0,
+                          "d2": (2.0 * np.cos(w) - 2.0) / T ** 2, "d1": 1j * np.sin(w) / T,
+                          "n": len(keep)}
+    g = _NOISE_GRID[T]
+    if mode is None:
+        mode = (p.mode_frequency, p.mode_damping, p.mode_mass_ratio)
+    if mode[0] > 0:
+        num, den = _mode_force_coefficients(T, *mode)
+        H = ((num[0] + num[1] * g["e1"] + num[2] * g["e2"])
+             / (den[0] + den[1] * g["e1"] + den[2] * g["e2"]))
+    else:
+        H = 1.0
+    k_ground = p.k2 + (p.brace_stiffness if p.attachment == "braced" else 0.0)
+    load = np.abs(H * g["kn"]) ** 2
+    pot = np.abs(H * (p.b2 * g["d1"] + k_ground * g["kn"]) + p.m2 * g["d2"]) ** 2
+    l2 = g["l2"]
+    # the mean over the full grid (the band the low-pass removes contributes nothing)
+    return float(np.sum(l2 * (load_sigma ** 2 * load + pot_sigma ** 2 * pot)) / g["n"])
 
 
 def controller_prediction(pr: Prepared, ctrl) -> Optional[np.ndarray]:

@@ -120,7 +120,9 @@ def compare(ctx: Context, base: Tuple[Any, Any], new: Tuple[Any, Any],
     e1 = ctx.vector(new[0], new[1], subs, "out")
     if e0.size == 0 or e1.size != e0.size:
         return 0.0, -math.inf, 0.0, 1.0, 0.0
-    sse0, sse1 = float(e0 @ e0), float(e1 @ e1)
+    # less the noise energy a mode adds by shaping the noise (see Context.noise_correction)
+    sse0 = float(e0 @ e0) - ctx.noise_correction(base[0], subs, "out")
+    sse1 = float(e1 @ e1) - ctx.noise_correction(new[0], subs, "out")
     d = sse0 - sse1
     tau = _tau(ctx, new[0], new[1], subs)
     s1 = max(sse1 / e1.size, 1e-12)
