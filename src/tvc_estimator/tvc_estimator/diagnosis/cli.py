@@ -24,6 +24,19 @@ example:
   contiguous blocks (--block seconds, alternating) or whole recordings
   (--holdout recordings). --out DIR writes fit_<bag>.png, relations.png,
   restoring_force.png, ring_down.png, params_fitted.yaml and diagnostics.json.
+
+rigid single-axis rig (EMPS; detected from the recording: a .mat through the EMPS mapping,
+or a bag whose description has drive_gain_N_per_V and a cascaded_p_pv controller):
+  tvc-emps ../shared/data/emps/DATA_EMPS.mat --out out/emps \\
+      --viscous-only-model out/emps/viscous.yaml
+  tvc-diagnose --params out/emps/viscous.yaml --json out/emps/diag.json \\
+      --out out/emps/diag out/bags/emps/DATA_EMPS
+
+  The model file is a ROS 2 parameters YAML with a tvc_rigid_axis section (M, Fv, Fc,
+  offset; optional Fv_neg, Fc_neg, static_friction, delay_s, voltage_limit_V);
+  --viscous-only fits M, Fv to the recording instead. Held-out blocks default to 1 s.
+  --out DIR writes fit_<bag>.png, params_fitted.yaml (runs again with --params) and
+  diagnostics.json.
 """
 
 
@@ -67,14 +80,28 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                      "default: the paper's linear model")
     ap.add_argument("--json", required=True, help="write the contract JSON here")
     ap.add_argument("--out", help="directory for plots, params_fitted.yaml, diagnostics.json")
-    ap.add_argument("--block", type=float, default=0.3,
-                    help="held-out block length [s] (default 0.3)")
+    ap.add_argument("--block", type=float, default=None,
+                    help="held-out block length [s] (default 0.3; rigid axis 1.0)")
     ap.add_argument("--holdout", choices=("blocks", "recordings"), default="blocks")
     ap.add_argument("--max-effects", type=int, default=3)
     ap.add_argument("--no-sim", action="store_true",
                     help="skip the closed-loop re-simulation (no NRMSE, no plots)")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    ap.add_argument("--viscous-only", action="store_true",
+                    help="rigid axis: start from M, Fv fitted by IDIM-LS to the recording "
+                         "(viscous friction only) instead of --params")
+    ap.add_argument("--mapping", help="rigid axis: importer mapping for a .mat/.csv "
+                                      "(default for .mat: the EMPS mapping)")
     args = ap.parse_args(argv)
+
+    # the rigid single-axis rig has its own diagnosis (tvc_estimator.diagnosis.rigid)
+    from tvc_estimator.import_cli import diagnose_rigid, is_rigid_request
+
+    preloaded: dict = {}
+    if is_rigid_request(args, preloaded):
+        return diagnose_rigid(args, preloaded)
+    if args.block is None:
+        args.block = 0.3
 
     from tvc_controller.parameters import InvalidParameter as CtrlInvalid
     from tvc_plant_sim.parameters import InvalidParameter, atomic_write_text
@@ -91,7 +118,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     names = set()
     try:
         for path in args.recordings:
-            tr = R.load_recording(path)
+            tr = preloaded.pop(path, None) or R.load_recording(path)
             base = os.path.basename(os.path.normpath(path))
             name = base[:-4] if base.endswith(".npz") else base
             k = 2
