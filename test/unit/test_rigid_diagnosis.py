@@ -7,7 +7,6 @@ copied into the repository; the bag the command-line test makes goes to tmp_path
 """
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np

@@ -1,5 +1,7 @@
 """``tvc-diagnose``: compare a model with recordings; where, what, and the fitted fix.
 
+Pendulum-rig recordings are diagnosed by :mod:`report` (relations of :mod:`residuals`),
+rigid single-axis recordings (EMPS) by :mod:`rigid`; this module reads, dispatches, writes.
 Exit code 0 whatever the verdict; 2 with one ``error:`` line when the input is unusable
 (unreadable model or recording, unknown parameter, recordings that do not fit the model's
 control period, ...).
@@ -11,7 +13,7 @@ import argparse
 import json
 import os
 import sys
-from typing import List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 EPILOG = """\
 example:
@@ -95,8 +97,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = ap.parse_args(argv)
 
     # the rigid single-axis rig has its own diagnosis (tvc_estimator.diagnosis.rigid)
-    from tvc_estimator.import_cli import diagnose_rigid, is_rigid_request
-
     preloaded: dict = {}
     if is_rigid_request(args, preloaded):
         return diagnose_rigid(args, preloaded)
@@ -154,6 +154,163 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         eff = ", ".join(f"{e['name']}@{e['where']}" for e in diag.effects) or "none"
         log(f"verdict: {diag.verdict}; effects: {eff}; "
             f"{diag.timings.get('total', 0):.1f} s")
+    return 0
+
+
+# ------------------------------------------------------------------------------------------
+# tvc-diagnose on a rigid single-axis recording (dispatched from diagnosis/cli.py)
+# ------------------------------------------------------------------------------------------
+
+_RIGID_SUFFIXES = (".mat", ".csv", ".tsv", ".txt", ".dat")
+
+
+def is_rigid_request(args, preloaded: Dict[str, Any]) -> bool:
+    """Whether a tvc-diagnose invocation is for the rigid axis: --viscous-only, a model file
+    with a tvc_rigid_axis section, a .mat/.csv recording, or a bag whose description is a
+    rigid axis's. Bags read here are kept in ``preloaded`` (path -> Trace) for the caller;
+    anything unreadable is left for the caller's own error handling."""
+    from tvc_estimator.diagnosis import residuals as R
+    from tvc_estimator.diagnosis.rigid import MODEL_SECTION, is_rigid_description
+
+    if getattr(args, "viscous_only", False):
+        return True
+    if args.params:
+        try:
+            from tvc_plant_sim.parameters import load_params_file
+
+            if MODEL_SECTION in load_params_file(args.params):
+                return True
+        except Exception:
+            pass
+    rigid = False
+    for path in args.recordings:
+        if path.lower().endswith(_RIGID_SUFFIXES):
+            rigid = True
+            continue
+        try:
+            tr = R.load_recording(path)
+        except Exception:
+            continue
+        preloaded[path] = tr
+        rigid = rigid or is_rigid_description(tr.description)
+    return rigid
+
+
+def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
+    """tvc-diagnose for rigid-axis recordings: read, diagnose (diagnosis.rigid), write the
+    contract JSON, and with --out the before/after plot, params_fitted.yaml (a tvc_rigid_axis
+    model file) and diagnostics.json. One line and exit 2 on unusable input."""
+    from tvc_estimator.closed_loop import Trace
+    from tvc_estimator.diagnosis import rigid as G
+    from tvc_estimator.importer import EMPS_MAPPING, ImportFailed, convert
+    from tvc_estimator.recordings import RecordingError
+    from tvc_estimator.rigid_axis import AxisError, AxisRecording, IdimOptions, idim_ls
+    from tvc_plant_sim.parameters import (InvalidParameter, atomic_write_bytes,
+                                          atomic_write_text, load_params_file,
+                                          write_params_file)
+
+    block = 1.0 if args.block is None else args.block
+    if not (block > 0):
+        return _fail(f"--block {block!r}: must be > 0 s")
+    if args.max_effects < 0:
+        return _fail(f"--max-effects {args.max_effects}: must be >= 0")
+    if args.params and args.viscous_only:
+        return _fail("give either --params (a tvc_rigid_axis model) or --viscous-only, not both")
+    model = None
+    if args.params:
+        try:
+            sections = load_params_file(args.params)
+            if G.MODEL_SECTION not in sections:
+                return _fail(f"{args.params}: no {G.MODEL_SECTION} section; a rigid-axis "
+                             "recording needs a rigid-axis model (M, Fv, Fc, offset), e.g. from "
+                             "tvc-emps --viscous-only-model, or --viscous-only")
+            model = G.model_from_mapping(sections[G.MODEL_SECTION], where=args.params)
+        except (InvalidParameter, ValueError) as exc:
+            return _fail(str(exc))
+    elif not args.viscous_only:
+        return _fail("rigid-axis recording: give its model with --params (a tvc_rigid_axis "
+                     "section, e.g. from tvc-emps --viscous-only-model) or --viscous-only")
+    from tvc_estimator.diagnosis import residuals as R
+
+    log = None if args.quiet else (lambda s_: print(s_, file=sys.stderr, flush=True))
+    results = []
+    names = set()
+    for path in args.recordings:
+        base = os.path.basename(os.path.normpath(path))
+        name = os.path.splitext(base)[0] if base.lower().endswith(
+            _RIGID_SUFFIXES + (".npz",)) else base
+        k = 2
+        while name in names:
+            name = f"{base}#{k}"
+            k += 1
+        names.add(name)
+        try:
+            if path.lower().endswith(_RIGID_SUFFIXES):
+                if not os.path.exists(path):
+                    return _fail(f"{path}: no such file; check the path")
+                if args.mapping is None and not path.lower().endswith(".mat"):
+                    return _fail(f"{path}: a CSV file needs --mapping")
+                samples, desc = convert(path, args.mapping or EMPS_MAPPING)
+                t = samples.pop("t")
+                trace = Trace(t=t, signals=samples, description=desc)
+            else:
+                trace = preloaded.get(path) or R.load_recording(path)
+            if not G.is_rigid_description(trace.description):
+                return _fail(f"{path}: not a rigid-axis recording (its description has no "
+                             "drive_gain_N_per_V and cascaded_p_pv controller); diagnose "
+                             "pendulum-rig and rigid-axis recordings separately")
+            rec = AxisRecording.from_trace(trace, source=path)
+            m = model if model is not None else (lambda p: G.RigidModel(M=p.M, Fv=p.Fv))(
+                idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0).params)
+            if log:
+                log(f"{name}: diagnosing from M = {m.M:.6g} kg, Fv = {m.Fv:.6g} N s/m, "
+                    f"Fc = {m.Fc:.6g} N, offset = {m.offset:.6g} N")
+            diag = G.diagnose_axis(rec, m, name, block=block, max_effects=args.max_effects,
+                                   simulate_fit=not args.no_sim, log=log)
+        except (ImportFailed, RecordingError, R.UnusableInput, AxisError, ValueError) as exc:
+            return _fail(str(exc))
+        results.append((name, path, rec, m, diag))
+    if len(results) == 1:
+        contract = results[0][4].contract()
+    else:
+        # several recordings: one contract; verdict mismatch if any is, fits per bag
+        cs = [r[4].contract() for r in results]
+        contract = {"verdict": "mismatch" if any(c["verdict"] == "mismatch" for c in cs)
+                    else "consistent",
+                    "located": [w for c in cs for w in c["located"]],
+                    "effects": [{**e, "evidence": f"{r[0]}: {e['evidence']}"}
+                                for r, c in zip(results, cs) for e in c["effects"]],
+                    "fit": {"before": {f"{r[0]}:{k}": v for r, c in zip(results, cs)
+                                       for k, v in c["fit"]["before"].items()},
+                            "after": {f"{r[0]}:{k}": v for r, c in zip(results, cs)
+                                      for k, v in c["fit"]["after"].items()},
+                            "held_out": True}}
+    try:
+        atomic_write_text(args.json, json.dumps(_clean(contract), indent=2) + "\n")
+        if args.out:
+            os.makedirs(args.out, exist_ok=True)
+            name, path, rec, m, diag = results[0]
+            effects = ", ".join(e["name"] for e in diag.effects) or "none"
+            write_params_file(
+                os.path.join(args.out, "params_fitted.yaml"),
+                {G.MODEL_SECTION: G.model_to_mapping(diag.model_after)},
+                header=(f"Updated by tvc-diagnose from {args.params or 'a viscous-only fit'} on "
+                        f"{path}: verdict {diag.verdict}; effects {effects}.\n"
+                        "Linear parameters re-fitted on the held-in blocks; run again with "
+                        "tvc-diagnose --params this file."))
+            atomic_write_text(os.path.join(args.out, "diagnostics.json"),
+                              json.dumps(_clean({r[0]: r[4].diagnostics for r in results}),
+                                         indent=1) + "\n")
+            if not args.no_sim:
+                for name, path, rec, m, diag in results:
+                    atomic_write_bytes(os.path.join(args.out, f"fit_{name}.png"),
+                                       G.plot_png(diag, rec))
+    except OSError as exc:
+        return _fail(f"cannot write output: {exc}")
+    if log:
+        for name, path, rec, m, diag in results:
+            eff = ", ".join(f"{e['name']}@{e['where']}" for e in diag.effects) or "none"
+            log(f"{name}: verdict: {diag.verdict}; effects: {eff}")
     return 0
 
 

@@ -71,10 +71,6 @@ def gear_motor_model(pr: R.Prepared, p, width: float, current_offset: float = 0.
     T = pr.T
     kf = p.k_t / p.N
     kbN = p.k_b / p.N
-    # the simulator's mesh contact is damped at 5 % of critical: restitution of a
-    # spring-damper contact exp(-pi z / sqrt(1 - z^2))
-    restitution = math.exp(-math.pi * MESH_DAMPING / math.sqrt(1 - MESH_DAMPING ** 2))
-    v_stick = 2e-5
     a = math.exp(-p.R * T / p.L)
     c = (1.0 - a) / p.R
     V = np.clip(pr.V, -p.voltage_limit, p.voltage_limit) if pr.V is not None else \
@@ -84,7 +80,6 @@ def gear_motor_model(pr: R.Prepared, p, width: float, current_offset: float = 0.
     a_s = R._moving_average(a_s, GAP_SMOOTH)
     V_l = V.tolist()
     vs_l = pr.v1.tolist()
-    as_l = a_s.tolist()
     a_raw = (np.diff(pr.v1) / T).tolist()
     Ft = R.true_load_force(pr, p) if (pr.Ft is not None and pr.attached) else np.zeros(pr.n)
     Ft_l = (0.5 * (Ft[:-1] + Ft[1:])).tolist()
@@ -272,7 +267,6 @@ class Context:
         sF = float(np.median(load)) if load else nl.load
         p = self.plant
         kf = p.k_t / p.N
-        q = p.screw_lead / (1 << int(p.resolver_bits)) if p.resolver_bits else 0.0
         nl.current, nl.load = sI, sF
         nl.variance["motor_electrics"] = max(sI ** 2, 1e-12)
         raw = max(0.5 * (kf ** 2 * sI ** 2 + sF ** 2), 1e-6)
@@ -385,7 +379,6 @@ class Context:
                 v1 = R.pendulum_noise_variance(p, pr.T, sF, sx)
                 v0 = R.pendulum_noise_variance(p, pr.T, sF, sx, (0.0, 0.0, 0.0))
                 self._noise_cache[key] = v1 - v0
-            n = len(pr.t) - 2
             t = pr.t[1:-1]
             m_in, m_out = self.masks(i, t)
             sel = (m_in if part == "in" else m_out).copy()

@@ -37,7 +37,6 @@ the measured signals), its ``band_hz`` the octave band holding most of its exces
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -319,7 +318,7 @@ def nrmse(measured: np.ndarray, simulated: np.ndarray,
 
 def pooled_nrmse(pairs: Sequence[Tuple[np.ndarray, np.ndarray, np.ndarray]]) -> float:
     """NRMSE over the union of samples of several recordings: (measured, simulated, mask)."""
-    num, den, cnt, tot = 0.0, 0.0, 0, 0.0
+    num = 0.0
     vals = []
     for m, s, k in pairs:
         n = min(len(m), len(s))
