@@ -12,8 +12,12 @@ apart (written to ``--labels``) and used only to score:
   magnitude above which every single-effect case is detected);
 * the targets at magnitudes >= 3x the floor: precision, recall, parameters within 20 %;
 * false effects on null cases;
-* held-out NRMSE before/after: every kept effect should cut the NRMSE of the signals it
-  touches by >= 10 % and worsen none by > 2 %.
+* held-out NRMSE before/after: every kept effect should cut the NRMSE by >= 10 % (on at
+  least one signal, its strongest) and worsen none by > 2 %: checked on the contract's
+  before/after of every case with effects, and per effect on the tool's own marginal figures
+  (``diagnostics.fit_gate``: all kept effects against all but that one). Effects that pass
+  the statistical test but not that gate are reported apart (``below_fit_gate``), not as
+  effects; the floors below are detection floors of *kept* effects.
 
 Run (default plan: 6 nulls, 4 cases per effect, 8 pairs = 54 cases; measured 5 min on 2
 quiet cores, 10 min on a loaded machine)::
@@ -99,6 +103,8 @@ def run_case(item):
     try:
         diag = diagnose(traces, plant, ctrl)
         contract = diag.contract(with_diagnostics=False)
+        gate = diag.diagnostics.get("fit_gate", {}).get("effects", {})
+        below = [e["name"] for e in diag.diagnostics.get("below_fit_gate", [])]
         trials = [t.summary() for t in diag.selection.trials] if diag.selection else []
         err = None
     except Exception as exc:  # the benchmark reports a crash as a miss, not a stop
@@ -106,10 +112,11 @@ def run_case(item):
 
         contract, trials, err = None, [], f"{type(exc).__name__}: {exc}\n" \
                                            f"{traceback.format_exc(limit=4)}"
+        gate, below = {}, []
     t_diag = time.perf_counter() - t0
     return {"case": item["case"], "seed": item["seed"], "contract": contract,
             "labels": labels, "error": err, "t_generate": t_gen, "t_diagnose": t_diag,
-            "trials": trials}
+            "trials": trials, "gate": gate, "below_gate": below}
 
 
 def _rel_err(found, truth):
@@ -122,11 +129,7 @@ def _rel_err(found, truth):
 
 def score(rows):
     from tvc_estimator.diagnosis.generator import EFFECTS
-    from tvc_estimator.diagnosis.library import CANDIDATES
 
-    touches = {}
-    for c in CANDIDATES:
-        touches.setdefault(c.name, set()).update(c.touches)
     names = sorted(EFFECTS)
     confusion = {n: {} for n in names + ["none"]}
     tp = fp = fn = 0
@@ -185,15 +188,17 @@ def score(rows):
                                        "rel_err": _rel_err(a_f, a_t), "in_ci": None,
                                        "magnitude": e["magnitude"]})
         fb, fa = con["fit"].get("before", {}), con["fit"].get("after", {})
-        touched = set()
-        for n in found:
-            touched |= touches.get(n, set())
         red = {s: (fb[s] - fa[s]) / fb[s] for s in fb if s in fa and fb[s]}
+        kept_gate = {k: v for k, v in (row.get("gate") or {}).items() if v.get("kept")}
+        per_effect_ok = [bool(v["reduction"]) and max(v["reduction"].values()) >= 0.10
+                         and min(v["reduction"].values()) >= -0.02 for v in kept_gate.values()]
         nrmse_rows.append({"case": row["case"], "found": sorted(found),
                            "truth": sorted(truth), "before": fb, "after": fa,
                            "reduction": red,
-                           "touched_reduction": {s: red[s] for s in touched if s in red},
-                           "worst_worsening": -min(red.values()) if red else 0.0})
+                           "best_reduction": max(red.values()) if red else 0.0,
+                           "worst_worsening": -min(red.values()) if red else 0.0,
+                           "per_effect_ok": per_effect_ok,
+                           "below_gate": row.get("below_gate", [])})
     # floors: the magnitude above which every single-effect case of that effect is detected
     floors = {}
     for n, pts in detect.items():
@@ -230,11 +235,17 @@ def score(rows):
     p3 = [p for p in param_rows if p["case"] in cases3 and p["rel_err"] is not None]
     within = [p["rel_err"] <= 0.2 for p in p3]
     nr3 = [r for r in nrmse_rows if r["case"] in cases3 and r["found"]]
-    nr_ok = [bool(r["touched_reduction"]) and min(r["touched_reduction"].values()) >= 0.10
-             and r["worst_worsening"] <= 0.02 for r in nr3]
-    any_tr = [bool(r["touched_reduction"]) and max(r["touched_reduction"].values()) >= 0.10
-              for r in nr3]
+    def gate_ok(r):
+        return r["best_reduction"] >= 0.10 and r["worst_worsening"] <= 0.02
+
+    nr_ok = [gate_ok(r) for r in nr3]
+    nr_all = [gate_ok(r) for r in nrmse_rows if r["found"]]
+    per_eff = [ok for r in nrmse_rows for ok in r["per_effect_ok"]]
     worse = [r["worst_worsening"] <= 0.02 for r in nrmse_rows if r["found"]]
+    below = {}
+    for r in nrmse_rows:
+        for n in r["below_gate"]:
+            below[n] = below.get(n, 0) + 1
 
     def pr_(t, f, n):
         return (t / (t + f) if t + f else None, t / (t + n) if t + n else None)
@@ -248,10 +259,15 @@ def score(rows):
                         "cases": len(cases3),
                         "params_within_20pct": (sum(within) / len(within)) if within else None,
                         "params_compared": len(within),
-                        "nrmse_all_touched_down_10pct_and_none_up_2pct":
-                            (sum(nr_ok) / len(nr_ok)) if nr_ok else None,
-                        "nrmse_some_touched_down_10pct":
-                            (sum(any_tr) / len(any_tr)) if any_tr else None},
+                        "nrmse_down_10pct_and_none_up_2pct":
+                            (sum(nr_ok) / len(nr_ok)) if nr_ok else None},
+        "nrmse_gate": {"cases_with_effects": len(nr_all),
+                       "contract_down_10pct_and_none_up_2pct":
+                           (sum(nr_all) / len(nr_all)) if nr_all else None,
+                       "kept_effects": len(per_eff),
+                       "per_effect_marginal_ok": (sum(per_eff) / len(per_eff)) if per_eff
+                       else None,
+                       "below_gate_reports": below},
         "null": {"cases": null_cases, "false_effects": null_false},
         "no_signal_worse_than_2pct": (sum(worse) / len(worse)) if worse else None,
         "floors": floors,
@@ -276,19 +292,26 @@ def print_table(res, rows, wall):
           f"{o['unexplained_reports']})")
     print(f">=3x floor ({a['cases']} cases): precision {f(a['precision'])} recall "
           f"{f(a['recall'])}; params within 20 %: {f(a['params_within_20pct'])} of "
-          f"{a['params_compared']}; NRMSE touched -10 % & none +2 %: "
-          f"{f(a['nrmse_all_touched_down_10pct_and_none_up_2pct'])} "
-          f"(some touched -10 %: {f(a['nrmse_some_touched_down_10pct'])})")
+          f"{a['params_compared']}; NRMSE -10 % & none +2 %: "
+          f"{f(a['nrmse_down_10pct_and_none_up_2pct'])}")
+    g = res["nrmse_gate"]
+    print(f"NRMSE gate, all {g['cases_with_effects']} cases with effects: contract before/after "
+          f"-10 % & none +2 %: {f(g['contract_down_10pct_and_none_up_2pct'])}; per kept effect "
+          f"(marginal, {g['kept_effects']}): {f(g['per_effect_marginal_ok'])}; significant but "
+          f"below the gate: {g['below_gate_reports'] or 'none'}")
     print(f"null: {res['null']['false_effects']} false effects on {res['null']['cases']} "
           f"cases; kept effects worsening no signal > 2 %: "
           f"{f(res['no_signal_worse_than_2pct'])}")
     print("\nfloors (detection of single effects against magnitude):")
     print(f"  {'effect':22s} {'unit':8s} {'floor':>10s}  detected/tested   magnitudes "
-          f"(x = missed)")
+          f"(x = missed, g = significant but below the fit gate)")
     for n, fl in res["floors"].items():
         spec = EFFECTS[n]
         pts = res["detection"][n]
-        mags = " ".join(f"{p['magnitude']:.3g}{'' if p['detected'] else 'x'}" for p in pts)
+        below = {r["case"]: set(r["below_gate"]) for r in res["nrmse"]}
+        mags = " ".join(f"{p['magnitude']:.3g}"
+                        f"{'' if p['detected'] else ('g' if n in below.get(p['case'], ()) else 'x')}"
+                        for p in pts)
         flv = "-" if fl["floor"] is None else f"{fl['floor']:.3g}"
         print(f"  {n:22s} {spec.magnitude_name[:8]:8s} {fl['bound']:>2s}{flv:>8s}  "
               f"{sum(p['detected'] for p in pts)}/{len(pts)}  {mags}")
@@ -308,9 +331,9 @@ def print_table(res, rows, wall):
     for r in res["nrmse"]:
         if not r["found"]:
             continue
-        tr = " ".join(f"{s}:{v:+.0%}" for s, v in sorted(r["touched_reduction"].items()))
+        tr = " ".join(f"{s[:10]}:{-v:+.0%}" for s, v in r["reduction"].items())
         print(f"  {r['case']} truth {','.join(r['truth']) or '-':40s} found "
-              f"{','.join(r['found']):40s} touched {tr}  worst {r['worst_worsening']:+.1%}")
+              f"{','.join(r['found']):40s} NRMSE change {tr}")
 
 
 def main(argv=None) -> int:

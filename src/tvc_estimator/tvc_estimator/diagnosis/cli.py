@@ -152,8 +152,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return _fail(f"cannot write output: {exc}")
     if log:
         eff = ", ".join(f"{e['name']}@{e['where']}" for e in diag.effects) or "none"
+        below = ", ".join(f"{e['name']}@{e['where']}"
+                          for e in diag.diagnostics.get("below_fit_gate", []))
         log(f"verdict: {diag.verdict}; effects: {eff}; "
-            f"{diag.timings.get('total', 0):.1f} s")
+            + (f"significant but below the fit gate: {below}; " if below else "")
+            + f"{diag.timings.get('total', 0):.1f} s")
     return 0
 
 

@@ -42,6 +42,15 @@ from tvc_estimator.diagnosis.select import Selection, forward_select, leftover_s
 MAX_LOCATED = 40
 #: a relation's windows are located only when the relation as a whole is this significant
 RELATION_Z = 6.0
+#: The fit gate (issue: every kept effect reduces the held-out NRMSE by >= 10 % and worsens
+#: none by > 2 %): an effect that passes the held-out statistical test is *kept* only if,
+#: in the closed-loop re-simulation, it cuts the held-out NRMSE of at least one signal by
+#: GATE_GAIN and worsens none by more than GATE_WORSEN (marginally: the model with all kept
+#: effects against the same model without it). Below the gate it is reported, with its
+#: figures, as significant but immaterial (diagnostics ``below_fit_gate``), and left out of
+#: the fitted model.
+GATE_GAIN = 0.10
+GATE_WORSEN = 0.02
 
 
 @dataclass
@@ -155,6 +164,33 @@ def _evidence(ctx: Context, sel: Selection, cand: Candidate, located: List[R.Loc
     return "; ".join(parts) if parts else "kept by held-out selection"
 
 
+def without_effect(plant, ctrl, cand: Candidate, plant_before, ctrl_before):
+    """``plant``/``ctrl`` with ``cand``'s own fields back at the model's values (its
+    linked linear parameters stay as fitted: they are shared with the other effects)."""
+    pc: Dict[str, Any] = {}
+    cc: Dict[str, Any] = {}
+    fields = [(p.field, p.on) for p in cand.params] + [(f, "plant") for f, _ in cand.fixed]
+    if cand.name == "coulomb_friction":
+        fields += [("static_friction", "plant"), ("coulomb_asymmetry", "plant")]
+    for f, on in fields:
+        if on == "plant":
+            pc[f] = getattr(plant_before, f)
+        else:
+            cc[f] = getattr(ctrl_before, f)
+    new_plant = plant.with_(**pc) if pc else plant
+    new_ctrl = ctrl.replace(**cc).validate() if cc else ctrl
+    return new_plant, new_ctrl
+
+
+def _reductions(before: Dict[str, float], after: Dict[str, float]) -> Dict[str, float]:
+    return {k: (before[k] - after[k]) / before[k] for k in before
+            if k in after and before[k] > 0}
+
+
+def gate_passes(red: Dict[str, float]) -> bool:
+    return bool(red) and max(red.values()) >= GATE_GAIN and min(red.values()) >= -GATE_WORSEN
+
+
 def _revert_unshifted(sel: Selection, plant_before, ctrl_before):
     """Linked linear parameters return to the model's values unless they shifted
     significantly (ci95 excludes the model's value)."""
@@ -236,32 +272,80 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
                         "evidence": f"residual structure left in {sub} ({bags}) that no "
                                     f"candidate explains: {detail}"})
     sel.unexplained = [it for items in unexplained.values() for it in items]
+
+    # closed loop before / after, NRMSE per signal on the held-out blocks; the fit gate
+    t1 = time.perf_counter()
+
+    def closed_loop(pl, ct) -> Dict[str, Trace]:
+        off = ctx.current_offset(pl)
+        return {pr.name: R.resimulate(pl, ct, pr.trace, off, pr.inputs) for pr in preps}
+
+    sims: Dict[str, Dict[str, Trace]] = {"before": {}, "after": {}}
+    fit_out: Dict[str, Any] = {"before": {}, "after": {}, "held_out": True}
+    gate: Dict[str, Any] = {}
+    below: List[Dict[str, Any]] = []
+    if simulate_fit:
+        sims["before"] = closed_loop(plant, ctrl)
+        fit_out["before"] = _signal_nrmse(ctx, sims["before"])
+        if sel.kept:
+            sims["after"] = closed_loop(plant_after, ctrl_after)
+            fit_out["after"] = _signal_nrmse(ctx, sims["after"])
+            demoted = []
+            for cand in sel.kept:
+                if len(sel.kept) == 1:
+                    n_without = fit_out["before"]
+                else:
+                    n_without = _signal_nrmse(ctx, closed_loop(*without_effect(
+                        plant_after, ctrl_after, cand, plant, ctrl)))
+                red = _reductions(n_without, fit_out["after"])
+                ok = gate_passes(red)
+                gate[cand.key] = {"kept": ok, "nrmse_without": n_without,
+                                  "reduction": {k: round(v, 4) for k, v in red.items()}}
+                if not ok:
+                    demoted.append(cand)
+            if demoted:
+                remaining = [c for c in sel.kept if c not in demoted]
+                shared = {p.field for c in remaining for p in c.linked}
+                for cand in demoted:
+                    plant_after, ctrl_after = without_effect(plant_after, ctrl_after, cand,
+                                                             plant, ctrl)
+                    # its linked parameters go back too, unless a kept effect shares them
+                    back = {p.field: getattr(plant, p.field) for p in cand.linked
+                            if p.on == "plant" and p.field not in shared}
+                    if back:
+                        plant_after = plant_after.with_(**back)
+                    i = next(k for k, e in enumerate(effects) if e["name"] == cand.name
+                             and e["where"] == cand.where)
+                    eff = effects.pop(i)
+                    red = gate[cand.key]["reduction"]
+                    best = max(red, key=red.get)
+                    worst = min(red, key=red.get)
+                    eff["evidence"] += (f"; below the fit gate: in closed loop it changes the "
+                                        f"held-out NRMSE by at best {0.0 - 100 * red[best]:+.1f} "
+                                        f"% ({best}) and at worst {0.0 - 100 * red[worst]:+.1f} % "
+                                        f"({worst}); needs <= -{100 * GATE_GAIN:.0f} % on one "
+                                        f"signal and <= +{100 * GATE_WORSEN:.0f} % on all")
+                    below.append(eff)
+                if any(e["name"] != "unexplained" for e in effects):
+                    sims["after"] = closed_loop(plant_after, ctrl_after)
+                    fit_out["after"] = _signal_nrmse(ctx, sims["after"])
+                else:
+                    sims["after"] = sims["before"]
+                    fit_out["after"] = dict(fit_out["before"])
+        else:
+            sims["after"] = sims["before"]
+            fit_out["after"] = dict(fit_out["before"])
     verdict = "mismatch" if effects else "consistent"
     if verdict == "consistent":
         located = []
-
-    # closed loop before / after, NRMSE per signal on the held-out blocks
-    t1 = time.perf_counter()
-    offset = ctx.current_offset(plant)
-    sims: Dict[str, Dict[str, Trace]] = {"before": {}, "after": {}}
-    fit_out: Dict[str, Any] = {"before": {}, "after": {}, "held_out": True}
-    if simulate_fit:
-        for pr in preps:
-            sims["before"][pr.name] = R.resimulate(plant, ctrl, pr.trace, offset, pr.inputs)
-        if sel.kept:
-            offset_after = ctx.current_offset(plant_after)
-            for pr in preps:
-                sims["after"][pr.name] = R.resimulate(plant_after, ctrl_after, pr.trace,
-                                                      offset_after, pr.inputs)
-        else:
-            sims["after"] = sims["before"]
-        fit_out["before"] = _signal_nrmse(ctx, sims["before"])
-        fit_out["after"] = _signal_nrmse(ctx, sims["after"])
     timings["closed_loop"] = time.perf_counter() - t1
     timings["total"] = time.perf_counter() - t0
 
     diagnostics = _diagnostics(ctx, plant, ctrl, plant_after, ctrl_after, summaries, sel,
                                sims, shifted)
+    diagnostics["fit_gate"] = {"gain_min": GATE_GAIN, "worsen_max": GATE_WORSEN,
+                               "effects": gate}
+    diagnostics["below_fit_gate"] = below
     diagnostics["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
     return Diagnosis(verdict, located, effects, fit_out, sel, plant, plant_after, ctrl,
                      ctrl_after, diagnostics, sims, timings)

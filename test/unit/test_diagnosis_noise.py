@@ -1,0 +1,138 @@
+"""The diagnosis on noisy sensors: no effect fitted to noise, and the fit gate.
+
+A string pot with 5 um rms noise (the main job's rig) used to give a false 45 Hz mode and
+9 um of mount play on a rig with neither: both were errors-in-variables fits (a nonlinearity
+or a filter applied to a noisy measurement removes some of its noise). These tests pin the
+fixes: the smoothed pendulum position, the mode on the force side with its noise-energy
+correction, and the closed-loop fit gate.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tvc_controller.profiles import Profile
+from tvc_estimator.closed_loop import simulate
+from tvc_estimator.diagnosis import generator as G
+from tvc_estimator.diagnosis import residuals as R
+from tvc_estimator.diagnosis.report import GATE_GAIN, GATE_WORSEN, diagnose
+
+POT = 5e-6          # m rms, string-pot noise of the main job's rig
+
+
+def _case(seed, effects=(), magnitudes=(), pot=POT, suite=G.CI_SUITE):
+    """A benchmark case with string-pot noise added to the issue's sensor set."""
+    plant, ctrl = G.model_parameters()
+    traces, labels = G.make_case(seed, list(effects), list(magnitudes), suite=suite)
+    if pot:
+        # re-record with pot noise (same seeds: everything else identical in distribution)
+        rig = plant.with_(**G.SENSORS, current_offset=labels["sensors"]["current_offset"],
+                          position_noise=pot, **{k: v for e in labels["effects"]
+                                                 for k, v in e["plant"].items()})
+        out = []
+        for i, exp in enumerate(suite):
+            p = rig.with_(seed=seed * 100 + i, **dict(exp.rig))
+            tr = simulate(p, ctrl, Profile.from_spec(exp.profile), exp.duration,
+                          hammer=exp.hammer)
+            tr.description = exp.describe()
+            out.append((exp.name, tr))
+        traces = out
+    return traces, labels, plant, ctrl
+
+
+def test_smoothed_pendulum_position_beats_the_pot_as_predicted():
+    plant, ctrl = G.model_parameters()
+    exp = next(e for e in G.SUITE if e.name == "sweep")
+    base = plant.with_(**G.SENSORS, seed=3)
+    # the same run with a vanishing pot noise draws the same random numbers: the truth
+    noisy = simulate(base.with_(position_noise=POT), ctrl, Profile.from_spec(exp.profile),
+                     exp.duration)
+    clean = simulate(base.with_(position_noise=1e-15), ctrl, Profile.from_spec(exp.profile),
+                     exp.duration)
+    noisy.description = clean.description = exp.describe()
+    pr = R.prepare(noisy, plant, "sweep")
+    x2s, sd = R.smoothed_pendulum_position(pr, pr.plant, POT, G.SENSORS["load_noise"])
+    err_raw = np.std((pr.x2 - clean["pendulum_position"])[200:])
+    err_s = np.std((x2s - clean["pendulum_position"])[200:])
+    assert err_raw == pytest.approx(POT, rel=0.05)
+    assert err_s < err_raw / 5.0
+    # the smoother's own covariance predicts its error
+    assert err_s == pytest.approx(sd, rel=0.25)
+
+
+def test_mode_force_filter_is_the_plants_mode():
+    """With the plant's own mode, noise-free, the pendulum relation is balanced exactly."""
+    plant, ctrl = G.model_parameters()
+    mode = dict(mode_frequency=60.0, mode_damping=0.03, mode_mass_ratio=0.2)
+    exp = next(e for e in G.SUITE if e.name == "hammer")
+    tr = simulate(plant.with_(**mode), ctrl, Profile.from_spec(exp.profile), exp.duration,
+                  hammer=exp.hammer)
+    tr.description = exp.describe()
+    pr = R.prepare(tr, plant, "hammer")
+    without = R.pendulum(pr, pr.plant)
+    with_mode = R.pendulum(pr, pr.plant.with_(**mode))
+    sel = without.valid
+    rms = lambda a: float(np.sqrt(np.mean(a[sel] ** 2)))  # noqa: E731
+    assert rms(with_mode.r) < 0.03 * rms(without.r), (rms(with_mode.r), rms(without.r))
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.3], ids=["no-mode", "mode-0.3"])
+def test_pendulum_noise_variance_matches_simulated_white_noise(ratio):
+    plant, _ = G.model_parameters()
+    p = plant.with_(mode_frequency=60.0, mode_damping=0.03,
+                    mode_mass_ratio=ratio) if ratio else plant
+    T = 2.5e-4
+    rng = np.random.default_rng(0)
+    n = 200000
+    sF, sx = 40.0, POT
+    nF, nx = sF * rng.standard_normal(n), sx * rng.standard_normal(n)
+    K = lambda a: (a[:-2] + 10 * a[1:-1] + a[2:]) / 12  # noqa: E731
+    a2 = (nx[2:] - 2 * nx[1:-1] + nx[:-2]) / T ** 2
+    v2 = (nx[2:] - nx[:-2]) / (2 * T)
+    f_net = K(nF) - p.b2 * v2 - p.k2 * K(nx)
+    if ratio:
+        f_net = R.mode_force_filter(f_net, T, 60.0, 0.03, ratio)
+    r = R.lowpass(f_net - p.m2 * a2, T, R.PENDULUM_BAND)
+    assert np.var(r[5000:-5000]) == pytest.approx(R.pendulum_noise_variance(p, T, sF, sx),
+                                                  rel=0.03)
+
+
+def test_null_rig_with_a_noisy_pot_is_consistent():
+    traces, labels, plant, ctrl = _case(41)
+    d = diagnose(traces, plant, ctrl)
+    assert d.verdict == "consistent", [(e["name"], e["evidence"]) for e in d.effects]
+    assert d.diagnostics["below_fit_gate"] == []
+
+
+def test_mount_backlash_under_pot_noise_is_not_inflated():
+    traces, labels, plant, ctrl = _case(42, ["mount_backlash"], [20e-6])
+    d = diagnose(traces, plant, ctrl)
+    found = {e["name"]: e for e in d.effects + d.diagnostics["below_fit_gate"]}
+    assert set(found) == {"mount_backlash"}, [e["name"] for e in d.effects]
+    w = found["mount_backlash"]["parameters"]["width_m"]
+    assert w["value"] == pytest.approx(20e-6, rel=0.1)
+
+
+def test_fit_gate_reports_a_significant_but_immaterial_effect_apart():
+    """3 um of mount play behind a noisy pot: found by the relation, but it hardly changes
+    the closed loop's held-out NRMSE."""
+    traces, labels, plant, ctrl = _case(43, ["mount_backlash"], [3e-6])
+    d = diagnose(traces, plant, ctrl)
+    gate = d.diagnostics["fit_gate"]["effects"]
+    assert "mount_backlash" in gate
+    red = gate["mount_backlash"]["reduction"]
+    passes = max(red.values()) >= GATE_GAIN and min(red.values()) >= -GATE_WORSEN
+    below = [e["name"] for e in d.diagnostics["below_fit_gate"]]
+    kept = [e["name"] for e in d.effects]
+    # the rule is applied as stated, whichever side of it this case falls
+    assert ("mount_backlash" in kept) == passes and ("mount_backlash" in below) != passes
+    assert not passes, red          # and at 3 um it falls below
+    assert d.verdict == "consistent" and d.plant_after.mount_backlash == 0.0
+    w = d.diagnostics["below_fit_gate"][0]["parameters"]["width_m"]["value"]
+    assert w == pytest.approx(3e-6, rel=0.2)
+    assert d.fit["after"] == d.fit["before"]
+    assert "below the fit gate" in d.diagnostics["below_fit_gate"][0]["evidence"]
+    assert math.isfinite(sum(red.values()))
