@@ -13,7 +13,8 @@ apart (written to ``--labels``) and used only to score:
 * the targets at magnitudes >= 3x the floor: precision, recall, parameters within 20 %;
 * false effects on null cases;
 * held-out NRMSE before/after: every kept effect should cut the NRMSE by >= 10 % (on at
-  least one signal, its strongest) and worsen none by > 2 %: checked on the contract's
+  least one closed-loop signal or subsystem relation, its strongest; ``fit.relations`` is
+  the one-step NRMSE of each relation) and worsen none by > 2 %: checked on the contract's
   before/after of every case with effects, and per effect on the tool's own marginal figures
   (``diagnostics.fit_gate``: all kept effects against all but that one). Effects that pass
   the statistical test but not that gate are reported apart (``below_fit_gate``), not as
@@ -25,6 +26,7 @@ quiet cores, 10 min on a loaded machine)::
     .venv/bin/python bench/bench_diagnosis.py --jobs 2 --json out/bench_diagnosis.json
 
 More nulls only (false-positive rate): ``--nulls 16 --per-effect 0 --pairs 0 --seed 99``.
+The main job's sensors (a noisy string pot as well): ``--pot-noise 5e-6``.
 
 ``--quick`` runs a handful of cases on the short suite (what CI's test does, larger).
 """
@@ -96,7 +98,10 @@ def run_case(item):
     mags = [G.draw_magnitude(G.EFFECTS[n], None, q) for n, q in zip(item["effects"],
                                                                      item["q"])]
     t0 = time.perf_counter()
-    traces, labels = G.make_case(item["seed"], item["effects"], mags, suite=suite)
+    sensors = dict(G.SENSORS, position_noise=item["pot_noise"]) if item.get("pot_noise") \
+        else None
+    traces, labels = G.make_case(item["seed"], item["effects"], mags, suite=suite,
+                                 sensors=sensors)
     t_gen = time.perf_counter() - t0
     plant, ctrl = G.model_parameters()
     t0 = time.perf_counter()
@@ -189,14 +194,22 @@ def score(rows):
                                        "magnitude": e["magnitude"]})
         fb, fa = con["fit"].get("before", {}), con["fit"].get("after", {})
         red = {s: (fb[s] - fa[s]) / fb[s] for s in fb if s in fa and fb[s]}
+        rels = con["fit"].get("relations", {})
+        rb, ra = rels.get("before", {}), rels.get("after", {})
+        red_rel = {s: (rb[s] - ra[s]) / rb[s] for s in rb if s in ra and rb[s]}
         kept_gate = {k: v for k, v in (row.get("gate") or {}).items() if v.get("kept")}
-        per_effect_ok = [bool(v["reduction"]) and max(v["reduction"].values()) >= 0.10
-                         and min(v["reduction"].values()) >= -0.02 for v in kept_gate.values()]
+        per_effect_ok = []
+        for v in kept_gate.values():
+            both = list(v["reduction"].values()) + list(v.get("relation_reduction", {}).values())
+            per_effect_ok.append(bool(both) and max(both) >= 0.10 and min(both) >= -0.02)
         nrmse_rows.append({"case": row["case"], "found": sorted(found),
                            "truth": sorted(truth), "before": fb, "after": fa,
                            "reduction": red,
-                           "best_reduction": max(red.values()) if red else 0.0,
-                           "worst_worsening": -min(red.values()) if red else 0.0,
+                           "relation_reduction": red_rel,
+                           "best_reduction": max(list(red.values()) + list(red_rel.values()),
+                                                 default=0.0),
+                           "worst_worsening": -min(list(red.values()) + list(red_rel.values()),
+                                                   default=0.0),
                            "per_effect_ok": per_effect_ok,
                            "below_gate": row.get("below_gate", [])})
     # floors: the magnitude above which every single-effect case of that effect is detected
@@ -332,6 +345,8 @@ def print_table(res, rows, wall):
         if not r["found"]:
             continue
         tr = " ".join(f"{s[:10]}:{-v:+.0%}" for s, v in r["reduction"].items())
+        tr += "  relations " + " ".join(f"{s[:10]}:{-v:+.0%}"
+                                        for s, v in r["relation_reduction"].items() if v)
         print(f"  {r['case']} truth {','.join(r['truth']) or '-':40s} found "
               f"{','.join(r['found']):40s} NRMSE change {tr}")
 
@@ -344,13 +359,16 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=8)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="5 cases on the short suite")
+    ap.add_argument("--pot-noise", type=float, default=0.0, metavar="M",
+                    help="string-pot noise rms [m] added to the sensors (the main job's "
+                         "rig: 5e-6)")
     ap.add_argument("--json", default=None, help="write results (with per-case rows) here")
     ap.add_argument("--labels", default=None, help="write the labels here (never read)")
     args = ap.parse_args(argv)
     items = plan(args.seed, args.per_effect, args.nulls, args.pairs, args.quick)
-    if args.quick:
-        for it in items:
-            it["short"] = True
+    for it in items:
+        it["short"] = bool(args.quick)
+        it["pot_noise"] = args.pot_noise
     t0 = time.perf_counter()
     rows = []
     if args.jobs > 1:

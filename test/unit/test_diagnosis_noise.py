@@ -136,3 +136,22 @@ def test_fit_gate_reports_a_significant_but_immaterial_effect_apart():
     assert d.fit["after"] == d.fit["before"]
     assert "below the fit gate" in d.diagnostics["below_fit_gate"][0]["evidence"]
     assert math.isfinite(sum(red.values()))
+
+
+def test_resolver_step_is_read_from_the_recording():
+    from tvc_estimator.diagnosis.fit import resolver_step, width_systematic
+
+    traces, labels, plant, ctrl = _case(44, pot=0.0)
+    preps = [R.prepare(tr, plant, name) for name, tr in traces]
+    q = G.SENSORS["screw_lead"] / 2 ** G.SENSORS["resolver_bits"]
+    assert resolver_step(preps) == pytest.approx(q, rel=1e-9)
+    # an unquantised position has no resolution to allow for
+    tr = traces[0][1]
+    tr.signals["actuator_position"] = tr["actuator_position"] + np.linspace(0, 1e-9,
+                                                                            len(tr.t)) ** 2
+    assert resolver_step([R.prepare(tr, plant, "smooth")]) == 0.0
+    # the allowance: a quarter count for any play, plus the mesh compliance for the gear's
+    assert width_systematic("mount_backlash", 5e-6, q) == pytest.approx(0.25 * q)
+    assert width_systematic("gear_backlash", 5e-6, q) == pytest.approx(
+        math.hypot(0.25 * q, 0.03 * 5e-6))
+    assert width_systematic("coulomb_friction", 100.0, q) == 0.0

@@ -89,19 +89,50 @@ def plot_scenario(scenario: Scenario, traces: Dict[str, Trace], path: str) -> No
 #: 0.1 in sweep barely shows 5 um of play or 150 N of friction beside 25 kN peak forces).
 HIDDEN_EFFECTS = {"coulomb_friction": 150.0, "mount_backlash": 5e-6}
 
+#: The paper's estimation experiments the main job runs on that rig before diagnosing: they
+#: give the linear model (friction, spring rate) the diagnosis then starts from.
+ESTIMATION_EXPERIMENTS = ("friction", "spring_braced", "resonance", "decrement")
+
 
 def run_concealed_diagnosis(out: str, ctrl: ControllerParameters) -> List[str]:
-    """Record the diagnosis suite live over ROS on a rig with concealed effects, then
-    diagnose the bags against the paper's linear model, blind (the effects above are
-    printed only after the verdict)."""
+    """On a rig with concealed effects: run the estimation experiments live over ROS and
+    estimate the model from them; record the diagnosis suite live over ROS; diagnose the
+    suite against the estimated model, blind (the effects above are printed only after the
+    verdict)."""
+    import contextlib
+    import io
     import json
 
-    from tvc_estimator.cli import LIVE_SENSORS
+    from tvc_estimator.cli import LIVE_SENSORS, estimate_main
     from tvc_estimator.diagnosis import generator
     from tvc_estimator.diagnosis.cli import main as diagnose_main
-    from tvc_estimator.live import run_over_ros
+    from tvc_estimator.live import run_over_ros, run_protocols
+    from tvc_estimator.protocols import all_protocols
 
     rig = PlantParameters(**LIVE_SENSORS, seed=11).with_(**HIDDEN_EFFECTS)
+    written = []
+    # 1. the paper's experiments, live (plant and controller composed in one process: 2.5x
+    #    faster than three processes, the same topics and lockstep)
+    t0 = time.monotonic()
+    table = all_protocols()
+    est_bags = run_protocols([p for n in ESTIMATION_EXPERIMENTS for p in table[n]],
+                             os.path.join(out, "bags", "estimation"), rig, ctrl, composed=True)
+    t_est_rec = time.monotonic() - t0
+    est_dir = os.path.join(out, "estimate")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = estimate_main([*est_bags, "--out", est_dir])
+    if code != 0:
+        raise RuntimeError(f"tvc-estimate exited {code}: {buf.getvalue()[-500:]}")
+    model = os.path.join(est_dir, "params.yaml")
+    print(f"estimation on a rig with concealed effects: {len(est_bags)} experiments recorded "
+          f"over ROS ({t_est_rec:.0f} s), estimated from the paper's model as prior:")
+    keep = ("b1 ", "b2 ", "coulomb_friction", "spring_rate ", "spring_braced", "decrement")
+    for line in buf.getvalue().splitlines():
+        if line.strip().startswith(keep):
+            print("  " + line.strip())
+    written += [os.path.join(out, "bags", "estimation"), est_dir]
+    # 2. the diagnosis suite, live (three processes, as every scenario above)
     bag_dir = os.path.join(out, "bags", "concealed")
     bags = []
     t0 = time.monotonic()
@@ -111,26 +142,41 @@ def run_concealed_diagnosis(out: str, ctrl: ControllerParameters) -> List[str]:
                      exp.hammer, exp.describe())
         bags.append(bag)
     t_rec = time.monotonic() - t0
+    # 3. the diagnosis, against the estimated model
     json_path = os.path.join(out, "diagnosis.json")
     diag_dir = os.path.join(out, "diagnosis")
-    code = diagnose_main(["--json", json_path, "--out", diag_dir, "--quiet", *bags])
+    code = diagnose_main(["--params", model, "--json", json_path, "--out", diag_dir,
+                          "--quiet", *bags])
     if code != 0:
         raise RuntimeError(f"tvc-diagnose exited {code}")
     with open(json_path, encoding="utf-8") as fh:
         d = json.load(fh)
-    print(f"diagnosis of {len(bags)} recordings made over ROS ({t_rec:.0f} s) on a rig with "
-          f"concealed effects, against the paper's linear model:")
+    with open(os.path.join(diag_dir, "diagnostics.json"), encoding="utf-8") as fh:
+        extra = json.load(fh)
+    print(f"diagnosis of {len(bags)} recordings made over ROS ({t_rec:.0f} s), against the "
+          f"estimated model ({model}):")
     print(f"  verdict: {d['verdict']}")
-    for e in d["effects"]:
-        pars = ", ".join(f"{k} {v['value']:.4g} {v['unit']} [{v['ci95'][0]:.4g}, "
+
+    def pars(e):
+        return ", ".join(f"{k} {v['value']:.4g} {v['unit']} [{v['ci95'][0]:.4g}, "
                          f"{v['ci95'][1]:.4g}]" for k, v in e["parameters"].items()
-                         if v is not None and v.get("value") is not None)
-        print(f"  effect: {e['name']} at {e['where']}: {pars}")
+                         if v is not None and v.get("value") is not None and v.get("ci95"))
+
+    for e in d["effects"]:
+        print(f"  effect: {e['name']} at {e['where']}: {pars(e)}")
+    for e in extra.get("below_fit_gate", []):
+        print(f"  significant but below the fit gate: {e['name']} at {e['where']}: {pars(e)}")
+    for name, sh in extra.get("linked_shifts", {}).items():
+        print(f"  re-estimated with them: {name} {sh['from']:.6g} -> {sh['to']:.6g} "
+              f"[{sh['ci95'][0]:.6g}, {sh['ci95'][1]:.6g}]")
     before, after = d["fit"]["before"], d["fit"]["after"]
     print("  held-out NRMSE before -> after: " + ", ".join(
         f"{k} {before[k]:.3g} -> {after.get(k, float('nan')):.3g}" for k in before))
-    print(f"  (hidden in the rig: {HIDDEN_EFFECTS})")
-    return [json_path, diag_dir, bag_dir]
+    print(f"  plots and the fitted parameters: {diag_dir}")
+    truth = {"b1": rig.b1, "b2": rig.b2, "spring_rate": rig.spring_rate}
+    print(f"  (hidden in the rig: {HIDDEN_EFFECTS}; its linear part: "
+          + ", ".join(f"{k} {v:.6g}" for k, v in truth.items()) + ")")
+    return written + [json_path, diag_dir, bag_dir]
 
 
 def run_demo(out: str, ros: bool = True, report: bool = True, diagnose: bool = True) -> int:

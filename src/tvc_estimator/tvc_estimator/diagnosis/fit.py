@@ -211,6 +211,7 @@ class Context:
         self._offset_cache: Dict[Tuple, float] = {}
         self._noise_cache: Dict[Tuple, float] = {}
         self.available = self._available()
+        self.resolver_step = resolver_step(self.preps)
         self.noise = self._noise()
         self.sigma = {k: math.sqrt(max(v, 1e-30)) for k, v in self.noise.variance.items()}
         self.sigma["controller"] = 1e-3     # an exact relation: 1 mA is a real difference
@@ -354,6 +355,49 @@ class Context:
                 chunks.append(rel.r[sel] / sig)
         return np.concatenate(chunks) if chunks else np.zeros(0)
 
+    def relation_scale(self, i: int, subsystem: str) -> Optional[np.ndarray]:
+        """The measured quantity a relation's residual is compared with, in its unit: the
+        load-cell force (transmission, pendulum: the force that drives it), the motor
+        current (electrics, A), its force k_t I / N (actuator mechanics), the current
+        command (controller)."""
+        pr = self.preps[i]
+        if subsystem in ("transmission", "pendulum"):
+            return pr.Ft
+        if subsystem == "motor_electrics":
+            return pr.I
+        if subsystem == "actuator_mechanics":
+            return pr.plant.k_t / pr.plant.N * pr.I
+        if subsystem == "controller":
+            return pr.Ic
+        return None
+
+    def relation_nrmse(self, plant, ctrl, subsystems: Sequence[str], part: str = "out"
+                       ) -> Dict[str, float]:
+        """Per relation: rms of its held-out residual over the rms variation of the
+        measured quantity it predicts (:meth:`relation_scale`), pooled over recordings -
+        the one-step (subsystem) counterpart of the closed-loop NRMSE."""
+        out = {}
+        for s, rows in self.relations(plant, ctrl, subsystems).items():
+            num = 0.0
+            ys = []
+            for i, rel in rows:
+                m_in, m_out = self.masks(i, rel.t)
+                sel = rel.valid & (m_out if part == "out" else m_in)
+                y = self.relation_scale(i, s)
+                if y is None or not sel.any():
+                    continue
+                num += float(rel.r[sel] @ rel.r[sel])
+                # the scale on the relation's own time base (it may drop end samples)
+                yy = np.asarray(y, float)
+                k = (len(yy) - len(rel.t)) // 2
+                ys.append(yy[k:k + len(rel.t)][sel])
+            if ys:
+                y = np.concatenate(ys)
+                den = float(np.sum((y - y.mean()) ** 2))
+                if den > 0:
+                    out[s] = math.sqrt(num / den)
+        return out
+
     def noise_correction(self, plant, subsystems: Sequence[str], part: str = "in") -> float:
         """How much more noise energy (normalised, like :meth:`vector`) the relations of
         ``subsystems`` carry under ``plant`` than under the same plant without its mode.
@@ -398,6 +442,26 @@ class Context:
                 sel = rel.valid & (m_in if part == "in" else m_out)
                 out.append((s, i, rel.r[sel] / sig))
         return out
+
+
+def resolver_step(preps: Sequence[R.Prepared]) -> float:
+    """The actuator position's resolution [m] as recorded: its smallest non-zero step (the
+    model need not know its sensor's resolution; the recording shows it). 0 when the
+    position is not visibly quantised (its steps vary more than 1 % around the smallest)."""
+    steps = []
+    for pr in preps:
+        d = np.abs(np.diff(pr.x1))
+        d = d[d > 0]
+        if d.size:
+            steps.append(float(np.min(d)))
+    if not steps:
+        return 0.0
+    q = min(steps)
+    d = np.abs(np.diff(preps[0].x1))
+    d = d[d > 0]
+    # quantised: every step a whole multiple of q
+    k = d / q
+    return q if np.all(np.abs(k - np.round(k)) < 0.01) else 0.0
 
 
 # ------------------------------------------------------------------------------------------
@@ -731,12 +795,44 @@ def fit(ctx: Context, plant, ctrl, cands: Sequence[Candidate],
     tau = R.integrated_time(vec) if n_in else 1.0
     ci: List[Optional[Tuple[float, float]]] = []
     for j, p in enumerate(params):
-        ci.append(_interval(p, x[j], cov[j, j] if cov is not None and np.isfinite(
-            cov[j, j]) else None, profile.get(j), s2 * tau, T))
+        iv = _interval(p, x[j], cov[j, j] if cov is not None and np.isfinite(
+            cov[j, j]) else None, profile.get(j), s2 * tau, T)
+        ci.append(_with_systematic(iv, x[j], width_systematic(p.field, x[j],
+                                                              ctx.resolver_step)))
     out = FitResult(cands, params, x, cov, ci, p_fit, c_fit, cost, n_in, tau,
                     extra=dict(extra_info))
     out.extra["subsystems"] = subs
     return out
+
+
+#: Systematic (type B) allowances of the backlash widths, combined in quadrature with the
+#: statistical interval: the resolver resolves x1 to q = lead / 2^bits, and a play is seen
+#: through x1 (a quarter count, the rms error of averaging a quantised edge); the gear model
+#: leaves out the mesh's compliance in contact (~7 um at full force), which shortens the
+#: fitted play by a few per cent (3 %; the benchmark's gear cases err by -2 to -7 %).
+WIDTH_QUANTISATION_SHARE = 0.25
+GEAR_COMPLIANCE_SHARE = 0.03
+
+
+def width_systematic(field_name: str, value: float, resolver_step: float) -> float:
+    """Standard systematic uncertainty [m] of a fitted play (0 for other parameters);
+    ``resolver_step`` is the recordings' x1 resolution (:attr:`Context.resolver_step`)."""
+    if field_name not in ("gear_backlash", "mount_backlash"):
+        return 0.0
+    s = (WIDTH_QUANTISATION_SHARE * resolver_step) ** 2
+    if field_name == "gear_backlash":
+        s += (GEAR_COMPLIANCE_SHARE * value) ** 2
+    return math.sqrt(s)
+
+
+def _with_systematic(iv: Optional[Tuple[float, float]], value: float, sys_sd: float
+                     ) -> Optional[Tuple[float, float]]:
+    if iv is None or not sys_sd > 0:
+        return iv
+    half = 1.96 * sys_sd
+    lo = value - math.hypot(value - iv[0], half)
+    hi = value + math.hypot(iv[1] - value, half)
+    return (max(lo, 0.0), hi)
 
 
 def _interval(p: Param, value: float, var_u: Optional[float],

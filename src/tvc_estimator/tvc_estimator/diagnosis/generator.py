@@ -37,6 +37,9 @@ PERIOD = 2.5e-4
 SENSORS = {"current_noise": 0.005 * 30.0, "load_noise": 0.002 * 20e3, "resolver_bits": 12,
            "screw_lead": 5.08e-3}
 CURRENT_OFFSET_RANGE = (-0.15, 0.15)     # A, drawn per case
+#: The main job's rig also has a noisy string potentiometer (5 um rms): ``sensors=`` this
+#: for benchmark cases like it (``bench_diagnosis.py --pot-noise 5e-6``).
+POT_NOISE = 5e-6
 
 
 @dataclass(frozen=True)
@@ -187,12 +190,14 @@ def model_parameters():
 
 def make_case(seed: int, effects: Optional[Sequence[str]] = None,
               magnitudes: Optional[Sequence[Optional[float]]] = None,
-              n_effects: Optional[int] = None, suite: Sequence[Experiment] = SUITE
+              n_effects: Optional[int] = None, suite: Sequence[Experiment] = SUITE,
+              sensors: Optional[Dict[str, Any]] = None
               ) -> Tuple[List[Tuple[str, Trace]], Dict[str, Any]]:
     """One benchmark case: ``[(name, trace)]`` and its labels (kept apart by the caller).
 
     ``effects`` names the hidden effects (default: ``n_effects`` drawn, 0-2 by default);
-    ``magnitudes`` fixes their magnitudes (None entries are drawn).
+    ``magnitudes`` fixes their magnitudes (None entries are drawn); ``sensors`` replaces
+    the sensor imperfections (default :data:`SENSORS`).
     """
     rng = np.random.default_rng(seed)
     if effects is None:
@@ -201,7 +206,8 @@ def make_case(seed: int, effects: Optional[Sequence[str]] = None,
     effects = list(effects)
     magnitudes = list(magnitudes) if magnitudes is not None else [None] * len(effects)
     plant, ctrl = model_parameters()
-    plant_changes: Dict[str, Any] = dict(SENSORS)
+    sensors = dict(SENSORS if sensors is None else sensors)
+    plant_changes: Dict[str, Any] = dict(sensors)
     plant_changes["current_offset"] = float(rng.uniform(*CURRENT_OFFSET_RANGE))
     ctrl_changes: Dict[str, Any] = {}
     labels_effects = []
@@ -227,7 +233,7 @@ def make_case(seed: int, effects: Optional[Sequence[str]] = None,
         tr.description = exp.describe()
         traces.append((exp.name, tr))
     labels = {"seed": int(seed), "effects": labels_effects,
-              "sensors": {**SENSORS, "current_offset": plant_changes["current_offset"]},
+              "sensors": {**sensors, "current_offset": plant_changes["current_offset"]},
               "verdict": "mismatch" if labels_effects else "consistent"}
     return traces, labels
 

@@ -43,12 +43,14 @@ MAX_LOCATED = 40
 #: a relation's windows are located only when the relation as a whole is this significant
 RELATION_Z = 6.0
 #: The fit gate (issue: every kept effect reduces the held-out NRMSE by >= 10 % and worsens
-#: none by > 2 %): an effect that passes the held-out statistical test is *kept* only if,
-#: in the closed-loop re-simulation, it cuts the held-out NRMSE of at least one signal by
-#: GATE_GAIN and worsens none by more than GATE_WORSEN (marginally: the model with all kept
-#: effects against the same model without it). Below the gate it is reported, with its
-#: figures, as significant but immaterial (diagnostics ``below_fit_gate``), and left out of
-#: the fitted model.
+#: none by > 2 %): an effect that passes the held-out statistical test is *kept* only if it
+#: cuts by GATE_GAIN the held-out NRMSE of at least one closed-loop signal or of its own
+#: subsystem relation (the one-step prediction of the load cell, motor current or force
+#: balance: an effect such as a structural mode shows there and hardly in the closed loop,
+#: which the controller and the sensor noise mask), and worsens no closed-loop signal and
+#: no relation by more than GATE_WORSEN - marginally: the model with all kept effects
+#: against the same model without it. Below the gate it is reported, with its figures, as
+#: significant but immaterial (diagnostics ``below_fit_gate``), and left out of the model.
 GATE_GAIN = 0.10
 GATE_WORSEN = 0.02
 
@@ -187,8 +189,12 @@ def _reductions(before: Dict[str, float], after: Dict[str, float]) -> Dict[str, 
             if k in after and before[k] > 0}
 
 
-def gate_passes(red: Dict[str, float]) -> bool:
-    return bool(red) and max(red.values()) >= GATE_GAIN and min(red.values()) >= -GATE_WORSEN
+def gate_passes(red: Dict[str, float], red_own_relation: Optional[float] = None,
+                red_relations: Optional[Dict[str, float]] = None) -> bool:
+    """The fit gate on held-out NRMSE reductions (see :data:`GATE_GAIN`)."""
+    gains = list(red.values()) + ([red_own_relation] if red_own_relation is not None else [])
+    worst = list(red.values()) + list((red_relations or {}).values())
+    return bool(gains) and max(gains) >= GATE_GAIN and min(worst) >= -GATE_WORSEN
 
 
 def _revert_unshifted(sel: Selection, plant_before, ctrl_before):
@@ -284,6 +290,8 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     fit_out: Dict[str, Any] = {"before": {}, "after": {}, "held_out": True}
     gate: Dict[str, Any] = {}
     below: List[Dict[str, Any]] = []
+    rel_before = ctx.relation_nrmse(plant, ctrl, ctx.available)
+    rel_after = ctx.relation_nrmse(plant_after, ctrl_after, ctx.available)
     if simulate_fit:
         sims["before"] = closed_loop(plant, ctrl)
         fit_out["before"] = _signal_nrmse(ctx, sims["before"])
@@ -293,14 +301,19 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
             demoted = []
             for cand in sel.kept:
                 if len(sel.kept) == 1:
-                    n_without = fit_out["before"]
+                    n_without, r_without = fit_out["before"], rel_before
                 else:
-                    n_without = _signal_nrmse(ctx, closed_loop(*without_effect(
-                        plant_after, ctrl_after, cand, plant, ctrl)))
+                    wo = without_effect(plant_after, ctrl_after, cand, plant, ctrl)
+                    n_without = _signal_nrmse(ctx, closed_loop(*wo))
+                    r_without = ctx.relation_nrmse(*wo, ctx.available)
                 red = _reductions(n_without, fit_out["after"])
-                ok = gate_passes(red)
+                red_rel = _reductions(r_without, rel_after)
+                own = [red_rel[s] for s in cand.relations if s in red_rel]
+                ok = gate_passes(red, max(own) if own else None, red_rel)
                 gate[cand.key] = {"kept": ok, "nrmse_without": n_without,
-                                  "reduction": {k: round(v, 4) for k, v in red.items()}}
+                                  "reduction": {k: round(v, 4) for k, v in red.items()},
+                                  "relation_reduction": {k: round(v, 4)
+                                                         for k, v in red_rel.items()}}
                 if not ok:
                     demoted.append(cand)
             if demoted:
@@ -317,14 +330,17 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
                     i = next(k for k, e in enumerate(effects) if e["name"] == cand.name
                              and e["where"] == cand.where)
                     eff = effects.pop(i)
-                    red = gate[cand.key]["reduction"]
+                    red = {**gate[cand.key]["reduction"],
+                           **{f"{k} relation": v
+                              for k, v in gate[cand.key]["relation_reduction"].items()}}
                     best = max(red, key=red.get)
                     worst = min(red, key=red.get)
-                    eff["evidence"] += (f"; below the fit gate: in closed loop it changes the "
+                    eff["evidence"] += (f"; below the fit gate: it changes the "
                                         f"held-out NRMSE by at best {0.0 - 100 * red[best]:+.1f} "
                                         f"% ({best}) and at worst {0.0 - 100 * red[worst]:+.1f} % "
-                                        f"({worst}); needs <= -{100 * GATE_GAIN:.0f} % on one "
-                                        f"signal and <= +{100 * GATE_WORSEN:.0f} % on all")
+                                        f"({worst}); needs <= -{100 * GATE_GAIN:.0f} % on a "
+                                        f"signal or its own relation and <= "
+                                        f"+{100 * GATE_WORSEN:.0f} % on all")
                     below.append(eff)
                 if any(e["name"] != "unexplained" for e in effects):
                     sims["after"] = closed_loop(plant_after, ctrl_after)
@@ -332,9 +348,13 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
                 else:
                     sims["after"] = sims["before"]
                     fit_out["after"] = dict(fit_out["before"])
+                rel_after = ctx.relation_nrmse(plant_after, ctrl_after, ctx.available)
         else:
             sims["after"] = sims["before"]
             fit_out["after"] = dict(fit_out["before"])
+    # the subsystem relations' one-step NRMSE beside the closed loop's (an extra key)
+    fit_out["relations"] = {"before": {k: round(v, 6) for k, v in rel_before.items()},
+                            "after": {k: round(v, 6) for k, v in rel_after.items()}}
     verdict = "mismatch" if effects else "consistent"
     if verdict == "consistent":
         located = []
