@@ -183,3 +183,16 @@ def test_cli_bad_input(tmp_path, capsys):
     assert main(["--viscous-only", "--json", str(tmp_path / "o.json"), str(rec)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and "Traceback" not in err[0]
+
+
+def test_subsystem_coverage_says_what_the_rigid_axis_cannot_assess():
+    rows = {r["subsystem"]: r for r in G.subsystem_coverage(
+        ["actuator_position", "position_command", "motor_voltage"])}
+    assert rows["actuator_mechanics"]["assessable"]
+    assert not rows["motor_electrics"]["assessable"]
+    assert "motor_current" in rows["motor_electrics"]["why_not"]
+    assert "no spring" in rows["transmission"]["why_not"]
+    assert "no pendulum" in rows["pendulum"]["why_not"]
+    rows = {r["subsystem"]: r for r in G.subsystem_coverage(
+        ["actuator_position", "motor_current", "motor_voltage"])}
+    assert rows["motor_electrics"]["assessable"]

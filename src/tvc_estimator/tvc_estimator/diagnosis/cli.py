@@ -270,6 +270,11 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
                     f"Fc = {m.Fc:.6g} N, offset = {m.offset:.6g} N")
             diag = G.diagnose_axis(rec, m, name, block=block, max_effects=args.max_effects,
                                    simulate_fit=not args.no_sim, log=log)
+            diag.diagnostics["subsystems"] = G.subsystem_coverage(sorted(trace.signals))
+            if log:
+                for row in diag.diagnostics["subsystems"]:
+                    if not row["assessable"]:
+                        log(f"{name}: {row['subsystem']} not assessable: {row['why_not']}")
         except (ImportFailed, RecordingError, R.UnusableInput, AxisError, ValueError) as exc:
             return _fail(str(exc))
         results.append((name, path, rec, m, diag))

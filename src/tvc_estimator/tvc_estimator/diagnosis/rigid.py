@@ -65,6 +65,7 @@ import numpy as np
 from tvc_estimator import rigid_axis as RA
 from tvc_estimator.diagnosis import residuals as R
 from tvc_estimator.diagnosis import select as S
+from tvc_estimator.diagnosis.report import GATE_GAIN
 
 __all__ = ["MODEL_SECTION", "RigidModel", "is_rigid_description", "model_from_mapping",
            "model_to_mapping", "Rows", "build_rows", "diagnose_axis", "RigidDiagnosis",
@@ -198,6 +199,36 @@ def model_to_mapping(m: RigidModel) -> Dict[str, float]:
     if m.voltage_limit is not None:
         d["voltage_limit_V"] = float(m.voltage_limit)
     return d
+
+
+#: subsystem -> (signals it needs, why the rigid axis cannot have it regardless)
+SUBSYSTEM_NEEDS = {
+    "actuator_mechanics": (("actuator_position",), None),
+    "motor_electrics": (("motor_current", "motor_voltage"), None),
+    "transmission": (("load_force",), "the rigid rig has no spring"),
+    "pendulum": (("pendulum_position",), "the rigid rig has no pendulum"),
+    "sensors": (("load_force",), "one position sensor only: a delay on it cannot be told "
+                                 "from one on the actuation"),
+}
+
+
+def subsystem_coverage(present: Sequence[str]) -> List[Dict[str, Any]]:
+    """Which of the diagnosis's subsystems a rigid-axis recording can assess, and why not.
+
+    The force balance (actuator mechanics) needs the position and a drive force; the motor
+    electrics need the motor current beside the voltage; the transmission, pendulum and
+    load-cell effects need a spring, a pendulum and a load cell the rigid rig lacks. The
+    controller is checked apart (``controller_check``: the documented law on the recorded
+    reference and position against the recorded output)."""
+    have = set(present)
+    out = []
+    for sub, (needs, structural) in SUBSYSTEM_NEEDS.items():
+        missing = [n for n in needs if n not in have]
+        reasons = ([structural] if structural else []) + (
+            ["missing " + ", ".join(missing)] if missing else [])
+        out.append({"subsystem": sub, "assessable": not reasons,
+                    "why_not": "; ".join(reasons)})
+    return out
 
 
 def is_rigid_description(desc: Mapping[str, Any]) -> bool:
@@ -849,8 +880,17 @@ def diagnose_axis(rec: RA.AxisRecording, model: RigidModel, bag: str = "recordin
                 note = f"recorded |u| <= {umax:.3g} V; fitted limit {s_fit.vlim:.4g} V"
             if name == "time_delay":
                 note = f"best delay {s_fit.delay} period(s) of {dt:.3g} s"
+            significant = S.passes(stat, gain, p, share)
+            # the fit gate of the pendulum rig's diagnosis (report.GATE_GAIN), here on the
+            # force balance's held-out one-step NRMSE: 1 - sqrt(1 - gain)
+            material = 1.0 - math.sqrt(max(0.0, 1.0 - gain)) >= GATE_GAIN
+            if significant and not material:
+                note = (note + "; " if note else "") + (
+                    f"significant but below the fit gate: force-balance NRMSE "
+                    f"-{100 * (1.0 - math.sqrt(max(0.0, 1.0 - gain))):.1f} % "
+                    f"(needs -{100 * GATE_GAIN:.0f} %)")
             tr = Trial(name, rnd, s_fit, th, p, d, stat, gain, tau, share,
-                       S.passes(stat, gain, p, share), note)
+                       significant and material, note)
             rt.append(tr)
             say(f"  round {rnd} {name:22s} stat {stat:10.1f} gain {gain:8.4f} "
                 f"share {share:6.3f} tau {tau:5.2f} p {p} {'PASS' if tr.passed else ''}")
