@@ -155,3 +155,19 @@ def test_resolver_step_is_read_from_the_recording():
     assert width_systematic("gear_backlash", 5e-6, q) == pytest.approx(
         math.hypot(0.25 * q, 0.03 * 5e-6))
     assert width_systematic("coulomb_friction", 100.0, q) == 0.0
+
+
+def test_frequency_response_of_a_known_filter():
+    """A chirp through a first-order low-pass (pole 20 Hz): the estimate is the filter's."""
+    from scipy.signal import chirp, lfilter
+
+    T = 2.5e-4
+    t = np.arange(0.0, 6.0, T)
+    u = chirp(t, 1.0, t[-1], 120.0, method="logarithmic")
+    a = math.exp(-2 * math.pi * 20.0 * T)
+    y = lfilter([1 - a], [1, -a], u)
+    fr = R.frequency_response(t, u, y, 2.0, 100.0, points=8)
+    z = np.exp(1j * 2 * np.pi * np.asarray(fr["frequency_hz"]) * T)
+    truth = 20 * np.log10(np.abs((1 - a) / (1 - a / z)))
+    assert np.max(np.abs(np.asarray(fr["magnitude_db"]) - truth)) < 0.3
+    assert min(fr["coherence"]) > 0.95

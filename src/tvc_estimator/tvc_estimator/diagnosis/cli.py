@@ -25,7 +25,10 @@ example:
   of its description, or the recorded setpoints when it has no profile). Held-out data are
   contiguous blocks (--block seconds, alternating) or whole recordings
   (--holdout recordings). --out DIR writes fit_<bag>.png, relations.png,
-  restoring_force.png, ring_down.png, params_fitted.yaml and diagnostics.json.
+  restoring_force.png, ring_down.png, frequency_response.png, params_fitted.yaml and
+  diagnostics.json (whiteness, cross-correlation with the inputs, spectra, ring-down
+  frequency against amplitude, frequency responses, the selection's trials, the fit gate
+  and the effects below it).
 
 rigid single-axis rig (EMPS; detected from the recording: a .mat through the EMPS mapping,
 or a bag whose description has drive_gain_N_per_V and a cascaded_p_pv controller):

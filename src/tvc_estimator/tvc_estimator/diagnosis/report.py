@@ -429,7 +429,46 @@ def _diagnostics(ctx, plant, ctrl, plant_after, ctrl_after, summaries, sel, sims
         row["amplitude_dependence"] = _amplitude_slope(row["measured"])
         rd.append(row)
     out["ring_down"] = rd
+    out["frequency_response"] = _frequency_responses(ctx, sims)
     return out
+
+
+def _frequency_responses(ctx: Context, sims: Dict[str, Dict[str, Trace]]
+                         ) -> List[Dict[str, Any]]:
+    """Swept-sine recordings: measured frequency response from the command to the load
+    force and the pendulum position, beside the model's before and after (same command), and
+    the worst magnitude error (dB) of each model where the measurement is coherent."""
+    rows = []
+    for pr in ctx.preps:
+        spec = (pr.trace.description or {}).get("profile") or {}
+        if spec.get("kind") != "chirp":
+            continue
+        u_name = "current_command" if spec.get("mode") == "current" else "position_command"
+        f_lo = max(float(spec.get("f0", 1.0)), 1.0)
+        f_hi = float(spec.get("f1", 50.0))
+        for y_name in ("load_force", "pendulum_position"):
+            u = pr.trace.signals.get(u_name)
+            y = pr.trace.signals.get(y_name)
+            if u is None or y is None or not np.any(u):
+                continue
+            row: Dict[str, Any] = {"bag": pr.name, "input": u_name, "output": y_name,
+                                   "measured": R.frequency_response(pr.t, u, y, f_lo, f_hi)}
+            coherent = np.asarray(row["measured"]["coherence"]) >= 0.9
+            for k in ("before", "after"):
+                sim = sims.get(k, {}).get(pr.name)
+                if sim is None or u_name not in sim.signals:
+                    continue
+                n = min(len(sim.t), len(pr.t))
+                fr = R.frequency_response(pr.t[:n], np.asarray(sim.signals[u_name])[:n],
+                                          np.asarray(sim.signals[y_name])[:n], f_lo, f_hi)
+                row[k] = fr
+                if len(fr["magnitude_db"]) == len(row["measured"]["magnitude_db"]) \
+                        and coherent.any():
+                    err = np.abs(np.asarray(fr["magnitude_db"])
+                                 - np.asarray(row["measured"]["magnitude_db"]))[coherent]
+                    row[f"max_db_error_{k}"] = float(np.max(err))
+            rows.append(row)
+    return rows
 
 
 def _amplitude_slope(rows: List[Dict[str, float]]) -> Optional[Dict[str, float]]:
@@ -515,8 +554,7 @@ def plot(diag: Diagnosis, recordings: Sequence[Tuple[str, Trace]], out_dir: str,
         fig.suptitle(f"{name}: measured and re-simulated, before / after")
         fig.tight_layout()
         path = os.path.join(out_dir, f"fit_{_safe(name)}.png")
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
+        _save_png(fig, path)
         paths.append(path)
     # relation residuals before/after
     rb = diag.diagnostics.get("relations_before", [])
@@ -542,8 +580,7 @@ def plot(diag: Diagnosis, recordings: Sequence[Tuple[str, Trace]], out_dir: str,
         ax.legend()
         fig.tight_layout()
         path = os.path.join(out_dir, "relations.png")
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
+        _save_png(fig, path)
         paths.append(path)
     # restoring force
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
@@ -564,8 +601,7 @@ def plot(diag: Diagnosis, recordings: Sequence[Tuple[str, Trace]], out_dir: str,
     fig.suptitle("restoring-force plots (measured)")
     fig.tight_layout()
     path = os.path.join(out_dir, "restoring_force.png")
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    _save_png(fig, path)
     paths.append(path)
     # ring-down
     rd = diag.diagnostics.get("ring_down", [])
@@ -583,10 +619,44 @@ def plot(diag: Diagnosis, recordings: Sequence[Tuple[str, Trace]], out_dir: str,
         ax.legend(fontsize=7)
         fig.tight_layout()
         path = os.path.join(out_dir, "ring_down.png")
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
+        _save_png(fig, path)
+        paths.append(path)
+    # frequency responses of the swept-sine recordings
+    frs = diag.diagnostics.get("frequency_response", [])
+    if frs:
+        fig, axes = plt.subplots(len(frs), 1, figsize=(7, 2.4 * len(frs)), squeeze=False)
+        for ax, row in zip(axes[:, 0], frs):
+            coh = np.asarray(row["measured"]["coherence"])
+            for key, style in (("measured", "k-"), ("before", "r--"), ("after", "b:")):
+                fr = row.get(key)
+                if fr and len(fr["magnitude_db"]) == len(coh):
+                    # where the measurement is noise (coherence < 0.5) nothing is compared
+                    mag = np.where(coh >= 0.5, fr["magnitude_db"], np.nan)
+                    ax.semilogx(fr["frequency_hz"], mag, style, label=key)
+            ax.set_ylabel("dB")
+            ax.set_title(f"{row['bag']}: {row['output']} / {row['input']}", fontsize=8)
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=7)
+        axes[-1, 0].set_xlabel("frequency [Hz]")
+        fig.tight_layout()
+        path = os.path.join(out_dir, "frequency_response.png")
+        _save_png(fig, path)
         paths.append(path)
     return paths
+
+
+def _save_png(fig, path: str) -> None:
+    """Render, then write atomically (no half-written plot is ever left behind)."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from tvc_plant_sim.parameters import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _safe(name: str) -> str:

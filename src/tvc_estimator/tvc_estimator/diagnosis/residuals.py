@@ -1340,6 +1340,34 @@ def merge_windows(wins: List[Located], T: float) -> List[Located]:
 # physical diagnostics: ring-down frequency vs amplitude, restoring-force data
 # ------------------------------------------------------------------------------------------
 
+def frequency_response(t: np.ndarray, u: np.ndarray, y: np.ndarray, f_lo: float, f_hi: float,
+                       points: int = 16, segment_s: float = 0.5) -> Dict[str, List[float]]:
+    """Empirical frequency response ``y / u`` of a swept-sine run (H1 = P_uy / P_uu, Welch
+    segments of ``segment_s``), magnitude in dB and phase in degrees at ``points``
+    log-spaced frequencies inside the sweep's band, with the coherence."""
+    from scipy.signal import csd, welch
+
+    T = float(np.median(np.diff(t)))
+    n = max(64, int(round(segment_s / T)))
+    u = np.asarray(u, float) - np.mean(u)
+    y = np.asarray(y, float) - np.mean(y)
+    f, Puu = welch(u, fs=1.0 / T, nperseg=n)
+    _, Pyy = welch(y, fs=1.0 / T, nperseg=n)
+    _, Puy = csd(u, y, fs=1.0 / T, nperseg=n)
+    out = {"frequency_hz": [], "magnitude_db": [], "phase_deg": [], "coherence": []}
+    for fq in np.exp(np.linspace(math.log(f_lo), math.log(f_hi), points)):
+        k = int(np.argmin(np.abs(f - fq)))
+        if Puu[k] <= 0:
+            continue
+        H = Puy[k] / Puu[k]
+        out["frequency_hz"].append(float(f[k]))
+        out["magnitude_db"].append(float(20 * math.log10(max(abs(H), 1e-300))))
+        out["phase_deg"].append(float(math.degrees(math.atan2(H.imag, H.real))))
+        out["coherence"].append(float(abs(Puy[k]) ** 2 / (Puu[k] * Pyy[k]))
+                                if Pyy[k] > 0 else 0.0)
+    return out
+
+
 def ring_down_frequency(pr: Prepared, signal: Optional[np.ndarray] = None,
                         after: float = 0.005, span: float = 0.35) -> List[Dict[str, float]]:
     """Frequency of the load-force oscillation after each hammer blow, by half cycles, with
