@@ -171,3 +171,19 @@ def test_frequency_response_of_a_known_filter():
     truth = 20 * np.log10(np.abs((1 - a) / (1 - a / z)))
     assert np.max(np.abs(np.asarray(fr["magnitude_db"]) - truth)) < 0.3
     assert min(fr["coherence"]) > 0.95
+
+
+def test_bag_time_grid_is_whole_nanoseconds():
+    """A bag's grid must put each sample exactly where the nodes' ns stamps did: a period
+    from float stamps drifted 1.1e-14 s by t = 0.1 s and moved a step of the profile onto
+    the wrong sample when the controller was re-run (a false 'unexplained' at controller)."""
+    from tvc_estimator.bag_io import Recording
+
+    n = 4001
+    stamps = np.arange(n, dtype=np.int64) * 250_000
+    t = stamps * 1e-9
+    rec = Recording(path="fake", signals={"actuator_position": (t, np.zeros(n))},
+                    stamps_ns={"actuator_position": stamps})
+    tr = R.trace_from_bag(rec)
+    assert np.array_equal(tr.t, t)
+    assert tr.t[400] == 0.1

@@ -113,6 +113,10 @@ def trace_from_bag(rec, period: Optional[float] = None) -> Trace:
         if dt.size == 0:
             raise UnusableInput(f"{rec.path}: fewer than two resolver samples")
         period = float(np.median(dt))
+    # the grid in whole nanoseconds, as the nodes stamp and read time: a period taken from
+    # float stamps drifts by ~1e-14 s per sample, enough to put a step of the profile on
+    # the wrong sample when the controller is re-run
+    period_ns = int(round(period * 1e9))
     n = int(round((t_x[-1]) / period)) + 1
     signals = {}
     for name in rec.signals:
@@ -131,7 +135,8 @@ def trace_from_bag(rec, period: Optional[float] = None) -> Trace:
             np.maximum.accumulate(idx, out=idx)
             values = values[idx]
         signals[name] = values
-    return Trace(t=np.arange(n) * period, signals=signals, description=dict(rec.description))
+    return Trace(t=(np.arange(n) * period_ns) * 1e-9, signals=signals,
+                 description=dict(rec.description))
 
 
 def load_recording(path: str) -> Trace:
