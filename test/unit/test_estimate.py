@@ -87,3 +87,15 @@ def test_a_bad_run_is_reported_and_the_others_go_on():
     rep = estimate_parameters(runs + [broken], PlantParameters())
     assert len(rep.errors) == 1 and "broken.mcap" in rep.errors[0] and "\n" not in rep.errors[0]
     assert "spring_rate" in rep.parameters
+
+
+def test_coulomb_friction_does_not_bias_the_viscous_estimate():
+    """With 150 N of Coulomb friction the fit through the origin puts b1 + b2 ~10 % high;
+    the chain takes the fit the experiment prefers (with the offset)."""
+    truth = PlantParameters(**NOISY).with_(coulomb_friction=150.0)
+    rep = estimate_parameters(record(truth, friction_protocols(), seed=20), PlantParameters())
+    total = rep.parameters["b1_plus_b2"]
+    assert total["value"] == pytest.approx(truth.b1 + truth.b2, rel=0.01)
+    assert total["ci95"][0] <= truth.b1 + truth.b2 <= total["ci95"][1]
+    assert "Coulomb offset" in total["source"]
+    assert rep.parameters["coulomb_friction"]["value"] == pytest.approx(150.0, rel=0.05)

@@ -247,11 +247,17 @@ def estimate_parameters(runs: Sequence[Run], model: PlantParameters,
     if "friction" in usable:
         fr = analyse_friction(usable["friction"], model)
         rep.results["friction"] = list(fr.values())
-        total = _pick(fr["friction"], "b1_plus_b2")
+        # the fit the experiment prefers: with a significant Coulomb offset the slope of the
+        # fit through the origin is biased (150 N of Coulomb friction put b1 + b2 10 % high)
+        with_offset = bool(fr["friction"] and fr["friction"].flags.get("preferred_fit")
+                           == "offset")
+        total = _pick(fr["friction"], "b1_plus_b2_offset_fit" if with_offset
+                      else "b1_plus_b2")
         if total is not None:
-            keep("b1_plus_b2", total, "friction triangles (Fig. 7)")
+            keep("b1_plus_b2", total, "friction triangles (Fig. 7), " + (
+                "fit with the Coulomb offset" if with_offset else "fit through the origin"))
         coul = _pick(fr["friction"], "F_coulomb")
-        if coul is not None:
+        if coul is not None and with_offset:
             keep("coulomb_friction", coul, "friction triangles, static offset (Fig. 7)")
         b2_lc = _pick(fr.get("pendulum_damping_load_cell"), "b2")
         if b2_lc is not None:
