@@ -187,3 +187,24 @@ def test_bag_time_grid_is_whole_nanoseconds():
     tr = R.trace_from_bag(rec)
     assert np.array_equal(tr.t, t)
     assert tr.t[400] == 0.1
+
+
+def test_static_friction_interval_contains_the_sliding_one_when_no_breakaway_is_seen():
+    """No break-away above the sliding friction (static = Coulomb): the static interval
+    spans the Coulomb interval, so it covers the truth whenever that one does."""
+    plant, ctrl = G.model_parameters()
+    rig = plant.with_(**G.SENSORS, coulomb_friction=150.0, static_friction=0.0)
+    traces = []
+    for i, exp in enumerate(G.CI_SUITE):
+        tr = simulate(rig.with_(seed=4500 + i, **dict(exp.rig)), ctrl,
+                      Profile.from_spec(exp.profile), exp.duration, hammer=exp.hammer)
+        tr.description = exp.describe()
+        traces.append((exp.name, tr))
+    d = diagnose(traces, plant, ctrl)
+    eff = {e["name"]: e for e in d.effects}
+    p = eff["coulomb_friction"]["parameters"]
+    c, st = p["coulomb_N"], p["static_N"]
+    assert c["value"] == pytest.approx(150.0, rel=0.05)
+    if st["value"] == c["value"]:
+        assert st["ci95"][0] <= c["ci95"][0] and st["ci95"][1] >= c["ci95"][1]
+    assert st["ci95"][0] <= 150.0 <= st["ci95"][1]

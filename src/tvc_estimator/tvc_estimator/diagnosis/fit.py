@@ -998,8 +998,12 @@ def contract_with_ci(fr: FitResult, cand: Candidate) -> Dict[str, Dict[str, Any]
             ci = fr.extra.get("static_ci")
             if ci is not None and not ci[0] <= value <= ci[1]:
                 # break-away read below the sliding friction: static = coulomb (the plant's
-                # static_friction 0); the interval spans both
+                # static_friction 0); the interval spans both, the sliding value's own
+                # interval included
                 ci = (min(ci[0], value), max(ci[1], value))
+                if "coulomb_friction" in idx and fr.ci[idx["coulomb_friction"]] is not None:
+                    c_lo, c_hi = fr.ci[idx["coulomb_friction"]]
+                    ci = (min(ci[0], c_lo), max(ci[1], c_hi))
         elif direct is not None and direct in idx:
             ci = fr.ci[idx[direct]]
         elif cand.name == "asymmetric_friction" and fr.cov is not None:
