@@ -15,8 +15,9 @@ apart (written to ``--labels``) and used only to score:
 * held-out NRMSE before/after: every kept effect should cut the NRMSE by >= 10 % (on at
   least one closed-loop signal or subsystem relation, its strongest; ``fit.relations`` is
   the one-step NRMSE of each relation) and worsen none by > 2 %: checked on the contract's
-  before/after of every case with effects, and per effect on the tool's own marginal figures
-  (``diagnostics.fit_gate``: all kept effects against all but that one). Effects that pass
+  before/after of every case with effects (the independent check), and per effect on the
+  tool's own marginal figures (``diagnostics.fit_gate``: all kept effects against all but
+  that one; a self-consistency check of the gate, true unless the gate is broken). Effects that pass
   the statistical test but not that gate are reported apart (``below_fit_gate``), not as
   effects; the floors below are detection floors of *kept* effects.
 

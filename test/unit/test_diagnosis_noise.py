@@ -18,7 +18,7 @@ from tvc_controller.profiles import Profile
 from tvc_estimator.closed_loop import simulate
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis import residuals as R
-from tvc_estimator.diagnosis.report import GATE_GAIN, GATE_WORSEN, diagnose
+from tvc_estimator.diagnosis.report import GATE_GAIN, GATE_WORSEN, diagnose, gate_passes
 
 POT = 5e-6          # m rms, string-pot noise of the main job's rig
 
@@ -124,7 +124,13 @@ def test_fit_gate_reports_a_significant_but_immaterial_effect_apart():
     gate = d.diagnostics["fit_gate"]["effects"]
     assert "mount_backlash" in gate
     red = gate["mount_backlash"]["reduction"]
-    passes = max(red.values()) >= GATE_GAIN and min(red.values()) >= -GATE_WORSEN
+    red_rel = gate["mount_backlash"]["relation_reduction"]
+    passes = gate_passes(red, red_rel["transmission"], red_rel)
+    # the rule as documented, restated: >= 10 % on a signal or the own relation, none worse
+    # than 2 %
+    restated = (max(list(red.values()) + [red_rel["transmission"]]) >= GATE_GAIN
+                and min(list(red.values()) + list(red_rel.values())) >= -GATE_WORSEN)
+    assert passes == restated
     below = [e["name"] for e in d.diagnostics["below_fit_gate"]]
     kept = [e["name"] for e in d.effects]
     # the rule is applied as stated, whichever side of it this case falls

@@ -196,3 +196,10 @@ def test_subsystem_coverage_says_what_the_rigid_axis_cannot_assess():
     rows = {r["subsystem"]: r for r in G.subsystem_coverage(
         ["actuator_position", "motor_current", "motor_voltage"])}
     assert rows["motor_electrics"]["assessable"]
+
+
+@pytest.mark.parametrize("values", [{"M": None, "Fv": 1.0}, {"M": 95.0, "Fv": None},
+                                    {"M": 95.0}], ids=["M-null", "Fv-null", "Fv-missing"])
+def test_model_file_without_mass_or_viscous_friction_is_one_clear_error(values):
+    with pytest.raises(ValueError, match="needs"):
+        G.model_from_mapping(values, where="m.yaml")

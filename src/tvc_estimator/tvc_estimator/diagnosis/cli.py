@@ -90,7 +90,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--holdout", choices=("blocks", "recordings"), default="blocks")
     ap.add_argument("--max-effects", type=int, default=3)
     ap.add_argument("--no-sim", action="store_true",
-                    help="skip the closed-loop re-simulation (no NRMSE, no plots)")
+                    help="skip the closed-loop re-simulation (no NRMSE, no plots, and no "
+                         "fit gate: every significant effect is kept)")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
     ap.add_argument("--viscous-only", action="store_true",
                     help="rigid axis: start from M, Fv fitted by IDIM-LS to the recording "

@@ -277,9 +277,8 @@ class Context:
             kf ** 2 * sI ** 2 * R.lowpass_noise_factor(self.period, w0)
             + sF ** 2 * R.lowpass_noise_factor(self.period, 0.5), 1e-6)
         nl.variance["transmission"] = max(sF ** 2, 1e-6)
-        fk, fd = R.pendulum_noise_factors(self.period)
-        nl.variance["pendulum"] = max(fk * sF ** 2 + fd * (
-            p.m2 * nl.pendulum_position / self.period ** 2) ** 2, 1e-6)
+        nl.variance["pendulum"] = max(R.pendulum_noise_variance(
+            p, self.period, sF, nl.pendulum_position, (0.0, 0.0, 0.0)), 1e-6)
         return nl
 
     # ---------------------------------------------------------------- relations
@@ -417,7 +416,7 @@ class Context:
             if not p.mode_frequency > 0:
                 continue
             key = (p.mode_frequency, p.mode_damping, p.mode_mass_ratio, p.m2, p.b2, p.k2,
-                   p.attachment, pr.T)
+                   p.attachment, p.brace_stiffness, pr.T)
             if key not in self._noise_cache:
                 sF, sx = self.noise.load, self.noise.pendulum_position
                 v1 = R.pendulum_noise_variance(p, pr.T, sF, sx)
@@ -427,7 +426,8 @@ class Context:
             m_in, m_out = self.masks(i, t)
             sel = (m_in if part == "in" else m_out).copy()
             sel[:pr.skip] = False
-            sel[-pr.skip:] = False
+            if pr.skip:
+                sel[-pr.skip:] = False
             total += float(sel.sum()) * self._noise_cache[key] / sig2
         return total
 
@@ -746,8 +746,11 @@ def fit(ctx: Context, plant, ctrl, cands: Sequence[Candidate],
                         for k in range(len(free))])
         diff_step = [1e-3 if params[j].kind == "log" else 1e-4 for j in free]
         try:
+            # the pseudo-residual's constant inflates the cost ~1e8: a relative ftol must be
+            # that much smaller to stop on the same change of the sum of squares
             res = least_squares(fun, z0, bounds=(zlo, zhi), x_scale="jac", diff_step=diff_step,
-                                max_nfev=60 * (len(free) + 1), method="trf")
+                                max_nfev=60 * (len(free) + 1), method="trf",
+                                ftol=1e-8 * (1e-4 if pseudo else 1.0))
             z = res.x
             J = res.jac
         except (ValueError, np.linalg.LinAlgError):
@@ -898,7 +901,8 @@ def _mode_grid(ctx, plant, ctrl, cands, params, x, subs, T, extra):
         m_in, _ = ctx.masks(i, t)
         sel = m_in.copy()
         sel[:pr.skip] = False
-        sel[-pr.skip:] = False
+        if pr.skip:
+            sel[-pr.skip:] = False
         terms.append((R.lowpass(f_net, pr.T, R.PENDULUM_BAND),
                       R.lowpass(p.m2 * a2, pr.T, R.PENDULUM_BAND), sel, p))
     if not terms:
@@ -907,7 +911,7 @@ def _mode_grid(ctx, plant, ctrl, cands, params, x, subs, T, extra):
     v0: Dict[Any, float] = {}
 
     def noise_added(p, f, z, ratio):
-        key = (p.k2, p.attachment)
+        key = (p.m2, p.b2, p.k2, p.attachment, p.brace_stiffness)
         if key not in v0:
             v0[key] = R.pendulum_noise_variance(p, T, sF, sx, (0.0, 0.0, 0.0))
         return R.pendulum_noise_variance(p, T, sF, sx, (f, z, ratio)) - v0[key]

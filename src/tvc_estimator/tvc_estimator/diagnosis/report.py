@@ -166,12 +166,16 @@ def _evidence(ctx: Context, sel: Selection, cand: Candidate, located: List[R.Loc
     return "; ".join(parts) if parts else "kept by held-out selection"
 
 
-def without_effect(plant, ctrl, cand: Candidate, plant_before, ctrl_before):
-    """``plant``/``ctrl`` with ``cand``'s own fields back at the model's values (its
-    linked linear parameters stay as fitted: they are shared with the other effects)."""
+def without_effect(plant, ctrl, cand: Candidate, plant_before, ctrl_before,
+                   others: Sequence[Candidate] = ()):
+    """``plant``/``ctrl`` with ``cand``'s fields back at the model's values: its own, and
+    its linked linear parameters unless one of ``others`` (the effects that stay) shares
+    them - the same whether one effect is kept or several."""
     pc: Dict[str, Any] = {}
     cc: Dict[str, Any] = {}
+    shared = {p.field for c in others for p in c.linked}
     fields = [(p.field, p.on) for p in cand.params] + [(f, "plant") for f, _ in cand.fixed]
+    fields += [(p.field, p.on) for p in cand.linked if p.field not in shared]
     if cand.name == "coulomb_friction":
         fields += [("static_friction", "plant"), ("coulomb_asymmetry", "plant")]
     for f, on in fields:
@@ -303,7 +307,8 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
                 if len(sel.kept) == 1:
                     n_without, r_without = fit_out["before"], rel_before
                 else:
-                    wo = without_effect(plant_after, ctrl_after, cand, plant, ctrl)
+                    wo = without_effect(plant_after, ctrl_after, cand, plant, ctrl,
+                                        [c for c in sel.kept if c is not cand])
                     n_without = _signal_nrmse(ctx, closed_loop(*wo))
                     r_without = ctx.relation_nrmse(*wo, ctx.available)
                 red = _reductions(n_without, fit_out["after"])
@@ -320,13 +325,12 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
                 remaining = [c for c in sel.kept if c not in demoted]
                 shared = {p.field for c in remaining for p in c.linked}
                 for cand in demoted:
-                    plant_after, ctrl_after = without_effect(plant_after, ctrl_after, cand,
-                                                             plant, ctrl)
                     # its linked parameters go back too, unless a kept effect shares them
-                    back = {p.field: getattr(plant, p.field) for p in cand.linked
-                            if p.on == "plant" and p.field not in shared}
-                    if back:
-                        plant_after = plant_after.with_(**back)
+                    plant_after, ctrl_after = without_effect(plant_after, ctrl_after, cand,
+                                                             plant, ctrl, remaining)
+                    for p in cand.linked:
+                        if p.field not in shared:
+                            shifted.pop(p.field, None)
                     i = next(k for k, e in enumerate(effects) if e["name"] == cand.name
                              and e["where"] == cand.where)
                     eff = effects.pop(i)

@@ -774,7 +774,8 @@ def mechanics(pr: Prepared, p, current_offset: float = 0.0,
     valid = ~mt.transition
     # the zero-phase low-pass rings at both ends of a record: neither end is compared
     valid[:pr.skip] = False
-    valid[-pr.skip:] = False
+    if pr.skip:
+        valid[-pr.skip:] = False
     width = p.gear_backlash if gear_width is None else gear_width
     if width > 0:
         from tvc_estimator.diagnosis.fit import gear_backlash_residual
@@ -847,21 +848,6 @@ def pendulum_terms(pr: Prepared, p) -> Optional[Tuple[np.ndarray, np.ndarray, np
     return pr.t[1:-1], r0, a2, x2[1:-1], rhs
 
 
-def mode_filter(a2: np.ndarray, T: float, f_hz: float, zeta: float) -> np.ndarray:
-    """(G - 1) a2 with G = (2 z w s + w^2) / (s^2 + 2 z w s + w^2): -s^2/(s^2+2zws+w^2)."""
-    from scipy.signal import lfilter
-
-    w = 2 * math.pi * f_hz
-    # Tustin, prewarped so the discrete filter's resonance sits at f
-    fs = 1.0 / T
-    wp = 2 * fs * math.tan(w / (2 * fs)) if w / (2 * fs) < 1.5 else w
-    K = 2.0 * fs
-    a0 = K * K + 2 * zeta * wp * K + wp * wp
-    a = [1.0, (2 * wp * wp - 2 * K * K) / a0, (K * K - 2 * zeta * wp * K + wp * wp) / a0]
-    b = [-K * K / a0, 2 * K * K / a0, -K * K / a0]
-    return lfilter(b, a, a2)
-
-
 def mode_force_filter(f_net: np.ndarray, T: float, f_hz: float, zeta: float, ratio: float
                       ) -> np.ndarray:
     """``m2 x2''`` of a pendulum with a structural mode, from the net force on it.
@@ -892,7 +878,8 @@ def pendulum(pr: Prepared, p) -> Optional[Relation]:
     valid = np.ones(len(t), dtype=bool)
     # the zero-phase low-pass rings at both ends of a record: neither end is compared
     valid[:pr.skip] = False
-    valid[-pr.skip:] = False
+    if pr.skip:
+        valid[-pr.skip:] = False
     r = lowpass(r, pr.T, PENDULUM_BAND)
     return Relation("pendulum", "pendulum_position", t, r, valid, "N")
 
@@ -900,24 +887,6 @@ def pendulum(pr: Prepared, p) -> Optional[Relation]:
 #: The pendulum balance (second differences of x2) is compared below this frequency, where
 #: its discretisation is exact to better than 1 %.
 PENDULUM_BAND = 200.0
-
-
-_PEND_FACTOR: Dict[float, Tuple[float, float]] = {}
-
-
-def pendulum_noise_factors(T: float) -> Tuple[float, float]:
-    """Variance factors of the low-passed pendulum relation for white load-cell noise
-    (through the Numerov kernel [1, 10, 1]/12) and white pot noise (through the second
-    difference, per unit (m2/T^2)^2)."""
-    if T not in _PEND_FACTOR:
-        rng = np.random.default_rng(2)
-        w = rng.standard_normal(200002)
-        k = (w[:-2] + 10.0 * w[1:-1] + w[2:]) / 12.0
-        d2 = w[2:] - 2 * w[1:-1] + w[:-2]
-        fk = float(np.var(lowpass(k, T, PENDULUM_BAND)[1000:-1000]))
-        fd = float(np.var(lowpass(d2, T, PENDULUM_BAND)[1000:-1000]))
-        _PEND_FACTOR[T] = (fk, fd)
-    return _PEND_FACTOR[T]
 
 
 def _mode_force_coefficients(T: float, f_hz: float, zeta: float, ratio: float
@@ -1068,8 +1037,7 @@ def noise_levels(preps: Sequence[Prepared], plant) -> NoiseLevels:
         "motor_electrics": sI ** 2,
         "actuator_mechanics": 0.5 * (kf ** 2 * sI ** 2 + sF ** 2),
         "transmission": sF ** 2 + sq2 + (p.spring_rate * sx) ** 2,
-        "pendulum": (pendulum_noise_factors(preps[0].T)[0] * sF ** 2
-                     + pendulum_noise_factors(preps[0].T)[1] * (p.m2 * sx / preps[0].T ** 2) ** 2)
+        "pendulum": pendulum_noise_variance(p, preps[0].T, sF, sx, (0.0, 0.0, 0.0))
         if preps else 0.0,
         "controller": 0.0,
     }

@@ -158,7 +158,7 @@ def model_from_mapping(values: Mapping[str, Any], where: str = "model") -> Rigid
         raise ValueError(f"{where}: unknown {MODEL_SECTION} parameter(s) {', '.join(unknown)}; "
                          f"known: {', '.join(MODEL_KEYS)}")
     for k in ("M", "Fv"):
-        if k not in values:
+        if values.get(k) is None:
             raise ValueError(f"{where}: {MODEL_SECTION} needs {k} ({MODEL_KEYS[k]})")
     out: Dict[str, Any] = {}
     for k, v in values.items():
