@@ -221,6 +221,9 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
         return _fail(f"--block {block!r}: must be > 0 s")
     if args.max_effects < 0:
         return _fail(f"--max-effects {args.max_effects}: must be >= 0")
+    if args.holdout != "blocks":
+        return _fail("--holdout recordings: the rigid-axis diagnosis holds out blocks of each "
+                     "recording (--block seconds); drop --holdout")
     if args.params and args.viscous_only:
         return _fail("give either --params (a tvc_rigid_axis model) or --viscous-only, not both")
     model = None
@@ -307,7 +310,9 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
                 os.path.join(args.out, "params_fitted.yaml"),
                 {G.MODEL_SECTION: G.model_to_mapping(diag.model_after)},
                 header=(f"Updated by tvc-diagnose from {args.params or 'a viscous-only fit'} on "
-                        f"{path}: verdict {diag.verdict}; effects {effects}.\n"
+                        f"{path}" + (f" (the first of {len(results)} recordings)"
+                                     if len(results) > 1 else "")
+                        + f": verdict {diag.verdict}; effects {effects}.\n"
                         "Linear parameters re-fitted on the held-in blocks; run again with "
                         "tvc-diagnose --params this file."))
             atomic_write_text(os.path.join(args.out, "diagnostics.json"),

@@ -386,7 +386,9 @@ class Context:
                 if y is None or not sel.any():
                     continue
                 num += float(rel.r[sel] @ rel.r[sel])
-                # the scale on the relation's own time base (it may drop end samples)
+                # the scale on the relation's own time base (the pendulum's drops one
+                # sample at each end; the mechanics' interval midpoints are taken at their
+                # start sample: half a sample off, immaterial for a variance)
                 yy = np.asarray(y, float)
                 k = (len(yy) - len(rel.t)) // 2
                 ys.append(yy[k:k + len(rel.t)][sel])
