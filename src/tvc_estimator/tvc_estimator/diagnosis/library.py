@@ -56,7 +56,8 @@ class Candidate:
     variant: str                            # e.g. "voltage", "actuation"; "" if one form
     where: str                              # contract `where`
     relations: Tuple[str, ...]              # subsystem relations it changes
-    touches: Tuple[str, ...]                # output signals it touches (NRMSE check)
+    touches: Tuple[str, ...]                # output signals where it shows first (reading
+                                            # aid; the fit gate looks at every signal)
     regimes: Tuple[str, ...]                # regimes where it shows
     params: Tuple[Param, ...]               # the effect's own parameters
     linked: Tuple[Param, ...] = ()          # linear parameters re-estimated with it

@@ -379,7 +379,11 @@ def _diagnostics(ctx, plant, ctrl, plant_after, ctrl_after, summaries, sel, sims
                  ) -> Dict[str, Any]:
     out: Dict[str, Any] = {
         "noise": {"current_A": ctx.noise.current, "load_N": ctx.noise.load,
-                  "current_offset_A": ctx.current_offset(plant)},
+                  "current_offset_A": ctx.current_offset(plant),
+                  "pot_m": ctx.noise.pendulum_position,
+                  # recordings whose transmission relation reads the smoothed pendulum
+                  # position, with the smoother's standard error [m]
+                  "pot_fusion": [{"bag": b, "sigma_m": sd} for b, sd in ctx.pot_fusion]},
         "holdout": {"kind": ctx.holdout, "block_s": ctx.block},
         "relations_before": summaries,
         "trials": [t.summary() for t in sel.trials],
