@@ -217,6 +217,10 @@ def test_cli_help_and_bad_input(tmp_path, up_to_date):
     assert rc == 0 and "nothing to recover" in out, (out, err)
 
 
+#: stamps at the end of a killed recording whose answers may be cut
+TAIL = 3
+
+
 @pytest.mark.timeout(60)
 def test_killed_recorder_bag_is_recovered(ros_env, up_to_date):
     """Plant + controller + recorder in the test's domain; after ~1 s of sim time SIGKILL
@@ -271,8 +275,11 @@ def test_killed_recorder_bag_is_recovered(ros_env, up_to_date):
     for name, tol in (("actuator_position", 1e-9), ("motor_current", 1e-6),
                       ("motor_voltage", 1e-6)):
         grid = rec.on_grid(name, ctrl.period, n)
-        missing = int(np.isnan(grid[:n - 1]).sum())      # the last stamp's answer may be cut
-        assert missing == 0, f"{name}: {missing} samples missing"
+        # the kill may cut the answers of the last stamps (the recorder's subscriptions are
+        # served in arrival order, so a sensor sample can be written before the previous
+        # stamp's voltage): only a short tail may be missing, never a sample inside
+        holes = np.flatnonzero(np.isnan(grid))
+        assert holes.size == 0 or holes[0] >= n - TAIL, f"{name}: samples missing at {holes}"
         diff = float(np.nanmax(np.abs(grid - ref.signals[name])))
         assert diff < tol, (name, diff)
     print(f"\nkilled at sim {killed_at * 1e-9:.3f} s; recovered {n} samples "
