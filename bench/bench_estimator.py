@@ -26,10 +26,11 @@ import numpy as np  # noqa: E402
 
 from tvc_controller.parameters import ControllerParameters  # noqa: E402
 from tvc_controller.profiles import Profile  # noqa: E402
-from tvc_estimator.closed_loop import simulate  # noqa: E402
-from tvc_estimator.estimate import Run, analyse_friction, analyse_run  # noqa: E402
-from tvc_estimator import protocols  # noqa: E402
-from tvc_plant_sim.parameters import PlantParameters, paper_controller_values  # noqa: E402
+from tvc_estimator.model.closed_loop import simulate  # noqa: E402
+from tvc_estimator.experiments.campaign import Run, analyse_friction, analyse_run  # noqa: E402
+from tvc_estimator.experiments import protocols  # noqa: E402
+from tvc_plant_sim.parameters import PlantParameters  # noqa: E402
+from tvc_controller.parameters import paper_controller_values
 
 NOISY = dict(current_noise=0.15, current_offset=0.3, load_noise=40.0, resolver_bits=12,
              position_noise=5e-6)

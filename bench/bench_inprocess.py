@@ -20,9 +20,10 @@ import numpy as np  # noqa: E402
 
 from tvc_controller.parameters import ControllerParameters  # noqa: E402
 from tvc_controller.profiles import Profile  # noqa: E402
-from tvc_estimator.closed_loop import simulate  # noqa: E402
+from tvc_estimator.model.closed_loop import simulate  # noqa: E402
 from tvc_plant_sim.linear_model import linear_plant  # noqa: E402
-from tvc_plant_sim.parameters import PlantParameters, paper_controller_values  # noqa: E402
+from tvc_plant_sim.parameters import PlantParameters  # noqa: E402
+from tvc_controller.parameters import paper_controller_values
 from tvc_plant_sim.simulator import zoh_discretise  # noqa: E402
 
 

@@ -13,7 +13,7 @@ Prints one JSON line::
      "lockstep_recorded_steps_per_s": ..., "composed_recorded_steps_per_s": ..., ...}
 
 ``lockstep``: plant and controller processes; ``composed``: both nodes in one process
-(``tvc_estimator.composed``); ``*_recorded``: with the recorder process writing the bag.
+(``tvc_estimator.ros.composed``); ``*_recorded``: with the recorder process writing the bag.
 
 Each figure is the best of ``--repeat`` runs (this machine is shared; the best run is the
 least disturbed). The ping-pong is what the lockstep reduces to: one Vector3Stamped each
@@ -117,7 +117,7 @@ def _role(role: str, n: int, raw: bool) -> int:
 
 # --------------------------------------------------------------------------- runs
 def pingpong(n: int, raw: bool, work: str) -> float:
-    from tvc_estimator.ros_runner import ProcessGroup, allocate_domain_id, isolated_env
+    from tvc_estimator.ros.runner import ProcessGroup, allocate_domain_id, isolated_env
 
     with allocate_domain_id() as lease:
         env = isolated_env(lease.domain_id, os.path.join(work, "ros_log"))
@@ -133,7 +133,7 @@ def pingpong(n: int, raw: bool, work: str) -> float:
 
 
 def lockstep(duration: float, recorder: bool, work: str, composed: bool = False) -> float:
-    from tvc_estimator.ros_runner import run_lockstep
+    from tvc_estimator.ros.runner import run_lockstep
 
     params = os.path.join(ROOT, "src", "tvc_plant_sim", "config", "paper.yaml")
     profile = {"kind": "sine", "mode": "position", "amplitude": 0.00254, "frequency": 5.0}
@@ -157,7 +157,7 @@ def main() -> int:
 
     import tempfile
 
-    from tvc_estimator.ros_runner import stale_install_files
+    from tvc_estimator.ros.runner import stale_install_files
     stale = stale_install_files()
     if stale:
         print(f"warning: install/ is older than src/ ({len(stale)} files, e.g. {stale[0]}): "

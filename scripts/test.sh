@@ -6,4 +6,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 . scripts/env.sh
-exec python -m pytest -q -p no:cacheprovider test "$@"
+exec python -m pytest -q -p no:cacheprovider "$@"

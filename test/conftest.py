@@ -1,9 +1,119 @@
-"""Make the three packages importable from a source checkout (CI also builds them with colcon)."""
+"""Fixtures for the integration tests across nodes (rclpy): an isolated ROS domain per test, cleanup of only
+the processes the test started, a wall-clock timeout per test.
+
+The nodes run from the built workspace (``colcon build``): a missing or out-of-date
+``install/`` fails the tests with what to do, rather than testing old code.
+"""
+
+from __future__ import annotations
+
 import os
 import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for pkg in ("tvc_plant_sim", "tvc_controller", "tvc_estimator"):
-    path = os.path.join(ROOT, "src", pkg)
-    if path not in sys.path:
-        sys.path.insert(0, path)
+import pytest
+
+from tvc_common.errors import RunError
+from tvc_estimator.ros import runner as ros_runner
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: wall seconds per integration test (pytest-timeout): a hang fails instead of blocking CI
+TEST_TIMEOUT = 120
+PARAMS_FILE = ROOT / "src" / "tvc_plant_sim" / "config" / "paper.yaml"
+
+
+def pytest_collection_modifyitems(config, items):
+    here = Path(__file__).parent
+    for item in items:
+        if here in Path(str(item.fspath)).parents and item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(TEST_TIMEOUT))
+
+
+@pytest.fixture(scope="session")
+def ros_workspace() -> Dict[str, str]:
+    """The environment with the built workspace; fails if it is not built or out of date."""
+    env = ros_runner.workspace_env()
+    try:
+        for package, executable in ros_runner.NODES.values():
+            ros_runner.resolve_executable(package, executable, env)
+    except RunError as exc:
+        pytest.fail(f"ROS workspace not built: {exc}", pytrace=False)
+    stale = ros_runner.stale_install_files()
+    if stale:
+        pytest.fail(f"install/ is out of date with src/ ({len(stale)} files, e.g. "
+                    f"{os.path.relpath(stale[0], ROOT)}): run colcon build", pytrace=False)
+    return env
+
+
+@dataclass
+class RosEnv:
+    """One test's ROS domain: its id, the children's environment, its process group."""
+
+    domain_id: int
+    env: Dict[str, str]
+    group: ros_runner.ProcessGroup
+    tmp: Path
+
+    def node_context(self):
+        """An rclpy context + node in this test process, in the test's domain."""
+        return _TestNode(self.domain_id)
+
+
+class _TestNode:
+    def __init__(self, domain_id: int):
+        self.domain_id = domain_id
+        self.context = None
+        self.node = None
+        self.executor = None
+
+    def __enter__(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=self.domain_id)
+        self.node = rclpy.create_node("tvc_integration_test", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        return self
+
+    def spin_for(self, seconds: float) -> None:
+        import time
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            self.executor.spin_once(timeout_sec=min(0.01, max(0.0, t_end - time.monotonic())))
+
+    def __exit__(self, *exc: Any) -> None:
+        try:
+            if self.executor is not None:
+                self.executor.shutdown()
+            if self.node is not None:
+                self.node.destroy_node()
+        finally:
+            if self.context is not None and self.context.ok():
+                self.context.shutdown()
+
+
+@pytest.fixture
+def ros_env(tmp_path, monkeypatch, ros_workspace):
+    """A leased ROS_DOMAIN_ID (1..101) with LOCALHOST discovery, for this test only.
+
+    Processes started through ``ros_env.group`` are ended (SIGINT, then SIGTERM/SIGKILL) at
+    teardown, and the Fast DDS shared memory they left behind is removed; nothing else is
+    touched.
+    """
+    lease = ros_runner.allocate_domain_id()
+    env = ros_runner.isolated_env(lease.domain_id, tmp_path / "ros_log", base=ros_workspace)
+    group = ros_runner.ProcessGroup(env, tmp_path / "logs")
+    # an rclpy node in the test process joins the same isolated domain
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(lease.domain_id))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", env["FASTRTPS_DEFAULT_PROFILES_FILE"])
+    try:
+        yield RosEnv(lease.domain_id, env, group, tmp_path)
+    finally:
+        group.close()
+        lease.release()

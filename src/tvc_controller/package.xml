@@ -6,6 +6,7 @@
   <description>PID position, PI current and dynamic-force-feedback control of the TVC actuator, with limits, modes and a watchdog.</description>
   <maintainer email="dev@tvc-ema.local">TVC EMA developers</maintainer>
   <license>Apache-2.0</license>
+  <exec_depend>tvc_common</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

@@ -22,9 +22,9 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "recorder = tvc_estimator.recorder_node:main",
-            "replay = tvc_estimator.replay_node:main",
-            "estimator_node = tvc_estimator.estimator_node:main",
+            "recorder = tvc_estimator.ros.recorder_node:main",
+            "replay = tvc_estimator.ros.replay_node:main",
+            "estimator_node = tvc_estimator.ros.estimator_node:main",
         ],
     },
 )

@@ -6,6 +6,7 @@
   <description>Simulated TVC electromechanical actuator and pendulum rig: the paper's linear two-mass model and its nonlinear model, publishing the rig's sensor topics.</description>
   <maintainer email="dev@tvc-ema.local">TVC EMA developers</maintainer>
   <license>Apache-2.0</license>
+  <exec_depend>tvc_common</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

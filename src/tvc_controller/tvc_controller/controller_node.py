@@ -19,7 +19,7 @@ reset).
 
 The profile (``/tvc/profile``, latched JSON, or parameter ``profile``) is evaluated at
 ``t = k * period`` with ``k = stamp / period``, the same float the in-process loop uses, so a
-ROS run reproduces :func:`tvc_estimator.closed_loop.simulate` exactly. Before any profile the
+ROS run reproduces :func:`tvc_estimator.model.closed_loop.simulate` exactly. Before any profile the
 setpoint is "hold position 0" (``wait_for_profile: true`` holds the answers back instead).
 A profile whose setpoints leave the stroke (position) or current limit is refused with one
 line; the core still clips every setpoint and limits rate, current and voltage, so nothing a

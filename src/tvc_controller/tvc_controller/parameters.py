@@ -57,6 +57,9 @@ import math
 from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Tuple
 
+from tvc_common import paper
+from tvc_common.errors import InvalidParameter as _CommonInvalid
+
 from .laws import DERIVATIVE_CHOICES, DFF_FORMS, current_loop_phase_margin
 
 __all__ = [
@@ -106,7 +109,7 @@ BOOLEAN_PARAMETERS: Dict[str, str] = {
 }
 
 
-class InvalidParameter(ValueError):
+class InvalidParameter(_CommonInvalid):
     """A controller parameter is missing, unknown, of the wrong type or out of range.
 
     The message is one line naming the parameter; ``name`` holds the parameter's name.
@@ -246,3 +249,19 @@ class ControllerParameters:
         """:func:`tvc_controller.laws.current_loop_phase_margin` for these parameters."""
         return current_loop_phase_margin(self.k_pi, self.k_ii, self.motor_resistance,
                                          self.motor_inductance, self.period)
+
+
+def paper_controller_values() -> Dict[str, float]:
+    """The paper's control gains in SI, keyed as ``tvc_controller`` parameters."""
+    return {
+        "k_p": paper.si("k_p"), "k_i": paper.si("k_i"), "k_d": paper.si("k_d"),
+        "k_pi": paper.si("k_pi"), "k_ii": paper.si("k_ii"),
+        "k_f": paper.si("k_f"), "p_f": paper.si("p_f"),
+        # the paper's PID gives its stated 5 Hz bandwidth only with the derivative on the
+        # error (model report, design_evidence); see README "Open points decided"
+        "derivative_on": "error",
+        "current_limit": paper.chosen("current_limit"),
+        "voltage_limit": paper.chosen("voltage_limit"),
+        "stroke_limit": paper.chosen("stroke_limit"),
+        "rate_limit": paper.chosen("rate_limit"),
+    }

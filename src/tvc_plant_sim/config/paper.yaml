@@ -1,5 +1,5 @@
-# The paper's rig in SI, generated from tvc_plant_sim/paper.py (the one table).
-# Regenerate: python -m tvc_plant_sim.parameters src/tvc_plant_sim/config/paper.yaml
+# The paper's rig in SI, generated from tvc_common/paper.py (the one table).
+# Regenerate: python -m tvc_estimator.model.paper_params src/tvc_plant_sim/config/paper.yaml
 # null = infinity (no limit). Sections are ROS 2 node names: use with --params-file.
 tvc_plant_sim:
   ros__parameters:

@@ -9,15 +9,13 @@ the estimator's output. Section ``tvc_plant_sim`` holds :class:`PlantParameters`
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Dict, Mapping
 
-from tvc_plant_sim import paper
+from tvc_common import paper
+from tvc_common.errors import InvalidParameter
+from tvc_common.params_file import PLANT_SECTION, load_params_file
 
-PLANT_SECTION = "tvc_plant_sim"
-CONTROLLER_SECTION = "tvc_controller"
 
 #: Rig structures (issue 2): the paper's two-mass rig and a rigid single-axis rig.
 RIGS = ("pendulum", "rigid")
@@ -25,8 +23,6 @@ RIGS = ("pendulum", "rigid")
 ATTACHMENTS = ("attached", "detached", "braced")
 
 
-class InvalidParameter(ValueError):
-    """A parameter value that cannot be simulated; the message is one line naming it."""
 
 
 def screw_ratio(n1: float, n2: float, lead: float) -> float:
@@ -239,100 +235,8 @@ class PlantParameters:
         return out
 
 
-def load_params_file(path: str) -> Dict[str, Dict[str, Any]]:
-    """Read a ROS 2 parameters YAML into ``{section: {name: value}}``.
-
-    Raises :class:`InvalidParameter` with the path in the message for unreadable files.
-    """
-    import yaml  # local: only file I/O needs it
-
-    try:
-        with open(path, encoding="utf-8") as fh:
-            raw = yaml.safe_load(fh)
-    except OSError as exc:
-        raise InvalidParameter(f"{path}: cannot read parameters file ({exc.strerror})") from None
-    except yaml.YAMLError as exc:
-        line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        at = f" at line {line + 1}" if line is not None else ""
-        raise InvalidParameter(f"{path}: not valid YAML{at}") from None
-    if not isinstance(raw, dict):
-        raise InvalidParameter(f"{path}: expected a mapping of node names to ros__parameters")
-    out: Dict[str, Dict[str, Any]] = {}
-    for section, body in raw.items():
-        if not isinstance(body, dict) or not isinstance(body.get("ros__parameters", {}), dict):
-            raise InvalidParameter(f"{path}: section {section!r} has no ros__parameters mapping")
-        out[str(section).lstrip("/")] = dict(body.get("ros__parameters") or {})
-    return out
-
-
 def plant_parameters_from_file(path: str) -> PlantParameters:
     sections = load_params_file(path)
     return PlantParameters.from_mapping(sections.get(PLANT_SECTION, {}), where=path)
 
 
-def write_params_file(path: str, sections: Mapping[str, Mapping[str, Any]],
-                      header: str = "") -> None:
-    """Write ``{section: {name: value}}`` as a ROS 2 parameters YAML, atomically."""
-    import yaml
-
-    doc = {name: {"ros__parameters": dict(values)} for name, values in sections.items()}
-    text = yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
-    if header:
-        text = "".join(f"# {line}\n" for line in header.splitlines()) + text
-    atomic_write_text(path, text)
-
-
-def atomic_write_bytes(path: str, data: bytes) -> None:
-    """Write a file so that a reader sees the old one or the whole new one, never half."""
-    directory = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: str, text: str) -> None:
-    """:func:`atomic_write_bytes` for UTF-8 text."""
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def paper_controller_values() -> Dict[str, float]:
-    """The paper's control gains in SI, keyed as ``tvc_controller`` parameters."""
-    return {
-        "k_p": paper.si("k_p"), "k_i": paper.si("k_i"), "k_d": paper.si("k_d"),
-        "k_pi": paper.si("k_pi"), "k_ii": paper.si("k_ii"),
-        "k_f": paper.si("k_f"), "p_f": paper.si("p_f"),
-        # the paper's PID gives its stated 5 Hz bandwidth only with the derivative on the
-        # error (model report, design_evidence); see README "Open points decided"
-        "derivative_on": "error",
-        "current_limit": paper.chosen("current_limit"),
-        "voltage_limit": paper.chosen("voltage_limit"),
-        "stroke_limit": paper.chosen("stroke_limit"),
-        "rate_limit": paper.chosen("rate_limit"),
-    }
-
-
-def paper_params_sections() -> Dict[str, Dict[str, Any]]:
-    """The paper's rig as parameters-file sections (plant and controller)."""
-    return {PLANT_SECTION: PlantParameters().to_mapping(),
-            CONTROLLER_SECTION: paper_controller_values()}
-
-
-PAPER_PARAMS_HEADER = (
-    "The paper's rig in SI, generated from tvc_plant_sim/paper.py (the one table).\n"
-    "Regenerate: python -m tvc_plant_sim.parameters src/tvc_plant_sim/config/paper.yaml\n"
-    "null = infinity (no limit). Sections are ROS 2 node names: use with --params-file.")
-
-
-if __name__ == "__main__":  # pragma: no cover - regenerates the shipped file
-    import sys
-
-    write_params_file(sys.argv[1], paper_params_sections(), header=PAPER_PARAMS_HEADER)

@@ -74,7 +74,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from tvc_plant_sim.parameters import ATTACHMENTS, RIGS, InvalidParameter, PlantParameters
+from tvc_plant_sim.parameters import ATTACHMENTS, RIGS, PlantParameters
+from tvc_common.errors import InvalidParameter
 from tvc_plant_sim.simulator import Measurement, PlantSimulator
 
 NODE_NAME = "tvc_plant_sim"

@@ -3,7 +3,7 @@ the augmented model that fixes it (``tvc-diagnose``).
 
 Modules
 -------
-residuals  recordings I/O, re-simulation under recorded inputs, subsystem relations
+residuals  re-simulation under recorded inputs, subsystem relations
            (equation errors from measured signals), NRMSE, localisation by subsystem /
            window / regime / band, whiteness, cross-correlation, spectra.
 library    the candidate effects: plant fields, parameter bounds, what they explain, contract
@@ -13,10 +13,8 @@ fit        fitting an effect (with re-estimated linear parameters) on held-in bl
 select     held-out blocks, greedy forward selection (two effects and more), verdict.
 report     the contract JSON, before/after plots, the updated parameters YAML.
 generator  seeded benchmark recordings with hidden effects; labels in a separate file.
-cli        ``tvc-diagnose``.
 
-Everything is pure Python (numpy/scipy); nothing imports rclpy.
+Everything is pure Python (numpy/scipy); nothing imports rclpy. Recordings are read by
+:func:`tvc_estimator.recording.reader.load_recording` with ``time_base="grid", gaps="hold"``
+(:data:`tvc_estimator.diagnosis.residuals.READ_OPTIONS`).
 """
-
-from tvc_estimator.diagnosis.residuals import (  # noqa: F401
-    REGIMES, SUBSYSTEMS, load_recording, load_trace, nrmse, resimulate, save_trace)

@@ -27,7 +27,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_estimator.closed_loop import HammerBlow, Trace, simulate
+from tvc_common.trace import HammerBlow, Trace
+from tvc_estimator.model.closed_loop import simulate
 
 PERIOD = 2.5e-4
 
@@ -183,7 +184,8 @@ def draw_magnitude(spec: EffectSpec, rng: np.random.Generator,
 def model_parameters():
     """The model every case is diagnosed against: the paper's linear rig and controller."""
     from tvc_controller.parameters import ControllerParameters
-    from tvc_plant_sim.parameters import PlantParameters, paper_controller_values
+    from tvc_plant_sim.parameters import PlantParameters
+    from tvc_controller.parameters import paper_controller_values
 
     return PlantParameters(), ControllerParameters.from_mapping(paper_controller_values())
 
@@ -240,7 +242,7 @@ def make_case(seed: int, effects: Optional[Sequence[str]] = None,
 
 def write_case(directory: str, traces: Sequence[Tuple[str, Trace]]) -> List[str]:
     """Save a case's recordings as ``<directory>/<name>.npz``; returns the paths."""
-    from tvc_estimator.diagnosis.residuals import save_trace
+    from tvc_common.trace import save_trace
 
     os.makedirs(directory, exist_ok=True)
     paths = []
@@ -292,7 +294,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         write_case(os.path.join(args.out, case), traces)
         labels[case] = lab
         print(case, [e["name"] for e in lab["effects"]], flush=True)
-    from tvc_plant_sim.parameters import atomic_write_text
+    from tvc_common.output import atomic_write_text
 
     atomic_write_text(args.labels, json.dumps(labels, indent=2) + "\n")
     return 0

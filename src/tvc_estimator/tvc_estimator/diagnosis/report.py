@@ -31,7 +31,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_estimator.closed_loop import Trace
+from tvc_common.trace import Trace
 from tvc_estimator.diagnosis import residuals as R
 from tvc_estimator.diagnosis.fit import Context, contract_with_ci
 from tvc_estimator.diagnosis.library import CANDIDATES, Candidate
@@ -500,7 +500,7 @@ def write_params(path: str, diag: Diagnosis, controller_values: Dict[str, Any],
     """The updated parameters YAML (plant + controller), with which the plant simulation
     reproduces the recordings: fitted effects, re-estimated linear parameters where they
     shifted, and the sensors' estimated noise and current offset."""
-    from tvc_plant_sim.parameters import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
+    from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
 
     p = diag.plant_after
     noise = diag.diagnostics.get("noise", {})
@@ -659,7 +659,7 @@ def _save_png(fig, path: str) -> None:
 
     import matplotlib.pyplot as plt
 
-    from tvc_plant_sim.parameters import atomic_write_bytes
+    from tvc_common.output import atomic_write_bytes
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)

@@ -44,7 +44,9 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_estimator.closed_loop import HammerBlow, Trace, simulate
+from tvc_common.errors import UnusableInput
+from tvc_common.trace import HammerBlow, Trace
+from tvc_estimator.model.closed_loop import simulate
 
 #: Subsystems a residual is attributed to (contract names).
 SUBSYSTEMS = ("motor_electrics", "actuator_mechanics", "transmission", "pendulum", "sensors",
@@ -78,86 +80,10 @@ REST_EXCURSION = 5e-6  # m: less motion than this in a window is rest (a few res
 SKIP = 0.02           # s, start-up transient left out of every relation
 BLOCK = 0.5           # s, held-out block length (contiguous)
 
-
-class UnusableInput(ValueError):
-    """A recording or model the diagnosis cannot use; the message is one line."""
-
-
-# ------------------------------------------------------------------------------------------
-# recordings: .npz traces, bags
-# ------------------------------------------------------------------------------------------
-
-def save_trace(path: str, trace: Trace) -> None:
-    """:func:`tvc_estimator.recordings.save_trace` (one format for every tool)."""
-    from tvc_estimator import recordings
-
-    recordings.save_trace(path, trace)
-
-
-def load_trace(path: str) -> Trace:
-    from tvc_estimator import recordings
-
-    try:
-        return recordings.load_trace(path)
-    except recordings.RecordingError as exc:
-        raise UnusableInput(str(exc)) from None
-
-
-def trace_from_bag(rec, period: Optional[float] = None) -> Trace:
-    """A :class:`~tvc_estimator.bag_io.Recording` on the control-period grid as a Trace."""
-    if "actuator_position" not in rec.signals:
-        raise UnusableInput(f"{rec.path}: no actuator_position (resolver) samples")
-    t_x, _ = rec.signals["actuator_position"]
-    if period is None:
-        dt = np.diff(t_x)
-        if dt.size == 0:
-            raise UnusableInput(f"{rec.path}: fewer than two resolver samples")
-        period = float(np.median(dt))
-    # the grid in whole nanoseconds, as the nodes stamp and read time: a period taken from
-    # float stamps drifts by ~1e-14 s per sample, enough to put a step of the profile on
-    # the wrong sample when the controller is re-run
-    period_ns = int(round(period * 1e9))
-    n = int(round((t_x[-1]) / period)) + 1
-    signals = {}
-    for name in rec.signals:
-        try:
-            values = rec.on_grid(name, period, n)
-        except Exception:
-            continue
-        if values.dtype.kind != "f":
-            continue
-        if np.isnan(values).all():
-            continue
-        # short gaps (a dropped message) are filled by holding the last sample
-        good = ~np.isnan(values)
-        if not good.all():
-            idx = np.where(good, np.arange(n), 0)
-            np.maximum.accumulate(idx, out=idx)
-            values = values[idx]
-        signals[name] = values
-    return Trace(t=(np.arange(n) * period_ns) * 1e-9, signals=signals,
-                 description=dict(rec.description))
-
-
-def load_recording(path: str) -> Trace:
-    """A recording from ``path``: ``.npz`` (:func:`save_trace`) or a rosbag2 bag (directory
-    or ``.mcap``), read with :mod:`tvc_estimator.bag_io` (imported only for bags)."""
-    if not os.path.exists(path):
-        raise UnusableInput(f"{path}: no such recording")
-    if path.endswith(".npz"):
-        return load_trace(path)
-    if os.path.isdir(path) or path.endswith((".mcap", ".db3")):
-        try:
-            from tvc_estimator import bag_io
-        except ImportError as exc:
-            raise UnusableInput(f"{path}: reading bags needs tvc_estimator.bag_io "
-                                f"(not available: {exc})") from None
-        try:
-            rec = bag_io.read_bag(path)
-        except Exception as exc:  # BagReadError has the one-line message
-            raise UnusableInput(str(exc)) from None
-        return trace_from_bag(rec)
-    raise UnusableInput(f"{path}: unknown recording format (expected .npz or a rosbag2 bag)")
+#: How the diagnosis reads a recording (:func:`tvc_estimator.recording.reader.load_recording`):
+#: on the control-period grid, where the controller re-run sees the stamps the nodes saw, with
+#: short gaps held.
+READ_OPTIONS = {"time_base": "grid", "gaps": "hold"}
 
 
 # ------------------------------------------------------------------------------------------
@@ -167,7 +93,7 @@ def load_recording(path: str) -> Trace:
 class SampledSetpoints:
     """A profile made of recorded setpoints (``position_command`` or ``current_command``
     samples), for recordings that carry no profile description. Duck-types
-    :class:`tvc_controller.profiles.Profile` for :func:`tvc_estimator.closed_loop.simulate`."""
+    :class:`tvc_controller.profiles.Profile` for :func:`tvc_estimator.model.closed_loop.simulate`."""
 
     def __init__(self, t: np.ndarray, values: np.ndarray, mode: str = "position",
                  dff: Optional[bool] = None):

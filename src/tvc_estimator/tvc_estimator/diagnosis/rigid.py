@@ -22,7 +22,7 @@ break-away (static) friction.
 
 The relation
 ------------
-Equation error of the force balance, computed as :func:`~tvc_estimator.rigid_axis.idim_ls`
+Equation error of the force balance, computed as :func:`~tvc_estimator.model.rigid_axis.idim_ls`
 does: the position through a 4th-order Butterworth ``filtfilt`` (100 Hz), central
 differences for ``dq`` and ``ddq``, edge samples dropped, every regressor column and the
 force decimated in parallel (``scipy.signal.decimate``, factor 10: 100 Hz rows). Rows where
@@ -49,7 +49,7 @@ contiguous blocks of held-in rows (the residuals are coloured), percentile ci95.
 Held-out data are contiguous blocks (:func:`~tvc_estimator.diagnosis.residuals.block_masks`,
 alternating, ``block`` seconds), never interleaved samples. The fit is shown on them: the
 closed-loop re-simulation (the recorded reference, the recorded controller
-:class:`~tvc_estimator.rigid_axis.CascadedPPV`) of the model before and after, NRMSE per
+:class:`~tvc_estimator.model.rigid_axis.CascadedPPV`) of the model before and after, NRMSE per
 signal, and the one-step force relation's NRMSE.
 """
 
@@ -62,7 +62,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_estimator import rigid_axis as RA
+from tvc_estimator.model import rigid_axis as RA
 from tvc_estimator.diagnosis import residuals as R
 from tvc_estimator.diagnosis import select as S
 from tvc_estimator.diagnosis.report import GATE_GAIN
@@ -137,7 +137,7 @@ class RigidModel:
         return self.Fc if self.Fc_neg is None else self.Fc_neg
 
     def standard(self) -> Optional[RA.RigidAxisParams]:
-        """The benchmark model (:class:`~tvc_estimator.rigid_axis.RigidAxisParams`) when
+        """The benchmark model (:class:`~tvc_estimator.model.rigid_axis.RigidAxisParams`) when
         this is one, else None."""
         if self.asymmetric or self.delay_s or self.voltage_limit is not None or (
                 self.static is not None and self.static != self.Fc):
@@ -611,7 +611,7 @@ def simulate_model(m: RigidModel, ctrl: RA.CascadedPPV, q_ref: np.ndarray, q0: f
     """Closed loop of ``ctrl`` on the axis ``m`` from the reference ``q_ref``.
 
     The benchmark model (symmetric friction, no delay, no extra limit) runs through
-    :func:`tvc_estimator.rigid_axis.simulate_closed_loop` unchanged. The augmented model
+    :func:`tvc_estimator.model.rigid_axis.simulate_closed_loop` unchanged. The augmented model
     runs through the same scheme (controller at its period, the force held over it, the mass
     integrated with trapezoidal sub-steps, stick-slip at reversals) with direction-dependent
     friction, a break-away force ``static`` at rest, the force applied ``delay_s`` late and

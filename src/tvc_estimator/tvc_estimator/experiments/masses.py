@@ -17,7 +17,7 @@ import math
 from typing import Callable, Dict, Mapping
 
 from tvc_plant_sim import parameters as _eq
-from tvc_plant_sim.paper import STANDARD_GRAVITY
+from tvc_common.paper import STANDARD_GRAVITY
 
 from .result import Estimate, ExperimentError, ExperimentResult, make_estimate
 

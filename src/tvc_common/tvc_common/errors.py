@@ -1,0 +1,57 @@
+"""The suite's error types, each a one-line message, and the one error line of every CLI.
+
+Bag errors carry the bag's path in the message (and in ``.path``), so a failing import or
+test names the file at fault, whatever library raised underneath.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from typing import Union
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+class BagError(Exception):
+    """A rosbag2 bag cannot be read or written. ``str(exc)`` is ``"<path>: <reason>"``."""
+
+    def __init__(self, path: PathLike, reason: str):
+        self.path = os.fspath(path)
+        self.reason = " ".join(str(reason).split()) or type(self).__name__
+        super().__init__(f"{self.path}: {self.reason}")
+
+
+class BagReadError(BagError):
+    """The bag is missing, not a rosbag2 bag, or holds messages that cannot be decoded."""
+
+
+class BagWriteError(BagError):
+    """The bag cannot be created or written (exists already, bad samples, disk error)."""
+
+
+class RunError(RuntimeError):
+    """A ROS run (plant, controller, recorder processes) failed; one line saying why."""
+
+
+class RunTimeout(RunError):
+    """A ROS run did not finish within its wall-clock timeout; its processes were killed."""
+
+
+class InvalidParameter(ValueError):
+    """A parameter value that cannot be simulated or used; the message is one line naming it."""
+
+
+class UnusableInput(ValueError):
+    """A recording or model an analysis cannot use; the message is one line."""
+
+
+class RecordingError(UnusableInput):
+    """A recording or mapping that cannot be read; the message names the file."""
+
+
+def fail(message: object, code: int = 2) -> int:
+    """One line on stderr (whitespace folded), and the exit code: how every CLI reports bad
+    input."""
+    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
+    return code

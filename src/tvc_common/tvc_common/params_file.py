@@ -1,0 +1,54 @@
+"""The one parameters-file format: a ROS 2 parameters YAML (``<node>: {ros__parameters: ...}``).
+
+The same file feeds ``ros2 run ... --ros-args --params-file``, the in-process simulation, the
+diagnosis, and is what ``tvc-estimate`` writes. Section :data:`PLANT_SECTION` holds the plant's
+parameters (read by ``tvc_plant_sim``), :data:`CONTROLLER_SECTION` the controller's.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Mapping
+
+import yaml
+
+from tvc_common.errors import InvalidParameter
+from tvc_common.output import atomic_write_text
+
+__all__ = ["PLANT_SECTION", "CONTROLLER_SECTION", "load_params_file", "write_params_file"]
+
+PLANT_SECTION = "tvc_plant_sim"
+CONTROLLER_SECTION = "tvc_controller"
+
+
+def load_params_file(path: str) -> Dict[str, Dict[str, Any]]:
+    """Read a ROS 2 parameters YAML into ``{section: {name: value}}``.
+
+    Raises :class:`InvalidParameter` with the path in the message for unreadable files.
+    """
+    try:
+        with open(path, encoding="utf-8") as fh:
+            raw = yaml.safe_load(fh)
+    except OSError as exc:
+        raise InvalidParameter(f"{path}: cannot read parameters file ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        line = getattr(getattr(exc, "problem_mark", None), "line", None)
+        at = f" at line {line + 1}" if line is not None else ""
+        raise InvalidParameter(f"{path}: not valid YAML{at}") from None
+    if not isinstance(raw, dict):
+        raise InvalidParameter(f"{path}: expected a mapping of node names to ros__parameters")
+    out: Dict[str, Dict[str, Any]] = {}
+    for section, body in raw.items():
+        if not isinstance(body, dict) or not isinstance(body.get("ros__parameters", {}), dict):
+            raise InvalidParameter(f"{path}: section {section!r} has no ros__parameters mapping")
+        out[str(section).lstrip("/")] = dict(body.get("ros__parameters") or {})
+    return out
+
+
+def write_params_file(path: str, sections: Mapping[str, Mapping[str, Any]],
+                      header: str = "") -> None:
+    """Write ``{section: {name: value}}`` as a ROS 2 parameters YAML, atomically."""
+    doc = {name: {"ros__parameters": dict(values)} for name, values in sections.items()}
+    text = yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    if header:
+        text = "".join(f"# {line}\n" for line in header.splitlines()) + text
+    atomic_write_text(path, text)

@@ -1,0 +1,102 @@
+"""The estimation chain on in-process recordings with the issue's sensor imperfections."""
+import numpy as np
+import pytest
+
+from tvc_controller.parameters import ControllerParameters
+from tvc_controller.profiles import Profile
+from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.experiments.campaign import Run, estimate_parameters, updated_model
+from tvc_estimator.experiments.protocols import (decrement_protocol, friction_protocols,
+                                                 resonance_protocol, spring_braced_protocol)
+from tvc_plant_sim.parameters import PlantParameters
+from tvc_controller.parameters import paper_controller_values
+
+C = ControllerParameters.from_mapping(paper_controller_values())
+# current noise 0.5 % of 30 A rms + 0.3 A offset, load cell 0.2 % of 20 kN, 12-bit resolver
+NOISY = dict(current_noise=0.15, current_offset=0.3, load_noise=40.0, resolver_bits=12,
+             position_noise=5e-6)
+DESIGN = dict(J_m=4.9e-5, J_g1=3.36e-6, J_s=1.8e-4, J_g2=2.0e-5, n1=15, n2=77, lead=5.08e-3,
+              J_p=PlantParameters().J_p, d1=0.5, m_p=150.0, d_cg=0.6)
+
+
+def record(truth, protocols, seed=0):
+    runs = []
+    for i, p in enumerate(protocols):
+        tr = simulate(truth.with_(**p.rig, seed=seed + i), C, Profile.from_spec(p.profile),
+                      p.duration, hammer=p.hammer)
+        tr.description = p.describe()
+        runs.append(Run(f"{p.experiment}[{i}]", tr))
+    return runs
+
+
+@pytest.fixture(scope="module")
+def paper_rig_report():
+    truth = PlantParameters(**NOISY)
+    protos = friction_protocols() + [decrement_protocol(), spring_braced_protocol(),
+                                     resonance_protocol()]
+    return truth, estimate_parameters(record(truth, protos), PlantParameters(), DESIGN)
+
+
+def test_paper_rig_overdamped_swing_falls_back_to_the_load_cell(paper_rig_report):
+    truth, rep = paper_rig_report
+    dec = rep.results["decrement"][0]
+    assert not dec.ok and dec.flags["overdamped"]
+    assert any("load cell" in c for c in rep.chain)
+    assert rep.parameters["b2"]["value"] == pytest.approx(truth.b2, rel=0.01)
+
+
+@pytest.mark.parametrize("name,field,rel", [("b1_plus_b2", None, 0.005), ("b1", "b1", 0.01),
+                                            ("spring_rate", "spring_rate", 0.002),
+                                            ("spring_rate_eq16", "spring_rate", 0.02)],
+                         ids=["b1+b2", "b1", "k-braced", "k-eq16"])
+def test_paper_rig_estimates(paper_rig_report, name, field, rel):
+    truth, rep = paper_rig_report
+    true = truth.b1 + truth.b2 if field is None else getattr(truth, field)
+    got = rep.parameters[name]["value"]
+    assert got == pytest.approx(true, rel=rel)
+    # negative control: a truth moved 30 % would not pass
+    assert got != pytest.approx(1.3 * true, rel=rel)
+
+
+def test_eq20_is_reported_beside_eq16_and_is_further_off(paper_rig_report):
+    truth, rep = paper_rig_report
+    e16 = abs(rep.parameters["spring_rate_eq16"]["value"] / truth.spring_rate - 1)
+    e20 = abs(rep.parameters["spring_rate_eq20"]["value"] / truth.spring_rate - 1)
+    assert e20 > 0.10 > e16
+
+
+def test_updated_model_loads_into_the_plant(paper_rig_report):
+    truth, rep = paper_rig_report
+    m = updated_model(PlantParameters(), rep)
+    assert m.spring_rate == pytest.approx(rep.parameters["spring_rate"]["value"])
+    m.validate()
+
+
+def test_underdamped_swing_gives_b2_from_the_decrement():
+    truth = PlantParameters(**NOISY, b2=300.0)
+    rep = estimate_parameters(record(truth, [decrement_protocol()], seed=5), PlantParameters())
+    assert rep.parameters["b2"]["value"] == pytest.approx(300.0, rel=0.05)
+    assert rep.parameters["b2"]["source"].startswith("log decrement")
+
+
+def test_a_bad_run_is_reported_and_the_others_go_on():
+    truth = PlantParameters(**NOISY)
+    runs = record(truth, [spring_braced_protocol()])
+    broken = record(truth, [spring_braced_protocol()])[0]
+    broken.trace.signals["load_force"] = np.full_like(broken.trace.t, np.nan)
+    broken.source = "broken.mcap"
+    rep = estimate_parameters(runs + [broken], PlantParameters())
+    assert len(rep.errors) == 1 and "broken.mcap" in rep.errors[0] and "\n" not in rep.errors[0]
+    assert "spring_rate" in rep.parameters
+
+
+def test_coulomb_friction_does_not_bias_the_viscous_estimate():
+    """With 150 N of Coulomb friction the fit through the origin puts b1 + b2 ~10 % high;
+    the chain takes the fit the experiment prefers (with the offset)."""
+    truth = PlantParameters(**NOISY).with_(coulomb_friction=150.0)
+    rep = estimate_parameters(record(truth, friction_protocols(), seed=20), PlantParameters())
+    total = rep.parameters["b1_plus_b2"]
+    assert total["value"] == pytest.approx(truth.b1 + truth.b2, rel=0.01)
+    assert total["ci95"][0] <= truth.b1 + truth.b2 <= total["ci95"][1]
+    assert "Coulomb offset" in total["source"]
+    assert rep.parameters["coulomb_friction"]["value"] == pytest.approx(150.0, rel=0.05)

@@ -1,0 +1,339 @@
+"""Command lines for real data: ``tvc-import`` (CSV/.mat -> bags) and ``tvc-emps`` (the EMPS
+benchmark: IDIM-LS estimate with uncertainties and the closed-loop comparison)."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import os
+import sys
+from typing import Any, Dict, List, Optional, Sequence
+
+
+
+
+from tvc_common.errors import fail  # noqa: E402  (one policy)
+from tvc_common.output import json_safe
+
+
+# ------------------------------------------------------------------------------------------
+# tvc-import
+# ------------------------------------------------------------------------------------------
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="tvc-import",
+        description="Turn data-acquisition files (CSV, MATLAB .mat v5/v7; v7.3 needs h5py) "
+                    "into rosbag2 bags in the suite's topic contract, so tvc-estimate, "
+                    "tvc-diagnose, replay and plots read them like recorded runs. A mapping "
+                    "YAML says which column/variable is which signal, its scale to SI and the "
+                    "time base. Each FILE becomes OUT/<file stem> (written atomically). A bad "
+                    "file gets one error line and the others go on; exit 1 if any failed.",
+        epilog="example: tvc-import ../shared/data/emps/DATA_EMPS.mat --mapping "
+               "src/tvc_estimator/config/emps_mapping.yaml --out out/bags/emps",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("files", nargs="+", metavar="FILE", help="CSV or .mat files")
+    parser.add_argument("--mapping", required=True,
+                        help="mapping YAML (signals, scales, time base); see "
+                             "tvc_estimator/importer.py")
+    parser.add_argument("--out", default="out/bags/import",
+                        help="output directory for the bags (default out/bags/import)")
+    parser.add_argument("--force", action="store_true", help="replace existing bags")
+    args = parser.parse_args(argv)
+    from tvc_estimator.recording.importer import ImportFailed, import_files, load_mapping
+
+    try:
+        mapping = load_mapping(args.mapping)
+    except ImportFailed as exc:
+        return fail(str(exc))
+    results = import_files(args.files, mapping, args.out, overwrite=args.force)
+    bad = 0
+    for r in results:
+        if r.ok:
+            print(f"wrote {r.bag} ({r.samples} samples, {r.duration_s:.6g} s: "
+                  f"{', '.join(r.signals)})")
+        else:
+            bad += 1
+            print(f"error: {r.error}", file=sys.stderr)
+    if bad:
+        print(f"{bad} of {len(results)} file(s) failed", file=sys.stderr)
+    return 1 if bad else 0
+
+
+# ------------------------------------------------------------------------------------------
+# tvc-emps
+# ------------------------------------------------------------------------------------------
+
+def _load_axis(path: str, mapping: Optional[str], drive_gain: Optional[float],
+               force_constant: Optional[float] = None):
+    """A recording -> AxisRecording: .mat/.csv through the importer (EMPS mapping by default
+    for .mat), a bag or .npz through recordings.load_recording."""
+    from tvc_common.trace import Trace
+    from tvc_estimator.recording.importer import EMPS_MAPPING, convert
+    from tvc_estimator.recording.reader import load_recording
+    from tvc_estimator.model.rigid_axis import AxisRecording
+
+    if path.lower().endswith((".mat", ".csv", ".tsv", ".txt", ".dat")):
+        if mapping is None and not path.lower().endswith(".mat"):
+            raise ValueError(f"{path}: a CSV file needs --mapping")
+        samples, desc = convert(path, mapping if mapping is not None else EMPS_MAPPING)
+        t = samples.pop("t")
+        trace = Trace(t=t, signals=samples, description=desc)
+    else:
+        trace = load_recording(path, mapping)
+    return AxisRecording.from_trace(trace, source=path, drive_gain=drive_gain,
+                                    force_constant=force_constant), trace
+
+
+def _fmt(x: float, digits: int = 4) -> str:
+    if x is None or not math.isfinite(x):
+        return "-"
+    return f"{x:.{digits}g}" if abs(x) < 1e4 else f"{x:.5g}"
+
+
+def emps_tables(summary: Dict[str, Any]) -> str:
+    """The Markdown tables tvc-emps prints (estimates, negative control, closed loop)."""
+    from tvc_estimator.model.rigid_axis import PARAM_UNITS
+
+    est = summary["estimate"]["estimates"]
+    pub = summary.get("published") or {}
+    lines = [
+        f"IDIM-LS: {summary['estimate']['rows']} rows after decimation; relative force error "
+        f"{100 * summary['estimate']['relative_force_error']:.2f} %"
+        + (f" (published {100 * pub['relative_force_error']:.2f} %)" if pub else ""),
+        "",
+        "| parameter | this estimate | std, regression | std, block bootstrap "
+        f"({summary['estimate']['bootstrap']['block_s']:g} s blocks) | published | "
+        "published rel. std | this − published |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, e in est.items():
+        v, sr, sb = e["value"], e["std_regression"], e["std_block_bootstrap"]
+        p = pub.get("params", {}).get(name)
+        prs = pub.get("rel_std", {}).get(name)
+        diff = "-" if p is None else f"{100 * (v - p) / abs(p):+.2f} %"
+        lines.append(
+            f"| {name} [{PARAM_UNITS[name]}] | {v:.4f} | {sr:.3g} ({100 * sr / abs(v):.2f} %) | "
+            f"{sb:.3g} ({100 * sb / abs(v):.2f} %) | "
+            f"{'-' if p is None else f'{p:.4f}'} | "
+            f"{'-' if prs is None else f'{100 * prs:.2f} %'} | {diff} |")
+    nc = summary.get("negative_control")
+    if nc:
+        lines += ["", f"Negative control (drive force shifted {nc['shift_s']:g} s against the "
+                      f"motion): M = {nc['estimates']['M']:.4g} kg, Fv = "
+                      f"{nc['estimates']['Fv']:.4g} N s/m, Fc = {nc['estimates']['Fc']:.4g} N,"
+                      f" relative force error {100 * nc['relative_force_error']:.1f} %"]
+    vo = summary.get("viscous_only")
+    if vo:
+        lines += ["", f"Viscous-only model (M, Fv): M = {vo['M']:.4f} kg, Fv = {vo['Fv']:.4f} "
+                      f"N s/m, relative force error {100 * vo['relative_force_error']:.2f} %"]
+    cl = summary.get("closed_loop")
+    if cl:
+        lines += ["", f"Closed loop ({cl['controller']['kind']}, kp = "
+                      f"{cl['controller']['kp']:g}, kv = {cl['controller']['kv']:g}, "
+                      f"{1 / cl['controller']['dt']:g} Hz, ±{cl['controller']['v_max']:g} V), "
+                      "NRMSE = rms(meas − sim) / rms(meas − mean):", "",
+                  "| model | position | tracking error q_ref − q | velocity | drive force | "
+                  "max abs position error |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for name, r in cl["models"].items():
+            n = r["nrmse"]
+            lines.append(f"| {name} | {n['position']:.4g} | {n['tracking_error']:.4g} | "
+                         f"{n['velocity']:.4g} | {n['drive_force']:.4g} | "
+                         f"{1e6 * r['max_abs_position_error_m']:.3g} µm |")
+    elif summary.get("closed_loop_skipped"):
+        lines += ["", f"Closed loop: skipped ({summary['closed_loop_skipped']})"]
+    cov = summary.get("coverage")
+    if cov:
+        no = [c for c in cov if not c["assessable"]]
+        if no:
+            lines += ["", "Not assessable from this recording:"]
+            lines += [f"- {c['experiment']}: {c['why_not']}" for c in no]
+    return "\n".join(lines)
+
+
+def _plots(out: str, rec, est, traces: Dict[str, Any]) -> List[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from tvc_estimator.model.rigid_axis import idim_regressors
+    from tvc_common.output import atomic_write_bytes
+
+    written = []
+
+    def save(fig, name):
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+        plt.close(fig)
+        path = os.path.join(out, name)
+        atomic_write_bytes(path, buf.getvalue())
+        written.append(path)
+
+    W, y, _ = idim_regressors(rec.q, rec.force, rec.dt, est.options)
+    tt = np.arange(len(y)) * rec.dt * est.options.decimate + rec.t[0] + \
+        est.options.edge * rec.dt
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    ax[0].plot(tt, y, label="drive force gtau·vir (decimated)", lw=0.8)
+    ax[0].plot(tt, W @ est.theta, label="IDIM-LS model", lw=0.8)
+    ax[0].set_ylabel("force [N]")
+    ax[0].legend()
+    ax[1].plot(tt, y - W @ est.theta, lw=0.6)
+    ax[1].set_ylabel("residual [N]")
+    ax[1].set_xlabel("t [s]")
+    save(fig, "force_fit.png")
+    if traces:
+        fig, ax = plt.subplots(4, 1, figsize=(10, 11), sharex=True)
+        t = rec.t
+        ax[0].plot(t, rec.q, "k", lw=1.0, label="measured")
+        ax[1].axhline(0.0, color="k", lw=0.8)
+        ax[2].plot(t, traces["measured_velocity"], "k", lw=1.0, label="measured")
+        ax[3].plot(t, rec.force, "k", lw=0.6, label="measured")
+        from tvc_estimator.model.rigid_axis import velocity_estimate
+
+        for name, sim in traces.items():
+            if name == "measured_velocity":
+                continue
+            _, dq, _ = velocity_estimate(sim.q, rec.dt)
+            ax[0].plot(t, sim.q, lw=0.7, label=name)
+            ax[1].plot(t, 1e6 * (sim.q - rec.q), lw=0.6, label=name)
+            ax[2].plot(t, dq, lw=0.7, label=name)
+            ax[3].plot(t, sim.force, lw=0.5, label=name)
+        labels = ("position [m]", "simulated − measured\nposition [µm]", "velocity [m/s]",
+                  "drive force [N]")
+        for a, lab in zip(ax, labels):
+            a.set_ylabel(lab)
+            a.legend(loc="upper right", fontsize=8)
+        ax[-1].set_xlabel("t [s]")
+        save(fig, "closed_loop.png")
+    return written
+
+
+def emps_main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="tvc-emps",
+        description="The EMPS benchmark (or any rigid single-axis recording): estimate mass, "
+                    "viscous and Coulomb friction and force offset by IDIM-LS (the benchmark's "
+                    "processing), with regression and block-bootstrap uncertainties, against "
+                    "the published values; then simulate the axis in closed loop with the "
+                    "recorded reference and the recorded (cascaded P/PV) controller, with the "
+                    "published parameters, these estimates and a viscous-only model, and "
+                    "compare position, velocity and drive force with the measurement (NRMSE). "
+                    "Prints Markdown tables; writes emps.json and plots to --out.",
+        epilog="example: tvc-emps ../shared/data/emps/DATA_EMPS.mat --out out/emps   "
+               "(or an imported bag: tvc-emps out/bags/emps/DATA_EMPS)")
+    parser.add_argument("recording", help="DATA_EMPS.mat (or .csv with --mapping), or a bag "
+                                          "directory / .mcap / .npz made by tvc-import")
+    parser.add_argument("--mapping", help="importer mapping for a .mat/.csv (default for .mat: "
+                                          "the EMPS mapping); for a bag, a recordings mapping")
+    parser.add_argument("--out", default="out/emps", help="output directory (default out/emps)")
+    parser.add_argument("--drive-gain", type=float,
+                        help="N/V, if the recording's description has no drive_gain_N_per_V")
+    parser.add_argument("--force-constant", type=float,
+                        help="N/A: drive force = motor_current x this, for a recording without "
+                             "motor_voltage and drive gain (the suite's own rigid rig: k_t/N)")
+    parser.add_argument("--draws", type=int, default=500, help="bootstrap draws (default 500)")
+    parser.add_argument("--block-s", type=float, default=1.0,
+                        help="bootstrap block length in seconds of record (default 1.0)")
+    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    parser.add_argument("--no-published", action="store_true",
+                        help="not EMPS: do not compare with the published EMPS values")
+    parser.add_argument("--no-sim", action="store_true", help="skip the closed-loop comparison")
+    parser.add_argument("--no-plots", action="store_true", help="write no plots")
+    parser.add_argument("--viscous-only-model", metavar="YAML",
+                        help="also write the viscous-only model (M, Fv) as a tvc_rigid_axis "
+                             "parameters file, the starting model for tvc-diagnose")
+    args = parser.parse_args(argv)
+    if args.draws < 0 or args.block_s <= 0:
+        return fail("--draws must be >= 0 and --block-s > 0")
+
+    from tvc_estimator.recording.importer import ImportFailed
+    from tvc_common.errors import RecordingError
+    from tvc_estimator.model.rigid_axis import (PUBLISHED_EMPS, PUBLISHED_EMPS_REL_ERROR,
+                                                PUBLISHED_EMPS_REL_STD, AxisError, IdimOptions,
+                                                compare_closed_loop, idim_ls, negative_control,
+                                                sensor_coverage)
+    from tvc_common.output import atomic_write_text
+
+    if not os.path.exists(args.recording):
+        return fail(f"{args.recording}: no such file or directory; check the path", 1)
+    try:
+        rec, trace = _load_axis(args.recording, args.mapping, args.drive_gain,
+                                args.force_constant)
+    except (ImportFailed, RecordingError, AxisError, ValueError) as exc:
+        return fail(str(exc), 1)
+    is_emps = not args.no_published and (trace.description.get("source") == "EMPS")
+    try:
+        est = idim_ls(rec, IdimOptions(), draws=args.draws, block_s=args.block_s,
+                      seed=args.seed)
+        visc = idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0)
+        neg = negative_control(rec)
+    except AxisError as exc:
+        return fail(f"{args.recording}: {exc}", 1)
+    summary: Dict[str, Any] = {
+        "recording": args.recording,
+        "command": "tvc-emps " + " ".join(sys.argv[1:] if argv is None else argv),
+        "estimate": est.to_dict(),
+        "viscous_only": {**{k: v for k, v in visc.params.to_dict().items()
+                            if k in ("M", "Fv")},
+                         "relative_force_error": visc.relative_error},
+        "negative_control": {"shift_s": (len(rec.t) // 10) * rec.dt,
+                             "estimates": neg.params.to_dict(),
+                             "relative_force_error": neg.relative_error},
+    }
+    if is_emps:
+        summary["published"] = {"params": PUBLISHED_EMPS.to_dict(),
+                                "rel_std": PUBLISHED_EMPS_REL_STD,
+                                "relative_force_error": PUBLISHED_EMPS_REL_ERROR}
+    present = [n for n, v in trace.signals.items()
+               if getattr(v, "dtype", None) is not None and v.dtype.kind == "f"
+               and bool((v == v).any())]
+    summary["coverage"] = sensor_coverage(present, rigid=True, drive_force=True)
+    traces: Dict[str, Any] = {}
+    if not args.no_sim:
+        if rec.controller is None or rec.q_ref is None:
+            summary["closed_loop_skipped"] = (
+                "no cascaded_p_pv controller in the description" if rec.controller is None
+                else "no position_command (reference)")
+        else:
+            models = {}
+            if is_emps:
+                models["published"] = PUBLISHED_EMPS
+            models["this estimate"] = est.params
+            models["viscous only (M, Fv fitted)"] = visc.params
+            try:
+                cl = compare_closed_loop(rec, models, keep_traces=not args.no_plots)
+            except AxisError as exc:
+                return fail(str(exc), 1)
+            traces = cl.pop("_traces", {})
+            summary["closed_loop"] = {"controller": rec.controller.to_dict(),
+                                      "quantum_m": rec.quantum, "models": cl,
+                                      "velocity_note": "measured and simulated velocity both "
+                                      "from position: Butterworth filtfilt 100 Hz + central "
+                                      "differences"}
+    print(emps_tables(summary))
+    os.makedirs(args.out, exist_ok=True)
+    json_path = os.path.join(args.out, "emps.json")
+    atomic_write_text(json_path, json.dumps(json_safe(summary), indent=2) + "\n")
+    written = [json_path]
+    if not args.no_plots:
+        written += _plots(args.out, rec, est, traces)
+    if args.viscous_only_model:
+        from tvc_estimator.diagnosis.rigid import MODEL_SECTION, RigidModel, model_to_mapping
+        from tvc_common.params_file import write_params_file
+
+        m = RigidModel(M=visc.params.M, Fv=visc.params.Fv)
+        try:
+            write_params_file(args.viscous_only_model, {MODEL_SECTION: model_to_mapping(m)},
+                              header=f"Viscous-only rigid-axis model (M, Fv by IDIM-LS) of "
+                                     f"{args.recording}, written by tvc-emps; start model for "
+                                     "tvc-diagnose --params.")
+        except OSError as exc:
+            return fail(f"cannot write {args.viscous_only_model}: {exc}", 1)
+        written.append(args.viscous_only_model)
+    print("wrote " + ", ".join(written))
+    return 0

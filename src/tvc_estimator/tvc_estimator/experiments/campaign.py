@@ -1,0 +1,339 @@
+"""From recordings to the model's parameters: each experiment's analysis, then the chain.
+
+A *run* is one recording (a bag, or an in-process trace) whose description names the
+experiment (:mod:`tvc_estimator.experiments.protocols`). :func:`analyse_runs` applies the analysis of
+:mod:`tvc_estimator.experiments` to every run; :func:`estimate_parameters` chains the results
+the way the paper does:
+
+1. masses from design data (eq. 1, 2, 8), else the prior model's;
+2. the lumped friction b1 + b2 and the Coulomb force from the triangles (Fig. 6, 7);
+3. its split: b2 from the free swing's decrement (eq. 13, 14), or, where the swing is
+   overdamped (the paper's own values: zeta = 5), from the load cell during the constant-velocity
+   runs (the paper's second alternative); b1 = (b1 + b2) - b2;
+4. the spring rate: braced test when present, else the resonance via eq. 16 (eq. 20 beside);
+5. the checks: lost motion at slow reversals, hammer ring-down against amplitude, the
+   closed-loop frequency response against the updated model (Fig. 8, 11).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+
+from tvc_common.trace import Trace
+from tvc_estimator.experiments import (decrement, frequency_response, friction, hammer,
+                                       masses, resonance, reversal, spring_braced)
+from tvc_estimator.experiments.result import ExperimentError, ExperimentResult, to_jsonable
+from tvc_plant_sim.parameters import PlantParameters
+
+#: Which signals each experiment's analysis needs (an imported recording may lack some).
+NEEDS = {
+    "friction": ("actuator_position", "motor_current"),
+    "decrement": ("pendulum_position",),
+    "spring_braced": ("actuator_position", "pendulum_position", "load_force"),
+    "resonance": ("motor_current", "load_force"),
+    "verification": ("position_command", "pendulum_position"),
+    "hammer": ("load_force", "hammer_force"),
+    "reversal": ("actuator_position", "load_force"),
+    # rigid single-axis rig (no spring, pendulum or load cell): inverse dynamics on the drive
+    # force, which is motor_voltage x drive gain or motor_current x k_t/N
+    "rigid_axis": ("actuator_position",),
+}
+
+
+class UnusableRun(ValueError):
+    """A run the analysis cannot use; one line saying what is missing and where."""
+
+
+@dataclass
+class Run:
+    source: str
+    trace: Trace
+
+    @property
+    def description(self) -> Dict[str, Any]:
+        return self.trace.description
+
+    @property
+    def experiment(self) -> str:
+        return str(self.description.get("experiment", ""))
+
+    def signal(self, name: str) -> np.ndarray:
+        x = self.trace.signals.get(name)
+        if x is None or not np.any(np.isfinite(x)):
+            raise UnusableRun(f"{self.source}: experiment {self.experiment!r} needs signal "
+                              f"{name!r}, which the recording lacks (map it in the mapping file)")
+        if not np.all(np.isfinite(x)):
+            raise UnusableRun(f"{self.source}: signal {name!r} contains NaN or inf samples")
+        return x
+
+
+def check_run(run: Run) -> None:
+    """Raise :class:`UnusableRun` unless the run names an experiment and has its signals."""
+    if run.experiment not in NEEDS:
+        raise UnusableRun(f"{run.source}: description names no known experiment "
+                          f"(got {run.experiment!r}; expected one of {', '.join(NEEDS)})")
+    if len(run.trace.t) < 50:
+        raise UnusableRun(f"{run.source}: only {len(run.trace.t)} samples; too short to analyse")
+    for name in NEEDS[run.experiment]:
+        run.signal(name)
+
+
+def _k2(model: PlantParameters) -> float:
+    return masses.gravity_spring(model.m_p, model.d_cg, model.d1)
+
+
+def analyse_run(run: Run, model: PlantParameters,
+                estimates: Optional[Mapping[str, float]] = None) -> ExperimentResult:
+    """The analysis of one run (friction runs are analysed together: see analyse_runs)."""
+    est = dict(estimates or {})
+    t = run.trace.t
+    e = run.experiment
+    if e == "decrement":
+        # a hammer-excited swing is free only once the last blow is over
+        blows = run.description.get("hammer") or []
+        t_free = max((float(b["t"]) + float(b["duration"]) for b in blows), default=None)
+        return decrement.log_decrement(t, run.signal("pendulum_position"),
+                                       est.get("m2", model.m2), _k2(model), t_start=t_free)
+    if e == "spring_braced":
+        return spring_braced.spring_rate_braced(t, run.signal("actuator_position"),
+                                                run.signal("pendulum_position"),
+                                                run.signal("load_force"))
+    if e == "resonance":
+        b1 = est.get("b1", model.b1)
+        b2 = est.get("b2", model.b2)
+        # The measured current, not the command: back emf at the resonance disturbs the
+        # current loop, and I/I_c dips there; with the command as input omega_n came out 1.4 %
+        # low (k by eq. 16 2.7 % low), with the measured current +0.2 %.
+        # search the peak where the sweep is well inside its band: the chirp's ends carry
+        # the start-up and stop transients, and the weak position hold acts at its low end
+        prof = run.description.get("profile") or {}
+        f_range = None
+        if prof.get("kind") == "chirp":
+            f_range = (2.0 * float(prof["f0"]), 0.9 * float(prof["f1"]))
+        return resonance.resonance_from_sweep(
+            t, run.signal("motor_current"), run.signal("load_force"),
+            m1=est.get("m1", model.m1), m2=est.get("m2", model.m2), b1=b1, b2=b2,
+            f_range=f_range)
+    if e == "verification":
+        prof = run.description.get("profile") or {}
+        return frequency_response.stepped_sine_response(
+            t, run.signal("position_command"), run.signal("pendulum_position"),
+            frequencies_hz=prof.get("frequencies"),
+            settle_time=float(prof.get("min_settle", 0.0)))
+    if e == "hammer":
+        return hammer.frequency_vs_amplitude(hammer.ring_down(
+            t, run.signal("load_force"), run.signal("hammer_force"), d1=model.d1, d2=model.d2))
+    if e == "reversal":
+        return reversal.lost_motion(t, run.signal("actuator_position"), run.signal("load_force"),
+                                    k=est.get("k", model.spring_rate))
+    if e == "rigid_axis":
+        return analyse_rigid_axis(run, model)
+    raise UnusableRun(f"{run.source}: no single-run analysis for {e!r}")
+
+
+def analyse_rigid_axis(run: Run, model: PlantParameters) -> ExperimentResult:
+    """Mass, viscous and Coulomb friction, force offset of a rigid axis (IDIM-LS).
+
+    The block-bootstrap spread is the stated uncertainty: the residuals of a real axis are
+    correlated, and the regression covariance then understates it (EMPS: 2-6x).
+    """
+    from tvc_estimator.model import rigid_axis
+    from tvc_estimator.experiments.result import make_estimate
+
+    try:
+        rec = rigid_axis.AxisRecording.from_trace(
+            run.trace, run.source, force_constant=run.description.get(
+                "force_constant_N_per_A", model.force_constant))
+    except rigid_axis.AxisError as exc:
+        raise UnusableRun(str(exc)) from None
+    fit = rigid_axis.idim_ls(rec)
+    names = {"M": ("m1", "kg"), "Fv": ("b1", "N s/m"), "Fc": ("coulomb_friction", "N"),
+             "offset": ("force_offset", "N")}
+    est = {}
+    for i, n in enumerate(fit.names):
+        key, unit = names[n]
+        std = float(fit.bootstrap[i]) if np.isfinite(fit.bootstrap[i]) else float(fit.std[i])
+        est[key] = make_estimate(key, float(fit.theta[i]), unit, std, "IDIM-LS, block bootstrap")
+    cover = rigid_axis.sensor_coverage([k for k, v in run.trace.signals.items()
+                                        if np.isfinite(v).any()])
+    missing = [f"{c['experiment']} ({c['why_not']})" for c in cover if not c["assessable"]]
+    return ExperimentResult("rigid_axis", est, {"relative_force_error": fit.relative_error},
+                            True, f"IDIM-LS on {fit.rows} rows, force error "
+                            f"{100 * fit.relative_error:.2f} %; cannot assess: "
+                            + "; ".join(missing), {"sensor_coverage": cover})
+
+
+def analyse_friction(runs: Sequence[Run], model: PlantParameters) -> Dict[str, ExperimentResult]:
+    """Fig. 6, 7 over all triangle runs together; and b2 from the load cell (alternative).
+
+    The gravity spring, when the model has one, is known from design data (eq. 12) and
+    removed as a known load rather than fitted (see ``known_stiffness``).
+    """
+    t = [r.trace.t for r in runs]
+    x1 = [r.signal("actuator_position") for r in runs]
+    cur = [r.signal("motor_current") for r in runs]
+    k2 = model.k2
+    # trim half of each leg: the loop's slowest pole (~0.3 s) must have died out
+    out = {"friction": friction.friction_from_triangles(
+        t, x1, cur, model.force_constant, position_correction=False,
+        known_stiffness=k2 / model.force_constant, trim_start=0.5)}
+    if all(np.any(np.isfinite(r.trace.signals.get("load_force", np.array([np.nan]))))
+           for r in runs):
+        v = [friction.velocity_from_position(tt, xx) for tt, xx in zip(t, x1)]
+        try:
+            out["pendulum_damping_load_cell"] = friction.pendulum_damping_from_load_cell(
+                t, v, [r.signal("load_force") for r in runs], x1=x1,
+                position_correction=False, known_stiffness=k2, trim_start=0.5)
+        except ExperimentError as exc:
+            out["pendulum_damping_load_cell"] = ExperimentResult(
+                "pendulum_damping_load_cell", {}, {}, False, str(exc))
+    return out
+
+
+@dataclass
+class EstimationReport:
+    results: Dict[str, List[ExperimentResult]] = field(default_factory=dict)
+    parameters: Dict[str, Dict[str, Any]] = field(default_factory=dict)
+    errors: List[str] = field(default_factory=list)
+    chain: List[str] = field(default_factory=list)
+
+    def to_json(self) -> Dict[str, Any]:
+        return {"parameters": self.parameters, "chain": self.chain, "errors": self.errors,
+                "experiments": {k: [to_jsonable(r) for r in v] for k, v in self.results.items()}}
+
+
+def _pick(result: Optional[ExperimentResult], name: str) -> Optional[Any]:
+    if result is None or not result.ok or name not in result.estimates:
+        return None
+    return result.estimates[name]
+
+
+def estimate_parameters(runs: Sequence[Run], model: PlantParameters,
+                        design: Optional[Mapping[str, Any]] = None) -> EstimationReport:
+    """Analyse every run and chain the results into parameters (see the module docstring).
+
+    A run that cannot be used is reported in ``errors`` (one line each) and skipped; the
+    others go on.
+    """
+    rep = EstimationReport()
+    usable: Dict[str, List[Run]] = {}
+    for run in runs:
+        try:
+            check_run(run)
+        except (UnusableRun, ExperimentError) as exc:
+            rep.errors.append(str(exc))
+            continue
+        usable.setdefault(run.experiment, []).append(run)
+    params: Dict[str, Dict[str, Any]] = {}
+
+    def keep(name, estimate, source):
+        params[name] = {"value": estimate.value, "unit": estimate.unit, "std": estimate.std,
+                        "ci95": list(estimate.ci95), "source": source}
+
+    if design:
+        mres = masses.masses_from_design_data(design)
+        rep.results["masses"] = [mres]
+        for name in ("m1", "m2"):
+            if _pick(mres, name) is not None:
+                keep(name, mres.estimates[name], "design data, eq. 1/8")
+        rep.chain.append("masses from design data (eq. 1, 2, 8)")
+    values = lambda: {k: v["value"] for k, v in params.items()}  # noqa: E731
+
+    if "friction" in usable:
+        fr = analyse_friction(usable["friction"], model)
+        rep.results["friction"] = list(fr.values())
+        # the fit the experiment prefers: with a significant Coulomb offset the slope of the
+        # fit through the origin is biased (150 N of Coulomb friction put b1 + b2 10 % high)
+        with_offset = bool(fr["friction"] and fr["friction"].flags.get("preferred_fit")
+                           == "offset")
+        total = _pick(fr["friction"], "b1_plus_b2_offset_fit" if with_offset
+                      else "b1_plus_b2")
+        if total is not None:
+            keep("b1_plus_b2", total, "friction triangles (Fig. 7), " + (
+                "fit with the Coulomb offset" if with_offset else "fit through the origin"))
+        coul = _pick(fr["friction"], "F_coulomb")
+        if coul is not None and with_offset:
+            keep("coulomb_friction", coul, "friction triangles, static offset (Fig. 7)")
+        b2_lc = _pick(fr.get("pendulum_damping_load_cell"), "b2")
+        if b2_lc is not None:
+            keep("b2_load_cell", b2_lc, "load cell during constant velocity")
+    for name in ("decrement", "spring_braced"):
+        for run in usable.get(name, []):
+            rep.results.setdefault(name, []).append(_safe(run, model, values()))
+    dec = next((r for r in rep.results.get("decrement", []) if r.ok), None)
+    b2 = _pick(dec, "b2")
+    if b2 is not None:
+        keep("b2", b2, "log decrement, all peaks (eq. 13, 14)")
+        rep.chain.append("b2 from the free swing's decrement")
+    elif "b2_load_cell" in params:
+        params["b2"] = dict(params["b2_load_cell"])
+        why = next((r.message for r in rep.results.get("decrement", [])), "no free swing")
+        rep.chain.append(f"b2 from the load cell (decrement unusable: {why})")
+    if "b1_plus_b2" in params and "b2" in params:
+        tot, b2v = params["b1_plus_b2"], params["b2"]
+        std = math.hypot(tot["std"], b2v["std"])
+        val = tot["value"] - b2v["value"]
+        params["b1"] = {"value": val, "unit": "N s/m", "std": std,
+                        "ci95": [val - 1.96 * std, val + 1.96 * std],
+                        "source": "b1 = (b1 + b2) - b2"}
+    braced = next((r for r in rep.results.get("spring_braced", []) if r.ok), None)
+    k_b = _pick(braced, "k")
+    if k_b is not None:
+        keep("spring_rate", k_b, "braced pendulum, F vs x1 - x2")
+    for run in usable.get("resonance", []):
+        res = _safe(run, model, values())
+        rep.results.setdefault("resonance", []).append(res)
+        k_r = _pick(res, "k_eq16")
+        if k_r is not None:
+            keep("spring_rate_eq16", k_r, "resonance, eq. 16")
+            if "spring_rate" not in params:
+                params["spring_rate"] = dict(params["spring_rate_eq16"])
+        k_20 = _pick(res, "k_eq20")
+        if k_20 is not None:
+            keep("spring_rate_eq20", k_20, "resonance, eq. 20")
+    for run in usable.get("rigid_axis", []):
+        res = _safe(run, model, values())
+        rep.results.setdefault("rigid_axis", []).append(res)
+        for key, e in res.estimates.items():
+            keep(key, e, "rigid axis, IDIM-LS")
+    for name in ("reversal", "hammer", "verification"):
+        for run in usable.get(name, []):
+            rep.results.setdefault(name, []).append(_safe(run, model, values()))
+    rep.parameters = params
+    return rep
+
+
+def _safe(run: Run, model: PlantParameters, est: Mapping[str, float]) -> ExperimentResult:
+    try:
+        return analyse_run(run, model, est)
+    except (ExperimentError, UnusableRun) as exc:
+        return ExperimentResult(run.experiment, {}, {"error": True}, False,
+                                f"{run.source}: {exc}")
+
+
+def updated_model(model: PlantParameters, rep: EstimationReport) -> PlantParameters:
+    """The prior model with every estimated parameter replaced: what the plant sim loads."""
+    mapping = {"m1": "m1", "m2": "m2", "b1": "b1", "b2": "b2", "spring_rate": "spring_rate",
+               "coulomb_friction": "coulomb_friction"}
+    changes = {field: rep.parameters[name]["value"] for name, field in mapping.items()
+               if name in rep.parameters and rep.parameters[name]["value"] > 0}
+    if rep.results.get("rigid_axis"):
+        # the rigid rig: m1 is the whole moving mass (eq. 1 plus the load)
+        changes.update(rig="rigid", load_mass=0.0)
+    return model.with_(**changes)
+
+
+def provenance(sources: Sequence[str], params_text: str) -> Dict[str, Any]:
+    from tvc_estimator import __version__
+
+    import datetime
+
+    return {"project_version": __version__,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "params_sha256": hashlib.sha256(params_text.encode()).hexdigest()[:16],
+            "sources": list(sources)}

@@ -1,0 +1,78 @@
+"""In-process closed loop: the plant core and the controller core stepped in one Python loop.
+
+This is the fast path the estimator and the diagnosis fit with. It uses exactly the ``step()``
+functions the nodes use, in the same order the lockstep protocol imposes: at sample ``k`` the
+controller sees the sensors at ``t_k`` and its voltage is applied over ``[t_k, t_k+1)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence
+
+import numpy as np
+
+from tvc_common.trace import TRACE_SIGNALS, HammerBlow, Trace
+from tvc_controller.controller import Controller, ControllerInputs, Mode, Setpoint
+from tvc_controller.parameters import ControllerParameters
+from tvc_controller.profiles import Profile
+from tvc_plant_sim.parameters import PlantParameters
+from tvc_plant_sim.simulator import PlantSimulator
+
+def inputs_from(m, feedback_needs_pendulum: bool = False) -> ControllerInputs:
+    """The controller's view of one plant measurement."""
+    return ControllerInputs(actuator_position=m.actuator_position, motor_current=m.motor_current,
+                            load_force=0.0 if math.isnan(m.load_force) else m.load_force,
+                            pendulum_position=m.pendulum_position)
+
+
+def simulate(plant: PlantParameters, controller: ControllerParameters,
+             profile: Optional[Profile], duration: float,
+             hammer: Sequence[HammerBlow] = (), truth: bool = False) -> Trace:
+    """Run plant + controller for ``duration`` s of sim time and return the sampled trace.
+
+    Parameters
+    ----------
+    plant, controller : parameters of the two cores.
+    profile : what the controller follows; ``None`` holds position 0.
+    duration : sim seconds; the trace has ``round(duration / period) + 1`` samples.
+    hammer : blows scheduled in sim time.
+    truth : also record the true (noise-free) states as ``true_*`` signals.
+    """
+    period = controller.period
+    sim = PlantSimulator(plant, period)
+    ctrl = Controller(controller)
+    for blow in hammer:
+        sim.strike(blow.peak, blow.duration, t0=blow.t)
+    n = int(round(duration / period)) + 1
+    out = {name: np.empty(n) for name in TRACE_SIGNALS}
+    extra: Dict[str, np.ndarray] = {}
+    if truth:
+        extra = {f"true_{k}": np.empty(n) for k in sim.true_signals()}
+    t = np.arange(n) * period
+    hold = Setpoint(mode=Mode.POSITION, position=0.0)
+    m = sim.last
+    for k in range(n):
+        sp = profile.setpoint(m.t) if profile is not None else hold
+        c = ctrl.step(inputs_from(m), sp)
+        out["actuator_position"][k] = m.actuator_position
+        out["actuator_velocity"][k] = m.actuator_velocity
+        out["pendulum_position"][k] = m.pendulum_position
+        out["motor_current"][k] = m.motor_current
+        out["load_force"][k] = m.load_force
+        out["hammer_force"][k] = m.hammer_force
+        out["position_command"][k] = c.position_command
+        out["current_command"][k] = c.current_command
+        out["dff_term"][k] = c.dff_term
+        out["motor_voltage"][k] = c.voltage
+        if truth:
+            for name, value in sim.true_signals().items():
+                extra[f"true_{name}"][k] = value
+        if k + 1 < n:
+            m = sim.step(c.voltage)
+    out.update(extra)
+    desc = {"plant": plant.to_mapping(), "controller": controller.to_mapping(),
+            "profile": profile.spec if profile is not None else None,
+            "hammer": [blow.__dict__ for blow in hammer], "source": "in-process"}
+    return Trace(t=t, signals=out, description=desc)

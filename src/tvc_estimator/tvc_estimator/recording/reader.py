@@ -1,0 +1,183 @@
+"""Recordings -> named SI arrays on one time base, whatever they came from.
+
+A recording is a rosbag2 bag (the suite's own topics, or the user's through a mapping file), or
+an ``.npz`` trace saved by the in-process tools. Either way it becomes a
+:class:`~tvc_estimator.model.closed_loop.Trace`: sample times and the foundation's signals, SI.
+
+Mapping file (YAML), for bring-your-own recordings; every key is optional, the suite's topics
+are the default::
+
+    signals:
+      actuator_position: {topic: /rig/encoder, field: position[0], scale: 0.001}   # mm -> m
+      load_force:        {topic: /rig/loadcell, field: wrench.force.z, scale: -1.0}
+    description: {experiment: friction}      # used when the bag carries no description
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Dict, Mapping, Optional, Tuple
+
+import numpy as np
+import yaml
+
+from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.errors import BagError, RecordingError
+from tvc_common.trace import TRACE_SIGNALS, Trace, load_trace
+from tvc_estimator.recording.bag import Recording, read_bag
+
+#: How samples are placed in time (:func:`trace_from_recording`).
+TIME_BASES = ("sensor", "grid")
+#: What a missing sample becomes on a grid.
+GAP_POLICIES = ("nan", "hold")
+
+
+def load_mapping(path: Optional[str]) -> Tuple[Optional[Dict[str, Tuple[str, str]]],
+                                                Dict[str, float], Dict[str, Any]]:
+    """Read a mapping file: (bag_io mapping, scales, default description)."""
+    if path is None:
+        return None, {}, {}
+    try:
+        with open(path, encoding="utf-8") as fh:
+            raw = yaml.safe_load(fh) or {}
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read mapping file ({exc.strerror})") from None
+    except yaml.YAMLError:
+        raise RecordingError(f"{path}: mapping file is not valid YAML") from None
+    mapping = dict(DEFAULT_MAPPING)
+    scales: Dict[str, float] = {}
+    for name, spec in (raw.get("signals") or {}).items():
+        if name not in DEFAULT_MAPPING:
+            raise RecordingError(f"{path}: unknown signal {name!r} (signals are: "
+                                 f"{', '.join(DEFAULT_MAPPING)})")
+        if not isinstance(spec, dict) or "topic" not in spec or "field" not in spec:
+            raise RecordingError(f"{path}: signal {name!r} needs 'topic' and 'field'")
+        mapping[name] = (str(spec["topic"]), str(spec["field"]))
+        try:
+            scales[name] = float(spec.get("scale", 1.0))
+        except (TypeError, ValueError):
+            raise RecordingError(f"{path}: signal {name!r}: scale must be a number") from None
+    return mapping, scales, dict(raw.get("description") or {})
+
+
+def trace_from_recording(rec: Recording, scales: Mapping[str, float] = (),
+                         description: Optional[Mapping[str, Any]] = None, *,
+                         time_base: str = "sensor", gaps: str = "nan",
+                         period: Optional[float] = None) -> Trace:
+    """A :class:`~tvc_estimator.recording.bag.Recording` as a :class:`Trace`.
+
+    Parameters
+    ----------
+    rec : Recording
+        What :func:`~tvc_estimator.recording.bag.read_bag` returned.
+    scales : mapping, optional
+        Signal -> factor to SI (from a mapping file).
+    description : mapping, optional
+        Default description, updated with the recording's own.
+    time_base : {"sensor", "grid"}
+        ``"sensor"``: the stamps of the first sensor present (the resolver's, normally), the
+        other signals interpolated onto them, ``t`` from 0 (the estimator's view).
+        ``"grid"``: a uniform grid in whole nanoseconds at ``period`` (default: the resolver's
+        median period) from sim time 0, each signal placed at the sample its stamp names
+        (the controller re-run on it sees exactly the stamps the nodes saw: the diagnosis's
+        view).
+    gaps : {"nan", "hold"}
+        What a sample missing on the grid becomes: NaN, or the last sample before it (short
+        gaps, a dropped message). Only ``time_base="grid"`` has missing samples to fill.
+    period : float, optional
+        Grid period in s (``time_base="grid"`` only).
+    """
+    if time_base not in TIME_BASES:
+        raise ValueError(f"time_base must be one of {TIME_BASES}, got {time_base!r}")
+    if gaps not in GAP_POLICIES:
+        raise ValueError(f"gaps must be one of {GAP_POLICIES}, got {gaps!r}")
+    if time_base == "grid":
+        return _on_grid(rec, period, gaps, dict(scales), description)
+    scales = dict(scales)
+    base_name = next((n for n in ("actuator_position", "motor_current", "load_force",
+                                  "pendulum_position") if n in rec.signals), None)
+    if base_name is None:
+        raise RecordingError(f"{rec.path}: no sensor signal found (expected /tvc/resolver, "
+                             "/tvc/motor_current, ... or a mapping file naming your topics)")
+    t, _ = rec.signals[base_name]
+    if t.size < 2:
+        raise RecordingError(f"{rec.path}: only {t.size} samples; too short")
+    if np.any(np.diff(t) <= 0):
+        raise RecordingError(f"{rec.path}: time stamps of {base_name} are not increasing")
+    signals: Dict[str, np.ndarray] = {}
+    for name in TRACE_SIGNALS:
+        if name not in rec.signals:
+            signals[name] = np.full(t.size, np.nan)
+            continue
+        ts, vs = rec.signals[name]
+        vs = np.asarray(vs, dtype=float) * scales.get(name, 1.0)
+        if ts.size == t.size and np.array_equal(ts, t):
+            signals[name] = vs
+        elif ts.size >= 2:
+            signals[name] = np.interp(t, ts, vs, left=np.nan, right=np.nan)
+        else:
+            signals[name] = np.full(t.size, np.nan)
+    desc = dict(description or {})
+    desc.update(rec.description or {})
+    return Trace(t=t - t[0], signals=signals, description=desc)
+
+
+def _on_grid(rec: Recording, period: Optional[float], gaps: str, scales: Dict[str, float],
+             description: Optional[Mapping[str, Any]]) -> Trace:
+    if "actuator_position" not in rec.signals:
+        raise RecordingError(f"{rec.path}: no actuator_position (resolver) samples")
+    t_x, _ = rec.signals["actuator_position"]
+    if period is None:
+        dt = np.diff(t_x)
+        if dt.size == 0:
+            raise RecordingError(f"{rec.path}: fewer than two resolver samples")
+        period = float(np.median(dt))
+    # the grid in whole nanoseconds, as the nodes stamp and read time: a period taken from
+    # float stamps drifts by ~1e-14 s per sample, enough to put a step of the profile on
+    # the wrong sample when the controller is re-run
+    period_ns = int(round(period * 1e9))
+    n = int(round((t_x[-1]) / period)) + 1
+    signals = {}
+    for name in rec.signals:
+        try:
+            values = rec.on_grid(name, period, n)
+        except (KeyError, ValueError, TypeError):
+            continue
+        if values.dtype.kind != "f" or np.isnan(values).all():
+            continue
+        if gaps == "hold":
+            good = ~np.isnan(values)
+            if not good.all():
+                idx = np.where(good, np.arange(n), 0)
+                np.maximum.accumulate(idx, out=idx)
+                values = values[idx]
+        signals[name] = values * scales.get(name, 1.0)
+    desc = dict(description or {})
+    desc.update(rec.description or {})
+    return Trace(t=(np.arange(n) * period_ns) * 1e-9, signals=signals, description=desc)
+
+
+def load_recording(path: str, mapping_file: Optional[str] = None, *, time_base: str = "sensor",
+                   gaps: str = "nan", period: Optional[float] = None) -> Trace:
+    """The one reader: a bag directory, an ``.mcap`` file or an ``.npz`` trace -> :class:`Trace`.
+
+    ``mapping_file`` maps a foreign bag's topics to the contract's signals (module docstring);
+    ``time_base``, ``gaps`` and ``period`` are :func:`trace_from_recording`'s. An ``.npz``
+    trace is returned as saved. Raises :class:`RecordingError` (one line, with the path) for
+    anything unusable.
+    """
+    if not os.path.exists(path):
+        raise RecordingError(f"{path}: no such recording")
+    if path.endswith(".npz"):
+        return load_trace(path)
+    if not (os.path.isdir(path) or path.endswith((".mcap", ".db3"))):
+        raise RecordingError(f"{path}: unknown recording format (expected .npz or a rosbag2 "
+                             "bag)")
+    mapping, scales, desc = load_mapping(mapping_file)
+    try:
+        rec = read_bag(path, mapping)
+    except BagError as exc:
+        raise RecordingError(str(exc)) from None
+    return trace_from_recording(rec, scales, desc, time_base=time_base, gaps=gaps,
+                                period=period)

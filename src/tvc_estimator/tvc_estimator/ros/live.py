@@ -1,0 +1,89 @@
+"""Experiments run live over ROS 2: plant, controller and recorder as separate processes.
+
+Each protocol (:mod:`tvc_estimator.experiments.protocols`) becomes one lockstep run and one bag: the rig
+configuration and the controller's parameters go into the run's parameters file, the profile
+into the controller (evaluated at every sample's stamp), the hammer blows into the plant's
+``hammer_schedule``, and the protocol's description into the bag (``/tvc/description``).
+The bag is then read back like any recording, so a live run and a replayed bag are analysed
+by exactly the same code.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from typing import Callable, Dict, List, Mapping, Optional, Sequence
+
+from tvc_controller.parameters import ControllerParameters
+from tvc_common.trace import HammerBlow, Trace
+from tvc_estimator.experiments.protocols import Protocol
+from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
+from tvc_plant_sim.parameters import PlantParameters
+
+
+def _params_file(directory: str, plant: PlantParameters, ctrl: ControllerParameters) -> str:
+    path = os.path.join(directory, "run_model.yaml")
+    write_params_file(path, {PLANT_SECTION: plant.to_mapping(),
+                             CONTROLLER_SECTION: ctrl.to_mapping()})
+    return path
+
+
+def run_over_ros(plant: PlantParameters, ctrl: ControllerParameters, profile: Optional[dict],
+                 duration: float, bag: str, hammer: Sequence[HammerBlow] = (),
+                 description: Optional[Mapping] = None, composed: bool = False,
+                 timeout: Optional[float] = None) -> Trace:
+    """One lockstep run recorded to ``bag``; returns the recording as a :class:`Trace`."""
+    from tvc_estimator.recording.reader import load_recording
+    from tvc_estimator.ros.runner import run_lockstep
+
+    os.makedirs(os.path.dirname(os.path.abspath(bag)) or ".", exist_ok=True)
+    if os.path.exists(bag):
+        import shutil
+
+        shutil.rmtree(bag)
+    with tempfile.TemporaryDirectory(prefix="tvc_live_") as tmp:
+        params = _params_file(tmp, plant, ctrl)
+        schedule = json.dumps([{"t": b.t, "peak": b.peak, "duration": b.duration}
+                               for b in hammer])
+        # generous: the slowest measured lockstep rate with a recorder was ~1000 steps/s
+        wall = timeout if timeout is not None else 60.0 + 2.0 * duration / ctrl.period / 1000.0
+        run_lockstep(params, duration, profile=profile, bag=bag,
+                     plant_parameters={"hammer_schedule": schedule} if hammer else None,
+                     description=dict(description or {}), composed=composed, timeout=wall,
+                     work_dir=os.path.join(tmp, "run"))
+    return load_recording(bag)
+
+
+def run_protocol(protocol: Protocol, bag: str, plant: PlantParameters,
+                 ctrl: ControllerParameters, composed: bool = False) -> Trace:
+    """A protocol live: its rig overrides on ``plant``, recorded to ``bag``."""
+    return run_over_ros(plant.with_(**protocol.rig), ctrl, protocol.profile, protocol.duration,
+                        bag, protocol.hammer, protocol.describe(), composed=composed)
+
+
+def run_protocols(protocols: Sequence[Protocol], bag_dir: str, plant: PlantParameters,
+                  ctrl: ControllerParameters, composed: bool = False,
+                  progress: Optional[Callable[[str], None]] = None) -> List[str]:
+    """Every protocol in turn, one bag each under ``bag_dir``; returns the bag paths."""
+    bags = []
+    counts: Dict[str, int] = {}
+    for p in protocols:
+        i = counts.get(p.experiment, 0)
+        counts[p.experiment] = i + 1
+        bag = os.path.join(bag_dir, f"{p.experiment}_{i}")
+        t0 = time.monotonic()
+        run_protocol(p, bag, plant, ctrl, composed=composed)
+        if progress is not None:
+            progress(f"{p.experiment} [{p.description}]: {p.duration:.1f} sim s in "
+                     f"{time.monotonic() - t0:.1f} s -> {bag}")
+        bags.append(bag)
+    return bags
+
+
+def terminal_progress(line: str) -> None:
+    """Progress on a terminal, quiet otherwise (batch use, CI logs)."""
+    if sys.stderr.isatty():
+        print(line, file=sys.stderr, flush=True)

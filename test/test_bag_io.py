@@ -1,0 +1,182 @@
+"""bag_io: write arrays as a bag in the topic contract, read them back (pure, no rclpy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tvc_common.contract import DEFAULT_MAPPING, TOPICS
+from tvc_common.cdr import stamp_ns
+from tvc_estimator.recording.bag import BagWriter, read_bag, write_bag
+from tvc_common.errors import BagError, BagReadError, BagWriteError
+
+PERIOD = 2.5e-4
+
+
+def _samples(n=400, rigid=False):
+    k = np.arange(n)
+    t = k * PERIOD
+    rng = np.random.default_rng(1)
+    out = {"t": t}
+    for name in DEFAULT_MAPPING:
+        out[name] = rng.standard_normal(n) * 10.0 ** rng.integers(-4, 3)
+    if rigid:
+        out["pendulum_position"] = np.full(n, np.nan)
+        out["load_force"] = np.full(n, np.nan)
+    return out
+
+
+def test_write_then_read_back_every_signal(tmp_path):
+    samples = _samples()
+    desc = {"source": "test", "plant": {"m1": 2416.75}, "nested": [1, 2, 3]}
+    write_bag(tmp_path / "bag", samples, desc)
+    rec = read_bag(tmp_path / "bag")
+    assert rec.description == desc
+    for name in DEFAULT_MAPPING:
+        t, v = rec.signals[name]
+        np.testing.assert_array_equal(v, samples[name])          # float64, bit for bit
+        np.testing.assert_allclose(t, samples["t"], rtol=0, atol=1e-15)
+        assert rec.stamps_ns[name].dtype == np.int64
+        np.testing.assert_array_equal(rec.on_grid(name, PERIOD), samples[name])
+
+
+def test_rigid_rig_has_no_pendulum_or_load_cell_topics(tmp_path):
+    write_bag(tmp_path / "bag", _samples(rigid=True))
+    rec = read_bag(tmp_path / "bag")
+    assert "pendulum_position" not in rec.signals and "load_force" not in rec.signals
+    assert "actuator_position" in rec.signals
+    from rosbags.rosbag2 import Reader
+    with Reader(tmp_path / "bag") as reader:
+        topics = set(reader.topics)
+    assert "/tvc/string_pot" not in topics and "/tvc/load_cell" not in topics
+    assert {"/tvc/resolver", "/tvc/motor_current", "/clock"} <= topics
+
+
+def test_nan_sample_is_skipped_and_controller_state_kept_on_change(tmp_path):
+    s = _samples(20)
+    s["motor_current"][5] = np.nan
+    s["controller_mode"] = np.array(["position"] * 10 + ["current"] * 10)
+    s["dff_enabled"] = np.array([False] * 15 + [True] * 5)
+    write_bag(tmp_path / "bag", s)
+    rec = read_bag(tmp_path / "bag")
+    t, v = rec.signals["motor_current"]
+    assert len(v) == 19 and not np.isnan(v).any()
+    assert np.isnan(rec.on_grid("motor_current", PERIOD)[5])
+    modes = rec.signals["controller_mode"][1]
+    assert list(modes) == ["position", "current", "current"]
+    assert list(rec.signals["dff_enabled"][1]) == [False, False, True]
+    assert len(rec.events["/tvc/controller_state"]) == 3
+
+
+def test_a_closed_loop_trace_round_trips(tmp_path):
+    from tvc_controller.parameters import ControllerParameters
+    from tvc_controller.profiles import Profile
+    from tvc_estimator.model.closed_loop import simulate
+    from tvc_plant_sim.parameters import PlantParameters
+    from tvc_controller.parameters import paper_controller_values
+
+    trace = simulate(PlantParameters(), ControllerParameters.from_mapping(
+        paper_controller_values()), Profile.from_spec(
+        {"kind": "step", "amplitude": 0.00254, "t_start": 0.01}), 0.05)
+    write_bag(tmp_path / "bag", trace, {"source": "in-process"})
+    rec = read_bag(tmp_path / "bag")
+    for name in DEFAULT_MAPPING:
+        np.testing.assert_array_equal(rec.on_grid(name, PERIOD, len(trace.t)),
+                                      trace.signals[name])
+
+
+def test_stream_writer_raw_messages_resent_samples_kept_once(tmp_path):
+    """What the recorder does: raw CDR in, log time = header stamp; a re-sent sample (same
+    stamp) is read back once."""
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    V3S = ts.types["geometry_msgs/msg/Vector3Stamped"]
+    Header = ts.types["std_msgs/msg/Header"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    V3 = ts.types["geometry_msgs/msg/Vector3"]
+
+    def raw(k, x):
+        msg = V3S(header=Header(stamp=Time(sec=0, nanosec=k * 250000), frame_id=""),
+                  vector=V3(x=x, y=0.0, z=0.0))
+        return bytes(ts.serialize_cdr(msg, "geometry_msgs/msg/Vector3Stamped"))
+
+    assert stamp_ns(raw(7, 1.0)) == 7 * 250000
+    with BagWriter(tmp_path / "bag", description={"a": 1}) as bag:
+        for k in range(10):
+            bag.write("/tvc/motor_voltage", raw(k, float(k)))
+            if k == 4:
+                bag.write("/tvc/motor_voltage", raw(k, float(k)))     # re-sent answer
+        bag.write_json("/tvc/profile", {"kind": "hold"}, 0)
+        bag.set_info(counts=dict(bag.counts))
+    rec = read_bag(tmp_path / "bag")
+    t, v = rec.signals["motor_voltage"]
+    np.testing.assert_array_equal(v, np.arange(10.0))
+    assert rec.info["counts"]["/tvc/motor_voltage"] == 11
+    assert rec.description == {"a": 1}
+    assert rec.events["/tvc/profile"] == [(0.0, {"kind": "hold"})]
+
+
+def test_custom_mapping(tmp_path):
+    write_bag(tmp_path / "bag", _samples(10))
+    rec = read_bag(tmp_path / "bag", mapping={"x": ("/tvc/resolver", "position[actuator]"),
+                                              "y": ("/tvc/resolver", "position[nope]"),
+                                              "f": ("/tvc/load_cell", "wrench.force.x")})
+    assert set(rec.signals) == {"x", "f"}
+    with pytest.raises(BagReadError, match="field"):
+        read_bag(tmp_path / "bag", mapping={"bad": ("/tvc/resolver", "no_such_field")})
+
+
+def test_errors_name_the_bag(tmp_path):
+    with pytest.raises(BagReadError) as err:
+        read_bag(tmp_path / "missing")
+    assert str(tmp_path / "missing") in str(err.value)
+    write_bag(tmp_path / "bag", _samples(5))
+    with pytest.raises(BagWriteError) as err:
+        write_bag(tmp_path / "bag", _samples(5))                  # exists already
+    assert str(tmp_path / "bag") in str(err.value) and isinstance(err.value, BagError)
+    with pytest.raises(BagWriteError, match="samples"):
+        write_bag(tmp_path / "b2", {"t": [0.0, 1.0], "actuator_position": [1.0]})
+    with pytest.raises(BagWriteError, match="unknown signal"):
+        write_bag(tmp_path / "b3", {"t": [0.0], "x9": [1.0]})
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "metadata.yaml").write_text("not: [a, bag")
+    with pytest.raises(BagReadError) as err:
+        read_bag(junk)
+    assert str(junk) in str(err.value)
+    trunc = tmp_path / "trunc"
+    write_bag(trunc, _samples(50))
+    mcap = trunc / "trunc.mcap"
+    mcap.write_bytes(mcap.read_bytes()[:200])
+    with pytest.raises(BagReadError) as err:
+        read_bag(trunc)
+    assert str(trunc) in str(err.value)
+
+
+def test_topic_table_matches_the_docs():
+    """docs/topics.md lists every topic of bag_io.TOPICS with its type."""
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "topics.md").read_text()
+    for topic, spec in TOPICS.items():
+        assert f"`{topic}`" in doc, topic
+        assert spec.msgtype.replace("/msg/", "/") in doc, spec.msgtype
+
+
+def test_fast_write_path_writes_the_same_bytes_as_rosbags(tmp_path):
+    """BagWriter's fast path (the recorder's) against rosbags' own Writer.write."""
+    write_bag(tmp_path / "src", _samples(3000))          # > 1 MiB: several chunks
+    from rosbags.rosbag2 import Reader
+    with Reader(tmp_path / "src") as reader:
+        msgs = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
+    outputs = []
+    for fast in (True, False):
+        path = tmp_path / f"fast_{int(fast)}"        # same length: same metadata
+        with BagWriter(path, description={"x": 1}, fast=fast) as bag:
+            assert bag._fast is fast
+            for topic, ts, raw in msgs:
+                bag.write(topic, raw, ts)
+        outputs.append(((path / path.name).with_suffix(".mcap").read_bytes().replace(
+                            path.name.encode(), b"X"),
+                        (path / "metadata.yaml").read_text().replace(path.name, "X")))
+    assert outputs[0] == outputs[1]
+    assert len(outputs[0][0]) > 2**20
