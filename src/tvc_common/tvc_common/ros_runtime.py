@@ -1,11 +1,15 @@
-"""The topic contract as rclpy objects, for the estimator package's nodes (recorder, replay,
-estimator node): message classes by type name, and the contract's QoS profiles
-(:data:`tvc_estimator.recording.bag.QOS_PROFILES`) as ``QoSProfile``. Imports rclpy: nodes only."""
+"""What every node of the suite needs from rclpy, in one place: the topic contract as rclpy
+objects (message classes by type name, the contract's QoS profiles as ``QoSProfile``), the
+executor, the stop flag that lets a node flush before it exits, and the one-line error.
+
+Imports rclpy: nodes only. The pure cores never import this module.
+"""
 
 from __future__ import annotations
 
 import importlib
-from typing import Optional
+import signal
+from typing import Any, Optional
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -28,3 +32,34 @@ def contract_qos(profile: str, depth: Optional[int] = None) -> QoSProfile:
                       else ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if transient_local
                       else DurabilityPolicy.VOLATILE)
+
+
+def make_executor() -> Any:
+    """The EventsExecutor (about 1.5x the SingleThreadedExecutor here), else the default."""
+    try:
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    except ImportError:  # pragma: no cover - an rclpy without the experimental executor
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor()
+
+
+class StopFlag:
+    """SIGINT/SIGTERM set :attr:`stop` (so the node can flush and exit cleanly); a second
+    signal raises KeyboardInterrupt."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.stop:
+            raise KeyboardInterrupt
+        self.stop = True
+
+
+def one_line(exc: BaseException) -> str:
+    """The first line of an exception's message, whitespace folded (for a node's log)."""
+    text = str(exc).strip().splitlines()
+    return " ".join(text[0].split()) if text else type(exc).__name__
