@@ -6,6 +6,7 @@
   <description>Shared by the TVC packages: the paper's inch-pound table in SI, the topic contract as data, the trace type, the parameters file, errors, atomic output, and the ROS runtime used by the nodes.</description>
   <maintainer email="dev@tvc-ema.local">TVC EMA developers</maintainer>
   <license>Apache-2.0</license>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

@@ -11,6 +11,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", sorted(glob.glob("config/*.yaml"))),
         # command-line tools on PATH once install/setup.sh is sourced
         ("bin", sorted(glob.glob("bin/*"))),
     ],
