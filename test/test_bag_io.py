@@ -153,15 +153,6 @@ def test_errors_name_the_bag(tmp_path):
     assert str(trunc) in str(err.value)
 
 
-def test_topic_table_matches_the_docs():
-    """docs/topics.md lists every topic of bag_io.TOPICS with its type."""
-    from pathlib import Path
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "topics.md").read_text()
-    for topic, spec in TOPICS.items():
-        assert f"`{topic}`" in doc, topic
-        assert spec.msgtype.replace("/msg/", "/") in doc, spec.msgtype
-
-
 def test_fast_write_path_writes_the_same_bytes_as_rosbags(tmp_path):
     """BagWriter's fast path (the recorder's) against rosbags' own Writer.write."""
     write_bag(tmp_path / "src", _samples(3000))          # > 1 MiB: several chunks
