@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import json
+import zipfile
 from dataclasses import dataclass, field
 from typing import Dict
 
@@ -78,6 +79,7 @@ def load_trace(path: str) -> Trace:
             signals = {k[5:]: np.asarray(z[k], dtype=float) for k in z.files
                        if k.startswith("sig__")}
             desc = json.loads(str(z["description"])) if "description" in z.files else {}
-    except (OSError, ValueError, KeyError) as exc:
+    # an empty file (EOFError) or a cut one (BadZipFile) is as unusable as a missing one
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise RecordingError(f"{path}: not a trace saved by save_trace ({exc})") from None
     return Trace(t=t, signals=signals, description=dict(desc or {}))
