@@ -1,5 +1,5 @@
-"""Fixtures for the integration tests across nodes (rclpy): an isolated ROS domain per test, cleanup of only
-the processes the test started, a wall-clock timeout per test.
+"""Fixtures for the integration tests across nodes (rclpy): an isolated ROS domain per test,
+cleanup of only the processes the test started, a wall-clock timeout per test.
 
 The nodes run from the built workspace (``colcon build``): a missing or out-of-date
 ``install/`` fails the tests with what to do, rather than testing old code.
@@ -8,7 +8,7 @@ The nodes run from the built workspace (``colcon build``): a missing or out-of-d
 from __future__ import annotations
 
 import os
-import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict
@@ -30,6 +30,11 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if here in Path(str(item.fspath)).parents and item.get_closest_marker("timeout") is None:
             item.add_marker(pytest.mark.timeout(TEST_TIMEOUT))
+        # `-m "not ros"` must leave out every test that needs the workspace or rclpy
+        if "ros_workspace" in getattr(item, "fixturenames", ()) and \
+                item.get_closest_marker("ros") is None:
+            raise pytest.UsageError(f"{item.nodeid} uses the ROS workspace but is not "
+                                    "marked @pytest.mark.ros")
 
 
 @pytest.fixture(scope="session")
@@ -81,7 +86,6 @@ class _TestNode:
         return self
 
     def spin_for(self, seconds: float) -> None:
-        import time
         t_end = time.monotonic() + seconds
         while time.monotonic() < t_end:
             self.executor.spin_once(timeout_sec=min(0.01, max(0.0, t_end - time.monotonic())))

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
 
-from tvc_common.contract import DEFAULT_MAPPING, TOPICS
 from tvc_common.cdr import stamp_ns
-from tvc_estimator.recording.bag import BagWriter, read_bag, write_bag
+from tvc_common.contract import DEFAULT_MAPPING, TOPICS
 from tvc_common.errors import BagError, BagReadError, BagWriteError
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
+from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.recording.bag import BagWriter, read_bag, write_bag
+from tvc_plant_sim.parameters import PlantParameters
 
 PERIOD = 2.5e-4
 
@@ -45,7 +53,6 @@ def test_rigid_rig_has_no_pendulum_or_load_cell_topics(tmp_path):
     rec = read_bag(tmp_path / "bag")
     assert "pendulum_position" not in rec.signals and "load_force" not in rec.signals
     assert "actuator_position" in rec.signals
-    from rosbags.rosbag2 import Reader
     with Reader(tmp_path / "bag") as reader:
         topics = set(reader.topics)
     assert "/tvc/string_pot" not in topics and "/tvc/load_cell" not in topics
@@ -69,12 +76,6 @@ def test_nan_sample_is_skipped_and_controller_state_kept_on_change(tmp_path):
 
 
 def test_a_closed_loop_trace_round_trips(tmp_path):
-    from tvc_controller.parameters import ControllerParameters
-    from tvc_controller.profiles import Profile
-    from tvc_estimator.model.closed_loop import simulate
-    from tvc_plant_sim.parameters import PlantParameters
-    from tvc_controller.parameters import paper_controller_values
-
     trace = simulate(PlantParameters(), ControllerParameters.from_mapping(
         paper_controller_values()), Profile.from_spec(
         {"kind": "step", "amplitude": 0.00254, "t_start": 0.01}), 0.05)
@@ -88,7 +89,6 @@ def test_a_closed_loop_trace_round_trips(tmp_path):
 def test_stream_writer_raw_messages_resent_samples_kept_once(tmp_path):
     """What the recorder does: raw CDR in, log time = header stamp; a re-sent sample (same
     stamp) is read back once."""
-    from rosbags.typesys import Stores, get_typestore
     ts = get_typestore(Stores.ROS2_JAZZY)
     V3S = ts.types["geometry_msgs/msg/Vector3Stamped"]
     Header = ts.types["std_msgs/msg/Header"]
@@ -155,7 +155,6 @@ def test_errors_name_the_bag(tmp_path):
 
 def test_topic_table_matches_the_docs():
     """docs/topics.md lists every topic of bag_io.TOPICS with its type."""
-    from pathlib import Path
     doc = (Path(__file__).resolve().parents[1] / "docs" / "topics.md").read_text()
     for topic, spec in TOPICS.items():
         assert f"`{topic}`" in doc, topic
@@ -165,7 +164,6 @@ def test_topic_table_matches_the_docs():
 def test_fast_write_path_writes_the_same_bytes_as_rosbags(tmp_path):
     """BagWriter's fast path (the recorder's) against rosbags' own Writer.write."""
     write_bag(tmp_path / "src", _samples(3000))          # > 1 MiB: several chunks
-    from rosbags.rosbag2 import Reader
     with Reader(tmp_path / "src") as reader:
         msgs = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
     outputs = []

@@ -19,19 +19,24 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
 
+from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.errors import BagReadError
+from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, load_params_file
 from tvc_controller.parameters import ControllerParameters
 from tvc_controller.profiles import Profile
-from tvc_common.contract import DEFAULT_MAPPING
+from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.recording.bag import read_bag, write_bag
 from tvc_estimator.recording.recover import scan_mcap
-from tvc_estimator.model.closed_loop import simulate
-from tvc_common.errors import BagReadError
 from tvc_estimator.ros.runner import LockstepRun, repo_root, workspace_env
-from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, load_params_file
 from tvc_plant_sim.parameters import PlantParameters
 
 from conftest import PARAMS_FILE
+
+# every test runs the installed tvc-bag-recover (the built workspace), the live one the nodes
+pytestmark = pytest.mark.ros
 
 PERIOD = 2.5e-4
 N = 4000            # ~3.5 MB: three full 1 MB chunks and a partial one
@@ -107,6 +112,7 @@ def _check_prefix(bag: Path, full, expect_n=None):
     return rec
 
 
+@pytest.mark.slow
 def test_cut_bags_recover_up_to_the_last_complete_chunk(tmp_path, up_to_date):
     full = _samples()
     desc = {"experiment": "spring_braced", "note": "cut"}
@@ -151,8 +157,6 @@ def test_cut_bags_recover_up_to_the_last_complete_chunk(tmp_path, up_to_date):
 def test_zstd_chunks_and_a_damaged_tail(tmp_path, up_to_date):
     """Compressed chunks (rosbags' 'storage' compression) are decompressed; garbage after the
     last complete chunk (zeros, as a crashed filesystem may leave) stops the scan there."""
-    from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
-
     full = _samples()
     write_bag(tmp_path / "plain", full, {"experiment": "x"})
     with Reader(tmp_path / "plain") as reader:
@@ -161,8 +165,6 @@ def test_zstd_chunks_and_a_damaged_tail(tmp_path, up_to_date):
     writer = Writer(tmp_path / "z", version=9, storage_plugin=StoragePlugin.MCAP)
     writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
     writer.open()
-    from rosbags.typesys import Stores, get_typestore
-
     store = get_typestore(Stores.ROS2_JAZZY)
     out = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=store,
                                        offered_qos_profiles=c.ext.offered_qos_profiles)
@@ -222,6 +224,7 @@ def test_cli_help_and_bad_input(tmp_path, up_to_date):
 TAIL = 3
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_killed_recorder_bag_is_recovered(ros_env, up_to_date):
     """Plant + controller + recorder in the test's domain; after ~1 s of sim time SIGKILL

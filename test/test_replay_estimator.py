@@ -15,17 +15,22 @@ import json
 
 import numpy as np
 import pytest
+from rosbags.rosbag2 import Reader
 
 from tvc_common import contract
+from tvc_common.params_file import (
+    CONTROLLER_SECTION,
+    PLANT_SECTION,
+    load_params_file,
+    write_params_file,
+)
 from tvc_estimator.experiments import protocols
-from tvc_estimator.recording.bag import read_bag, write_bag
 from tvc_estimator.experiments.campaign import Run, analyse_run
-from tvc_estimator.ros.estimator_node import recording_from_messages
 from tvc_estimator.experiments.result import to_jsonable
+from tvc_estimator.recording.bag import read_bag, write_bag
 from tvc_estimator.recording.reader import load_recording, trace_from_recording
+from tvc_estimator.ros.estimator_node import recording_from_messages
 from tvc_estimator.ros.runner import LockstepRun, resolve_executable
-from tvc_common.params_file import (CONTROLLER_SECTION, PLANT_SECTION, load_params_file,
-                                    write_params_file)
 from tvc_plant_sim.parameters import PlantParameters
 
 from conftest import PARAMS_FILE
@@ -108,8 +113,6 @@ def test_recording_from_messages_equals_read_bag(tmp_path):
     desc = {"experiment": "spring_braced", "profile": {"kind": "hold"}, "x": 0.1}
     bag = tmp_path / "bag"
     write_bag(bag, samples, desc)
-    from rosbags.rosbag2 import Reader
-
     with Reader(bag) as reader:
         msgs = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
     # a re-sent sample (duplicate) must be kept once, as read_bag does
@@ -133,6 +136,8 @@ def test_recording_from_messages_equals_read_bag(tmp_path):
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_replayed_bag_gives_the_direct_analysis_numbers(ros_env, up_to_date):
     bag = _record(ros_env)
@@ -163,6 +168,8 @@ def test_replayed_bag_gives_the_direct_analysis_numbers(ros_env, up_to_date):
     assert len(info) == 1 and "k = " in info[0], info
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_paced_replay_and_duration_limit(ros_env, up_to_date):
     """rate 0.5 (sim s per wall s): the samples arrive over >= 0.3 / 0.5 wall s; duration
@@ -195,6 +202,8 @@ def test_paced_replay_and_duration_limit(ros_env, up_to_date):
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.ros
+@pytest.mark.slow
 def test_help_and_bad_input_give_one_line(ros_env, up_to_date, tmp_path):
     killed = tmp_path / "killed"
     killed.mkdir()

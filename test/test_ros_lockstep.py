@@ -12,19 +12,28 @@ import json
 import time
 
 import numpy as np
+import pytest
 
+from tvc_common.params_file import (
+    CONTROLLER_SECTION,
+    PLANT_SECTION,
+    load_params_file,
+    write_params_file,
+)
+from tvc_common.trace import HammerBlow
 from tvc_controller.controller import Controller, ControllerInputs, Mode, Setpoint
 from tvc_controller.parameters import ControllerParameters
 from tvc_controller.profiles import Profile
-from tvc_estimator.recording.bag import read_bag
-from tvc_common.trace import HammerBlow
 from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.recording.bag import read_bag
 from tvc_estimator.ros.runner import LockstepRun
-from tvc_common.params_file import (CONTROLLER_SECTION, PLANT_SECTION, load_params_file,
-                                    write_params_file)
 from tvc_plant_sim.parameters import PlantParameters
 
 from conftest import PARAMS_FILE
+
+# rclpy and the message packages are imported inside the tests: the module still collects
+# (and `-m "not ros"` still runs) where ROS is not installed.
+pytestmark = pytest.mark.ros
 
 #: position step (to the offset, at t=0, rate limited) then a 5 Hz sine about it from 0.1 s
 PROFILE = {"kind": "sine", "mode": "position", "offset": 0.00254, "amplitude": 0.00127,
@@ -67,6 +76,7 @@ def _run(ros_env, params_file=PARAMS_FILE, **kwargs):
     return run
 
 
+@pytest.mark.slow
 def test_lockstep_matches_in_process(ros_env):
     ref, ctrl = _reference()
     run = _run(ros_env, profile=PROFILE).start()
@@ -84,6 +94,7 @@ def test_lockstep_matches_in_process(ros_env):
     assert rec.info["missing_samples"] == {} and rec.info["repeated_stamps"] == {}, rec.info
 
 
+@pytest.mark.slow
 def test_perturbed_plant_fails_the_comparison(ros_env):
     """spring_rate * 1.05 in the params file: the same comparison must fail (it has teeth)."""
     sections = load_params_file(str(PARAMS_FILE))
@@ -102,6 +113,7 @@ def test_perturbed_plant_fails_the_comparison(ros_env):
     assert diffs_p["actuator_position"] < TOL_X1, diffs_p
 
 
+@pytest.mark.slow
 def test_stray_voltages_and_topic_inputs_do_not_change_the_result(ros_env):
     """Profile and hammer blow sent over their topics; during the run the test publishes
     duplicates of every answer, late voltages (an already-answered stamp, +500 V) and
@@ -281,6 +293,7 @@ def test_missing_gains_exit_nonzero_with_one_line(ros_env):
     assert "Traceback" not in err + out
 
 
+@pytest.mark.slow
 def test_composed_plant_and_controller_match_in_process(ros_env):
     """Both nodes in one process on one executor (tvc_estimator.ros.composed), recorder apart."""
     ref, ctrl = _reference()
@@ -291,6 +304,7 @@ def test_composed_plant_and_controller_match_in_process(ros_env):
     assert diffs["motor_current"] < TOL_I, diffs
 
 
+@pytest.mark.slow
 def test_rig_config_rebuilds_the_plant(ros_env):
     """/tvc/rig_config before the first step (the controller waits for its profile):
     detached pendulum with twice its damping, state kept; the run then equals an in-process

@@ -12,6 +12,8 @@ setup(
     ],
     install_requires=["setuptools", "numpy", "pyyaml"],
     zip_safe=True,
+    # colcon test runs pytest for a package that lists it as a test extra
+    extras_require={"test": ["pytest", "pytest-timeout"]},
     maintainer="TVC EMA developers",
     maintainer_email="dev@tvc-ema.local",
     description="What the three TVC packages share: the paper's table, the topic contract, "

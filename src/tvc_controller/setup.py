@@ -12,6 +12,8 @@ setup(
     ],
     install_requires=["setuptools", "numpy"],
     zip_safe=True,
+    # colcon test runs pytest for a package that lists it as a test extra
+    extras_require={"test": ["pytest", "pytest-timeout", "scipy"]},
     maintainer="TVC EMA developers",
     maintainer_email="dev@tvc-ema.local",
     description="PID position, PI current and DFF control of the TVC actuator.",

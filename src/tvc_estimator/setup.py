@@ -16,6 +16,8 @@ setup(
     ],
     install_requires=["setuptools", "numpy", "scipy", "pyyaml", "rosbags", "matplotlib"],
     zip_safe=True,
+    # colcon test runs pytest for a package that lists it as a test extra
+    extras_require={"test": ["pytest", "pytest-timeout"]},
     maintainer="TVC EMA developers",
     maintainer_email="dev@tvc-ema.local",
     description="The paper's estimation experiments, model report and mismatch diagnosis.",

@@ -13,6 +13,8 @@ setup(
     ],
     install_requires=["setuptools", "numpy", "scipy", "pyyaml"],
     zip_safe=True,
+    # colcon test runs pytest for a package that lists it as a test extra
+    extras_require={"test": ["pytest", "pytest-timeout"]},
     maintainer="TVC EMA developers",
     maintainer_email="dev@tvc-ema.local",
     description="Simulated TVC actuator-pendulum rig (linear and nonlinear models).",

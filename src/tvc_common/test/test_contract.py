@@ -5,8 +5,14 @@ from __future__ import annotations
 import re
 
 from tvc_common import contract
-from tvc_common.contract import (DEFAULT_MAPPING, DESCRIPTION_TOPIC, EVENT_TOPICS, QOS_PROFILES,
-                                 SIGNAL_UNITS, TOPICS)
+from tvc_common.contract import (
+    DEFAULT_MAPPING,
+    DESCRIPTION_TOPIC,
+    EVENT_TOPICS,
+    QOS_PROFILES,
+    SIGNAL_UNITS,
+    TOPICS,
+)
 from tvc_common.trace import TRACE_SIGNALS
 
 FIELD_PATH = re.compile(r"^[a-z_]+(\[[a-z0-9_]+\])?(\.[a-z_]+(\[[a-z0-9_]+\])?)*$")

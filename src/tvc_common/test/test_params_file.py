@@ -8,8 +8,12 @@ import pytest
 import yaml
 
 from tvc_common.errors import InvalidParameter
-from tvc_common.params_file import (CONTROLLER_SECTION, PLANT_SECTION, load_params_file,
-                                    write_params_file)
+from tvc_common.params_file import (
+    CONTROLLER_SECTION,
+    PLANT_SECTION,
+    load_params_file,
+    write_params_file,
+)
 
 SECTIONS = {
     PLANT_SECTION: {"m1": 2416.75, "spring_rate": 8.40609e6, "attachment": "spring",

@@ -56,6 +56,7 @@ class PaperValue:
 
     @property
     def si(self) -> float:
+        """The value in SI units (:attr:`si_unit`)."""
         return self.paper_value * UNIT_TO_SI[self.paper_unit]
 
 

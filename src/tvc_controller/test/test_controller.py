@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import dataclasses
 import math
 import pathlib
 
@@ -134,7 +135,6 @@ def test_from_mapping_errors_name_the_key(mapping, name):
 
 
 def test_parameter_ranges_cover_every_field_and_contain_defaults():
-    import dataclasses
     p = params()
     names = {f.name for f in dataclasses.fields(ControllerParameters)}
     covered = set(PARAMETER_RANGES) | set(PARAMETER_CHOICES) | set(BOOLEAN_PARAMETERS)

@@ -19,13 +19,14 @@ field       value              meaning (paper Fig. 4)
 Defaults not printed in the paper (project choices): one control period ``period`` = 2.5e-4 s
 (4 kHz) for both loops; derivative filter 1000 Hz (40x the ~27 Hz resonance, so it costs
 under 2 deg of phase there even after Tustin warps its corner to 848 Hz, yet it caps the
-derivative's noise gain at ``k_d w_d``; it must stay below ``1 / (pi T)`` = 1273 Hz, see below); current,
-voltage, stroke and rate limits of the amplifier and the rig; the DFF off by default (the
-paper's Fig. 8 baseline) in high-pass form; PID on the actuator (resolver) position, with the
-derivative on the error (with the paper's gains only that gives the stated 5 Hz closed-loop
-bandwidth: 4.9 Hz against 2.8 Hz with the derivative on the measurement, see the model
-report's design evidence; ``derivative_on="measurement"`` remains an option); a 50 ms input watchdog, which the ROS node enforces because
-it owns time (the controller itself never reads a clock).
+derivative's noise gain at ``k_d w_d``; it must stay below ``1 / (pi T)`` = 1273 Hz, see
+below); current, voltage, stroke and rate limits of the amplifier and the rig; the DFF off by
+default (the paper's Fig. 8 baseline) in high-pass form; PID on the actuator (resolver)
+position, with the derivative on the error (with the paper's gains only that gives the stated
+5 Hz closed-loop bandwidth: 4.9 Hz against 2.8 Hz with the derivative on the measurement, see
+the model report's design evidence; ``derivative_on="measurement"`` remains an option); a
+50 ms input watchdog, which the ROS node enforces because it owns time (the controller itself
+never reads a clock).
 
 Two further fields, ``motor_resistance`` and ``motor_inductance`` (paper R = 0.38 ohm,
 L = 3.1e-4 H), describe the current loop's design plant. They are used only by

@@ -65,6 +65,12 @@ class Segment:
 
 @dataclass
 class Profile:
+    """A validated profile: its JSON spec, mode, DFF switch and hold gain.
+
+    Build it with :meth:`from_spec` or :meth:`from_json` (which validate); ask it for the
+    setpoint at a sample time with :meth:`setpoint`.
+    """
+
     spec: Dict[str, Any]
     mode: Mode = Mode.POSITION
     dff: Optional[bool] = None
@@ -73,6 +79,10 @@ class Profile:
 
     @classmethod
     def from_spec(cls, spec: Mapping[str, Any]) -> "Profile":
+        """Validate ``spec`` (a profile dict, see the module) and build the profile.
+
+        Raises :class:`InvalidProfile` naming the field at fault.
+        """
         if not isinstance(spec, Mapping):
             raise InvalidProfile("profile: expected a JSON object")
         kind = spec.get("kind")
@@ -98,13 +108,16 @@ class Profile:
 
     @classmethod
     def from_json(cls, text: str) -> "Profile":
+        """:meth:`from_spec` of a JSON object (what ``/tvc/profile`` carries)."""
         try:
             spec = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise InvalidProfile(f"profile: not valid JSON ({exc.msg} at char {exc.pos})") from None
+            raise InvalidProfile(f"profile: not valid JSON ({exc.msg} at char {exc.pos})") \
+                from None
         return cls.from_spec(spec)
 
     def to_json(self) -> str:
+        """The spec as JSON, keys sorted: the same profile gives the same text."""
         return json.dumps(self.spec, sort_keys=True)
 
     @property
@@ -124,6 +137,7 @@ class Profile:
         return math.inf
 
     def setpoint(self, t: float) -> Setpoint:
+        """The controller's setpoint at sim time ``t`` (s)."""
         value = self._value(t)
         if self.mode is Mode.CURRENT:
             return Setpoint(mode=self.mode, current=value, dff_enabled=self.dff,
@@ -220,4 +234,5 @@ class Profile:
 
 
 def sequence_duration(profiles: List[Tuple[float, Profile]]) -> float:
+    """End time of profiles started at the given times, ``[(t0, profile), ...]`` (0 if none)."""
     return max((t0 + p.duration for t0, p in profiles), default=0.0)

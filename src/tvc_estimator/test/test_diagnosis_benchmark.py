@@ -37,6 +37,7 @@ def mount_case():
     return _case(31, ["mount_backlash"], [20e-6])
 
 
+@pytest.mark.slow
 def test_null_case_is_consistent():
     traces, labels = _case(30, [], [])
     d = diagnose(traces, PLANT, CTRL, simulate_fit=False)
@@ -46,6 +47,7 @@ def test_null_case_is_consistent():
     assert out["effects"] == [] and out["located"] == []
 
 
+@pytest.mark.slow
 def test_mount_backlash_is_found_located_and_fitted(mount_case):
     traces, labels = mount_case
     d = diagnose(traces, PLANT, CTRL)
@@ -61,6 +63,7 @@ def test_mount_backlash_is_found_located_and_fitted(mount_case):
     assert out["fit"]["after"]["load_force"] < 0.9 * out["fit"]["before"]["load_force"]
 
 
+@pytest.mark.slow
 def test_coulomb_friction_is_found_and_fitted():
     traces, labels = _case(32, ["coulomb_friction"], [300.0])
     d = diagnose(traces, PLANT, CTRL, simulate_fit=False)
@@ -73,6 +76,7 @@ def test_coulomb_friction_is_found_and_fitted():
     assert static is not None and static == pytest.approx(truth_static, rel=0.2)
 
 
+@pytest.mark.slow
 def test_saturation_is_found_with_its_limit():
     traces, labels = _case(33, ["saturation"], [0.4])
     truth = labels["effects"][0]["parameters"]
@@ -83,6 +87,7 @@ def test_saturation_is_found_with_its_limit():
     assert found[name]["value"] == pytest.approx(value, rel=0.2)
 
 
+@pytest.mark.slow
 def test_negative_control_the_right_model_is_consistent(mount_case):
     traces, labels = mount_case
     right = PLANT.with_(mount_backlash=20e-6)
@@ -90,6 +95,7 @@ def test_negative_control_the_right_model_is_consistent(mount_case):
     assert d.verdict == "consistent", [e["name"] for e in d.effects]
 
 
+@pytest.mark.slow
 def test_cli_writes_the_contract_and_the_fitted_parameters(tmp_path, mount_case):
     traces, _ = mount_case
     paths = G.write_case(str(tmp_path / "recs"), [t for t in traces if t[0] == "step"])

@@ -56,6 +56,7 @@ def test_gear_backlash_relation_is_best_at_the_true_width():
     assert cost[10e-6] < 0.2 * float(base @ base)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("key,changes,field,value", [
     ("mount_backlash", {"mount_backlash": 6e-6}, "mount_backlash", 6e-6),
     ("nonlinear_stiffness", {"nonlinear_stiffness": 5e12}, "nonlinear_stiffness", 5e12),
@@ -76,6 +77,7 @@ def test_fit_recovers_the_parameter_and_passes_the_held_out_test(key, changes, f
     assert passes(stat, gain, len(fr.params), share)
 
 
+@pytest.mark.slow
 def test_a_candidate_on_null_data_does_not_pass():
     ctx = _ctx(_recordings({}))
     for key in ("mount_backlash", "force_offset", "unmodeled_mode", "gravity_spring"):

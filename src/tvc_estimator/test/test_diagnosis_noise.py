@@ -101,6 +101,7 @@ def test_pendulum_noise_variance_matches_simulated_white_noise(ratio):
                                                   rel=0.03)
 
 
+@pytest.mark.slow
 def test_null_rig_with_a_noisy_pot_is_consistent():
     traces, labels, plant, ctrl = _case(41)
     d = diagnose(traces, plant, ctrl)
@@ -108,6 +109,7 @@ def test_null_rig_with_a_noisy_pot_is_consistent():
     assert d.diagnostics["below_fit_gate"] == []
 
 
+@pytest.mark.slow
 def test_mount_backlash_under_pot_noise_is_not_inflated():
     traces, labels, plant, ctrl = _case(42, ["mount_backlash"], [20e-6])
     d = diagnose(traces, plant, ctrl)
@@ -117,6 +119,7 @@ def test_mount_backlash_under_pot_noise_is_not_inflated():
     assert w["value"] == pytest.approx(20e-6, rel=0.1)
 
 
+@pytest.mark.slow
 def test_fit_gate_reports_a_significant_but_immaterial_effect_apart():
     """3 um of mount play behind a noisy pot: found by the relation, but it hardly changes
     the closed loop's held-out NRMSE."""
@@ -196,6 +199,7 @@ def test_bag_time_grid_is_whole_nanoseconds():
     assert tr.t[400] == 0.1
 
 
+@pytest.mark.slow
 def test_static_friction_interval_contains_the_sliding_one_when_no_breakaway_is_seen():
     """No break-away above the sliding friction (static = Coulomb): the static interval
     spans the Coulomb interval, so it covers the truth whenever that one does."""

@@ -11,6 +11,9 @@ from tvc_estimator.experiments.protocols import (decrement_protocol, friction_pr
 from tvc_plant_sim.parameters import PlantParameters
 from tvc_controller.parameters import paper_controller_values
 
+# every test here runs the estimation chain on seconds of simulated recordings
+pytestmark = pytest.mark.slow
+
 C = ControllerParameters.from_mapping(paper_controller_values())
 # current noise 0.5 % of 30 A rms + 0.3 A offset, load cell 0.2 % of 20 kN, 12-bit resolver
 NOISY = dict(current_noise=0.15, current_offset=0.3, load_noise=40.0, resolver_bits=12,

@@ -1,15 +1,21 @@
 """The one table of the paper's values: conversions, misprint corrections, derived checks."""
 import math
+from pathlib import Path
 
 import pytest
 
 from tvc_common import paper
-from tvc_plant_sim.parameters import (PlantParameters, actuator_mass, gravity_spring,
-                                      hammer_force_at_actuator, motor_force_constant,
-                                      pendulum_mass, screw_ratio)
-from tvc_controller.parameters import paper_controller_values
-from tvc_estimator.model.paper_params import paper_params_sections
 from tvc_common.params_file import load_params_file
+from tvc_estimator.model.paper_params import paper_params_sections
+from tvc_plant_sim.parameters import (
+    PlantParameters,
+    actuator_mass,
+    gravity_spring,
+    hammer_force_at_actuator,
+    motor_force_constant,
+    pendulum_mass,
+    screw_ratio,
+)
 
 # NOTES.md's conversion factors, printed there to 4-7 digits
 NOTES_FACTORS = [("in", 0.0254), ("lb", 4.4482216), ("lb s^2/in", 175.1268),
@@ -74,11 +80,9 @@ def test_chosen_geometry_is_physical():
     assert zeta > 1
 
 
-def test_shipped_params_file_equals_the_table(tmp_path):
-    import os
-    here = os.path.dirname(os.path.abspath(__file__))
-    shipped = load_params_file(os.path.join(here, "..", "..", "tvc_plant_sim", "config",
-                                            "paper.yaml"))
+def test_shipped_params_file_equals_the_table():
+    paper_yaml = Path(__file__).resolve().parents[2] / "tvc_plant_sim" / "config" / "paper.yaml"
+    shipped = load_params_file(str(paper_yaml))
     expected = paper_params_sections()
     assert shipped == expected, "regenerate: python -m tvc_estimator.model.paper_params <file>"
 

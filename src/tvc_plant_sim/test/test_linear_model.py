@@ -1,13 +1,17 @@
 """Eq. (15)-(20) structure, the state-space model, and the closed loop's figures."""
-import math
 
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 
-from tvc_plant_sim.linear_model import (characteristic_polynomial, frequency_response,
-                                        linear_plant, resonance, resonance_of)
+from tvc_plant_sim.linear_model import (
+    characteristic_polynomial,
+    frequency_response,
+    linear_plant,
+    resonance,
+    resonance_of,
+)
 from tvc_plant_sim.parameters import PlantParameters
-from tvc_controller.parameters import paper_controller_values
 from tvc_plant_sim.simulator import zoh_discretise
 
 P = PlantParameters()
@@ -74,8 +78,6 @@ def test_state_space_matches_transfer_function_by_hand():
 @pytest.mark.parametrize("h", [2.5e-4, 1e-3], ids=["4kHz", "1kHz"])
 def test_zoh_discretisation_matches_the_continuous_solution(h):
     """Exact ZOH: one big step equals many small Euler-free matrix-exponential steps."""
-    from scipy.integrate import solve_ivp
-
     lp = linear_plant(P)
     Ad, Bd = zoh_discretise(lp.A, lp.B, h)
     x0 = np.array([1e-3, 0.0, 0.5e-3, 0.0, 1.0])

@@ -4,9 +4,13 @@ import math
 import numpy as np
 import pytest
 
-from tvc_plant_sim.nonlinear import (Backlash, HardStop, StickSlipFriction, build_elements,
-                                     dead_zone)
 from tvc_common.errors import InvalidParameter
+from tvc_plant_sim.nonlinear import (
+    Backlash,
+    HardStop,
+    build_elements,
+    dead_zone,
+)
 from tvc_plant_sim.parameters import PlantParameters
 from tvc_plant_sim.simulator import PlantSimulator
 from tvc_plant_sim.structure import build_structure

@@ -34,6 +34,7 @@ class LinearPlant:
     structure: Structure
 
     def output_index(self, name: str) -> int:
+        """Row of ``C`` (and of a frequency response) for the output named ``name``."""
         return self.outputs.index(name)
 
 

@@ -38,16 +38,23 @@ def dead_zone(x: float, half_width: float) -> float:
 
 
 class Element:
+    """A nonlinear element: forces added to the linear structure's, evaluated per sub-step."""
+
     name = "element"
 
     def stiffness(self, x: np.ndarray) -> float:
+        """Natural frequency [rad/s] the element adds at state ``x``; it sets the sub-steps."""
         return 0.0
 
     def forces(self, x: np.ndarray, f: np.ndarray, net_force: NetForce) -> None:
-        pass
+        """Add the element's forces at state ``x`` to ``f`` (one entry per body) [N].
+
+        ``net_force(body, f)`` is the net force on ``body`` from everything else, for
+        elements (friction) that react to it.
+        """
 
     def after_substep(self, x0: np.ndarray, x1: np.ndarray) -> None:
-        pass
+        """Correct the state ``x1`` reached from ``x0`` (e.g. hold a stuck body at rest)."""
 
 
 class Backlash(Element):
@@ -76,9 +83,11 @@ class Backlash(Element):
         return self.k * dead_zone(d, self.half) + self.c * dv
 
     def stiffness(self, x: np.ndarray) -> float:
+        """The connection's two-body frequency ``sqrt(k (1/m_a + 1/m_b))``."""
         return self._omega
 
     def forces(self, x, f, net_force):
+        """The linear spring's force minus the dead-zone law's, on both bodies."""
         d = x[2 * self.a] - x[2 * self.b]
         dv = x[2 * self.a + 1] - x[2 * self.b + 1]
         correction = (self.k * d + self.c * dv) - self.transmitted(x)
@@ -96,6 +105,7 @@ class CubicStiffness(Element):
         self.a, self.b, self.k3 = c.a, c.b, k3
 
     def forces(self, x, f, net_force):
+        """``k3 d^3``, equal and opposite on the two bodies."""
         d = x[2 * self.a] - x[2 * self.b]
         force = self.k3 * d**3
         f[self.a] -= force
@@ -112,10 +122,12 @@ class HardStop(Element):
         self._omega = math.sqrt(k / structure.bodies[body].mass)
 
     def stiffness(self, x):
+        """The stop's frequency near the stop (beyond 90 % of the limit), else 0."""
         # Only near the stop does the contact need resolving; far from it the element is idle.
         return self._omega if abs(x[2 * self.body]) > 0.9 * self.limit else 0.0
 
     def forces(self, x, f, net_force):
+        """Spring-damper force beyond the limit, pushing back only."""
         pos, vel = x[2 * self.body], x[2 * self.body + 1]
         over = dead_zone(pos, self.limit)
         if over != 0.0:
@@ -152,9 +164,11 @@ class StickSlipFriction(Element):
             else force
 
     def stiffness(self, x):
+        """0: friction adds no stiffness (sticking is handled in :meth:`after_substep`)."""
         return 0.0
 
     def forces(self, x, f, net_force):
+        """Sliding friction against the velocity, or, at rest, the force that holds the body."""
         v = x[2 * self.body + 1]
         if abs(v) >= self.v_stick:
             self.stuck = False
@@ -169,6 +183,7 @@ class StickSlipFriction(Element):
             f[self.body] -= math.copysign(self._level(self.coulomb, other), other)
 
     def after_substep(self, x0, x1):
+        """Zero the velocity of a stuck body, and of one whose velocity changed sign."""
         i = 2 * self.body + 1
         if self.stuck or (x0[i] * x1[i] < 0.0 and abs(x0[i]) >= self.v_stick):
             x1[i] = 0.0
@@ -186,6 +201,7 @@ class AsymmetricViscous(Element):
         self.body, self.extra = body, asymmetry * b1
 
     def forces(self, x, f, net_force):
+        """The extra damping ``-a b1 |v|``."""
         # b1 (1 + a) v for v > 0 and b1 (1 - a) v for v < 0: the extra is a b1 |v|
         f[self.body] -= self.extra * abs(x[2 * self.body + 1])
 

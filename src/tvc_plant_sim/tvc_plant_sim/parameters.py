@@ -16,7 +16,6 @@ from tvc_common import paper
 from tvc_common.errors import InvalidParameter
 from tvc_common.params_file import PLANT_SECTION, load_params_file
 
-
 #: Rig structures (issue 2): the paper's two-mass rig and a rigid single-axis rig.
 RIGS = ("pendulum", "rigid")
 #: How the actuator meets the pendulum: experiments need all three.
@@ -131,7 +130,8 @@ class PlantParameters:
     # ---------------------------------------------------------------- derived values
     @property
     def k2(self) -> float:
-        """Gravity spring when enabled (``gravity_spring_rate``, or eq. (12) if that is 0), else 0."""
+        """Gravity spring when enabled (``gravity_spring_rate``, or eq. (12) if that is 0), else
+        0."""
         if not self.gravity_spring:
             return 0.0
         if self.gravity_spring_rate > 0:
@@ -145,6 +145,7 @@ class PlantParameters:
 
     @property
     def J_p(self) -> float:
+        """Pendulum inertia about its pivot, from eq. (8): J_p = m2 d1^2 [kg m^2]."""
         return self.m2 * self.d1**2
 
     def with_(self, **changes: Any) -> "PlantParameters":
@@ -165,8 +166,9 @@ class PlantParameters:
         nonneg = ("b1", "b2", "spring_rate", "spring_damping", "m_p", "d_cg", "load_mass",
                   "k_b", "gear_backlash", "mount_backlash", "coulomb_friction",
                   "static_friction", "stick_velocity", "gravity_spring_rate",
-                  "nonlinear_stiffness", "actuation_delay", "mode_frequency", "mode_damping", "current_noise", "load_noise",
-                  "position_noise", "sensor_delay", "hard_stop_damping")
+                  "nonlinear_stiffness", "actuation_delay", "mode_frequency", "mode_damping",
+                  "current_noise", "load_noise", "position_noise", "sensor_delay",
+                  "hard_stop_damping")
         for name in positive + nonneg:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or math.isnan(value):
@@ -200,12 +202,14 @@ class PlantParameters:
 
     # ---------------------------------------------------------------- mapping I/O
     def to_mapping(self) -> Dict[str, Any]:
+        """Every field by name, infinity as ``None``: the parameters file's section."""
         out = asdict(self)
         # YAML and ROS parameters have no infinity literal that every reader accepts.
         return {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in out.items()}
 
     @classmethod
-    def from_mapping(cls, values: Mapping[str, Any], where: str = "parameters") -> "PlantParameters":
+    def from_mapping(cls, values: Mapping[str, Any],
+                     where: str = "parameters") -> "PlantParameters":
         """Build from a mapping; unknown names and wrong types are one-line errors."""
         known = {f.name: f for f in fields(cls)}
         kwargs: Dict[str, Any] = {}
@@ -236,6 +240,7 @@ class PlantParameters:
 
 
 def plant_parameters_from_file(path: str) -> PlantParameters:
+    """The plant section of a parameters file (defaults for what it leaves out), validated."""
     sections = load_params_file(path)
     return PlantParameters.from_mapping(sections.get(PLANT_SECTION, {}), where=path)
 

@@ -69,6 +69,7 @@ class HammerPulse:
         return 2.0 * self.peak * self.duration / math.pi
 
     def force(self, t: float) -> float:
+        """Hammer force at time ``t`` [N] (0 outside the pulse)."""
         tau = t - self.t0
         if 0.0 <= tau <= self.duration:
             return self.peak * math.sin(math.pi * tau / self.duration)
@@ -104,6 +105,7 @@ class PlantSimulator:
 
     # ------------------------------------------------------------------ public
     def reset(self, state: Optional[np.ndarray] = None) -> Measurement:
+        """Back to t = 0 at ``state`` (default: rest), noise re-seeded; the sensors there."""
         s = self.structure
         self.x = np.zeros(s.n_states) if state is None else np.array(state, dtype=float)
         self.t = 0.0
@@ -122,7 +124,8 @@ class PlantSimulator:
         self.last = self._measure(0.0)
         return self.last
 
-    def strike(self, peak: float, duration: float = 2.0e-3, t0: Optional[float] = None) -> HammerPulse:
+    def strike(self, peak: float, duration: float = 2.0e-3,
+               t0: Optional[float] = None) -> HammerPulse:
         """Schedule an impulse-hammer blow (half sine of ``peak`` N) starting at ``t0``."""
         if not (math.isfinite(peak) and duration > 0):
             raise ValueError(f"hammer peak={peak!r}, duration={duration!r}: must be finite, > 0")
@@ -131,6 +134,7 @@ class PlantSimulator:
         return pulse
 
     def hammer_force(self, t: float) -> float:
+        """Sum of the scheduled hammer blows' forces at time ``t`` [N]."""
         return sum(h.force(t) for h in self._hammers)
 
     def step(self, voltage: float) -> Measurement:
@@ -187,6 +191,7 @@ class PlantSimulator:
         return force
 
     def true_signals(self) -> Dict[str, float]:
+        """The state without sensor effects: x1, v1, x_motor, I, Ft (and x2, v2) in SI."""
         s = self.structure
         x = self.x
         out = {"x1": x[2 * s.screw_body], "v1": x[2 * s.screw_body + 1],

@@ -34,6 +34,8 @@ from tvc_plant_sim.parameters import PlantParameters
 
 @dataclass
 class Body:
+    """A lumped mass [kg], with viscous damping [N s/m] and a spring [N/m] to ground."""
+
     name: str
     mass: float
     damping: float = 0.0        # viscous damping to ground
@@ -42,6 +44,8 @@ class Body:
 
 @dataclass
 class Connection:
+    """A spring [N/m] and damper [N s/m] between bodies ``a`` and ``b`` (indices)."""
+
     name: str
     a: int                      # body index
     b: int                      # body index
@@ -65,26 +69,32 @@ class Structure:
 
     @property
     def n_bodies(self) -> int:
+        """Number of bodies."""
         return len(self.bodies)
 
     @property
     def n_states(self) -> int:
+        """State size: position and velocity per body, then the motor current."""
         return 2 * self.n_bodies + 1
 
     @property
     def n_inputs(self) -> int:
+        """Input size: voltage, disturbance force at the actuator, one force per body."""
         return 2 + self.n_bodies
 
     @property
     def current_index(self) -> int:
+        """Index of the motor current in the state."""
         return 2 * self.n_bodies
 
     @staticmethod
     def pos(body: int) -> int:
+        """Index of ``body``'s position in the state."""
         return 2 * body
 
     @staticmethod
     def vel(body: int) -> int:
+        """Index of ``body``'s velocity in the state."""
         return 2 * body + 1
 
     def state_space(self) -> Tuple[np.ndarray, np.ndarray]:
@@ -165,4 +175,5 @@ def build_structure(p: PlantParameters) -> Structure:
 
 
 def body_index(structure: Structure) -> Dict[str, int]:
+    """Body name -> index."""
     return {b.name: i for i, b in enumerate(structure.bodies)}
