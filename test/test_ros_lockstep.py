@@ -14,6 +14,7 @@ import time
 import numpy as np
 import pytest
 
+from tvc_common.cdr import stamp_ns
 from tvc_common.params_file import (
     CONTROLLER_SECTION,
     PLANT_SECTION,
@@ -116,26 +117,37 @@ def test_perturbed_plant_fails_the_comparison(ros_env):
 @pytest.mark.slow
 def test_stray_voltages_and_topic_inputs_do_not_change_the_result(ros_env):
     """Profile and hammer blow sent over their topics; during the run the test publishes
-    duplicates of every answer, late voltages (an already-answered stamp, +500 V) and
-    off-grid stamps (-500 V). The plant must ignore them all: same result as in-process."""
+    duplicates of the controller's answers (their raw bytes: right stamp, right value) and,
+    for every fifth stamp k, a late voltage (k-1, already answered, +500 V) and an off-grid
+    one (k + T/2, -500 V). The plant must ignore them all: same result as in-process.
+
+    The test reads only the newest answer (a queue of one), so a loaded machine cannot make
+    it fall behind the run: it may see fewer answers, but it always knows how far the plant
+    is. The late and off-grid strays are a fixed set, each sent as soon as an answer at or
+    after its stamp is seen (several at once after a gap)."""
     from geometry_msgs.msg import Vector3Stamped
+    from rclpy.duration import Duration
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import String
 
     blow = HammerBlow(t=0.3, peak=800.0, duration=2.0e-3)
     ref, ctrl = _reference(hammer=[blow])
     period_ns = int(round(ctrl.period * 1e9))
+    n = len(ref.t)
+    targets = list(range(5, n, 5))                               # k = 5, 10, ..., 2400
     reliable = dict(history=HistoryPolicy.KEEP_LAST, depth=1000,
                     reliability=ReliabilityPolicy.RELIABLE)
     latched = QoSProfile(durability=DurabilityPolicy.TRANSIENT_LOCAL, **dict(reliable, depth=1))
     volatile = QoSProfile(durability=DurabilityPolicy.VOLATILE, **reliable)
+    newest = QoSProfile(durability=DurabilityPolicy.VOLATILE, **dict(reliable, depth=1))
 
     run = _run(ros_env, controller_parameters={"wait_for_profile": True})
     with ros_env.node_context() as t:
         pub_profile = t.node.create_publisher(String, "/tvc/profile", latched)
         pub_hammer = t.node.create_publisher(String, "/tvc/hammer_request", volatile)
         pub_v = t.node.create_publisher(Vector3Stamped, "/tvc/motor_voltage", volatile)
-        seen = set()
+        seen, mine = set(), set()
+        pending = list(reversed(targets))
         sent = {"dup": 0, "late": 0, "offgrid": 0}
 
         def send(stamp_ns, volts):
@@ -143,23 +155,25 @@ def test_stray_voltages_and_topic_inputs_do_not_change_the_result(ros_env):
             m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
             m.vector.x = volts
             pub_v.publish(m)
+            mine.add(stamp_ns)
 
-        def on_answer(m):
-            stamp = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-            if stamp % period_ns or stamp in seen:
+        def on_answer(raw):
+            stamp = stamp_ns(raw)
+            if stamp in mine or stamp in seen:
                 return                      # our own strays, or a re-sent answer
             seen.add(stamp)
-            send(stamp, m.vector.x)         # duplicate: right stamp, right value
+            pub_v.publish(raw)              # duplicate: the answer's own bytes
             sent["dup"] += 1
-            k = stamp // period_ns
-            if k >= 1 and k % 5 == 0:
-                # the controller answered k, so the plant already took k-1's voltage
-                send(stamp - period_ns, 500.0)
+            while pending and pending[-1] * period_ns <= stamp:
+                k = pending.pop()
+                # the controller answered k (or later), so the plant already took k-1's
+                send((k - 1) * period_ns, 500.0)
                 sent["late"] += 1
-                send(stamp + period_ns // 2, -500.0)
+                send(k * period_ns + period_ns // 2, -500.0)
                 sent["offgrid"] += 1
 
-        t.node.create_subscription(Vector3Stamped, "/tvc/motor_voltage", on_answer, volatile)
+        t.node.create_subscription(Vector3Stamped, "/tvc/motor_voltage", on_answer, newest,
+                                   raw=True)
         run.start()
         deadline = time.monotonic() + 60
         # matched by the plant (hammer) / controller (profile) and the recorder (both)
@@ -168,14 +182,18 @@ def test_stray_voltages_and_topic_inputs_do_not_change_the_result(ros_env):
             t.spin_for(0.05)
         pub_hammer.publish(String(data=json.dumps({"peak": blow.peak, "duration": blow.duration,
                                                    "t": blow.t})))
-        from rclpy.duration import Duration
         assert pub_hammer.wait_for_all_acked(Duration(seconds=10))
         pub_profile.publish(String(data=json.dumps(PROFILE)))
         while run.group.running("plant"):
             assert time.monotonic() < deadline + 40, "lockstep run hung"
             t.spin_for(0.05)
         result = run.wait()
-    assert sent["late"] > 50 and sent["offgrid"] > 50 and sent["dup"] > 1000, sent
+    # every late and off-grid stray up to 90 % of the run went out while the plant ran, and
+    # duplicates of at least one answer in twenty, in every quarter of the run
+    dup_k = np.array(sorted(seen)) // period_ns
+    assert not pending or pending[-1] > 0.9 * n, (sent, pending[-1])
+    assert sent["dup"] >= n // 20, sent
+    assert np.histogram(dup_k, bins=4, range=(0, n))[0].min() > 0, dup_k
     assert result.plant_stats["ignored_voltages"] >= sent["late"] + sent["offgrid"]
     diffs, rec = _differences(result.bag, ref, ctrl.period)
     assert diffs["actuator_position"] < TOL_X1, diffs

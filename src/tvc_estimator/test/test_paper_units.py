@@ -1,5 +1,6 @@
 """The one table of the paper's values: conversions, misprint corrections, derived checks."""
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -48,10 +49,30 @@ def test_misprint_corrections_are_consistent():
     assert paper.si("k_t") == pytest.approx(paper.si("k_b"), rel=0.01)
 
 
-def test_negative_control_uncorrected_misprint_fails_the_check():
-    # the printed L = 3.1e4 H would put the PI zero nowhere near R/L
-    assert not math.isclose(paper.si("k_ii") / paper.si("k_pi"), paper.si("R") / 3.1e4,
-                            rel_tol=0.1)
+def _printed_number(text):
+    """The number at the start of a table entry's ``printed`` text, as printed; None if it
+    does not read as one (``3.58.14``)."""
+    m = re.match(r"^(\d+(?:\.\d+)?)(?: x 10\^(-?\d+))?(?=\s)", text)
+    if m is None:
+        return None
+    return float(m.group(1)) * 10.0 ** int(m.group(2) or 0)
+
+
+def test_the_table_changes_no_printed_value_but_the_misprints():
+    for p in paper.PAPER_TABLE.values():
+        printed = _printed_number(p.printed)
+        if "(misprint)" not in p.printed:
+            assert printed == p.paper_value, (p.symbol, p.printed, p.paper_value)
+    assert _printed_number(paper.PAPER_TABLE["k_ii"].printed) is None
+    assert _printed_number(paper.PAPER_TABLE["L"].printed) == 3.1e4
+
+
+def test_negative_control_the_printed_inductance_fails_both_checks():
+    """L as the table records it printed (3.1e4 H) fails the checks its correction passes."""
+    L_printed = _printed_number(paper.PAPER_TABLE["L"].printed)
+    assert not math.isclose(paper.si("k_ii") / paper.si("k_pi"), paper.si("R") / L_printed,
+                            rel_tol=1e-3)
+    assert not math.isclose(paper.si("k_pi") / (2 * math.pi * L_printed), 150.0, rel_tol=0.01)
 
 
 def test_design_data_equations():

@@ -38,10 +38,26 @@ def test_eq15_roots_are_the_eigenvalues(case):
     np.testing.assert_allclose(roots, mechanical_eigenvalues(*case), rtol=1e-9)
 
 
-def test_eq15_negative_control_perturbed_spring_fails():
-    m1, m2, b1, b2, k = CASES["paper"]
-    roots = np.sort_complex(np.roots(characteristic_polynomial(m1, m2, b1, b2, 1.05 * k)))
-    assert not np.allclose(roots, mechanical_eigenvalues(m1, m2, b1, b2, k), rtol=1e-3)
+#: plausible slips in writing eq. (15)'s coefficients out: each must fail the comparison above
+WRONG_CUBICS = {
+    "no-b1b2-term": lambda m1, m2, b1, b2, k: [
+        1.0, (m1 * b2 + m2 * b1) / (m1 * m2), (m1 + m2) * k / (m1 * m2),
+        k * (b1 + b2) / (m1 * m2)],
+    "dampers-swapped": lambda m1, m2, b1, b2, k: [
+        1.0, (m1 * b1 + m2 * b2) / (m1 * m2), ((m1 + m2) * k + b1 * b2) / (m1 * m2),
+        k * (b1 + b2) / (m1 * m2)],
+    "spring-on-m1-only": lambda m1, m2, b1, b2, k: [
+        1.0, (m1 * b2 + m2 * b1) / (m1 * m2), (m1 * k + b1 * b2) / (m1 * m2),
+        k * (b1 + b2) / (m1 * m2)],
+}
+
+
+@pytest.mark.parametrize("wrong", WRONG_CUBICS.values(), ids=WRONG_CUBICS.keys())
+def test_eq15_negative_control_a_miswritten_cubic_fails_the_same_comparison(wrong):
+    """The eigenvalue oracle at the same tolerance tells eq. (15) from its near misses."""
+    case = CASES["paper"]
+    roots = np.sort_complex(np.roots(wrong(*case)))
+    assert not np.allclose(roots, mechanical_eigenvalues(*case), rtol=1e-9, atol=0)
 
 
 def test_resonance_factorisation_reproduces_the_cubic():
@@ -75,20 +91,34 @@ def test_state_space_matches_transfer_function_by_hand():
     np.testing.assert_allclose(H, num / den, rtol=1e-9)
 
 
+X0 = np.array([1e-3, 0.0, 0.5e-3, 0.0, 1.0])
+U = np.array([10.0, 50.0])
+ZOH_TOL = dict(rtol=1e-7, atol=1e-12)
+
+
+def _continuous_step(lp, h):
+    """The state after ``h`` s of constant input, integrated to 1e-12 (independent truth)."""
+    sol = solve_ivp(lambda t, x: lp.A @ x + lp.B @ U, (0, h), X0, rtol=1e-12, atol=1e-15,
+                    method="DOP853")
+    return sol.y[:, -1]
+
+
 @pytest.mark.parametrize("h", [2.5e-4, 1e-3], ids=["4kHz", "1kHz"])
 def test_zoh_discretisation_matches_the_continuous_solution(h):
-    """Exact ZOH: one big step equals many small Euler-free matrix-exponential steps."""
+    """Exact ZOH: one step of (Ad, Bd) is the continuous solution over the period."""
     lp = linear_plant(P)
     Ad, Bd = zoh_discretise(lp.A, lp.B, h)
-    x0 = np.array([1e-3, 0.0, 0.5e-3, 0.0, 1.0])
-    u = np.array([10.0, 50.0])
-    sol = solve_ivp(lambda t, x: lp.A @ x + lp.B @ u, (0, h), x0, rtol=1e-12, atol=1e-15,
-                    method="DOP853")
-    np.testing.assert_allclose(Ad @ x0 + Bd @ u, sol.y[:, -1], rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(Ad @ X0 + Bd @ U, _continuous_step(lp, h), **ZOH_TOL)
 
 
-def test_negative_control_discretisation_with_wrong_step_fails():
+@pytest.mark.parametrize("wrong", ["forward-euler", "step-4%-long"])
+def test_negative_control_an_inexact_discretisation_fails_the_same_comparison(wrong):
+    """The comparison above at its tolerance rejects a first-order (Euler) map and an exact
+    map of a step 4 % too long."""
     lp = linear_plant(P)
-    Ad, Bd = zoh_discretise(lp.A, lp.B, 2.5e-4)
-    Ad2, Bd2 = zoh_discretise(lp.A, lp.B, 2.6e-4)
-    assert not np.allclose(Ad, Ad2, rtol=1e-6)
+    h = 2.5e-4
+    if wrong == "forward-euler":
+        Ad, Bd = np.eye(len(X0)) + lp.A * h, lp.B * h
+    else:
+        Ad, Bd = zoh_discretise(lp.A, lp.B, 1.04 * h)
+    assert not np.allclose(Ad @ X0 + Bd @ U, _continuous_step(lp, h), **ZOH_TOL)

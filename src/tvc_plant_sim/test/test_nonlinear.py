@@ -143,11 +143,25 @@ def test_detached_pendulum_swings_at_its_gravity_frequency():
     assert period == pytest.approx(2 * math.pi / math.sqrt(p.k2 / p.m2), rel=0.01)
 
 
+def _pushed_at_20_volts(p, steps=10000):
+    """Actuator positions under a steady 20 V push (~38 mm/s free: at the 60 mm stop by
+    ~1.6 s), one per period for 2.5 s."""
+    sim = PlantSimulator(p, T)
+    return np.array([sim.step(20.0).actuator_position for _ in range(steps)])
+
+
 def test_end_stop_holds_the_nut():
-    sim = PlantSimulator(P.with_(attachment="detached"), T)
-    for _ in range(40000):
-        m = sim.step(20.0)
-    assert P.hard_stop < m.actuator_position < P.hard_stop + 2e-3
+    x = _pushed_at_20_volts(P.with_(attachment="detached"))
+    arrived = int(np.argmax(x > P.hard_stop))
+    assert 0 < arrived < 0.8 * len(x)                  # held for the last 0.5 s at least
+    held = x[arrived:]
+    assert np.all((P.hard_stop < held) & (held < P.hard_stop + 2e-3)), \
+        (held.min(), held.max())
+
+
+def test_negative_control_without_the_end_stop_the_nut_runs_past_it():
+    x = _pushed_at_20_volts(P.with_(attachment="detached", hard_stop=math.inf))
+    assert x[-1] > P.hard_stop + 2e-3
 
 
 SENSOR_CASES = {"current-noise": dict(current_noise=0.15), "load-noise": dict(load_noise=40.0)}
