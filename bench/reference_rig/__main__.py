@@ -67,7 +67,8 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     ap.add_argument("--substeps", type=int, default=None,
                     help=f"RK4 steps per control period (>= {MIN_SUBSTEPS}; default 10, "
                          "20 with the digital current loop)")
-    ap.add_argument("--only", action="append", help="only recordings whose name starts so")
+    ap.add_argument("--only", action="append", metavar="NAME",
+                    help="only this recording or experiment (repeatable)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.null and args.effect:

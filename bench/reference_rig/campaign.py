@@ -247,7 +247,8 @@ def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[f
     """Simulate a campaign; ``effect=None`` is a null rig (no hidden effect).
 
     ``magnitude`` None draws it log-uniformly in the effect's range. ``only`` keeps the
-    recordings whose names start with one of its entries.
+    recordings it names (by recording name or experiment name). The draws do not depend on
+    ``only``: a recording is the same whether simulated alone or in its campaign.
     """
     if names not in ("foreign", "suite"):
         raise ValueError("names must be 'foreign' or 'suite'")
@@ -272,7 +273,7 @@ def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[f
     plans = campaign_plan(gains, build)
     recordings, runs, rec_labels = [], {}, {}
     for plan, rs in zip(plans, rec_seeds):
-        if only and not any(plan.name.startswith(o) for o in only):
+        if only and plan.name not in only and plan.experiment not in only:
             continue
         t0 = time.perf_counter()
         run, samples = run_recording(plan, rig, gains, build, spec, truth, rs, substeps)

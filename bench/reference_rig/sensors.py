@@ -78,7 +78,19 @@ class SensorSpec:
 
     @property
     def resolver_lsb(self) -> float:
+        """Resolver step as nut travel [m]; 0 (ideal) when ``resolver_bits`` is 0."""
+        if not self.resolver_bits:
+            return 0.0
         return self.screw_lead / (1 << int(self.resolver_bits))
+
+    @classmethod
+    def ideal(cls, **changes) -> "SensorSpec":
+        """No noise, no quantisation, no logged offset (tests)."""
+        exact = Channel(noise=0.0, lsb=0.0)
+        base = dict(resolver_bits=0, resolver_noise_lsb=0.0, current=exact, load=exact,
+                    pot=exact, hammer=exact, voltage=exact, current_log_offset_max=0.0)
+        base.update(changes)
+        return cls(**base)
 
     def rate(self, topic: str) -> float:
         return float(self.topic_rates.get(topic, self.log_rate))
