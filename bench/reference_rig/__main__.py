@@ -69,6 +69,8 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
                          "20 with the digital current loop)")
     ap.add_argument("--only", action="append", metavar="NAME",
                     help="only this recording or experiment (repeatable)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="worker processes for the recordings (default 1; same data)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.null and args.effect:
@@ -133,7 +135,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         result = make_campaign(args.seed, effect, args.magnitude, spread=args.spread,
                                names=args.names, build=build, spec=spec, substeps=substeps,
-                               only=args.only, progress=progress)
+                               only=args.only, progress=progress, jobs=args.jobs)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -212,7 +213,7 @@ class CampaignResult:
 
     recordings: List[Tuple[str, Dict[str, np.ndarray], Dict[str, Any]]]
     labels: Dict[str, Any]
-    runs: Dict[str, Any]          # name -> LoopRun (loop-rate truth; not written)
+    runs: Dict[str, Any]          # name -> LoopRun (loop-rate truth; not written; jobs=1 only)
 
 
 def run_recording(plan: RecordingPlan, rig: RigParameters, gains: Gains, build: ControllerBuild,
@@ -238,17 +239,27 @@ def run_recording(plan: RecordingPlan, rig: RigParameters, gains: Gains, build: 
     return run, samples
 
 
+def _record(plan: RecordingPlan, rig: RigParameters, gains: Gains, build: ControllerBuild,
+            spec: SensorSpec, truth: SensorTruth, seed_seq: np.random.SeedSequence,
+            substeps: int):
+    """:func:`run_recording` in a worker process: (samples, peak voltage, CPU-wall s)."""
+    t0 = time.perf_counter()
+    run, samples = run_recording(plan, rig, gains, build, spec, truth, seed_seq, substeps)
+    return samples, float(np.max(np.abs(run.voltage))), time.perf_counter() - t0
+
+
 def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[float] = None,
                   *, spread: float = LINEAR_SPREAD, names: str = "foreign",
                   build: ControllerBuild = ControllerBuild(), spec: SensorSpec = SensorSpec(),
                   gains: Gains = Gains(), substeps: int = MIN_SUBSTEPS,
-                  only: Optional[Sequence[str]] = None, progress: Optional[Callable] = None
-                  ) -> CampaignResult:
+                  only: Optional[Sequence[str]] = None, progress: Optional[Callable] = None,
+                  jobs: int = 1) -> CampaignResult:
     """Simulate a campaign; ``effect=None`` is a null rig (no hidden effect).
 
     ``magnitude`` None draws it log-uniformly in the effect's range. ``only`` keeps the
     recordings it names (by recording name or experiment name). The draws do not depend on
-    ``only``: a recording is the same whether simulated alone or in its campaign.
+    ``only`` or ``jobs``: a recording is the same whether simulated alone or in its campaign,
+    in this process or in one of ``jobs`` worker processes.
     """
     if names not in ("foreign", "suite"):
         raise ValueError("names must be 'foreign' or 'suite'")
@@ -270,23 +281,31 @@ def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[f
         effects.append({"name": eff.name, "where": eff.where, "magnitude": float(magnitude),
                         "magnitude_name": eff.magnitude_name, "unit": eff.unit,
                         "parameters": params})
-    plans = campaign_plan(gains, build)
+    plans = [(plan, rs) for plan, rs in zip(campaign_plan(gains, build), rec_seeds)
+             if not only or plan.name in only or plan.experiment in only]
     recordings, runs, rec_labels = [], {}, {}
-    for plan, rs in zip(plans, rec_seeds):
-        if only and plan.name not in only and plan.experiment not in only:
-            continue
-        t0 = time.perf_counter()
-        run, samples = run_recording(plan, rig, gains, build, spec, truth, rs, substeps)
-        desc = plan.describe(build, spec, names)
-        recordings.append((plan.name, samples, desc))
-        runs[plan.name] = run
+
+    def keep(plan, samples, peak, wall):
+        recordings.append((plan.name, samples, plan.describe(build, spec, names)))
         rec_labels[plan.name] = {"experiment": plan.experiment,
                                  "suite_experiment": SUITE_NAMES[plan.experiment],
                                  "attachment": plan.attachment, "dff": plan.dff,
-                                 "duration": plan.duration,
-                                 "peak_voltage": float(np.max(np.abs(run.voltage)))}
+                                 "duration": plan.duration, "peak_voltage": peak}
         if progress:
-            progress(plan, samples, time.perf_counter() - t0)
+            progress(plan, samples, wall)
+
+    if jobs > 1:
+        with ProcessPoolExecutor(max_workers=int(jobs)) as pool:
+            futures = [pool.submit(_record, plan, rig, gains, build, spec, truth, rs, substeps)
+                       for plan, rs in plans]
+            for (plan, _), fut in zip(plans, futures):
+                keep(plan, *fut.result())
+    else:
+        for plan, rs in plans:
+            t0 = time.perf_counter()
+            run, samples = run_recording(plan, rig, gains, build, spec, truth, rs, substeps)
+            runs[plan.name] = run
+            keep(plan, samples, float(np.max(np.abs(run.voltage))), time.perf_counter() - t0)
     nominal = RigParameters()
     labels = {
         "seed": int(seed), "source": "bench.reference_rig", "names": names,

@@ -179,6 +179,27 @@ class AnalogCurrentLoop:
             return 0.0
         return r
 
+    def closed_around(self, plant_rhs, i_current: int, i_integrator: int):
+        """The plant's right-hand side ``(t, w, V, F_d)`` with this loop closed around it:
+        ``(t, w, I_c, F_d) -> w'``, the loop's integrator appended to the plant's state.
+
+        :meth:`voltage` and :meth:`integrator_rate` written out inline: this is called four
+        times per RK4 step.
+        """
+        k_pi, k_ii, rail = self.k_pi, self.k_ii, self.rail
+
+        def rhs(t: float, w, ic: float, fd: float):
+            e = ic - w[i_current]
+            xi = w[i_integrator]
+            d = plant_rhs(t, w, k_pi * e + xi, fd)
+            r = k_ii * e
+            if (xi >= rail and r > 0.0) or (xi <= -rail and r < 0.0):
+                r = 0.0
+            d.append(r)
+            return d
+
+        return rhs
+
 
 class DigitalCurrentLoop:
     """The PI current loop as a digital controller at ``current_loop_rate``; V held between."""

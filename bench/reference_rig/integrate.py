@@ -59,6 +59,39 @@ def rk4_matrix(A: np.ndarray, B: np.ndarray, h: float) -> np.ndarray:
     return R
 
 
+def rk4_powers(g: Callable, n_state: int, h: float, n: int) -> List[np.ndarray]:
+    """``[R^0, R^1, ..., R^n]``: RK4 step matrices on ``[w; held input; F_d]`` of the linear
+    right-hand side ``g(t, w, held, F_d)``, its ``A`` and ``B`` read off ``g`` column by
+    column (exact up to rounding for a linear ``g``)."""
+    zero = [0.0] * n_state
+    A = np.column_stack([g(0.0, [1.0 if i == j else 0.0 for i in range(n_state)], 0.0, 0.0)
+                         for j in range(n_state)])
+    B = np.column_stack([g(0.0, zero, 1.0, 0.0), g(0.0, zero, 0.0, 1.0)])
+    R1 = rk4_matrix(A, B, h)
+    powers = [np.eye(n_state + 2), R1]
+    for _ in range(n - 1):
+        powers.append(powers[-1] @ R1)
+    return powers
+
+
+def _advance(w: List[float], t0: float, h: float, n: int, stops: Sequence[int], f: Callable,
+             powers: Optional[List[np.ndarray]], held: float, snaps: Dict[int, List[float]],
+             snap_base: int) -> List[float]:
+    """``n`` RK4 steps from ``t0`` with the input held, by the matrices when ``powers`` is
+    given, else by :func:`rk4`; the state after ``stop`` steps kept as
+    ``snaps[snap_base + stop]`` for each of ``stops``."""
+    done = 0
+    for stop in list(stops) + [n]:
+        if powers is not None:
+            w = list((powers[stop - done] @ np.array(w + [held, 0.0]))[:-2])
+        else:
+            w = rk4(f, t0 + done * h, w, h, stop - done)
+        done = stop
+        if stop < n:
+            snaps[snap_base + stop] = list(w)
+    return w
+
+
 @dataclass
 class LoopRun:
     """One closed-loop run at the loop rate, plus states at requested sub-instants."""
@@ -78,7 +111,7 @@ class LoopRun:
     voltage: np.ndarray                 # applied voltage just after t_k [V]
     digital_voltage: Optional[np.ndarray]   # digital current loop: held V per update
     snapshots: Dict[int, List[float]] = field(default_factory=dict)   # substep -> state
-    fast_periods: int = 0
+    fast_intervals: int = 0
 
     @property
     def h(self) -> float:
@@ -111,6 +144,11 @@ def simulate(model: RigModel, gains: Gains, build: ControllerBuild, command, dur
     ``snapshot_substeps`` are global substep indices (multiples of h) where the state is
     kept besides the loop instants (for a logger off the loop's grid). ``fast=False`` forces
     the generic RK4 path everywhere (tests).
+
+    Each period: read the sensors at t_k, run the position loop (and DFF), then integrate to
+    t_k + T, the digital current loop updating at its own instants in between. This function
+    is longer than most on purpose: that order of events is the sampled-data loop, and it
+    reads top to bottom in one place.
     """
     build = build.validate()
     if substeps < MIN_SUBSTEPS:
@@ -137,36 +175,21 @@ def simulate(model: RigModel, gains: Gains, build: ControllerBuild, command, dur
     d_over = p.d2 / p.d1
     held = [0.0]    # I_c (analog) or V (digital), held over an interval
 
-    def fd(t: float) -> float:
-        return hammer_force(blows, t) * d_over if blows else 0.0
+    # (t, w, held input, F_d) -> w': the held input is I_c (analog loop) or V (digital)
+    g = aloop.closed_around(rhs, iI, n_plant) if analog else rhs
 
-    if analog:
-        def g(t, w, ic, fdv):
-            cur, xi = w[iI], w[n_plant]
-            d = rhs(t, w, aloop.voltage(ic, cur, xi), fdv)
-            d.append(aloop.integrator_rate(ic, cur, xi))
-            return d
+    if blows:
+        def f(t, w):
+            return g(t, w, held[0], hammer_force(blows, t) * d_over)
     else:
-        def g(t, w, v, fdv):
-            return rhs(t, w, v, fdv)
-
-    def f(t, w):
-        return g(t, w, held[0], fd(t))
+        def f(t, w):
+            return g(t, w, held[0], 0.0)
 
     linear = fast and model.is_linear
-    if linear:
-        # linear away from the rail clamp: read A, B off the same right-hand side (each
-        # column exact up to rounding)
-        nw = n_plant + (1 if analog else 0)
-        zero = [0.0] * nw
-        A = np.column_stack([g(0.0, [1.0 if i == j else 0.0 for i in range(nw)], 0.0, 0.0)
-                             for j in range(nw)])
-        B = np.column_stack([g(0.0, zero, 1.0, 0.0), g(0.0, zero, 0.0, 1.0)])
-        R1 = rk4_matrix(A, B, h)
-        powers = [np.eye(nw + 2), R1]
-        for _ in range(sub_per_hold - 1):
-            powers.append(powers[-1] @ R1)
-        rail = 0.5 * build.integrator_rail
+    nw = n_plant + (1 if analog else 0)
+    # linear away from the integrator's rail clamp (half the rail: far from reach in a period)
+    powers = rk4_powers(g, nw, h, sub_per_hold) if linear else None
+    rail = 0.5 * build.integrator_rail
 
     w = model.initial_state(initial_x2) + ([0.0] if analog else [])
     snaps: Dict[int, List[float]] = {}
@@ -180,7 +203,7 @@ def simulate(model: RigModel, gains: Gains, build: ControllerBuild, command, dur
     ic_l, dff_l, sp_l, cmd_l, v_l = [], [], [], [], []
     dv_l: List[float] = []
     hold_gain = float(getattr(command, "hold_gain", 0.0))
-    fast_periods = 0
+    fast_intervals = 0
     for k in range(n_loop):
         t = k * T
         states[k] = w
@@ -215,20 +238,9 @@ def simulate(model: RigModel, gains: Gains, build: ControllerBuild, command, dur
             base = j * sub_per_hold
             stops = [o - base for o in offsets if base < o < base + sub_per_hold]
             use_fast = linear and quiet and (not analog or abs(w[n_plant]) < rail)
-            done = 0
-            for stop in stops + [sub_per_hold]:
-                nstep = stop - done
-                t0 = t + (base + done) * h
-                if use_fast:
-                    u = np.array(w + [held[0], 0.0])
-                    w = list((powers[nstep] @ u)[:-2])
-                else:
-                    w = rk4(f, t0, w, h, nstep)
-                done = stop
-                if stop < sub_per_hold:
-                    snaps[k * substeps + base + stop] = list(w)
-            if use_fast:
-                fast_periods += 1
+            w = _advance(w, t + base * h, h, sub_per_hold, stops, f,
+                         powers if use_fast else None, held[0], snaps, k * substeps + base)
+            fast_intervals += use_fast
     digital = None if analog else np.asarray(dv_l)
     return LoopRun(model=model, gains=gains, build=build, period=T, substeps=substeps,
                    t=np.arange(n_loop) * T, states=states,
@@ -240,4 +252,4 @@ def simulate(model: RigModel, gains: Gains, build: ControllerBuild, command, dur
                    current_command=np.asarray(ic_l), dff_term=np.asarray(dff_l),
                    setpoint=np.asarray(sp_l), command=np.asarray(cmd_l),
                    voltage=np.asarray(v_l), digital_voltage=digital, snapshots=snaps,
-                   fast_periods=fast_periods)
+                   fast_intervals=fast_intervals)

@@ -28,7 +28,7 @@ from typing import Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
-from .commands import Blow, hammer_force
+from .commands import Blow
 
 #: The contract's per-sample topics a logger writes, and the signals on each.
 LOGGED_TOPICS: Dict[str, tuple] = {
@@ -178,6 +178,24 @@ class LogPlan:
         return np.unique(np.concatenate(list(self.substep_of.values())))
 
 
+def _quantise_array(x: np.ndarray, lsb: float) -> np.ndarray:
+    return lsb * np.floor(x / lsb + 0.5) if lsb > 0.0 else x
+
+
+def _read_array(ch: Channel, values: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return _quantise_array(values + ch.noise * rng.standard_normal(values.size), ch.lsb)
+
+
+def hammer_force_array(blows: Sequence[Blow], t: np.ndarray) -> np.ndarray:
+    """:func:`.commands.hammer_force` at every time of ``t``."""
+    f = np.zeros_like(t)
+    for b in blows:
+        s = t - b.t
+        on = (s > 0.0) & (s < b.width)
+        f[on] += b.peak * np.sin(np.pi * s[on] / b.width)
+    return f
+
+
 def log_run(run, plan: LogPlan, spec: SensorSpec, truth: SensorTruth, blows: Sequence[Blow],
             mode: str, dff_on: bool, rng: np.random.Generator) -> Dict[str, np.ndarray]:
     """What the logger wrote: ``write_bag``'s samples (``t`` and signals, NaN = not sampled).
@@ -187,50 +205,51 @@ def log_run(run, plan: LogPlan, spec: SensorSpec, truth: SensorTruth, blows: Seq
     m = plan.substeps
     union = plan.union()
     t = union * plan.h_ns * 1e-9
-    pos = {int(s): i for i, s in enumerate(union)}
     out = {name: np.full(union.size, np.nan)
            for names in LOGGED_TOPICS.values() for name in names}
     model = run.model
     ix = model.index
     lsb = spec.resolver_lsb
-    readings = run.readings
+    rd = run.readings
+
+    def fresh(name: str, state) -> float:
+        """A reading off the loop's grid, from the state at that sub-step."""
+        if name == "actuator_position":
+            x1 = state[ix["x1"]] + spec.resolver_noise_lsb * lsb * rng.standard_normal()
+            return quantise(x1, lsb)
+        if name == "pendulum_position":
+            return spec.pot.read(state[ix["x2"]], rng.standard_normal())
+        if name == "load_force":
+            return spec.load.read(model.load_force(state) + truth.force_offset,
+                                  rng.standard_normal())
+        return spec.current.read(state[ix["I"]], rng.standard_normal())
+
     for topic, subs in plan.substep_of.items():
-        for s in subs:
-            s = int(s)
-            i = pos[s]
-            k, on_grid = divmod(s, m)
-            on_grid = on_grid == 0
-            state = None if on_grid else run.snapshots[s]
-            tau = s * plan.h_ns * 1e-9
-            if topic == "/tvc/resolver":
-                if on_grid:
-                    out["actuator_position"][i] = readings["actuator_position"][k]
-                else:
-                    x1 = state[ix["x1"]] + spec.resolver_noise_lsb * lsb * rng.standard_normal()
-                    out["actuator_position"][i] = quantise(x1, lsb)
-                out["actuator_velocity"][i] = readings["actuator_velocity"][k]
-            elif topic == "/tvc/string_pot":
-                out["pendulum_position"][i] = (readings["pendulum_position"][k] if on_grid
-                                               else spec.pot.read(state[ix["x2"]],
-                                                                  rng.standard_normal()))
-            elif topic == "/tvc/load_cell":
-                out["load_force"][i] = (readings["load_force"][k] if on_grid else spec.load.read(
-                    model.load_force(state) + truth.force_offset, rng.standard_normal()))
-            elif topic == "/tvc/motor_current":
-                cur = (readings["motor_current"][k] if on_grid
-                       else spec.current.read(state[ix["I"]], rng.standard_normal()))
-                out["motor_current"][i] = cur + truth.current_log_offset
-            elif topic == "/tvc/hammer":
-                out["hammer_force"][i] = spec.hammer.read(hammer_force(blows, tau),
-                                                          rng.standard_normal())
-            elif topic == "/tvc/motor_voltage":
-                v = float(run.voltage[k]) if on_grid else run.voltage_at(s, state)
-                out["motor_voltage"][i] = spec.voltage.read(v, rng.standard_normal())
-            elif topic == "/tvc/position_command":
-                out["position_command"][i] = run.setpoint[k]
-            elif topic == "/tvc/current_command":
-                out["current_command"][i] = run.current_command[k]
-                out["dff_term"][i] = run.dff_term[k]
+        i = np.searchsorted(union, subs)
+        k = subs // m
+        grid = subs % m == 0
+        off = [(int(ii), int(ss)) for ii, ss, g in zip(i, subs, grid) if not g]
+        for name in LOGGED_TOPICS[topic]:
+            if name in ("actuator_position", "pendulum_position", "load_force",
+                        "motor_current"):
+                out[name][i[grid]] = rd[name][k[grid]]
+                for ii, ss in off:
+                    out[name][ii] = fresh(name, run.snapshots[ss])
+                if name == "motor_current":
+                    out[name][i] += truth.current_log_offset
+            elif name == "actuator_velocity":
+                out[name][i] = rd[name][k]          # the converter's latest word
+            elif name == "hammer_force":
+                out[name][i] = _read_array(spec.hammer, hammer_force_array(blows, t[i]), rng)
+            elif name == "motor_voltage":
+                v = run.voltage[k].astype(float)
+                for j, (ii, ss) in enumerate(zip(i, subs)):
+                    if not grid[j]:
+                        v[j] = run.voltage_at(int(ss), run.snapshots[int(ss)])
+                out[name][i] = _read_array(spec.voltage, v, rng)
+            else:
+                out[name][i] = {"position_command": run.setpoint, "current_command":
+                                run.current_command, "dff_term": run.dff_term}[name][k]
     out["t"] = t
     out["controller_mode"] = np.array([mode] * union.size)
     out["dff_enabled"] = np.full(union.size, bool(dff_on))

@@ -167,7 +167,7 @@ def test_linear_fast_path_is_the_same_rk4():
         build = ControllerBuild(current_loop=cl)
         fast = _closed_loop(build=build, substeps=sub, duration=0.1)
         slow = _closed_loop(build=build, substeps=sub, duration=0.1, fast=False)
-        assert fast.fast_periods > 0 and slow.fast_periods == 0
+        assert fast.fast_intervals > 0 and slow.fast_intervals == 0
         scale = np.abs(slow.states).max(axis=0) + 1e-12
         assert np.max(np.abs(fast.states - slow.states) / scale) < 1e-9
 
