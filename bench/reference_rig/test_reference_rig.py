@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import json
 import math
 import os
 
@@ -14,6 +15,7 @@ from scipy.optimize import curve_fit
 from tvc_estimator.recording.bag import read_bag, write_bag
 from tvc_estimator.recording.reader import load_recording
 
+from .__main__ import main as rig_main
 from .campaign import RecordingPlan, make_campaign, run_recording
 from .commands import Blow, LogChirp, Step
 from .controller import ControllerBuild, Gains
@@ -335,3 +337,19 @@ def test_package_does_not_import_the_suites_model():
                     assert mod.startswith(allowed), f"{fname} imports {mod}"
                     if fname != "test_reference_rig.py" and mod.startswith("tvc_estimator"):
                         assert fname == "__main__.py" and mod.endswith(".bag"), (fname, mod)
+
+
+def test_command_line_writes_bags_and_keeps_the_labels_apart(tmp_path, capsys):
+    out = tmp_path / "camp"
+    assert rig_main(["--out", str(out), "--seed", "3", "--effect", "force_offset",
+                     "--magnitude", "50", "--only", "step", "--quiet"]) == 0
+    assert sorted(os.listdir(out)) == ["rig.json", "step"]
+    labels = json.loads((tmp_path / "camp_labels" / "labels.json").read_text())
+    assert labels["effects"][0]["name"] == "force_offset"
+    assert abs(labels["effects"][0]["parameters"]["offset_N"]) == 50.0
+    tr = load_recording(str(out / "step"))
+    assert tr.description["experiment"] == "step"
+    assert "offset" not in json.dumps(tr.description)
+    assert rig_main(["--out", str(tmp_path / "x"), "--seed", "1", "--null",
+                     "--labels", str(tmp_path / "x" / "lab")]) == 2
+    assert "must not be inside" in capsys.readouterr().err
