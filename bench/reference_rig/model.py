@@ -182,6 +182,11 @@ class RigModel:
 
     # ------------------------------------------------------------------ the ODEs
     def _build_rhs(self):
+        """The ODEs as one closure over plain floats (see the class docstring).
+
+        Longer than most functions on purpose: every force of Fig. 3-5 is written out in the
+        one function the integrator calls four times per RK4 step, without calls between.
+        """
         p, ix = self.params, self.index
         attached = self.attachment != "detached"
         braced = self.attachment == "braced"
