@@ -8,6 +8,7 @@ import pytest
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.apps.diagnose import main
 from tvc_estimator.diagnosis.report import diagnose
+from tvc_plant_sim.parameters import plant_parameters_from_file
 
 PLANT, CTRL = G.model_parameters()
 CONTRACT_EFFECT_KEYS = {"name", "where", "parameters", "evidence"}
@@ -101,8 +102,6 @@ def test_cli_writes_the_contract_and_the_fitted_parameters(tmp_path, mount_case)
     _check_contract(out)
     assert os.path.exists(tmp_path / "out" / "params_fitted.yaml")
     assert any(f.endswith(".png") for f in os.listdir(tmp_path / "out"))
-    from tvc_plant_sim.parameters import plant_parameters_from_file
-
     fitted = plant_parameters_from_file(str(tmp_path / "out" / "params_fitted.yaml"))
     if out["effects"]:
         assert fitted.mount_backlash > 0

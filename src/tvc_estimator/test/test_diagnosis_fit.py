@@ -1,13 +1,13 @@
 """Candidate effects against the relations they change: each is at the noise level only
 with the right parameter, and the fit recovers it (with an interval that holds it)."""
-import numpy as np
 import pytest
 
 from tvc_controller.profiles import Profile
 from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.diagnosis import generator as G
-from tvc_estimator.diagnosis import residuals as R
-from tvc_estimator.diagnosis.fit import Context, fit
+from tvc_estimator.diagnosis.context import Context
+from tvc_estimator.diagnosis.fit import fit
+from tvc_estimator.diagnosis.prepared import prepare
 from tvc_estimator.diagnosis.library import CANDIDATES, candidate, contract_parameters
 from tvc_estimator.diagnosis.select import compare, passes
 
@@ -28,7 +28,7 @@ def _recordings(rig_changes, names=("sweep", "hammer")):
 
 
 def _ctx(recs):
-    return Context([R.prepare(tr, PLANT, n) for n, tr in recs], PLANT, CTRL)
+    return Context([prepare(tr, PLANT, n) for n, tr in recs], PLANT, CTRL)
 
 
 def test_library_names_are_the_contracts():

@@ -13,13 +13,22 @@ import math
 
 import numpy as np
 import pytest
+from scipy.signal import chirp, lfilter
 
 from tvc_controller.profiles import Profile
 from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.diagnosis import generator as G
-from tvc_estimator.diagnosis import residuals as R
+from tvc_estimator.diagnosis.context import resolver_step
+from tvc_estimator.diagnosis.fit_gate import GATE_GAIN, GATE_WORSEN, gate_passes
+from tvc_estimator.diagnosis.intervals import width_systematic
+from tvc_estimator.diagnosis.prepared import READ_OPTIONS, prepare
+from tvc_estimator.diagnosis.relations.pendulum import (PENDULUM_BAND, mode_force_filter,
+                                                        pendulum, pendulum_noise_variance)
+from tvc_estimator.diagnosis.relations.smoother import smoothed_pendulum_position
+from tvc_estimator.diagnosis.report import diagnose
+from tvc_estimator.diagnosis.signal_tools import frequency_response, lowpass
+from tvc_estimator.recording.bag import Recording
 from tvc_estimator.recording.reader import trace_from_recording
-from tvc_estimator.diagnosis.report import GATE_GAIN, GATE_WORSEN, diagnose, gate_passes
 
 POT = 5e-6          # m rms, string-pot noise of the main job's rig
 
@@ -54,8 +63,8 @@ def test_smoothed_pendulum_position_beats_the_pot_as_predicted():
     clean = simulate(base.with_(position_noise=1e-15), ctrl, Profile.from_spec(exp.profile),
                      exp.duration)
     noisy.description = clean.description = exp.describe()
-    pr = R.prepare(noisy, plant, "sweep")
-    x2s, sd = R.smoothed_pendulum_position(pr, pr.plant, POT, G.SENSORS["load_noise"])
+    pr = prepare(noisy, plant, "sweep")
+    x2s, sd = smoothed_pendulum_position(pr, pr.plant, POT, G.SENSORS["load_noise"])
     err_raw = np.std((pr.x2 - clean["pendulum_position"])[200:])
     err_s = np.std((x2s - clean["pendulum_position"])[200:])
     assert err_raw == pytest.approx(POT, rel=0.05)
@@ -72,9 +81,9 @@ def test_mode_force_filter_is_the_plants_mode():
     tr = simulate(plant.with_(**mode), ctrl, Profile.from_spec(exp.profile), exp.duration,
                   hammer=exp.hammer)
     tr.description = exp.describe()
-    pr = R.prepare(tr, plant, "hammer")
-    without = R.pendulum(pr, pr.plant)
-    with_mode = R.pendulum(pr, pr.plant.with_(**mode))
+    pr = prepare(tr, plant, "hammer")
+    without = pendulum(pr, pr.plant)
+    with_mode = pendulum(pr, pr.plant.with_(**mode))
     sel = without.valid
     rms = lambda a: float(np.sqrt(np.mean(a[sel] ** 2)))  # noqa: E731
     assert rms(with_mode.r) < 0.03 * rms(without.r), (rms(with_mode.r), rms(without.r))
@@ -95,9 +104,9 @@ def test_pendulum_noise_variance_matches_simulated_white_noise(ratio):
     v2 = (nx[2:] - nx[:-2]) / (2 * T)
     f_net = K(nF) - p.b2 * v2 - p.k2 * K(nx)
     if ratio:
-        f_net = R.mode_force_filter(f_net, T, 60.0, 0.03, ratio)
-    r = R.lowpass(f_net - p.m2 * a2, T, R.PENDULUM_BAND)
-    assert np.var(r[5000:-5000]) == pytest.approx(R.pendulum_noise_variance(p, T, sF, sx),
+        f_net = mode_force_filter(f_net, T, 60.0, 0.03, ratio)
+    r = lowpass(f_net - p.m2 * a2, T, PENDULUM_BAND)
+    assert np.var(r[5000:-5000]) == pytest.approx(pendulum_noise_variance(p, T, sF, sx),
                                                   rel=0.03)
 
 
@@ -146,17 +155,15 @@ def test_fit_gate_reports_a_significant_but_immaterial_effect_apart():
 
 
 def test_resolver_step_is_read_from_the_recording():
-    from tvc_estimator.diagnosis.fit import resolver_step, width_systematic
-
     traces, labels, plant, ctrl = _case(44, pot=0.0)
-    preps = [R.prepare(tr, plant, name) for name, tr in traces]
+    preps = [prepare(tr, plant, name) for name, tr in traces]
     q = G.SENSORS["screw_lead"] / 2 ** G.SENSORS["resolver_bits"]
     assert resolver_step(preps) == pytest.approx(q, rel=1e-9)
     # an unquantised position has no resolution to allow for
     tr = traces[0][1]
     tr.signals["actuator_position"] = tr["actuator_position"] + np.linspace(0, 1e-9,
                                                                             len(tr.t)) ** 2
-    assert resolver_step([R.prepare(tr, plant, "smooth")]) == 0.0
+    assert resolver_step([prepare(tr, plant, "smooth")]) == 0.0
     # the allowance: a quarter count for any play, plus the mesh compliance for the gear's
     assert width_systematic("mount_backlash", 5e-6, q) == pytest.approx(0.25 * q)
     assert width_systematic("gear_backlash", 5e-6, q) == pytest.approx(
@@ -166,14 +173,12 @@ def test_resolver_step_is_read_from_the_recording():
 
 def test_frequency_response_of_a_known_filter():
     """A chirp through a first-order low-pass (pole 20 Hz): the estimate is the filter's."""
-    from scipy.signal import chirp, lfilter
-
     T = 2.5e-4
     t = np.arange(0.0, 6.0, T)
     u = chirp(t, 1.0, t[-1], 120.0, method="logarithmic")
     a = math.exp(-2 * math.pi * 20.0 * T)
     y = lfilter([1 - a], [1, -a], u)
-    fr = R.frequency_response(t, u, y, 2.0, 100.0, points=8)
+    fr = frequency_response(t, u, y, 2.0, 100.0, points=8)
     z = np.exp(1j * 2 * np.pi * np.asarray(fr["frequency_hz"]) * T)
     truth = 20 * np.log10(np.abs((1 - a) / (1 - a / z)))
     assert np.max(np.abs(np.asarray(fr["magnitude_db"]) - truth)) < 0.3
@@ -184,14 +189,12 @@ def test_bag_time_grid_is_whole_nanoseconds():
     """A bag's grid must put each sample exactly where the nodes' ns stamps did: a period
     from float stamps drifted 1.1e-14 s by t = 0.1 s and moved a step of the profile onto
     the wrong sample when the controller was re-run (a false 'unexplained' at controller)."""
-    from tvc_estimator.recording.bag import Recording
-
     n = 4001
     stamps = np.arange(n, dtype=np.int64) * 250_000
     t = stamps * 1e-9
     rec = Recording(path="fake", signals={"actuator_position": (t, np.zeros(n))},
                     stamps_ns={"actuator_position": stamps})
-    tr = trace_from_recording(rec, **R.READ_OPTIONS)
+    tr = trace_from_recording(rec, **READ_OPTIONS)
     assert np.array_equal(tr.t, t)
     assert tr.t[400] == 0.1
 

@@ -2,8 +2,9 @@
 recording): a synthetic closed loop with a hidden Coulomb friction diagnosed from a
 viscous-only model, the null case (model = truth), and the EMPS benchmark's real data.
 
-The EMPS file is read from ../shared/data/emps/ relative to the repository root and never
-copied into the repository; the bag the command-line test makes goes to tmp_path.
+The EMPS file is read from ../shared/data/emps/ relative to the repository root (or from the
+nearest ancestor directory's shared/data/emps/: a git worktree sits deeper) and never copied
+into the repository; the bag the command-line test makes goes to tmp_path.
 """
 
 import json
@@ -12,11 +13,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tvc_estimator.diagnosis import rigid as G
+from tvc_common.trace import Trace
+from tvc_estimator.apps.diagnose import main
+from tvc_estimator.apps.importing import emps_main
+from tvc_estimator.diagnosis.rigid.axis_diagnosis import diagnose_axis
+from tvc_estimator.diagnosis.rigid.model import (RigidModel, model_from_mapping, model_to_mapping,
+                                                 subsystem_coverage)
+from tvc_estimator.diagnosis.rigid.simulate import simulate_model
 from tvc_estimator.model.rigid_axis import (AxisRecording, CascadedPPV, IdimOptions,
                                             RigidAxisParams, idim_ls, simulate_closed_loop)
+from tvc_estimator.recording.importer import EMPS_MAPPING, convert, import_file
 
-EMPS_DIR = Path(__file__).parents[3].parent / "shared/data/emps"
+
+def _emps_dir() -> Path:
+    """shared/data/emps/ beside the repository, or beside the nearest ancestor that has one."""
+    for parent in Path(__file__).resolve().parents:
+        if (parent / "shared/data/emps").is_dir():
+            return parent / "shared/data/emps"
+    return Path(__file__).parents[3].parent / "shared/data/emps"
+
+
+EMPS_DIR = _emps_dir()
 EMPS = EMPS_DIR / "DATA_EMPS.mat"
 #: the EMPS controller (kp 1/s, kv V/(m/s), gtau N/V)
 CTRL = CascadedPPV(kp=160.18, kv=243.45, gain=35.15065, v_max=10.0, dt=1e-3)
@@ -60,7 +77,7 @@ def synthetic():
 
 def test_synthetic_names_hidden_coulomb_friction(synthetic):
     visc = idim_ls(synthetic, IdimOptions(coulomb=False, offset=False), draws=0).params
-    d = G.diagnose_axis(synthetic, G.RigidModel(M=visc.M, Fv=visc.Fv), "synthetic", block=1.0)
+    d = diagnose_axis(synthetic, RigidModel(M=visc.M, Fv=visc.Fv), "synthetic", block=1.0)
     c = d.contract()
     names = [e["name"] for e in c["effects"]]
     assert c["verdict"] == "mismatch"
@@ -82,8 +99,8 @@ def test_synthetic_names_hidden_coulomb_friction(synthetic):
 
 
 def test_null_case_is_consistent(synthetic):
-    truth = G.RigidModel(M=TRUTH.M, Fv=TRUTH.Fv, Fc=TRUTH.Fc, offset=TRUTH.offset)
-    d = G.diagnose_axis(synthetic, truth, "synthetic", block=1.0)
+    truth = RigidModel(M=TRUTH.M, Fv=TRUTH.Fv, Fc=TRUTH.Fc, offset=TRUTH.offset)
+    d = diagnose_axis(synthetic, truth, "synthetic", block=1.0)
     c = d.contract()
     assert c["verdict"] == "consistent", (c["effects"], d.diagnostics["trials"])
     assert c["effects"] == []
@@ -91,12 +108,12 @@ def test_null_case_is_consistent(synthetic):
 
 
 def test_model_file_round_trip():
-    m = G.RigidModel(M=95.0, Fv=160.0, Fc=20.9, Fv_neg=239.0, delay_s=0.001)
-    assert G.model_from_mapping(G.model_to_mapping(m)) == m
+    m = RigidModel(M=95.0, Fv=160.0, Fc=20.9, Fv_neg=239.0, delay_s=0.001)
+    assert model_from_mapping(model_to_mapping(m)) == m
     with pytest.raises(ValueError, match="unknown"):
-        G.model_from_mapping({"M": 1.0, "Fv": 2.0, "mass": 3.0})
+        model_from_mapping({"M": 1.0, "Fv": 2.0, "mass": 3.0})
     with pytest.raises(ValueError, match="M"):
-        G.model_from_mapping({"M": -1.0, "Fv": 2.0})
+        model_from_mapping({"M": -1.0, "Fv": 2.0})
 
 
 def test_extended_simulation_matches_benchmark_simulation(synthetic):
@@ -104,8 +121,8 @@ def test_extended_simulation_matches_benchmark_simulation(synthetic):
     qg = synthetic.q_ref[:3000]
     a = simulate_closed_loop(TRUTH, CTRL, qg, float(qg[0]), 0.0, 10, 5e-8)
     # a zero-width asymmetry forces the extended path
-    m = G.RigidModel(M=TRUTH.M, Fv=TRUTH.Fv, Fc=TRUTH.Fc, Fv_neg=TRUTH.Fv)
-    b = G.simulate_model(m, CTRL, qg, float(qg[0]), 0.0, 5e-8)
+    m = RigidModel(M=TRUTH.M, Fv=TRUTH.Fv, Fc=TRUTH.Fc, Fv_neg=TRUTH.Fv)
+    b = simulate_model(m, CTRL, qg, float(qg[0]), 0.0, 5e-8)
     assert np.max(np.abs(a.u - b.u)) < 1e-9
 
 
@@ -115,9 +132,6 @@ def _emps_recording():
     if not EMPS.is_file():
         pytest.skip(f"EMPS data not found at {EMPS} (expected ../shared/data/emps/DATA_EMPS.mat "
                     "relative to the repository root)")
-    from tvc_common.trace import Trace
-    from tvc_estimator.recording.importer import EMPS_MAPPING, convert
-
     samples, desc = convert(str(EMPS), EMPS_MAPPING)
     t = samples.pop("t")
     return AxisRecording.from_trace(Trace(t=t, signals=samples, description=desc),
@@ -127,7 +141,7 @@ def _emps_recording():
 def test_emps_from_viscous_only():
     rec = _emps_recording()
     visc = idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0).params
-    d = G.diagnose_axis(rec, G.RigidModel(M=visc.M, Fv=visc.Fv), "DATA_EMPS", block=1.0)
+    d = diagnose_axis(rec, RigidModel(M=visc.M, Fv=visc.Fv), "DATA_EMPS", block=1.0)
     c = d.contract()
     assert c["verdict"] == "mismatch"
     eff = {e["name"]: e for e in c["effects"]}
@@ -147,10 +161,6 @@ def test_cli_emps_bag(tmp_path):
     the updated model file runs again; bad input is one line and exit 2."""
     if not EMPS.is_file():
         pytest.skip(f"EMPS data not found at {EMPS}")
-    from tvc_estimator.apps.diagnose import main
-    from tvc_estimator.apps.importing import emps_main
-    from tvc_estimator.recording.importer import EMPS_MAPPING, import_file
-
     bag = str(tmp_path / "DATA_EMPS")
     import_file(str(EMPS), EMPS_MAPPING, bag)
     visc = tmp_path / "viscous.yaml"
@@ -171,8 +181,6 @@ def test_cli_emps_bag(tmp_path):
 
 
 def test_cli_bad_input(tmp_path, capsys):
-    from tvc_estimator.apps.diagnose import main
-
     bad = tmp_path / "m.yaml"
     bad.write_text("tvc_rigid_axis:\n  ros__parameters:\n    M: -3.0\n    Fv: 1.0\n")
     rec = tmp_path / "x.mat"
@@ -186,14 +194,14 @@ def test_cli_bad_input(tmp_path, capsys):
 
 
 def test_subsystem_coverage_says_what_the_rigid_axis_cannot_assess():
-    rows = {r["subsystem"]: r for r in G.subsystem_coverage(
+    rows = {r["subsystem"]: r for r in subsystem_coverage(
         ["actuator_position", "position_command", "motor_voltage"])}
     assert rows["actuator_mechanics"]["assessable"]
     assert not rows["motor_electrics"]["assessable"]
     assert "motor_current" in rows["motor_electrics"]["why_not"]
     assert "no spring" in rows["transmission"]["why_not"]
     assert "no pendulum" in rows["pendulum"]["why_not"]
-    rows = {r["subsystem"]: r for r in G.subsystem_coverage(
+    rows = {r["subsystem"]: r for r in subsystem_coverage(
         ["actuator_position", "motor_current", "motor_voltage"])}
     assert rows["motor_electrics"]["assessable"]
 
@@ -202,4 +210,4 @@ def test_subsystem_coverage_says_what_the_rigid_axis_cannot_assess():
                                     {"M": 95.0}], ids=["M-null", "Fv-null", "Fv-missing"])
 def test_model_file_without_mass_or_viscous_friction_is_one_clear_error(values):
     with pytest.raises(ValueError, match="needs"):
-        G.model_from_mapping(values, where="m.yaml")
+        model_from_mapping(values, where="m.yaml")

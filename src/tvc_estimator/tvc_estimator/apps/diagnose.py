@@ -1,6 +1,6 @@
 """``tvc-diagnose``: compare a model with recordings; where, what, and the fitted fix.
 
-Pendulum-rig recordings are diagnosed by :mod:`report` (relations of :mod:`residuals`),
+Pendulum-rig recordings are diagnosed by :mod:`report` (relations of :mod:`relations`),
 rigid single-axis recordings (EMPS) by :mod:`rigid`; this module reads, dispatches, writes.
 Exit code 0 whatever the verdict; 2 with one ``error:`` line when the input is unusable
 (unreadable model or recording, unknown parameter, recordings that do not fit the model's
@@ -114,7 +114,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from tvc_common.errors import InvalidParameter
     from tvc_common.output import atomic_write_text
 
-    from tvc_estimator.diagnosis import residuals as R
+    from tvc_common.errors import UnusableInput
+    from tvc_estimator.diagnosis.prepared import READ_OPTIONS
 
     if not (args.block > 0):
         return fail(f"--block {args.block!r}: must be > 0 s")
@@ -126,7 +127,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     names = set()
     try:
         for path in args.recordings:
-            tr = preloaded.pop(path, None) or load_recording(path, **R.READ_OPTIONS)
+            tr = preloaded.pop(path, None) or load_recording(path, **READ_OPTIONS)
             base = os.path.basename(os.path.normpath(path))
             name = base[:-4] if base.endswith(".npz") else base
             k = 2
@@ -135,15 +136,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 k += 1
             names.add(name)
             recs.append((name, tr))
-    except R.UnusableInput as exc:
+    except UnusableInput as exc:
         return fail(str(exc))
     log = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    from tvc_estimator.diagnosis.report import diagnose, plot, write_params
+    from tvc_estimator.diagnosis.plots import plot
+    from tvc_estimator.diagnosis.report import diagnose, write_params
 
     try:
         diag = diagnose(recs, plant, ctrl, block=args.block, holdout=args.holdout,
                         max_effects=args.max_effects, simulate_fit=not args.no_sim, log=log)
-    except (R.UnusableInput, InvalidParameter, CtrlInvalid) as exc:
+    except (UnusableInput, InvalidParameter, CtrlInvalid) as exc:
         return fail(str(exc))
     contract = json_safe(diag.contract(with_diagnostics=False))
     try:
@@ -180,8 +182,8 @@ def is_rigid_request(args, preloaded: Dict[str, Any]) -> bool:
     with a tvc_rigid_axis section, a .mat/.csv recording, or a bag whose description is a
     rigid axis's. Bags read here are kept in ``preloaded`` (path -> Trace) for the caller;
     anything unreadable is left for the caller's own error handling."""
-    from tvc_estimator.diagnosis import residuals as R
-    from tvc_estimator.diagnosis.rigid import MODEL_SECTION, is_rigid_description
+    from tvc_estimator.diagnosis.prepared import READ_OPTIONS
+    from tvc_estimator.diagnosis.rigid.model import MODEL_SECTION, is_rigid_description
 
     if getattr(args, "viscous_only", False):
         return True
@@ -199,7 +201,7 @@ def is_rigid_request(args, preloaded: Dict[str, Any]) -> bool:
             rigid = True
             continue
         try:
-            tr = load_recording(path, **R.READ_OPTIONS)
+            tr = load_recording(path, **READ_OPTIONS)
         except Exception:
             continue
         preloaded[path] = tr
@@ -212,7 +214,9 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
     contract JSON, and with --out the before/after plot, params_fitted.yaml (a tvc_rigid_axis
     model file) and diagnostics.json. One line and exit 2 on unusable input."""
     from tvc_common.trace import Trace
-    from tvc_estimator.diagnosis import rigid as G
+    from tvc_estimator.diagnosis.rigid import model as G
+    from tvc_estimator.diagnosis.rigid.axis_diagnosis import diagnose_axis
+    from tvc_estimator.diagnosis.rigid.plots import plot_png
     from tvc_estimator.recording.importer import EMPS_MAPPING, ImportFailed, convert
     from tvc_common.errors import RecordingError
     from tvc_estimator.model.rigid_axis import AxisError, AxisRecording, IdimOptions, idim_ls
@@ -244,7 +248,8 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
     elif not args.viscous_only:
         return fail("rigid-axis recording: give its model with --params (a tvc_rigid_axis "
                      "section, e.g. from tvc-emps --viscous-only-model) or --viscous-only")
-    from tvc_estimator.diagnosis import residuals as R
+    from tvc_common.errors import UnusableInput
+    from tvc_estimator.diagnosis.prepared import READ_OPTIONS
 
     log = None if args.quiet else (lambda s_: print(s_, file=sys.stderr, flush=True))
     results = []
@@ -268,7 +273,7 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
                 t = samples.pop("t")
                 trace = Trace(t=t, signals=samples, description=desc)
             else:
-                trace = preloaded.get(path) or load_recording(path, **R.READ_OPTIONS)
+                trace = preloaded.get(path) or load_recording(path, **READ_OPTIONS)
             if not G.is_rigid_description(trace.description):
                 return fail(f"{path}: not a rigid-axis recording (its description has no "
                              "drive_gain_N_per_V and cascaded_p_pv controller); diagnose "
@@ -279,14 +284,14 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
             if log:
                 log(f"{name}: diagnosing from M = {m.M:.6g} kg, Fv = {m.Fv:.6g} N s/m, "
                     f"Fc = {m.Fc:.6g} N, offset = {m.offset:.6g} N")
-            diag = G.diagnose_axis(rec, m, name, block=block, max_effects=args.max_effects,
-                                   simulate_fit=not args.no_sim, log=log)
+            diag = diagnose_axis(rec, m, name, block=block, max_effects=args.max_effects,
+                                 simulate_fit=not args.no_sim, log=log)
             diag.diagnostics["subsystems"] = G.subsystem_coverage(sorted(trace.signals))
             if log:
                 for row in diag.diagnostics["subsystems"]:
                     if not row["assessable"]:
                         log(f"{name}: {row['subsystem']} not assessable: {row['why_not']}")
-        except (ImportFailed, RecordingError, R.UnusableInput, AxisError, ValueError) as exc:
+        except (ImportFailed, RecordingError, UnusableInput, AxisError, ValueError) as exc:
             return fail(str(exc))
         results.append((name, path, rec, m, diag))
     if len(results) == 1:
@@ -325,7 +330,7 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
             if not args.no_sim:
                 for name, path, rec, m, diag in results:
                     atomic_write_bytes(os.path.join(args.out, f"fit_{name}.png"),
-                                       G.plot_png(diag, rec))
+                                       plot_png(diag, rec))
     except OSError as exc:
         return fail(f"cannot write output: {exc}")
     if log:

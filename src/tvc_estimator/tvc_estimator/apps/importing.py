@@ -323,7 +323,7 @@ def emps_main(argv: Optional[Sequence[str]] = None) -> int:
     if not args.no_plots:
         written += _plots(args.out, rec, est, traces)
     if args.viscous_only_model:
-        from tvc_estimator.diagnosis.rigid import MODEL_SECTION, RigidModel, model_to_mapping
+        from tvc_estimator.diagnosis.rigid.model import MODEL_SECTION, RigidModel, model_to_mapping
         from tvc_common.params_file import write_params_file
 
         m = RigidModel(M=visc.params.M, Fv=visc.params.Fv)

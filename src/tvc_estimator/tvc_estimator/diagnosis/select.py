@@ -1,6 +1,6 @@
 """Which effects to keep: held-out comparison, greedy forward selection, verdict.
 
-Held-out data are contiguous blocks (:func:`residuals.block_masks`, default 0.3 s,
+Held-out data are contiguous blocks (:func:`.resimulate.block_masks`, default 0.3 s,
 alternating per recording; or whole recordings with ``holdout="recordings"``), never
 interleaved samples. Every candidate is fitted on the held-in blocks; it is judged on the
 held-out blocks only.
@@ -48,9 +48,10 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_estimator.diagnosis import residuals as R
-from tvc_estimator.diagnosis.fit import Context, FitResult, fit
+from tvc_estimator.diagnosis.context import Context
+from tvc_estimator.diagnosis.fit import FitResult, fit
 from tvc_estimator.diagnosis.library import CANDIDATES, Candidate, applicable
+from tvc_estimator.diagnosis.signal_tools import integrated_time
 
 STAT_PER_PARAM = 10.0
 STAT_MIN = 12.0
@@ -108,14 +109,14 @@ def _tau(ctx: Context, plant, ctrl, subs: Sequence[str]) -> float:
     for s, i, e in ctx.segments(plant, ctrl, subs, "out"):
         if len(e) < 20:
             continue
-        num += R.integrated_time(e) * len(e)
+        num += integrated_time(e) * len(e)
         den += len(e)
     return num / den if den else 1.0
 
 
 def compare(ctx: Context, base: Tuple[Any, Any], new: Tuple[Any, Any],
-            subs: Sequence[str], n_params: int) -> Tuple[float, float, float, float]:
-    """(dSSE, stat, gain, tau) of ``new`` against ``base`` on the held-out blocks."""
+            subs: Sequence[str], n_params: int) -> Tuple[float, float, float, float, float]:
+    """(dSSE, stat, gain, tau, share) of ``new`` against ``base`` on the held-out blocks."""
     e0 = ctx.vector(base[0], base[1], subs, "out")
     e1 = ctx.vector(new[0], new[1], subs, "out")
     if e0.size == 0 or e1.size != e0.size:
@@ -149,7 +150,7 @@ def excess_z(ctx: Context, plant, ctrl, subs: Sequence[str], part: str = "in") -
     if n == 0:
         return 0.0
     sse = sum(float(e @ e) for _, _, e in segs)
-    tau = max(1.0, sum(R.integrated_time(e) * len(e) for _, _, e in segs if len(e) > 20) / n)
+    tau = max(1.0, sum(integrated_time(e) * len(e) for _, _, e in segs if len(e) > 20) / n)
     return (sse - n) / math.sqrt(2.0 * n * tau)
 
 
@@ -252,7 +253,7 @@ def leftover_structure(ctx: Context, plant, ctrl, subsystems: Optional[Sequence[
                 continue
             r = rel.r[sel]
             ms = float(r @ r) / n
-            tau = R.integrated_time(r / math.sqrt(sig2))
+            tau = integrated_time(r / math.sqrt(sig2))
             excess = ms / sig2 - 1.0
             z = excess * math.sqrt(n / (2.0 * max(tau, 1.0)))
             if z >= UNEXPLAINED_Z and excess >= UNEXPLAINED_EXCESS:

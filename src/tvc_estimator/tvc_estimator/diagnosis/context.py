@@ -1,0 +1,266 @@
+"""The fitting context: the prepared recordings, the held-in / held-out split, the noise
+levels, and every relation of every recording under a model, normalised by its noise.
+
+The fit (:mod:`.fit`), the selection (:mod:`.select`) and the localisation
+(:mod:`.localise`) read relations only through a :class:`Context`: it evaluates the
+relations of a model on each recording (with the model's rig overrides and the
+current-sensor offset re-estimated as a nuisance), caches what is costly (the controller
+re-run, the offset, the noise a mode shapes), and cuts them into held-in and held-out parts.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from tvc_estimator.diagnosis.noise import estimate_noise
+from tvc_estimator.diagnosis.prepared import SUBSYSTEMS, Prepared, Relation
+from tvc_estimator.diagnosis.relations.controller import controller_prediction, controller_relation
+from tvc_estimator.diagnosis.relations.electrics import electrics
+from tvc_estimator.diagnosis.relations.mechanics import mechanics
+from tvc_estimator.diagnosis.relations.pendulum import pendulum, pendulum_noise_variance
+from tvc_estimator.diagnosis.relations.transmission import transmission
+from tvc_estimator.diagnosis.resimulate import block_masks, rig_plant
+
+
+class Context:
+    """Recordings prepared for the relations, the held-in / held-out split and noise levels.
+
+    Parameters
+    ----------
+    preps : the prepared recordings (:func:`~tvc_estimator.diagnosis.prepared.prepare`).
+    plant, ctrl : the model being diagnosed (its linear part is the starting point).
+    block : held-out block length [s]; blocks alternate held-in / held-out per recording.
+    holdout : ``"blocks"`` (default) or ``"recordings"`` (every second recording held out).
+    """
+
+    def __init__(self, preps: Sequence[Prepared], plant, ctrl, block: float = 0.3,
+                 holdout: str = "blocks"):
+        self.preps = list(preps)
+        self.plant, self.ctrl = plant, ctrl
+        self.block = block
+        self.holdout = holdout
+        self.period = self.preps[0].T
+        self._ctrl_cache: Dict[Tuple[int, Tuple], np.ndarray] = {}
+        self._offset_cache: Dict[Tuple, float] = {}
+        self._noise_cache: Dict[Tuple, float] = {}
+        self.available = self._available()
+        self.resolver_step = resolver_step(self.preps)
+        self.noise, self.pot_fusion = estimate_noise(self.preps, self.plant, self.period)
+        self.sigma = {k: math.sqrt(max(v, 1e-30)) for k, v in self.noise.variance.items()}
+        self.sigma["controller"] = 1e-3     # an exact relation: 1 mA is a real difference
+        for pr in self.preps:
+            pr.mech_noise = self.sigma.get("actuator_mechanics", 0.0)
+            # the contact force is computed from the model current (noise-free); a small
+            # hysteresis keeps it from chattering on the screw acceleration's quantisation
+            pr.gap_hysteresis = 5.0
+
+    # ---------------------------------------------------------------- split
+    def masks(self, i: int, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        pr = self.preps[i]
+        if self.holdout == "recordings" and len(self.preps) > 1:
+            out = (i % 2) == 1
+            return np.full(len(t), not out), np.full(len(t), out)
+        return block_masks(t, pr.t[0], self.block)
+
+    def _available(self) -> List[str]:
+        have = set()
+        for pr in self.preps:
+            if pr.V is not None:
+                have.add("motor_electrics")
+            if pr.Ft is not None or not pr.attached:
+                have.add("actuator_mechanics")
+            if pr.x2 is not None and pr.Ft is not None and pr.attached:
+                have.add("transmission")
+            if pr.x2 is not None:
+                have.add("pendulum")
+            if pr.Ic is not None:
+                have.add("controller")
+        return [s for s in SUBSYSTEMS if s in have]
+
+    # ---------------------------------------------------------------- relations
+    def current_offset(self, plant) -> float:
+        """Current-sensor dc offset (a nuisance): mean electrics residual, held-in."""
+        key = (plant.R, plant.L, plant.k_b, plant.N, plant.voltage_limit,
+               plant.actuation_delay)
+        if key in self._offset_cache:
+            return self._offset_cache[key]
+        num, cnt = 0.0, 0
+        for i, pr in enumerate(self.preps):
+            p = rig_plant(plant, pr.inputs.rig)
+            rel = electrics(pr, p, 0.0)
+            if rel is None:
+                continue
+            m_in, _ = self.masks(i, rel.t)
+            sel = rel.valid & m_in
+            num += float(np.sum(rel.r[sel]))
+            cnt += int(sel.sum())
+        off = num / cnt if cnt else 0.0
+        self._offset_cache[key] = off
+        return off
+
+    def controller_prediction(self, i: int, ctrl) -> Optional[np.ndarray]:
+        key = (i, tuple(sorted(ctrl.to_mapping().items())))
+        if key not in self._ctrl_cache:
+            self._ctrl_cache[key] = controller_prediction(self.preps[i], ctrl)
+        return self._ctrl_cache[key]
+
+    def relation(self, i: int, subsystem: str, plant, ctrl, offset: float
+                 ) -> Optional[Relation]:
+        pr = self.preps[i]
+        p = rig_plant(plant, pr.inputs.rig)
+        if subsystem == "motor_electrics":
+            return electrics(pr, p, offset)
+        if subsystem == "actuator_mechanics":
+            return mechanics(pr, p, offset)
+        if subsystem == "transmission":
+            return transmission(pr, p)
+        if subsystem == "pendulum":
+            return pendulum(pr, p)
+        if subsystem == "controller":
+            if pr.Ic is None:
+                return None
+            return controller_relation(pr, ctrl, self.controller_prediction(i, ctrl))
+        raise KeyError(subsystem)
+
+    def relations(self, plant, ctrl, subsystems: Sequence[str]
+                  ) -> Dict[str, List[Tuple[int, Relation]]]:
+        offset = self.current_offset(plant)
+        out: Dict[str, List[Tuple[int, Relation]]] = {}
+        for s in subsystems:
+            if s not in self.available:
+                continue
+            rows = []
+            for i in range(len(self.preps)):
+                rel = self.relation(i, s, plant, ctrl, offset)
+                if rel is not None:
+                    rows.append((i, rel))
+            out[s] = rows
+        return out
+
+    def vector(self, plant, ctrl, subsystems: Sequence[str], part: str = "in"
+               ) -> np.ndarray:
+        """Noise-normalised residuals of ``subsystems`` over the held-in or held-out part."""
+        chunks = []
+        for s, rows in self.relations(plant, ctrl, subsystems).items():
+            sig = self.sigma.get(s, 1.0)
+            for i, rel in rows:
+                m_in, m_out = self.masks(i, rel.t)
+                sel = rel.valid & (m_in if part == "in" else m_out if part == "out"
+                                   else np.ones_like(m_in))
+                chunks.append(rel.r[sel] / sig)
+        return np.concatenate(chunks) if chunks else np.zeros(0)
+
+    def relation_scale(self, i: int, subsystem: str) -> Optional[np.ndarray]:
+        """The measured quantity a relation's residual is compared with, in its unit: the
+        load-cell force (transmission, pendulum: the force that drives it), the motor
+        current (electrics, A), its force k_t I / N (actuator mechanics), the current
+        command (controller)."""
+        pr = self.preps[i]
+        if subsystem in ("transmission", "pendulum"):
+            return pr.Ft
+        if subsystem == "motor_electrics":
+            return pr.I
+        if subsystem == "actuator_mechanics":
+            return pr.plant.k_t / pr.plant.N * pr.I
+        if subsystem == "controller":
+            return pr.Ic
+        return None
+
+    def relation_nrmse(self, plant, ctrl, subsystems: Sequence[str], part: str = "out"
+                       ) -> Dict[str, float]:
+        """Per relation: rms of its held-out residual over the rms variation of the
+        measured quantity it predicts (:meth:`relation_scale`), pooled over recordings -
+        the one-step (subsystem) counterpart of the closed-loop NRMSE."""
+        out = {}
+        for s, rows in self.relations(plant, ctrl, subsystems).items():
+            num = 0.0
+            ys = []
+            for i, rel in rows:
+                m_in, m_out = self.masks(i, rel.t)
+                sel = rel.valid & (m_out if part == "out" else m_in)
+                y = self.relation_scale(i, s)
+                if y is None or not sel.any():
+                    continue
+                num += float(rel.r[sel] @ rel.r[sel])
+                # the scale on the relation's own time base (the pendulum's drops one
+                # sample at each end; the mechanics' interval midpoints are taken at their
+                # start sample: half a sample off, immaterial for a variance)
+                yy = np.asarray(y, float)
+                k = (len(yy) - len(rel.t)) // 2
+                ys.append(yy[k:k + len(rel.t)][sel])
+            if ys:
+                y = np.concatenate(ys)
+                den = float(np.sum((y - y.mean()) ** 2))
+                if den > 0:
+                    out[s] = math.sqrt(num / den)
+        return out
+
+    def noise_correction(self, plant, subsystems: Sequence[str], part: str = "in") -> float:
+        """How much more noise energy (normalised, like :meth:`vector`) the relations of
+        ``subsystems`` carry under ``plant`` than under the same plant without its mode.
+
+        Only a mode changes the filter the noise passes through
+        (:func:`~tvc_estimator.diagnosis.relations.pendulum.pendulum_noise_variance`); a fit
+        or a test that compares sums of squares subtracts this, so that no mode is fitted to
+        the noise it shapes.
+        """
+        if "pendulum" not in subsystems or "pendulum" not in self.available:
+            return 0.0
+        total = 0.0
+        sig2 = self.sigma["pendulum"] ** 2
+        for i, pr in enumerate(self.preps):
+            if pr.x2 is None:
+                continue
+            p = rig_plant(plant, pr.inputs.rig)
+            if not p.mode_frequency > 0:
+                continue
+            key = (p.mode_frequency, p.mode_damping, p.mode_mass_ratio, p.m2, p.b2, p.k2,
+                   p.attachment, p.brace_stiffness, pr.T)
+            if key not in self._noise_cache:
+                sF, sx = self.noise.load, self.noise.pendulum_position
+                v1 = pendulum_noise_variance(p, pr.T, sF, sx)
+                v0 = pendulum_noise_variance(p, pr.T, sF, sx, (0.0, 0.0, 0.0))
+                self._noise_cache[key] = v1 - v0
+            t = pr.t[1:-1]
+            m_in, m_out = self.masks(i, t)
+            sel = (m_in if part == "in" else m_out).copy()
+            sel[:pr.skip] = False
+            if pr.skip:
+                sel[-pr.skip:] = False
+            total += float(sel.sum()) * self._noise_cache[key] / sig2
+        return total
+
+    def segments(self, plant, ctrl, subsystems: Sequence[str], part: str = "out"
+                 ) -> List[Tuple[str, int, np.ndarray]]:
+        """Like :meth:`vector`, per (subsystem, recording)."""
+        out = []
+        for s, rows in self.relations(plant, ctrl, subsystems).items():
+            sig = self.sigma.get(s, 1.0)
+            for i, rel in rows:
+                m_in, m_out = self.masks(i, rel.t)
+                sel = rel.valid & (m_in if part == "in" else m_out)
+                out.append((s, i, rel.r[sel] / sig))
+        return out
+
+
+def resolver_step(preps: Sequence[Prepared]) -> float:
+    """The actuator position's resolution [m] as recorded: its smallest non-zero step (the
+    model need not know its sensor's resolution; the recording shows it). 0 when the
+    position is not visibly quantised (its steps vary more than 1 % around the smallest)."""
+    steps = []
+    for pr in preps:
+        d = np.abs(np.diff(pr.x1))
+        d = d[d > 0]
+        if d.size:
+            steps.append(float(np.min(d)))
+    if not steps:
+        return 0.0
+    q = min(steps)
+    d = np.abs(np.diff(preps[0].x1))
+    d = d[d > 0]
+    # quantised: every step a whole multiple of q
+    k = d / q
+    return q if np.all(np.abs(k - np.round(k)) < 0.01) else 0.0

@@ -1,0 +1,138 @@
+"""A recording as the subsystem relations read it, and what a relation returns.
+
+:func:`prepare` checks a recording (long enough, on a uniform grid, actuator position and
+motor current present and finite) and aligns what the relations need into a
+:class:`Prepared`: the measured signals (a velocity from the quantised position when none is
+recorded), the recorded inputs, and the model with the recording's rig overrides. Every
+relation (:mod:`tvc_estimator.diagnosis.relations`) returns a :class:`Relation`: its residual
+on its own time base, in its physical unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from tvc_common.errors import UnusableInput
+from tvc_common.trace import Trace
+from tvc_estimator.diagnosis.resimulate import RecordedInputs, recorded_inputs, rig_plant
+
+#: How the diagnosis reads a recording (:func:`tvc_estimator.recording.reader.load_recording`):
+#: on the control-period grid, where the controller re-run sees the stamps the nodes saw, with
+#: short gaps held.
+READ_OPTIONS = {"time_base": "grid", "gaps": "hold"}
+
+#: Subsystems a residual is attributed to (contract names).
+SUBSYSTEMS = ("motor_electrics", "actuator_mechanics", "transmission", "pendulum", "sensors",
+              "controller")
+
+SKIP = 0.02           # s, start-up transient left out of every relation
+
+
+@dataclass
+class Prepared:
+    """One recording's measured signals, aligned, with what the relations need."""
+
+    name: str
+    trace: Trace
+    T: float
+    t: np.ndarray
+    x1: np.ndarray
+    v1: np.ndarray
+    I: np.ndarray
+    V: Optional[np.ndarray]
+    Ic: Optional[np.ndarray]
+    x2: Optional[np.ndarray]
+    Ft: Optional[np.ndarray]
+    Fh: np.ndarray
+    inputs: RecordedInputs
+    plant: Any                       # the model with this recording's rig overrides
+    velocity_measured: bool = True
+    skip: int = 0                    # samples left out at the start
+    #: the pendulum position the transmission relation reads: the string pot fused with the
+    #: pendulum's dynamics
+    #: (:func:`~tvc_estimator.diagnosis.relations.smoother.smoothed_pendulum_position`) where
+    #: the pot is noisy, else the pot itself (None)
+    x2_smoothed: Optional[np.ndarray] = None
+    #: the actuator mechanics relation's noise rms [N] (set by the fitting context): the
+    #: level of the stand-in noise of stuck intervals
+    #: (:func:`~tvc_estimator.diagnosis.relations.mechanics.stand_in_noise`)
+    mech_noise: float = 0.0
+    #: contact-force hysteresis [N] of the gear-backlash motor model (set by the fitting
+    #: context; :func:`~tvc_estimator.diagnosis.relations.gear_play.gear_motor_model`)
+    gap_hysteresis: float = 0.0
+
+    @property
+    def x2_transmission(self) -> Optional[np.ndarray]:
+        return self.x2_smoothed if self.x2_smoothed is not None else self.x2
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    @property
+    def attached(self) -> bool:
+        return self.plant.attachment != "detached" and self.plant.rig == "pendulum"
+
+
+@dataclass
+class Relation:
+    """A subsystem relation's residual on its own time base (s), physical unit."""
+
+    subsystem: str
+    signal: str
+    t: np.ndarray
+    r: np.ndarray
+    valid: np.ndarray
+    unit: str
+
+
+def finite(a: Optional[np.ndarray]) -> Optional[np.ndarray]:
+    """``a`` as a float array, or None when it is missing or not finite everywhere."""
+    if a is None:
+        return None
+    a = np.asarray(a, dtype=float)
+    return a if np.isfinite(a).all() else None
+
+
+def smooth_velocity(x: np.ndarray, T: float, window: float = 0.004) -> np.ndarray:
+    """Velocity from (quantised) position, Savitzky-Golay over ``window``."""
+    n = max(5, int(round(window / T)) | 1)
+    if len(x) <= n:
+        return np.gradient(x, T)
+    return savgol_filter(x, n, 2, deriv=1, delta=T)
+
+
+def prepare(trace: Trace, plant, name: str = "recording") -> Prepared:
+    """Check a recording and align what the relations need (raises :class:`UnusableInput`)."""
+    sig = trace.signals
+    t = np.asarray(trace.t, dtype=float)
+    if len(t) < 200:
+        raise UnusableInput(f"{name}: too short ({len(t)} samples; need 200 or more)")
+    dt = np.diff(t)
+    T = float(np.median(dt))
+    if not (T > 0) or np.max(np.abs(dt - T)) > 0.01 * T:
+        raise UnusableInput(f"{name}: samples are not on a uniform grid")
+    for need in ("actuator_position", "motor_current"):
+        if need not in sig or finite(sig[need]) is None:
+            raise UnusableInput(f"{name}: signal {need} missing or not finite")
+    x1 = np.asarray(sig["actuator_position"], dtype=float)
+    v1 = finite(sig.get("actuator_velocity"))
+    measured = v1 is not None
+    if v1 is None:
+        v1 = smooth_velocity(x1, T)
+    inputs = recorded_inputs(trace)
+    p = rig_plant(plant, inputs.rig)
+    fh = finite(sig.get("hammer_force"))
+    if fh is None:
+        fh = np.zeros(len(t))
+    return Prepared(name=name, trace=trace, T=T, t=t, x1=x1, v1=v1,
+                    I=np.asarray(sig["motor_current"], dtype=float),
+                    V=finite(sig.get("motor_voltage")), Ic=finite(sig.get("current_command")),
+                    x2=finite(sig.get("pendulum_position")), Ft=finite(sig.get("load_force")),
+                    Fh=fh, inputs=inputs, plant=p, velocity_measured=measured,
+                    skip=int(round(SKIP / T)))
+

@@ -1,0 +1,51 @@
+"""The motor electrics relation: the motor current against the recorded voltage command.
+
+``L I' = V - R I - k_b v1 / N`` (the simulator's own discretisation: exact for a first-order
+response with the voltage held over a period), the voltage clipped at the amplifier's limit
+and delayed by the actuation delay. With gear play the motor's velocity is not the screw's:
+the back emf then comes from the gear-backlash motor model
+(:func:`~tvc_estimator.diagnosis.relations.gear_play.gear_motor_model`). Residual in A.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+from scipy.signal import lfilter
+
+from tvc_estimator.diagnosis.prepared import Prepared, Relation
+from tvc_estimator.diagnosis.relations.gear_play import gear_motor_model
+from tvc_estimator.diagnosis.signal_tools import shift_back
+
+
+def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0) -> np.ndarray:
+    """Motor current predicted from the recorded voltage command: clip at the amplifier's
+    limit, delay by the actuation delay, first-order electrics with back emf of v1."""
+    V = np.clip(pr.V, -p.voltage_limit, p.voltage_limit)
+    V = shift_back(V, int(round(p.actuation_delay / pr.T)))
+    a = math.exp(-p.R * pr.T / p.L)
+    vbar = 0.5 * (pr.v1[:-1] + pr.v1[1:])
+    u = (1.0 - a) / p.R * (V[:-1] - p.k_b / p.N * vbar)
+    i0 = pr.I[0] - current_offset
+    # I[k+1] = a I[k] + u[k]
+    y, _ = lfilter([1.0], [1.0, -a], u, zi=[a * i0])
+    return np.r_[i0, y]
+
+
+def electrics(pr: Prepared, p, current_offset: float = 0.0) -> Optional[Relation]:
+    """The motor electrics relation: measured motor current (less the current-sensor
+    offset) against its prediction from the recorded voltage command - through the
+    gear-backlash motor model when the model has gear play on an attached pendulum
+    (None without a recorded voltage)."""
+    if pr.V is None:
+        return None
+    if p.gear_backlash > 0 and pr.attached:
+        pred, _ = gear_motor_model(pr, p, p.gear_backlash, current_offset)
+    else:
+        pred = electrics_prediction(pr, p, current_offset)
+    r = pr.I - current_offset - pred
+    valid = np.ones(pr.n, dtype=bool)
+    valid[:pr.skip] = False
+    return Relation("motor_electrics", "motor_current", pr.t, r, valid, "A")

@@ -1,0 +1,231 @@
+"""Re-simulation under the recorded inputs, NRMSE, and the held-out blocks.
+
+**Output residuals**: the model runs the whole closed loop (plant + controller) under the
+recording's inputs - its profile (or, when it has none, its recorded setpoints as
+:class:`SampledSetpoints`), hammer blows and rig configuration (:func:`recorded_inputs`) -
+and each measured signal is compared with its simulated twin (:func:`resimulate`). NRMSE
+before/after is computed on these, over the held-out blocks (:func:`block_masks`:
+contiguous, alternating, never interleaved samples).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from tvc_common.errors import UnusableInput
+from tvc_common.trace import HammerBlow, Trace
+from tvc_controller.controller import Mode, Setpoint
+from tvc_controller.profiles import InvalidProfile, Profile
+from tvc_estimator.model.closed_loop import simulate
+
+#: Signals whose output residual (closed-loop re-simulation) is scored, in the signal table.
+OUTPUT_SIGNALS = ("actuator_position", "pendulum_position", "motor_current", "load_force",
+                  "current_command", "motor_voltage")
+BLOCK = 0.5           # s, held-out block length (contiguous)
+
+
+# ------------------------------------------------------------------------------------------
+# recorded inputs and re-simulation
+# ------------------------------------------------------------------------------------------
+
+
+class SampledSetpoints:
+    """A profile made of recorded setpoints (``position_command`` or ``current_command``
+    samples), for recordings that carry no profile description. Duck-types
+    :class:`tvc_controller.profiles.Profile` for
+    :func:`tvc_estimator.model.closed_loop.simulate`."""
+
+    def __init__(self, t: np.ndarray, values: np.ndarray, mode: str = "position",
+                 dff: Optional[bool] = None):
+        self._t0 = float(t[0])
+        self._T = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+        self._v = np.asarray(values, dtype=float)
+        self.mode = Mode(mode)
+        self.dff = dff
+        self.hold_gain = 0.0
+        self.spec = {"kind": "sampled", "mode": mode, "samples": int(len(values))}
+
+    @property
+    def duration(self) -> float:
+        return self._t0 + self._T * (len(self._v) - 1)
+
+    def value(self, t: float) -> float:
+        k = int(round((t - self._t0) / self._T))
+        return float(self._v[min(max(k, 0), len(self._v) - 1)])
+
+    def setpoint(self, t: float):
+        v = self.value(t)
+        if self.mode is Mode.CURRENT:
+            return Setpoint(mode=self.mode, current=v, dff_enabled=self.dff)
+        return Setpoint(mode=self.mode, position=v, dff_enabled=self.dff)
+
+
+@dataclass
+class RecordedInputs:
+    """What a recording commanded: its profile (or recorded setpoints), hammer blows,
+    duration and rig overrides."""
+
+    profile: Any
+    hammer: List[HammerBlow]
+    duration: float
+    rig: Dict[str, Any]
+    source: str          # "profile" or "sampled"
+
+
+def hammer_from_signal(t: np.ndarray, fh: np.ndarray) -> List[HammerBlow]:
+    """Blows reconstructed from a recorded hammer force (half sines)."""
+    on = fh > max(1e-9, 1e-3 * float(np.max(np.abs(fh))) if fh.size else 0.0)
+    blows = []
+    if not on.any():
+        return blows
+    T = float(np.median(np.diff(t)))
+    edges = np.flatnonzero(np.diff(np.r_[0, on.astype(int), 0]))
+    for a, b in zip(edges[::2], edges[1::2]):
+        seg = fh[a:b]
+        peak = float(seg.max())
+        # samples strictly inside (t0, t0 + D): D ~ (b - a + 1) T; refine from the area
+        area = float(seg.sum() * T)
+        duration = max(T, math.pi * area / (2 * peak)) if peak > 0 else (b - a + 1) * T
+        t0 = float(t[a]) - 0.5 * max(0.0, (b - a + 1) * T - duration)
+        blows.append(HammerBlow(t=max(0.0, t0 - 0.5 * T), peak=peak, duration=duration))
+    return blows
+
+
+def recorded_inputs(trace: Trace) -> RecordedInputs:
+    """What the recording commanded: profile (or recorded setpoints), blows, rig, duration."""
+    desc = trace.description or {}
+    t = np.asarray(trace.t, dtype=float)
+    duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    rig = dict(desc.get("rig") or {})
+    spec = desc.get("profile")
+    profile, source = None, "profile"
+    if isinstance(spec, Mapping) and spec.get("kind") not in (None, "sampled"):
+        try:
+            profile = Profile.from_spec(spec)
+        except InvalidProfile:
+            profile = None
+    if profile is None:
+        source = "sampled"
+        sig = trace.signals
+        xc = sig.get("position_command")
+        ic = sig.get("current_command")
+        mode = (spec or {}).get("mode") if isinstance(spec, Mapping) else None
+        if mode is None:
+            if xc is not None and np.any(np.abs(xc) > 0):
+                mode = "position"
+            elif ic is not None and np.any(np.abs(ic) > 0):
+                mode = "current"
+            else:
+                mode = "position"
+        values = xc if mode == "position" else ic
+        if values is None:
+            raise UnusableInput("recording has no profile and no recorded "
+                                f"{'position' if mode == 'position' else 'current'}_command")
+        profile = SampledSetpoints(t, values, mode)
+    hammer = []
+    for b in desc.get("hammer") or []:
+        try:
+            hammer.append(HammerBlow(float(b["t"]), float(b["peak"]),
+                                     float(b.get("duration", 2e-3))))
+        except (KeyError, TypeError, ValueError):
+            hammer = []
+            break
+    if not hammer and "hammer_force" in trace.signals and not desc.get("hammer"):
+        hammer = hammer_from_signal(t, np.asarray(trace.signals["hammer_force"]))
+    return RecordedInputs(profile, hammer, duration, rig, source)
+
+
+def rig_plant(plant, rig: Mapping[str, Any]):
+    """The model with the recording's rig overrides (attachment, gravity_spring, ...)."""
+    if not rig:
+        return plant
+    try:
+        return plant.with_(**dict(rig))
+    except (TypeError, ValueError) as exc:
+        raise UnusableInput(f"recording's rig overrides cannot be applied: {exc}") from None
+
+
+def simulation_plant(plant, rig: Mapping[str, Any], current_offset: Optional[float] = None):
+    """The plant as re-simulated: rig overrides, sensor noise off (the expected response),
+    the current-sensor dc offset replaced by its estimate (a nuisance)."""
+    p = rig_plant(plant, rig)
+    changes = dict(current_noise=0.0, load_noise=0.0, position_noise=0.0)
+    if current_offset is not None:
+        changes["current_offset"] = float(current_offset)
+    return p.with_(**changes)
+
+
+def resimulate(plant, ctrl, trace: Trace, current_offset: Optional[float] = None,
+               inputs: Optional[RecordedInputs] = None) -> Trace:
+    """The model's closed loop under the recording's inputs, on the recording's time grid."""
+    inputs = inputs or recorded_inputs(trace)
+    p = simulation_plant(plant, inputs.rig, current_offset)
+    T = ctrl.period
+    n_rec = len(trace.t)
+    sim = simulate(p, ctrl, inputs.profile, (n_rec - 1) * T, hammer=inputs.hammer)
+    return sim
+
+
+# ------------------------------------------------------------------------------------------
+# NRMSE and held-out blocks
+# ------------------------------------------------------------------------------------------
+
+def nrmse(measured: np.ndarray, simulated: np.ndarray,
+          mask: Optional[np.ndarray] = None) -> float:
+    """rms(measured - simulated) / rms(measured - mean(measured)) over ``mask``."""
+    m = np.asarray(measured, dtype=float)
+    s = np.asarray(simulated, dtype=float)
+    n = min(len(m), len(s))
+    m, s = m[:n], s[:n]
+    sel = np.isfinite(m) & np.isfinite(s)
+    if mask is not None:
+        sel &= np.asarray(mask[:n], dtype=bool)
+    if sel.sum() < 2:
+        return math.nan
+    den = np.sqrt(np.mean((m[sel] - m[sel].mean()) ** 2))
+    if den == 0:
+        return math.nan
+    return float(np.sqrt(np.mean((m[sel] - s[sel]) ** 2)) / den)
+
+
+def pooled_nrmse(pairs: Sequence[Tuple[np.ndarray, np.ndarray, np.ndarray]]) -> float:
+    """NRMSE over the union of samples of several recordings: (measured, simulated, mask)."""
+    num = 0.0
+    vals = []
+    for m, s, k in pairs:
+        n = min(len(m), len(s))
+        sel = np.isfinite(m[:n]) & np.isfinite(s[:n]) & k[:n]
+        if sel.any():
+            vals.append(m[:n][sel])
+            num += float(np.sum((m[:n][sel] - s[:n][sel]) ** 2))
+    if not vals:
+        return math.nan
+    allm = np.concatenate(vals)
+    den = float(np.sum((allm - allm.mean()) ** 2))
+    return math.sqrt(num / den) if den > 0 else math.nan
+
+
+_MASKS: Dict[Tuple, Tuple[np.ndarray, np.ndarray]] = {}
+
+
+def block_masks(t: np.ndarray, t0: float, block: float = BLOCK, offset: int = 0
+                ) -> Tuple[np.ndarray, np.ndarray]:
+    """Contiguous held-in / held-out blocks: block i = [t0 + i block, t0 + (i+1) block);
+    even blocks (shifted by ``offset``) held in, odd held out."""
+    t = np.asarray(t)
+    key = (len(t), float(t[0]) if len(t) else 0.0, float(t[-1]) if len(t) else 0.0,
+           float(t0), float(block), int(offset))
+    if key in _MASKS:
+        return _MASKS[key]
+    idx = np.floor((t - t0) / block).astype(int) + int(offset)
+    held_out = (idx % 2) == 1
+    out = (~held_out, held_out)
+    if len(_MASKS) > 256:
+        _MASKS.clear()
+    _MASKS[key] = out
+    return out
+

@@ -1,0 +1,226 @@
+"""Signal tools of the diagnosis: filters, shifts and runs, whiteness, correlation, spectra,
+frequency response.
+
+Generic numpy/scipy functions on sampled signals (no model, no recording): the relations
+(:mod:`.relations`) filter and shift with them, the localisation (:mod:`.localise`) finds a
+window's band with :func:`dominant_band`, the fit and the selection weigh coloured residuals
+by :func:`integrated_time`, and the standard diagnostics report :func:`whiteness`,
+:func:`cross_correlation`, :func:`spectrum` and :func:`frequency_response`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+from scipy.signal import butter, csd, sosfiltfilt, welch
+from scipy.stats import chi2
+
+# ------------------------------------------------------------------------------------------
+# filters, shifts, runs
+# ------------------------------------------------------------------------------------------
+
+_SOS: Dict[Tuple[float, float], np.ndarray] = {}
+
+
+def lowpass_sos(T: float, band: float):
+    """The 4th-order Butterworth low-pass at ``band`` [Hz] for period ``T`` (second-order
+    sections, cached)."""
+    key = (T, band)
+    if key not in _SOS:
+        _SOS[key] = butter(4, band, fs=1.0 / T, output="sos")
+    return _SOS[key]
+
+
+def lowpass(a: np.ndarray, T: float, band: float) -> np.ndarray:
+    """Zero-phase low-pass at ``band`` [Hz] (Butterworth, 4th order, forward-backward);
+    records shorter than 64 samples are returned as they are."""
+    if len(a) < 64:
+        return a
+    return sosfiltfilt(lowpass_sos(T, band), a)
+
+
+def moving_average(a: np.ndarray, n: int) -> np.ndarray:
+    """Centred moving average of odd length n (shorter at the ends)."""
+    n = max(1, int(n) | 1)
+    if len(a) < n:
+        return np.full_like(a, np.mean(a))
+    c = np.cumsum(np.r_[0.0, a])
+    h = n // 2
+    idx = np.arange(len(a))
+    lo = np.clip(idx - h, 0, len(a))
+    hi = np.clip(idx + h + 1, 0, len(a))
+    return (c[hi] - c[lo]) / (hi - lo)
+
+
+def long_runs(mask: np.ndarray, n: int) -> np.ndarray:
+    """Keep only runs of True of length >= n."""
+    m = np.asarray(mask, dtype=bool)
+    if not m.any():
+        return m
+    edges = np.flatnonzero(np.diff(np.r_[0, m.astype(int), 0]))
+    out = np.zeros_like(m)
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a >= n:
+            out[a:b] = True
+    return out
+
+
+def shift_back(a: np.ndarray, n: int) -> np.ndarray:
+    """a delayed by n samples (zeros first), as the simulator's queues do."""
+    if n <= 0:
+        return a
+    out = np.zeros_like(a)
+    out[n:] = a[:-n]
+    return out
+
+
+def shift_forward(a: np.ndarray, n: int) -> np.ndarray:
+    """a advanced by n samples (last value held at the end)."""
+    if n <= 0:
+        return a
+    out = np.empty_like(a)
+    out[:-n] = a[n:]
+    out[-n:] = a[-1]
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# whiteness, correlation, spectra, bands
+# ------------------------------------------------------------------------------------------
+
+def autocorrelation(r: np.ndarray, max_lag: int) -> np.ndarray:
+    """Normalised autocorrelation of ``r`` (mean removed) at lags 0..max_lag (FFT)."""
+    r = np.asarray(r, dtype=float) - np.mean(r)
+    n = len(r)
+    if n < 2 or not np.any(r):
+        return np.zeros(max_lag + 1)
+    f = np.fft.rfft(r, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f))[:max_lag + 1]
+    return ac / ac[0]
+
+
+def whiteness(r: np.ndarray, first_lag: int = 3, max_lag: int = 50) -> Dict[str, float]:
+    """Ljung-Box test on lags ``first_lag..max_lag`` (lags below are the relation's own
+    averaging kernel), and the integrated autocorrelation time (samples)."""
+    r = np.asarray(r, dtype=float)
+    n = len(r)
+    ac = autocorrelation(r, max_lag)
+    lags = np.arange(first_lag, max_lag + 1)
+    q = float(n * (n + 2) * np.sum(ac[lags] ** 2 / (n - lags))) if n > max_lag else 0.0
+    dof = len(lags)
+    tau = integrated_time(r)
+    return {"ljung_box_q": q, "dof": dof, "p_value": float(chi2.sf(q, dof)),
+            "integrated_time": tau, "white": bool(chi2.sf(q, dof) > 1e-3)}
+
+
+def integrated_time(r: np.ndarray, max_lag: int = 2000) -> float:
+    """1 + 2 sum of autocorrelations up to the first negative one (Geyer-style cut)."""
+    n = len(r)
+    if n < 10:
+        return 1.0
+    ac = autocorrelation(r, min(max_lag, n // 4))
+    s = 0.0
+    for k in range(1, len(ac)):
+        if ac[k] <= 0:
+            break
+        s += ac[k]
+    return float(1.0 + 2.0 * s)
+
+
+def cross_correlation(r: np.ndarray, u: np.ndarray, T: float, max_lag_s: float = 0.05
+                      ) -> Dict[str, float]:
+    """Largest normalised cross-correlation of the residual with an input, and its lag (s);
+    a residual a model explains should not correlate with the inputs."""
+    r = np.asarray(r, dtype=float) - np.mean(r)
+    u = np.asarray(u, dtype=float) - np.mean(u)
+    n = min(len(r), len(u))
+    r, u = r[:n], u[:n]
+    den = math.sqrt(float(np.sum(r * r)) * float(np.sum(u * u)))
+    if den == 0:
+        return {"max_abs": 0.0, "lag_s": 0.0, "bound_95": 1.96 / math.sqrt(max(n, 1))}
+    L = int(round(max_lag_s / T))
+    f = np.fft.rfft(r, 2 * n) * np.conj(np.fft.rfft(u, 2 * n))
+    cc = np.fft.irfft(f)
+    cc = np.r_[cc[-L:], cc[:L + 1]] / den
+    k = int(np.argmax(np.abs(cc)))
+    return {"max_abs": float(abs(cc[k])), "lag_s": float((k - L) * T),
+            "bound_95": 1.96 / math.sqrt(n)}
+
+
+def spectrum(r: np.ndarray, T: float, nperseg: int = 1024) -> Tuple[np.ndarray, np.ndarray]:
+    """Welch power spectral density of a residual (one-sided, unit^2/Hz)."""
+    nperseg = min(nperseg, len(r))
+    return welch(np.asarray(r, dtype=float), fs=1.0 / T, nperseg=nperseg)
+
+
+def octave_bands(fs: float) -> List[Tuple[float, float]]:
+    """[0, 1) Hz, then octaves [1, 2), [2, 4), ... up to the Nyquist frequency fs / 2."""
+    bands = [(0.0, 1.0)]
+    lo = 1.0
+    while lo < fs / 2:
+        bands.append((lo, min(2 * lo, fs / 2)))
+        lo *= 2
+    return bands
+
+
+def dominant_band(r: np.ndarray, T: float, noise_var: float) -> Optional[List[float]]:
+    """The octave band with most of the window's excess energy (None when broadband)."""
+    n = len(r)
+    if n < 8:
+        return None
+    x = np.asarray(r, dtype=float)
+    X = np.fft.rfft(x * np.hanning(n))
+    f = np.fft.rfftfreq(n, T)
+    P = np.abs(X) ** 2
+    P = P / max(np.sum(np.hanning(n) ** 2), 1e-30)      # periodogram ~ energy per bin
+    white = noise_var          # expected per-bin level for white noise of variance noise_var
+    excess = np.clip(P - white, 0.0, None)
+    tot = excess.sum()
+    if tot <= 0:
+        return None
+    bands = octave_bands(1.0 / T)
+    res = 1.0 / (n * T)
+    best, share = None, 0.0
+    for lo, hi in bands:
+        sel = ((f >= lo - 0.5 * res) & (f < hi + 0.5 * res) if hi - lo < res
+               else (f >= lo) & (f < hi))
+        s = excess[sel].sum() / tot
+        if s > share:
+            best, share = [float(lo), float(hi)], s
+    # a window resolves frequencies only down to 1/(n T): merge the bands below that
+    if best is not None and best[1] <= res:
+        best = [0.0, float(res)]
+    return best if share >= 0.4 else None
+
+
+# ------------------------------------------------------------------------------------------
+# frequency response of a swept-sine run
+# ------------------------------------------------------------------------------------------
+
+def frequency_response(t: np.ndarray, u: np.ndarray, y: np.ndarray, f_lo: float, f_hi: float,
+                       points: int = 16, segment_s: float = 0.5) -> Dict[str, List[float]]:
+    """Empirical frequency response ``y / u`` of a swept-sine run (H1 = P_uy / P_uu, Welch
+    segments of ``segment_s``), magnitude in dB and phase in degrees at ``points``
+    log-spaced frequencies inside the sweep's band, with the coherence."""
+    T = float(np.median(np.diff(t)))
+    n = max(64, int(round(segment_s / T)))
+    u = np.asarray(u, float) - np.mean(u)
+    y = np.asarray(y, float) - np.mean(y)
+    f, Puu = welch(u, fs=1.0 / T, nperseg=n)
+    _, Pyy = welch(y, fs=1.0 / T, nperseg=n)
+    _, Puy = csd(u, y, fs=1.0 / T, nperseg=n)
+    out = {"frequency_hz": [], "magnitude_db": [], "phase_deg": [], "coherence": []}
+    for fq in np.exp(np.linspace(math.log(f_lo), math.log(f_hi), points)):
+        k = int(np.argmin(np.abs(f - fq)))
+        if Puu[k] <= 0:
+            continue
+        H = Puy[k] / Puu[k]
+        out["frequency_hz"].append(float(f[k]))
+        out["magnitude_db"].append(float(20 * math.log10(max(abs(H), 1e-300))))
+        out["phase_deg"].append(float(math.degrees(math.atan2(H.imag, H.real))))
+        out["coherence"].append(float(abs(Puy[k]) ** 2 / (Puu[k] * Pyy[k]))
+                                if Pyy[k] > 0 else 0.0)
+    return out
+
