@@ -27,8 +27,12 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_common.trace import HammerBlow, Trace
+from tvc_common.output import atomic_write_text
+from tvc_common.trace import HammerBlow, Trace, save_trace
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
 from tvc_estimator.model.closed_loop import simulate
+from tvc_plant_sim.parameters import PlantParameters
 
 PERIOD = 2.5e-4
 
@@ -113,8 +117,6 @@ def _coulomb(m, rng):
 
 
 def _asym(m, rng):
-    from tvc_plant_sim.parameters import PlantParameters
-
     a = m * (1 if rng.uniform() < 0.5 else -1)
     b1 = PlantParameters().b1
     return ({"friction_asymmetry": a}, {},
@@ -183,10 +185,6 @@ def draw_magnitude(spec: EffectSpec, rng: np.random.Generator,
 
 def model_parameters():
     """The model every case is diagnosed against: the paper's linear rig and controller."""
-    from tvc_controller.parameters import ControllerParameters
-    from tvc_plant_sim.parameters import PlantParameters
-    from tvc_controller.parameters import paper_controller_values
-
     return PlantParameters(), ControllerParameters.from_mapping(paper_controller_values())
 
 
@@ -227,8 +225,6 @@ def make_case(seed: int, effects: Optional[Sequence[str]] = None,
     traces = []
     for i, exp in enumerate(suite):
         p = rig.with_(seed=int(seed) * 100 + i, **dict(exp.rig))
-        from tvc_controller.profiles import Profile
-
         tr = simulate(p, rig_ctrl, Profile.from_spec(exp.profile), exp.duration,
                       hammer=exp.hammer)
         # a recording carries what a real one carries: never the rig's hidden parameters
@@ -242,8 +238,6 @@ def make_case(seed: int, effects: Optional[Sequence[str]] = None,
 
 def write_case(directory: str, traces: Sequence[Tuple[str, Trace]]) -> List[str]:
     """Save a case's recordings as ``<directory>/<name>.npz``; returns the paths."""
-    from tvc_common.trace import save_trace
-
     os.makedirs(directory, exist_ok=True)
     paths = []
     for name, tr in traces:
@@ -294,8 +288,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         write_case(os.path.join(args.out, case), traces)
         labels[case] = lab
         print(case, [e["name"] for e in lab["effects"]], flush=True)
-    from tvc_common.output import atomic_write_text
-
     atomic_write_text(args.labels, json.dumps(labels, indent=2) + "\n")
     return 0
 
