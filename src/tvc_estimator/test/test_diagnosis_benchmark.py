@@ -8,6 +8,7 @@ import pytest
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.apps.diagnose import main
 from tvc_estimator.diagnosis.report import diagnose
+from tvc_estimator.diagnosis.select import STAT_MIN, STAT_PER_PARAM
 from tvc_plant_sim.parameters import plant_parameters_from_file
 
 PLANT, CTRL = G.model_parameters()
@@ -44,7 +45,10 @@ def test_null_case_is_consistent():
     out = d.contract()
     _check_contract(out)
     assert out["verdict"] == "consistent", [e["name"] for e in out["effects"]]
-    assert out["effects"] == [] and out["located"] == []
+    # a negative control of the statistic itself (a consistent verdict already implies
+    # that nothing passed): no candidate comes near its threshold on data without effects
+    for t in d.selection.trials:
+        assert t.stat < STAT_PER_PARAM * t.n_params + STAT_MIN, t.summary()
 
 
 def test_mount_backlash_is_found_located_and_fitted(mount_case):
@@ -56,7 +60,7 @@ def test_mount_backlash_is_found_located_and_fitted(mount_case):
     assert [e["name"] for e in out["effects"]] == ["mount_backlash"]
     w = out["effects"][0]["parameters"]["width_m"]
     assert w["value"] == pytest.approx(20e-6, rel=0.2)
-    assert w["ci95"][0] <= w["value"] <= w["ci95"][1]
+    assert w["ci95"][0] <= 20e-6 <= w["ci95"][1], w
     assert {x["subsystem"] for x in out["located"]} == {"transmission"}
     # held-out NRMSE of the load force falls
     assert out["fit"]["after"]["load_force"] < 0.9 * out["fit"]["before"]["load_force"]

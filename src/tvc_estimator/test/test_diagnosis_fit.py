@@ -70,7 +70,7 @@ def test_fit_recovers_the_parameter_and_passes_the_held_out_test(key, changes, f
     assert got == pytest.approx(value, rel=0.1)
     j = [p.field for p in fr.params].index(field)
     lo, hi = fr.ci[j]
-    assert lo <= got <= hi
+    assert lo <= value <= hi, (lo, got, hi)
     d, stat, gain, tau, share = compare(ctx, (PLANT, CTRL), (fr.plant, fr.ctrl),
                                         fr.extra["subsystems"], len(fr.params))
     assert passes(stat, gain, len(fr.params), share)

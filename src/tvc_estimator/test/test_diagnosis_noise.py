@@ -57,11 +57,14 @@ def test_smoothed_pendulum_position_beats_the_pot_as_predicted():
     plant, ctrl = G.model_parameters()
     exp = next(e for e in G.SUITE if e.name == "sweep")
     base = plant.with_(**G.SENSORS, seed=3)
+    # the first second of the sweep (4000 samples): the pot's noise and the smoother's
+    # error are stationary, so a longer record only refines the same figures
+    duration = 1.0
     # the same run with a vanishing pot noise draws the same random numbers: the truth
     noisy = simulate(base.with_(position_noise=POT), ctrl, Profile.from_spec(exp.profile),
-                     exp.duration)
+                     duration)
     clean = simulate(base.with_(position_noise=1e-15), ctrl, Profile.from_spec(exp.profile),
-                     exp.duration)
+                     duration)
     noisy.description = clean.description = exp.describe()
     pr = prepare(noisy, plant, "sweep")
     x2s, sd = smoothed_pendulum_position(pr, pr.plant, POT, G.SENSORS["load_noise"])
@@ -149,13 +152,16 @@ def test_fit_gate_reports_a_significant_but_immaterial_effect_apart():
     assert d.verdict == "consistent" and d.plant_after.mount_backlash == 0.0
     w = d.diagnostics["below_fit_gate"][0]["parameters"]["width_m"]["value"]
     assert w == pytest.approx(3e-6, rel=0.2)
-    assert d.fit["after"] == d.fit["before"]
+    # significant though immaterial: it does explain part of its own relation
+    assert red_rel["transmission"] > 0.0, red_rel
     assert "below the fit gate" in d.diagnostics["below_fit_gate"][0]["evidence"]
     assert math.isfinite(sum(red.values()))
 
 
 def test_resolver_step_is_read_from_the_recording():
-    traces, labels, plant, ctrl = _case(44, pot=0.0)
+    # two of the short suite's recordings (the slow reversal moves a count at a time)
+    suite = tuple(e for e in G.CI_SUITE if e.name in ("reversal", "step"))
+    traces, labels, plant, ctrl = _case(44, pot=0.0, suite=suite)
     preps = [prepare(tr, plant, name) for name, tr in traces]
     q = G.SENSORS["screw_lead"] / 2 ** G.SENSORS["resolver_bits"]
     assert resolver_step(preps) == pytest.approx(q, rel=1e-9)

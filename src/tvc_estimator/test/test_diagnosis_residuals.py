@@ -150,3 +150,6 @@ def test_whiteness_and_cross_correlation():
     r = np.r_[np.zeros(8), u[:-8]] + 0.1 * w
     xc = cross_correlation(r, u, 2.5e-4)
     assert xc["lag_s"] == pytest.approx(8 * 2.5e-4) and xc["max_abs"] > 0.9
+    # negative control: a residual that does not contain the input does not correlate
+    xc0 = cross_correlation(w, u, 2.5e-4)
+    assert xc0["max_abs"] < 3.0 * xc0["bound_95"], xc0

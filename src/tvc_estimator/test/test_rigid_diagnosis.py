@@ -84,7 +84,7 @@ def test_synthetic_names_hidden_coulomb_friction(synthetic):
     assert names[0] == "coulomb_friction", names
     fc = c["effects"][0]["parameters"]["coulomb_N"]
     assert abs(fc["value"] - TRUTH.Fc) <= 0.2 * TRUTH.Fc, fc
-    assert fc["ci95"][0] <= fc["value"] <= fc["ci95"][1]
+    assert fc["ci95"][0] <= TRUTH.Fc <= fc["ci95"][1], fc
     assert "asymmetric_friction" not in names and "saturation" not in names
     # located: in the force balance, scores are shares
     assert c["located"] and all(w["subsystem"] == "actuator_mechanics" for w in c["located"])
@@ -103,8 +103,12 @@ def test_null_case_is_consistent(synthetic):
     d = diagnose_axis(synthetic, truth, "synthetic", block=1.0)
     c = d.contract()
     assert c["verdict"] == "consistent", (c["effects"], d.diagnostics["trials"])
-    assert c["effects"] == []
-    assert c["fit"]["after"]["drive_force"] <= c["fit"]["before"]["drive_force"] * 1.05
+    # negative controls beyond the verdict (which already implies no effect and an
+    # unchanged model): the true model's residual is located nowhere, and no candidate's
+    # statistic comes near its threshold
+    assert c["located"] == [], c["located"]
+    for t in d.diagnostics["trials"]:
+        assert t["stat"] < t["threshold"], t
 
 
 def test_model_file_round_trip():
