@@ -59,6 +59,7 @@ class Context:
 
     # ---------------------------------------------------------------- split
     def masks(self, i: int, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """(held-in, held-out) masks of recording ``i`` on the time base ``t``."""
         pr = self.preps[i]
         if self.holdout == "recordings" and len(self.preps) > 1:
             out = (i % 2) == 1
@@ -102,6 +103,7 @@ class Context:
         return off
 
     def controller_prediction(self, i: int, ctrl) -> Optional[np.ndarray]:
+        """The controller re-run on recording ``i`` (cached per controller parameters)."""
         key = (i, tuple(sorted(ctrl.to_mapping().items())))
         if key not in self._ctrl_cache:
             self._ctrl_cache[key] = controller_prediction(self.preps[i], ctrl)
@@ -109,6 +111,8 @@ class Context:
 
     def relation(self, i: int, subsystem: str, plant, ctrl, offset: float
                  ) -> Optional[Relation]:
+        """Relation ``subsystem`` of recording ``i`` under ``plant`` (with the recording's rig
+        overrides), ``ctrl`` and the current-sensor ``offset``; None where it has no data."""
         pr = self.preps[i]
         p = rig_plant(plant, pr.inputs.rig)
         if subsystem == "motor_electrics":
@@ -127,6 +131,8 @@ class Context:
 
     def relations(self, plant, ctrl, subsystems: Sequence[str]
                   ) -> Dict[str, List[Tuple[int, Relation]]]:
+        """Every available relation of ``subsystems`` on every recording:
+        ``{subsystem: [(recording index, Relation)]}``, the offset re-estimated for ``plant``."""
         offset = self.current_offset(plant)
         out: Dict[str, List[Tuple[int, Relation]]] = {}
         for s in subsystems:

@@ -121,7 +121,7 @@ def frequency_responses(ctx: Context, sims: Dict[str, Dict[str, Trace]]
                     continue
                 n = min(len(sim.t), len(pr.t))
                 fr = frequency_response(pr.t[:n], np.asarray(sim.signals[u_name])[:n],
-                                          np.asarray(sim.signals[y_name])[:n], f_lo, f_hi)
+                                        np.asarray(sim.signals[y_name])[:n], f_lo, f_hi)
                 row[k] = fr
                 if len(fr["magnitude_db"]) == len(row["measured"]["magnitude_db"]) \
                         and coherent.any():
@@ -142,7 +142,6 @@ def amplitude_slope(rows: List[Dict[str, float]]) -> Optional[Dict[str, float]]:
     A = np.c_[a[:, 0], np.ones(len(a))]
     coef, *_ = np.linalg.lstsq(A, a[:, 1], rcond=None)
     return {"hz_per_decade": float(coef[0]), "points": len(pts)}
-
 
 
 # ------------------------------------------------------------------------------------------

@@ -326,7 +326,7 @@ def _refine(obj: _Objective, x: np.ndarray, free: Sequence[int]) -> Optional[np.
         xx = x.copy()
         for k, j in enumerate(free):
             xx[j] = from_u(params[j], z[k] * scale[k] if params[j].kind != "log"
-                            else z[k])
+                           else z[k])
         v = obj.cost_vec(xx)
         if v is None or len(v) != n0:
             return np.full(n0, 1e6)
@@ -405,7 +405,7 @@ def _intervals(ctx: Context, params: Sequence[Param], x: np.ndarray,
         iv = interval(p, x[j], cov[j, j] if cov is not None and np.isfinite(
             cov[j, j]) else None, profile.get(j), s2tau, T)
         ci.append(with_systematic(iv, x[j], width_systematic(p.field, x[j],
-                                                              ctx.resolver_step)))
+                                                             ctx.resolver_step)))
     return ci
 
 

@@ -70,7 +70,6 @@ def gate_passes(red: Dict[str, float], red_own_relation: Optional[float] = None,
     return bool(gains) and max(gains) >= GATE_GAIN and min(worst) >= -GATE_WORSEN
 
 
-
 def signal_nrmse(ctx: Context, sims: Dict[str, Trace]) -> Dict[str, float]:
     """Closed-loop NRMSE per output signal, pooled over the recordings' held-out blocks
     (the start-up transient left out)."""

@@ -59,14 +59,17 @@ def apply_params(plant, ctrl, cands: Sequence[Candidate], params: Sequence[Param
 
 
 def to_u(p: Param, v: float) -> float:
+    """A field value in the optimiser's space (log for log-scaled parameters)."""
     return math.log(max(v, p.lo)) if p.kind == "log" else float(v)
 
 
 def from_u(p: Param, u: float) -> float:
+    """The field value of optimiser value ``u`` (inverse of :func:`to_u`)."""
     return math.exp(u) if p.kind == "log" else float(u)
 
 
 def u_scale(p: Param, v: float) -> float:
+    """The optimiser's scale of a linear parameter near ``v`` (1 for log parameters)."""
     if p.kind == "log":
         return 1.0
     return max(abs(v), 1e-3 * max(abs(p.lo), abs(p.hi), 1e-12), 1e-12)

@@ -36,7 +36,9 @@ def width_systematic(field_name: str, value: float, resolver_step: float) -> flo
 
 
 def with_systematic(iv: Optional[Tuple[float, float]], value: float, sys_sd: float
-                     ) -> Optional[Tuple[float, float]]:
+                    ) -> Optional[Tuple[float, float]]:
+    """``iv`` widened on each side by the systematic standard uncertainty ``sys_sd``
+    (1.96 sys_sd in quadrature), floored at 0."""
     if iv is None or not sys_sd > 0:
         return iv
     half = 1.96 * sys_sd
@@ -46,8 +48,8 @@ def with_systematic(iv: Optional[Tuple[float, float]], value: float, sys_sd: flo
 
 
 def interval(p: Param, value: float, var_u: Optional[float],
-              profile: Optional[List[Tuple[float, float]]], s2tau: float, T: float
-              ) -> Optional[Tuple[float, float]]:
+             profile: Optional[List[Tuple[float, float]]], s2tau: float, T: float
+             ) -> Optional[Tuple[float, float]]:
     """ci95 in the field's units (integers: periods converted to seconds)."""
     if p.kind == "integer" and profile:
         best = min(c for _, c in profile)

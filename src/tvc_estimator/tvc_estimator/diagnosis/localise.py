@@ -43,7 +43,6 @@ MAX_LOCATED = 40
 RELATION_Z = 6.0
 
 
-
 def classify_regime(pr: Prepared, ctrl, i0: int, i1: int) -> str:
     """Regime of samples [i0, i1) of a recording, from the measured signals."""
     t = pr.t
@@ -78,6 +77,9 @@ def classify_regime(pr: Prepared, ctrl, i0: int, i1: int) -> str:
 
 @dataclass
 class Located:
+    """A located window: where (recording, subsystem, signal, time span, band, regime) a
+    residual exceeds the noise, its share of the excess energy (``score``)."""
+
     bag: str
     subsystem: str
     signal: str
@@ -100,6 +102,9 @@ class Located:
 
 @dataclass
 class RelationSummary:
+    """One relation of one recording against its noise: excess, significance, whiteness,
+    and its located windows (:func:`window_scan`)."""
+
     bag: str
     subsystem: str
     n: int
@@ -199,7 +204,6 @@ def merge_windows(wins: List[Located], T: float) -> List[Located]:
     return out
 
 
-
 # ------------------------------------------------------------------------------------------
 # every relation of a fitting context
 # ------------------------------------------------------------------------------------------
@@ -230,7 +234,7 @@ def localise(ctx: Context, plant, ctrl) -> Tuple[List[Located], List[Dict[str, A
             summ = None
             for width in (WINDOW, 0.5, max(pr.t[-1] - pr.t[0], 0.5) + pr.T):
                 sc = window_scan(pr, rel, var, ctrl, window=width,
-                                   z_min=6.0 * math.sqrt(tau))
+                                 z_min=6.0 * math.sqrt(tau))
                 if summ is None:
                     summ = sc
                 if sc.windows:

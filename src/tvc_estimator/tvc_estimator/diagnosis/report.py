@@ -71,7 +71,6 @@ class Diagnosis:
         return out
 
 
-
 def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float = 0.3,
              holdout: str = "blocks", max_effects: int = 3,
              candidates: Sequence[Candidate] = CANDIDATES, simulate_fit: bool = True,
@@ -204,7 +203,6 @@ def _revert_unshifted(sel: Selection, plant_before, ctrl_before):
             shifted[p.field] = {"from": orig, "to": float(fr.x[j]), "ci95": list(ci)}
     plant = sel.plant.with_(**changes) if changes else sel.plant
     return plant, sel.ctrl, shifted
-
 
 
 # ------------------------------------------------------------------------------------------

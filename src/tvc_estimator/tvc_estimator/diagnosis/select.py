@@ -68,6 +68,8 @@ UNEXPLAINED_EXCESS = 0.15
 
 @dataclass
 class Trial:
+    """One candidate tried in one round: its fit and held-out figures."""
+
     candidate: Candidate
     fit: Optional[FitResult]
     d_sse: float
@@ -90,6 +92,9 @@ class Trial:
 
 @dataclass
 class Selection:
+    """The selection's outcome: the model with the kept effects, their joint fit, every
+    trial, and the leftover structure no candidate explains."""
+
     plant: Any
     ctrl: Any
     kept: List[Candidate]
@@ -139,6 +144,7 @@ def compare(ctx: Context, base: Tuple[Any, Any], new: Tuple[Any, Any],
 
 
 def passes(stat: float, gain: float, n_params: int, share: float = 1.0) -> bool:
+    """The held-out test (see the module docstring)."""
     return (stat >= STAT_PER_PARAM * n_params + STAT_MIN and gain >= GAIN_MIN
             and share >= EXCESS_SHARE_MIN)
 

@@ -152,7 +152,6 @@ def stand_in_noise(pr: Prepared, n: int) -> np.ndarray:
     return nu * (sig / math.sqrt(f))
 
 
-
 def gear_backlash_residual(pr: Prepared, p, mt: MechanicsTerms, r: np.ndarray,
                            width: float, current_offset: float = 0.0) -> np.ndarray:
     """Mechanics residual with play of ``width`` between motor and screw: the momentum
@@ -169,7 +168,6 @@ def gear_backlash_residual(pr: Prepared, p, mt: MechanicsTerms, r: np.ndarray,
     a_s = np.diff(pr.v1) / T
     vm_bar = 0.5 * (vm[:-1] + vm[1:])
     return r - p.b1 * (vm_bar - mt.v) - m_m * (a_m - a_s)
-
 
 
 def mechanics(pr: Prepared, p, current_offset: float = 0.0,

@@ -71,6 +71,6 @@ def localise(rows: Rows, r: np.ndarray, sigma: float, bag: str, v_max: Optional[
             seg = np.where(ok[a:b], r[a:b], 0.0)
             band = dominant_band(seg, rows.row_dt, floor)
             wins.append(Located(bag, SUBSYSTEM, SIGNAL, float(rows.t[a]),
-                                  float(rows.t[b - 1] + rows.row_dt), band, reg, ex / total,
-                                  z, ex / (k * floor)))
+                                float(rows.t[b - 1] + rows.row_dt), band, reg, ex / total,
+                                z, ex / (k * floor)))
     return merge_windows(wins, rows.row_dt), by_regime

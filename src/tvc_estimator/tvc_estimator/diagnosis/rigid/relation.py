@@ -88,6 +88,7 @@ class Rows:
 
 
 def decimate_column(a: np.ndarray, opt: RA.IdimOptions) -> np.ndarray:
+    """A full-rate column with the edge samples dropped and decimated, as IDIM-LS does."""
     a = np.asarray(a, float)
     a = a[opt.edge:a.size - opt.edge] if opt.edge else a
     return signal.decimate(a, opt.decimate) if opt.decimate > 1 else a

@@ -72,7 +72,7 @@ def held_out_compare(r0: np.ndarray, r1: np.ndarray, mask: np.ndarray, sigma: fl
 
 
 def bootstrap_ci(rows: Rows, s: Structure, mask: np.ndarray, search: Optional[str],
-                  block_rows: int, seed: int) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+                 block_rows: int, seed: int) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     """Moving-block bootstrap over contiguous held-in rows: ci95 of the linear parameters
     (``2 x p``) and, with a search, of the nonlinear value (delay periods or V_lim)."""
     idx_all = np.flatnonzero(mask)
