@@ -1,5 +1,5 @@
-"""The diagnosis end to end, and what it hands back: the contract JSON, plots, the updated
-parameters file.
+"""The diagnosis end to end, and what it hands back: the contract JSON and the updated
+parameters file (the figures: :mod:`.plots`).
 
 :func:`diagnose` runs: prepare the recordings -> localise the baseline model's residuals
 (subsystem relations, windows, regimes, bands) -> greedy forward selection of effects on
@@ -19,7 +19,6 @@ Contract (``Diagnosis.contract()``)::
 plus ``diagnostics`` (whiteness, cross-correlation with the inputs, residual spectra peaks,
 ring-down frequency against amplitude, the selection's trials, the fit gate:
 :mod:`.diagnostics`, :mod:`.fit_gate`) - extra keys, never in place of the contract's.
-Figures: :mod:`.plots`.
 """
 
 from __future__ import annotations
