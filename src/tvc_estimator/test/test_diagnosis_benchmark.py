@@ -8,6 +8,8 @@ import pytest
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.apps.diagnose import main
 from tvc_estimator.diagnosis.report import diagnose
+from tvc_estimator.diagnosis.select import STAT_MIN, STAT_PER_PARAM
+from tvc_plant_sim.parameters import plant_parameters_from_file
 
 PLANT, CTRL = G.model_parameters()
 CONTRACT_EFFECT_KEYS = {"name", "where", "parameters", "evidence"}
@@ -44,7 +46,10 @@ def test_null_case_is_consistent():
     out = d.contract()
     _check_contract(out)
     assert out["verdict"] == "consistent", [e["name"] for e in out["effects"]]
-    assert out["effects"] == [] and out["located"] == []
+    # a negative control of the statistic itself (a consistent verdict already implies
+    # that nothing passed): no candidate comes near its threshold on data without effects
+    for t in d.selection.trials:
+        assert t.stat < STAT_PER_PARAM * t.n_params + STAT_MIN, t.summary()
 
 
 @pytest.mark.slow
@@ -57,7 +62,7 @@ def test_mount_backlash_is_found_located_and_fitted(mount_case):
     assert [e["name"] for e in out["effects"]] == ["mount_backlash"]
     w = out["effects"][0]["parameters"]["width_m"]
     assert w["value"] == pytest.approx(20e-6, rel=0.2)
-    assert w["ci95"][0] <= w["value"] <= w["ci95"][1]
+    assert w["ci95"][0] <= 20e-6 <= w["ci95"][1], w
     assert {x["subsystem"] for x in out["located"]} == {"transmission"}
     # held-out NRMSE of the load force falls
     assert out["fit"]["after"]["load_force"] < 0.9 * out["fit"]["before"]["load_force"]
@@ -107,8 +112,6 @@ def test_cli_writes_the_contract_and_the_fitted_parameters(tmp_path, mount_case)
     _check_contract(out)
     assert os.path.exists(tmp_path / "out" / "params_fitted.yaml")
     assert any(f.endswith(".png") for f in os.listdir(tmp_path / "out"))
-    from tvc_plant_sim.parameters import plant_parameters_from_file
-
     fitted = plant_parameters_from_file(str(tmp_path / "out" / "params_fitted.yaml"))
     if out["effects"]:
         assert fitted.mount_backlash > 0
