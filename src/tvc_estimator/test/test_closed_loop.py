@@ -1,5 +1,4 @@
 """The closed loop: continuous design, sampled-data prediction, and the in-process simulation."""
-import math
 
 import numpy as np
 import pytest
@@ -8,7 +7,7 @@ from tvc_controller.parameters import ControllerParameters
 from tvc_controller.profiles import Profile
 from tvc_estimator.model import linear_closed_loop as lcl
 from tvc_estimator.model.closed_loop import simulate
-from tvc_estimator.model.report import fit_sinusoid, model_report, stepped_sine
+from tvc_estimator.model.report import stepped_sine
 from tvc_plant_sim.parameters import PlantParameters
 from tvc_controller.parameters import paper_controller_values
 

@@ -8,8 +8,7 @@ controller sees the sensors at ``t_k`` and its voltage is applied over ``[t_k, t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Dict, Iterable, List, Mapping, Optional, Sequence
+from typing import Dict, Optional, Sequence
 
 import numpy as np
 

@@ -22,9 +22,11 @@ from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
+from tvc_controller.laws import PID, DFFFilter, PICurrent
 from tvc_controller.parameters import ControllerParameters
 from tvc_plant_sim.linear_model import LinearPlant, frequency_response, linear_plant
 from tvc_plant_sim.parameters import PlantParameters
+from tvc_plant_sim.simulator import zoh_discretise
 
 
 @dataclass(frozen=True)
@@ -184,9 +186,6 @@ def sampled_response(plant: PlantParameters, ctrl: ControllerParameters,
     in-process simulation with every nonlinear effect off must reproduce, to rounding; the
     continuous :func:`closed_loop` differs from it by the sample-and-hold lag.
     """
-    from tvc_controller.laws import PID, DFFFilter, PICurrent
-    from tvc_plant_sim.simulator import zoh_discretise
-
     dff_on = ctrl.dff_enabled if dff is None else dff
     lp = linear_plant(plant)
     Ad, Bd = zoh_discretise(lp.A, lp.B, ctrl.period)

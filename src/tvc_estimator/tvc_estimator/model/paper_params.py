@@ -1,5 +1,6 @@
 """The paper's rig as a parameters file (``tvc_plant_sim/config/paper.yaml``): both sections,
-generated from the one table (:mod:`tvc_common.paper`).
+generated from the one table (:mod:`tvc_common.paper`); and the models of any parameters file,
+the paper's values wherever the file says nothing.
 
 Regenerate the shipped file with ``python -m tvc_estimator.model.paper_params
 src/tvc_plant_sim/config/paper.yaml``; a test checks that the shipped file matches.
@@ -8,10 +9,12 @@ src/tvc_plant_sim/config/paper.yaml``; a test checks that the shipped file match
 from __future__ import annotations
 
 import sys
-from typing import Any, Dict
+from typing import Any, Dict, Optional, Tuple
 
-from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
-from tvc_controller.parameters import paper_controller_values
+from tvc_common.errors import InvalidParameter
+from tvc_common.params_file import (CONTROLLER_SECTION, PLANT_SECTION, load_params_file,
+                                    write_params_file)
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_plant_sim.parameters import PlantParameters
 
 PAPER_PARAMS_HEADER = (
@@ -24,6 +27,25 @@ def paper_params_sections() -> Dict[str, Dict[str, Any]]:
     """The paper's rig as parameters-file sections (plant and controller)."""
     return {PLANT_SECTION: PlantParameters().to_mapping(),
             CONTROLLER_SECTION: paper_controller_values()}
+
+
+def load_models(path: Optional[str], require_plant: bool = False
+                ) -> Tuple[PlantParameters, ControllerParameters, Dict[str, Any]]:
+    """(plant, controller, the controller's values) from a parameters YAML.
+
+    ``None`` gives the paper's rig. A file's controller section is laid over the paper's
+    controller values; a missing plant section means the paper's plant unless
+    ``require_plant``. Raises :class:`~tvc_common.errors.InvalidParameter` (one line).
+    """
+    if path is None:
+        values = paper_controller_values()
+        return PlantParameters(), ControllerParameters.from_mapping(values), values
+    sections = load_params_file(path)
+    if require_plant and PLANT_SECTION not in sections:
+        raise InvalidParameter(f"{path}: no {PLANT_SECTION} section")
+    plant = PlantParameters.from_mapping(sections.get(PLANT_SECTION, {}), where=path)
+    values = {**paper_controller_values(), **sections.get(CONTROLLER_SECTION, {})}
+    return plant, ControllerParameters.from_mapping(values), values
 
 
 if __name__ == "__main__":  # pragma: no cover - regenerates the shipped file

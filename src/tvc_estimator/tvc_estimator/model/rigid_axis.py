@@ -33,11 +33,13 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
+from scipy import signal
 
 __all__ = [
     "RigidAxisParams", "PUBLISHED_EMPS", "PUBLISHED_EMPS_REL_STD", "PUBLISHED_EMPS_REL_ERROR",
     "AxisRecording", "AxisError", "IdimOptions", "IdimResult", "idim_ls", "idim_regressors",
-    "block_bootstrap", "CascadedPPV", "SimResult", "simulate_closed_loop", "velocity_estimate",
+    "block_bootstrap", "CascadedPPV", "SimResult", "AxisExtension", "simulate_closed_loop",
+    "velocity_estimate",
     "nrmse", "compare_closed_loop", "negative_control", "sensor_coverage",
 ]
 
@@ -211,8 +213,6 @@ class IdimOptions:
 def velocity_estimate(q: np.ndarray, dt: float, cutoff_hz: float = 100.0,
                       order: int = 4) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(filtered q, dq, ddq): Butterworth filtfilt, then central differences."""
-    from scipy import signal
-
     fs = 1.0 / dt
     wn = cutoff_hz / (fs / 2.0)
     if not 0 < wn < 1:
@@ -229,8 +229,6 @@ def idim_regressors(q: np.ndarray, force: np.ndarray, dt: float,
                     options: IdimOptions = IdimOptions()) -> Tuple[np.ndarray, np.ndarray,
                                                                    Tuple[str, ...]]:
     """Observation matrix W (rows: decimated samples), force y, and the column names."""
-    from scipy import signal
-
     q = np.asarray(q, float)
     force = np.asarray(force, float)
     need = 2 * options.edge + 20 * max(options.decimate, 1)
@@ -367,9 +365,24 @@ class SimResult:
     saturated: int         # samples with |u| at v_max
 
 
+@dataclass(frozen=True)
+class AxisExtension:
+    """What the benchmark model leaves out (the mismatch diagnosis fits it): viscous and
+    Coulomb friction for ``dq < 0`` (``Fv``, ``Fc`` of the params hold for ``dq > 0``), a
+    break-away force at rest (None: the Coulomb friction), the force applied ``delay_s``
+    late (whole periods), and a voltage limit below the controller's (None: none)."""
+
+    Fv_neg: float
+    Fc_neg: float
+    static: Optional[float] = None
+    delay_s: float = 0.0
+    voltage_limit: Optional[float] = None
+
+
 def simulate_closed_loop(params: RigidAxisParams, controller: CascadedPPV, q_ref: np.ndarray,
                          q0: float = 0.0, v0: float = 0.0, substeps: int = 10,
-                         quantum: Optional[float] = None) -> SimResult:
+                         quantum: Optional[float] = None,
+                         extension: Optional[AxisExtension] = None) -> SimResult:
     """Run ``controller`` at its period on the rigid axis ``params`` from reference ``q_ref``.
 
     At sample k the controller reads the position (quantised to ``quantum`` if given),
@@ -378,15 +391,24 @@ def simulate_closed_loop(params: RigidAxisParams, controller: CascadedPPV, q_ref
     The mass is integrated with ``substeps`` trapezoidal steps per period; Coulomb friction
     is stick-slip: at rest the axis stays put while the net drive ``|F - offset|`` is within
     ``Fc``, and a velocity crossing zero stops there for the step.
+
+    With an ``extension`` the friction is direction-dependent with its own break-away force,
+    the force is applied ``delay_s`` late and the voltage clipped at ``voltage_limit``
+    (:class:`AxisExtension`; the mismatch diagnosis's augmented model).
     """
     q_ref = np.asarray(q_ref, dtype=float)
     n = q_ref.size
-    M, Fv, Fc, off = float(params.M), float(params.Fv), float(params.Fc), float(params.offset)
-    if M <= 0:
+    M, off = float(params.M), float(params.offset)
+    if extension is None and M <= 0:
         raise AxisError(f"mass M = {M} must be positive")
-    kp, kv, g, vmax, dt = (controller.kp, controller.kv, controller.gain, controller.v_max,
-                           controller.dt)
-    h = dt / substeps
+    kp, kv, g, dt = controller.kp, controller.kv, controller.gain, controller.dt
+    vmax = controller.v_max
+    v_drive, nd = vmax, 0
+    if extension is not None:
+        if extension.voltage_limit is not None:
+            v_drive = min(vmax, float(extension.voltage_limit))
+        nd = int(round(extension.delay_s / dt))
+    mass = _MassStep(params, extension, dt / substeps, substeps)
     qv = quantum if quantum and quantum > 0 else None
 
     def meas(x: float) -> float:
@@ -401,6 +423,7 @@ def simulate_closed_loop(params: RigidAxisParams, controller: CascadedPPV, q_ref
     qf_prev = 0.5 * (m_prev + meas(x - 2 * v * dt))
     sat = 0
     kpkv = kp * kv
+    hist: List[float] = []
     for k in range(n):
         m = meas(x)
         qf = 0.5 * (m + m_prev)
@@ -412,8 +435,42 @@ def simulate_closed_loop(params: RigidAxisParams, controller: CascadedPPV, q_ref
             u, sat = -vmax, sat + 1
         out_q[k], out_v[k], out_u[k] = m, v, u
         m_prev, qf_prev = m, qf
-        F = g * u - off
-        for _ in range(substeps):
+        ua = u if extension is None else min(max(u, -v_drive), v_drive)
+        if nd:
+            # the drive applies the output of nd periods ago (before the record: the first)
+            hist.append(ua)
+            ua = hist[k - nd] if k >= nd else hist[0]
+        x, v = mass.step(x, v, g * ua - off)
+    t = np.arange(n) * dt
+    return SimResult(t=t, q=out_q, dq=out_v, u=out_u, force=g * out_u, saturated=sat)
+
+
+class _MassStep:
+    """One control period of the mass under a held drive force ``F`` (offset removed):
+    ``substeps`` trapezoidal steps with stick-slip Coulomb friction.
+
+    The benchmark model's friction is ``Fv dq + |Fc| sign(dq)`` and the axis sticks while
+    ``|F| <= Fc``; the extended model's is ``Fv dq + Fc`` for ``dq > 0`` and
+    ``Fv_neg dq - Fc_neg`` for ``dq < 0``, and it sticks while ``|F|`` is within the
+    break-away force. (The two differ only for negative friction values, which the
+    benchmark's copysign turns into positive ones; both are kept as they were fitted.)
+    """
+
+    def __init__(self, params: RigidAxisParams, extension: Optional[AxisExtension],
+                 h: float, substeps: int):
+        self.M, self.h, self.substeps = float(params.M), h, substeps
+        self.Fv, self.Fc = float(params.Fv), float(params.Fc)
+        self.extension = extension
+        if extension is not None:
+            self.fvn, self.fcn = float(extension.Fv_neg), float(extension.Fc_neg)
+            self.fs = float(extension.static) if extension.static is not None else None
+            self.step = self._step_extended
+        else:
+            self.step = self._step_benchmark
+
+    def _step_benchmark(self, x: float, v: float, F: float) -> Tuple[float, float]:
+        M, Fv, Fc, h = self.M, self.Fv, self.Fc, self.h
+        for _ in range(self.substeps):
             Fa = F - Fv * v
             if v == 0.0:
                 if abs(Fa) <= Fc:
@@ -430,8 +487,31 @@ def simulate_closed_loop(params: RigidAxisParams, controller: CascadedPPV, q_ref
                 continue
             x += 0.5 * (v + vn) * h
             v = vn
-    t = np.arange(n) * dt
-    return SimResult(t=t, q=out_q, dq=out_v, u=out_u, force=g * out_u, saturated=sat)
+        return x, v
+
+    def _step_extended(self, x: float, v: float, F: float) -> Tuple[float, float]:
+        M, h = self.M, self.h
+        fvp, fvn, fcp, fcn, fs = self.Fv, self.fvn, self.Fc, self.fcn, self.fs
+        for _ in range(self.substeps):
+            if v == 0.0:
+                hold = (fcp if F > 0 else fcn) if fs is None else fs
+                if abs(F) <= hold:
+                    continue                          # stuck
+                fc = fcp if F > 0 else -fcn
+                a = (F - fc) / M
+            else:
+                fc = fcp if v > 0 else -fcn
+                a = (F - (fvp if v > 0 else fvn) * v - fc) / M
+            vn = v + a * h
+            if v != 0.0 and (fcp or fcn) and vn * v < 0.0:
+                # stop at the reversal; breakaway is decided on the next step
+                frac = v / (v - vn)
+                x += 0.5 * v * h * frac
+                v = 0.0
+                continue
+            x += 0.5 * (v + vn) * h
+            v = vn
+        return x, v
 
 
 def nrmse(measured: np.ndarray, simulated: np.ndarray) -> float:
