@@ -24,8 +24,9 @@ import numpy as np
 from scipy import optimize
 
 from .result import (Estimate, ExperimentError, ExperimentResult, check_nonnegative,
-                     check_positive, check_signals, linear_fit, make_estimate, moving_average,
-                     noise_std, refine_extremum, sample_period, schmitt_lobes)
+                     check_positive, check_signals, jacobian_covariance, linear_fit,
+                     make_estimate, moving_average, noise_std, refine_extremum, sample_period,
+                     schmitt_lobes)
 
 __all__ = ["zeta_from_delta", "b2_from_delta", "log_decrement"]
 
@@ -82,13 +83,10 @@ def _damped_sine_fit(t: np.ndarray, y: np.ndarray, t0: float, amp: float, sigma:
         return None
     if not sol.success or not np.all(np.isfinite(sol.x)):
         return None
-    J = sol.jac
-    dof = max(1, y.size - 5)
-    s2 = float(np.sum(sol.fun ** 2)) / dof
-    try:
-        cov = np.linalg.inv(J.T @ J) * s2
-    except np.linalg.LinAlgError:
+    fit = jacobian_covariance(sol)
+    if fit is None:
         return None
+    cov, _, dof = fit
     return sol.x, cov, dof
 
 
@@ -134,6 +132,64 @@ def log_decrement(t, x2, m2: float, k2: float, *, m2_std: float = 0.0, k2_std: f
         estimates when no decrement exists. ``flags["k2_over_m2_ratio"]`` = m2 omega_n^2 / k2
         checks the design values of eqs. (8) and (12) against the swing.
     """
+    t, x, m2, k2, omega0, T0, dt, sigma = _checked_swing(t, x2, m2, k2, m2_std, k2_std,
+                                                          noise, t_start)
+    flags: Dict = {"overdamped": False, "noise_dominated": False, "noise_rms_m": sigma}
+    details: Dict = {"design_omega0_rad_s": omega0}
+
+    # Equilibrium guess: median of the final quarter (the swing is symmetric about it, and
+    # an overdamped release has settled there).
+    x_eq0 = float(np.median(x[-max(10, x.size // 4):]))
+    y = x - x_eq0
+    w = max(1, int(T0 / dt / 50))
+    ys = moving_average(y, w)
+    sig_s = sigma / math.sqrt(w)
+    amp0 = float(np.max(np.abs(ys)))
+    flags["initial_amplitude_m"] = amp0
+    flags["snr"] = amp0 / sigma
+    if amp0 < min_snr * sigma:
+        flags["noise_dominated"] = True
+        return ExperimentResult(
+            "log_decrement", {}, flags, False,
+            f"swing amplitude {amp0:.3g} m is below {min_snr:g}x the noise ({sigma:.3g} m rms); "
+            "release from a larger displacement or use a quieter sensor", details)
+
+    peaks = _swing_peaks(t, y, ys, T0, dt, sigma, sig_s, min_snr, flags)
+    flags["n_peaks"] = len(peaks)
+    details["peaks_t"] = [p_["t"] for p_ in peaks]
+    details["peaks_value_m"] = [p_["value"] + x_eq0 for p_ in peaks]
+    if len(peaks) < 2:
+        flags["overdamped"] = True
+        return ExperimentResult(
+            "log_decrement", {}, flags, False,
+            f"overdamped: the swing (amplitude {amp0:.3g} m, {amp0 / sigma:.0f}x noise) does not "
+            "overshoot its rest position, so no logarithmic decrement exists (eq. 13); estimate "
+            "b2 from the load cell at constant velocity instead", details)
+
+    est: Dict[str, Estimate] = {}
+    design = (m2, m2_std, k2, k2_std)
+    vals = np.array([p_["value"] for p_ in peaks])
+    stds = np.array([p_["std"] for p_ in peaks])
+    fitted, x_eq, omega_d_fit, omega_d_std = _decay_fit(t, y, peaks, vals, x_eq0, design, est,
+                                                        details)
+    est.update(_two_peak(vals, stds, x_eq - x_eq0, design, flags))
+    if len(peaks) >= 4:
+        est.update(_all_peaks(vals, stds, design, flags, details))
+    _prefer(est, flags)
+    if "delta" not in est:
+        flags["overdamped"] = True
+        return ExperimentResult(
+            "log_decrement", {}, flags, False,
+            "overdamped or distorted swing: peaks do not decay consistently, no decrement "
+            "can be taken; estimate b2 from the load cell at constant velocity instead", details)
+    return _swing_result(est, flags, details, len(peaks), m2, k2, omega_d_fit, omega_d_std,
+                         fitted)
+
+
+def _checked_swing(t, x2, m2: float, k2: float, m2_std: float, k2_std: float,
+                   noise: Optional[float], t_start: Optional[float]):
+    """The inputs checked: (t, x2 from t_start, m2, k2, the design's omega0 and period T0,
+    the sample period, the noise rms). Raises ExperimentError."""
     t, s = check_signals(t, min_samples=50, x2=x2)
     x = s["x2"]
     p = check_positive(m2=m2, k2=k2)
@@ -159,28 +215,13 @@ def log_decrement(t, x2, m2: float, k2: float, *, m2_std: float = 0.0, k2_std: f
         check_positive(noise=noise)
     sigma = float(noise) if noise is not None else noise_std(x, order=2)
     sigma = max(sigma, 1e-15)
+    return t, x, m2, k2, omega0, T0, dt, sigma
 
-    flags: Dict = {"overdamped": False, "noise_dominated": False, "noise_rms_m": sigma}
-    details: Dict = {"design_omega0_rad_s": omega0}
 
-    # Equilibrium guess: median of the final quarter (the swing is symmetric about it, and
-    # an overdamped release has settled there).
-    x_eq0 = float(np.median(x[-max(10, x.size // 4):]))
-    y = x - x_eq0
-    w = max(1, int(T0 / dt / 50))
-    ys = moving_average(y, w)
-    sig_s = sigma / math.sqrt(w)
-    amp0 = float(np.max(np.abs(ys)))
-    flags["initial_amplitude_m"] = amp0
-    flags["snr"] = amp0 / sigma
-    if amp0 < min_snr * sigma:
-        flags["noise_dominated"] = True
-        return ExperimentResult(
-            "log_decrement", {}, flags, False,
-            f"swing amplitude {amp0:.3g} m is below {min_snr:g}x the noise ({sigma:.3g} m rms); "
-            "release from a larger displacement or use a quieter sensor", details)
-
-    # Lobes between hysteresis crossings of the equilibrium; one extremum per lobe.
+def _swing_peaks(t: np.ndarray, y: np.ndarray, ys: np.ndarray, T0: float, dt: float,
+                 sigma: float, sig_s: float, min_snr: float, flags: Dict) -> List[Dict]:
+    """The swing's extrema well above their noise: one per lobe between hysteresis crossings
+    of the equilibrium, refined by a parabola; the release itself when too few others."""
     h = max(4.0 * sig_s, 3.0 * sigma / math.sqrt(max(1, int(T0 / dt / 16))))
     lobes = schmitt_lobes(ys, h)
     half_w = max(2, int(T0 / dt / 16))
@@ -215,27 +256,16 @@ def log_decrement(t, x2, m2: float, k2: float, *, m2_std: float = 0.0, k2_std: f
         if abs(pk["value"]) < max(min_snr * pk["std"], 3.0 * sigma):
             break
         good.append(pk)
-    peaks = good
-    flags["n_peaks"] = len(peaks)
-    details["peaks_t"] = [p_["t"] for p_ in peaks]
-    details["peaks_value_m"] = [p_["value"] + x_eq0 for p_ in peaks]
+    return good
 
-    if len(peaks) < 2:
-        flags["overdamped"] = True
-        return ExperimentResult(
-            "log_decrement", {}, flags, False,
-            f"overdamped: the swing (amplitude {amp0:.3g} m, {amp0 / sigma:.0f}x noise) does not "
-            "overshoot its rest position, so no logarithmic decrement exists (eq. 13); estimate "
-            "b2 from the load cell at constant velocity instead", details)
 
-    est: Dict[str, Estimate] = {}
+def _decay_fit(t: np.ndarray, y: np.ndarray, peaks: List[Dict], vals: np.ndarray,
+               x_eq0: float, design, est: Dict[str, Estimate], details: Dict):
+    """The damped-sinusoid fit over the span of the usable peaks, into ``est``: (whether it
+    holds, the equilibrium, omega_d and its std)."""
+    m2, m2_std, k2, k2_std = design
     half_periods = np.diff([p_["t"] for p_ in peaks])
     omega_d_peaks = math.pi / float(np.mean(half_periods))
-    vals = np.array([p_["value"] for p_ in peaks])
-    stds = np.array([p_["std"] for p_ in peaks])
-
-    # --- damped-sinusoid fit over the span of the usable peaks -------------------------
-    fit_delta = None
     i0 = int(np.searchsorted(t, peaks[0]["t"]))
     i1 = int(np.searchsorted(t, peaks[-1]["t"] + 0.5 * math.pi / omega_d_peaks))
     i1 = min(max(i1, i0 + 20), len(t))
@@ -253,62 +283,72 @@ def log_decrement(t, x2, m2: float, k2: float, *, m2_std: float = 0.0, k2_std: f
             est.update(_b2_estimates("fit", fit_delta, fit_delta_std, m2, m2_std, k2, k2_std,
                                      "fit", dof_fit))
             x_eq = x_eq0 + c
-            omega_d_fit, omega_d_std = float(wd), float(math.sqrt(max(cov[4, 4], 0.0)))
             details["fit"] = {"offset_m": float(x_eq), "decay_rate_1_s": float(sg_),
                               "omega_d_rad_s": float(wd)}
-        else:
-            fit = None
-    if fit is None:
-        x_eq = x_eq0
-        omega_d_fit, omega_d_std = omega_d_peaks, float("nan")
+            return True, x_eq, float(wd), float(math.sqrt(max(cov[4, 4], 0.0)))
+    return False, x_eq0, omega_d_peaks, float("nan")
 
-    # --- paper's two-peak decrement (eq. 13) --------------------------------------------
-    if len(peaks) >= 3:
-        p1 = vals[0] - (x_eq - x_eq0)
-        p3 = vals[2] - (x_eq - x_eq0)
+
+def _two_peak(vals: np.ndarray, stds: np.ndarray, shift: float, design,
+              flags: Dict) -> Dict[str, Estimate]:
+    """The paper's two-peak decrement (eq. 13) on peaks 1 and 3 (``shift``: the fitted
+    equilibrium's offset); with only two opposite peaks, the half-period decrement doubled."""
+    m2, m2_std, k2, k2_std = design
+    if len(vals) >= 3:
+        p1 = vals[0] - shift
+        p3 = vals[2] - shift
         if p1 * p3 > 0 and abs(p3) < abs(p1):
             d2 = math.log(p1 / p3)
             d2_std = math.sqrt((stds[0] / p1) ** 2 + (stds[2] / p3) ** 2)
-            est.update(_b2_estimates("two_peak", d2, d2_std, m2, m2_std, k2, k2_std,
-                                     "propagated"))
-    else:
-        # only two opposite peaks: half-period decrement, doubled
-        p1 = vals[0] - (x_eq - x_eq0)
-        p2 = vals[1] - (x_eq - x_eq0)
-        if p1 * p2 < 0 and abs(p2) < abs(p1):
-            d2 = 2.0 * math.log(abs(p1 / p2))
-            d2_std = 2.0 * math.sqrt((stds[0] / p1) ** 2 + (stds[1] / p2) ** 2)
-            est.update(_b2_estimates("two_peak", d2, d2_std, m2, m2_std, k2, k2_std,
-                                     "propagated"))
-            flags["half_period_decrement"] = True
+            return _b2_estimates("two_peak", d2, d2_std, m2, m2_std, k2, k2_std, "propagated")
+        return {}
+    # only two opposite peaks: half-period decrement, doubled
+    p1 = vals[0] - shift
+    p2 = vals[1] - shift
+    if p1 * p2 < 0 and abs(p2) < abs(p1):
+        d2 = 2.0 * math.log(abs(p1 / p2))
+        d2_std = 2.0 * math.sqrt((stds[0] / p1) ** 2 + (stds[1] / p2) ** 2)
+        flags["half_period_decrement"] = True
+        return _b2_estimates("two_peak", d2, d2_std, m2, m2_std, k2, k2_std, "propagated")
+    return {}
 
-    # --- all peaks: ln|peak-to-peak| vs half-period index (offset-free) ----------------
-    if len(peaks) >= 4:
-        pp = np.abs(np.diff(vals))
-        idx = np.arange(pp.size, dtype=float)
-        X = np.column_stack([np.ones_like(idx), idx])
-        # Generalised least squares: adjacent peak-to-peak values share a peak, so the errors
-        # of ln|pp_i| and ln|pp_i+1| are correlated (+0.5 for equal peak errors). Whiten
-        # with the Cholesky factor of their tridiagonal covariance.
-        v = stds ** 2
-        C = np.diag((v[:-1] + v[1:]) / pp ** 2)
-        off = v[1:-1] / (pp[:-1] * pp[1:])
-        C += np.diag(off, 1) + np.diag(off, -1)
-        L = np.linalg.cholesky(C)
-        Xw = np.linalg.solve(L, X)
-        yw = np.linalg.solve(L, np.log(pp))
-        lf = linear_fit(Xw, yw, sigma=np.ones(pp.size))
-        d_all = -2.0 * float(lf.coef[1])
-        d_all_std = 2.0 * float(lf.std[1])
-        if d_all > 0:
-            est.update(_b2_estimates("all_peaks", d_all, d_all_std, m2, m2_std, k2, k2_std,
-                                     "regression", lf.dof))
-            chi2 = float(np.sum(lf.residuals ** 2)) / lf.dof
-            flags["peak_regression_chi2"] = chi2
-            # Coulomb (dry) bearing friction decays linearly, not exponentially
-            flags["decay_not_exponential"] = bool(chi2 > 4.0 and lf.dof >= 3)
-        details["peak_to_peak_m"] = pp.tolist()
 
+def _all_peaks(vals: np.ndarray, stds: np.ndarray, design, flags: Dict,
+               details: Dict) -> Dict[str, Estimate]:
+    """All peaks: ln|peak-to-peak| against half-period index (offset-free), slope
+    -delta/2."""
+    m2, m2_std, k2, k2_std = design
+    out: Dict[str, Estimate] = {}
+    pp = np.abs(np.diff(vals))
+    idx = np.arange(pp.size, dtype=float)
+    X = np.column_stack([np.ones_like(idx), idx])
+    # Generalised least squares: adjacent peak-to-peak values share a peak, so the errors
+    # of ln|pp_i| and ln|pp_i+1| are correlated (+0.5 for equal peak errors). Whiten
+    # with the Cholesky factor of their tridiagonal covariance.
+    v = stds ** 2
+    C = np.diag((v[:-1] + v[1:]) / pp ** 2)
+    off = v[1:-1] / (pp[:-1] * pp[1:])
+    C += np.diag(off, 1) + np.diag(off, -1)
+    L = np.linalg.cholesky(C)
+    Xw = np.linalg.solve(L, X)
+    yw = np.linalg.solve(L, np.log(pp))
+    lf = linear_fit(Xw, yw, sigma=np.ones(pp.size))
+    d_all = -2.0 * float(lf.coef[1])
+    d_all_std = 2.0 * float(lf.std[1])
+    if d_all > 0:
+        out = _b2_estimates("all_peaks", d_all, d_all_std, m2, m2_std, k2, k2_std,
+                            "regression", lf.dof)
+        chi2 = float(np.sum(lf.residuals ** 2)) / lf.dof
+        flags["peak_regression_chi2"] = chi2
+        # Coulomb (dry) bearing friction decays linearly, not exponentially
+        flags["decay_not_exponential"] = bool(chi2 > 4.0 and lf.dof >= 3)
+    details["peak_to_peak_m"] = pp.tolist()
+    return out
+
+
+def _prefer(est: Dict[str, Estimate], flags: Dict) -> None:
+    """``delta``, ``zeta``, ``b2``: the fit's, else the all-peak regression's, else the
+    two-peak decrement's."""
     for tag in ("fit", "all_peaks", "two_peak"):
         if "delta_" + tag in est:
             flags["preferred"] = tag
@@ -316,23 +356,23 @@ def log_decrement(t, x2, m2: float, k2: float, *, m2_std: float = 0.0, k2_std: f
                 e = est[q + "_" + tag]
                 est[q] = Estimate(q, e.value, e.unit, e.std, e.ci95, e.method)
             break
-    if "delta" not in est:
-        flags["overdamped"] = True
-        return ExperimentResult(
-            "log_decrement", {}, flags, False,
-            "overdamped or distorted swing: peaks do not decay consistently, no decrement "
-            "can be taken; estimate b2 from the load cell at constant velocity instead", details)
 
+
+def _swing_result(est: Dict[str, Estimate], flags: Dict, details: Dict, n_peaks: int,
+                  m2: float, k2: float, omega_d_fit: float, omega_d_std: float,
+                  fitted: bool) -> ExperimentResult:
+    """omega_d, omega_n and the design check (m2 omega_n^2 / k2); a swing far slower than
+    the pendulum's is refused as an overdamped creep."""
     zeta = est["zeta"].value
     omega_n = omega_d_fit / math.sqrt(max(1e-12, 1 - zeta ** 2))
     est["omega_d"] = make_estimate("omega_d", omega_d_fit, "rad/s", omega_d_std,
-                                   "fit" if fit is not None else "peaks")
+                                   "fit" if fitted else "peaks")
     est["omega_n"] = make_estimate("omega_n", omega_n, "rad/s",
                                    omega_d_std / math.sqrt(max(1e-12, 1 - zeta ** 2)),
                                    "propagated")
     flags["k2_over_m2_ratio"] = m2 * omega_n ** 2 / k2
     flags["design_mismatch"] = bool(abs(flags["k2_over_m2_ratio"] - 1.0) > 0.05)
-    if flags["k2_over_m2_ratio"] < 0.25 and len(peaks) <= 3:
+    if flags["k2_over_m2_ratio"] < 0.25 and n_peaks <= 3:
         # A "swing" at less than half the undamped pendulum's frequency, from three peaks or
         # fewer, is an overdamped creep whose noise or release edge was taken for peaks: a
         # damped swing keeps omega_d = omega_n sqrt(1 - zeta^2) close to sqrt(k2/m2) for
@@ -344,7 +384,7 @@ def log_decrement(t, x2, m2: float, k2: float, *, m2_std: float = 0.0, k2_std: f
             "than the pendulum's undamped swing sqrt(k2/m2) and shows no decaying oscillation, "
             "so no logarithmic decrement exists (eq. 13); estimate b2 from the load cell at "
             "constant velocity instead", details)
-    msg = (f"{len(peaks)} peaks; zeta = {zeta:.4g}, b2 = {est['b2'].value:.4g} N s/m "
+    msg = (f"{n_peaks} peaks; zeta = {zeta:.4g}, b2 = {est['b2'].value:.4g} N s/m "
            f"({flags['preferred']})")
     if flags["design_mismatch"]:
         msg += f"; swing frequency disagrees with sqrt(k2/m2) by " \

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .result import (ExperimentError, ExperimentResult, check_signals, make_estimate,
-                     schmitt_lobes)
+from .result import (ExperimentError, ExperimentResult, check_signals, linear_fit,
+                     make_estimate, schmitt_lobes)
 
 __all__ = ["Peak", "detect_segments", "stepped_sine_response", "bandwidth_3db",
            "resonant_peak", "compare_with_model"]
@@ -108,16 +108,12 @@ def _fit_harmonics(tt: np.ndarray, x: np.ndarray, f: float, n_harm: int):
     cols = [np.ones_like(tt)]
     for h in range(1, n_harm + 1):
         cols += [np.cos(h * w * tt), np.sin(h * w * tt)]
-    X = np.column_stack(cols)
-    coef, *_ = np.linalg.lstsq(X, x, rcond=None)
-    res = x - X @ coef
-    dof = max(1, x.size - X.shape[1])
-    s2 = float(np.sum(res ** 2)) / dof
-    XtX_inv = np.linalg.pinv(X.T @ X)
+    fit = linear_fit(np.column_stack(cols), x)
+    coef, XtX_inv, s2 = fit.coef, fit.unscaled_cov, fit.residual_variance
     ph = np.array([coef[2 * h - 1] - 1j * coef[2 * h] for h in range(1, n_harm + 1)])
     var = np.array([(XtX_inv[2 * h - 1, 2 * h - 1] + XtX_inv[2 * h, 2 * h]) * s2
                     for h in range(1, n_harm + 1)])
-    return coef[0], ph, var, res
+    return coef[0], ph, var, fit.residuals
 
 
 def stepped_sine_response(t, command, output, frequencies_hz: Optional[Sequence[float]] = None,
@@ -165,57 +161,15 @@ def stepped_sine_response(t, command, output, frequencies_hz: Optional[Sequence[
         raise ExperimentError("n_harmonics must be >= 1")
     dt = float(np.median(np.diff(t)))
     nyq = 0.5 / dt
-    rows: Dict[str, list] = {k: [] for k in (
-        "frequency_hz", "gain_re", "gain_im", "magnitude_db", "magnitude_db_std", "phase_deg",
-        "phase_deg_std", "quality", "thd", "n_cycles", "command_amplitude",
-        "output_amplitude", "command_quality")}
+    rows: Dict[str, list] = {k: [] for k in _ROWS}
     skipped = []
     for seg in segments:
-        try:
-            f, t0, t1 = (float(v) for v in seg)
-        except (TypeError, ValueError):
-            raise ExperimentError("each segment must be (f_hz, t_start, t_end)") from None
-        if not (f > 0 and t1 > t0):
-            raise ExperimentError(f"segment {seg!r}: need f > 0 and t_end > t_start")
-        if f >= nyq:
-            raise ExperimentError(f"{f} Hz is above the Nyquist frequency {nyq:.4g} Hz")
-        ts = t0 + max(settle_cycles / f, settle_time)
-        ncyc = int(math.floor((t1 - ts) * f + 1e-9))
-        if ncyc < 1:
-            skipped.append(f)
+        row = _segment_gain(t, u, y, seg, nyq, settle_cycles, settle_time, n_harmonics)
+        if isinstance(row, float):
+            skipped.append(row)
             continue
-        te = ts + ncyc / f
-        m = (t >= ts) & (t < te)
-        if np.sum(m) < 8:
-            skipped.append(f)
-            continue
-        nh = max(1, min(n_harmonics, int(nyq / f - 1e-9)))
-        tt = t[m]
-        _, U, Uv, ures = _fit_harmonics(tt, u[m], f, nh)
-        yoff, Y, Yv, yres = _fit_harmonics(tt, y[m], f, nh)
-        if abs(U[0]) == 0:
-            skipped.append(f)
-            continue
-        G = Y[0] / U[0]
-        rel2 = Yv[0] / max(abs(Y[0]) ** 2, 1e-300) + Uv[0] / abs(U[0]) ** 2
-        rel = math.sqrt(rel2 / 2.0)       # per component (magnitude or phase)
-        vy = float(np.var(y[m]))
-        fund = 0.5 * abs(Y[0]) ** 2
-        rows["frequency_hz"].append(f)
-        rows["gain_re"].append(float(G.real))
-        rows["gain_im"].append(float(G.imag))
-        rows["magnitude_db"].append(float(20 * np.log10(abs(G))) if abs(G) > 0 else float("-inf"))
-        rows["magnitude_db_std"].append(DB * rel)
-        rows["phase_deg"].append(float(np.degrees(np.angle(G))))
-        rows["phase_deg_std"].append(float(np.degrees(rel)))
-        rows["quality"].append(float(fund / vy) if vy > 0 else 0.0)
-        rows["thd"].append(float(np.sqrt(np.sum(np.abs(Y[1:]) ** 2)) / abs(Y[0]))
-                           if abs(Y[0]) > 0 else float("nan"))
-        rows["n_cycles"].append(ncyc)
-        rows["command_amplitude"].append(float(abs(U[0])))
-        rows["output_amplitude"].append(float(abs(Y[0])))
-        vu = float(np.var(u[m]))
-        rows["command_quality"].append(float(0.5 * abs(U[0]) ** 2 / vu) if vu > 0 else 0.0)
+        for k in _ROWS:
+            rows[k].append(row[k])
     if not rows["frequency_hz"]:
         raise ExperimentError("every segment was too short after settling; lengthen the steps "
                               "or lower settle_cycles/settle_time")
@@ -225,7 +179,70 @@ def stepped_sine_response(t, command, output, frequencies_hz: Optional[Sequence[
     ph = np.unwrap(np.radians(rows["phase_deg"]))
     rows["phase_unwrapped_deg"] = np.degrees(ph).tolist()
     freqs = np.asarray(rows["frequency_hz"])
-    mag = np.asarray(rows["magnitude_db"])
+    est, flags = _response_figures(freqs, np.asarray(rows["magnitude_db"]), rows, skipped)
+    msg = f"{freqs.size} frequencies {freqs[0]:.3g}-{freqs[-1]:.3g} Hz"
+    if "bandwidth_3db" in est:
+        msg += f"; -3 dB at {est['bandwidth_3db'].value:.3g} Hz"
+    if flags["distorted"]:
+        msg += f"; distortion up to {100 * flags['max_thd']:.1f} % THD (nonlinearity)"
+    return ExperimentResult("stepped_sine_response", est, flags, True, msg, rows)
+
+
+#: per-frequency rows of :func:`stepped_sine_response` (``details``), in this order
+_ROWS = ("frequency_hz", "gain_re", "gain_im", "magnitude_db", "magnitude_db_std", "phase_deg",
+         "phase_deg_std", "quality", "thd", "n_cycles", "command_amplitude",
+         "output_amplitude", "command_quality")
+
+
+def _segment_gain(t: np.ndarray, u: np.ndarray, y: np.ndarray, seg, nyq: float,
+                  settle_cycles: float, settle_time: float, n_harmonics: int):
+    """One segment's row (gain, its uncertainty, quality, distortion), or its frequency when
+    the segment is too short once settled. Raises ExperimentError for a malformed one."""
+    try:
+        f, t0, t1 = (float(v) for v in seg)
+    except (TypeError, ValueError):
+        raise ExperimentError("each segment must be (f_hz, t_start, t_end)") from None
+    if not (f > 0 and t1 > t0):
+        raise ExperimentError(f"segment {seg!r}: need f > 0 and t_end > t_start")
+    if f >= nyq:
+        raise ExperimentError(f"{f} Hz is above the Nyquist frequency {nyq:.4g} Hz")
+    ts = t0 + max(settle_cycles / f, settle_time)
+    ncyc = int(math.floor((t1 - ts) * f + 1e-9))
+    if ncyc < 1:
+        return f
+    te = ts + ncyc / f
+    m = (t >= ts) & (t < te)
+    if np.sum(m) < 8:
+        return f
+    nh = max(1, min(n_harmonics, int(nyq / f - 1e-9)))
+    tt = t[m]
+    _, U, Uv, ures = _fit_harmonics(tt, u[m], f, nh)
+    yoff, Y, Yv, yres = _fit_harmonics(tt, y[m], f, nh)
+    if abs(U[0]) == 0:
+        return f
+    G = Y[0] / U[0]
+    rel2 = Yv[0] / max(abs(Y[0]) ** 2, 1e-300) + Uv[0] / abs(U[0]) ** 2
+    rel = math.sqrt(rel2 / 2.0)       # per component (magnitude or phase)
+    vy = float(np.var(y[m]))
+    fund = 0.5 * abs(Y[0]) ** 2
+    vu = float(np.var(u[m]))
+    return {
+        "frequency_hz": f, "gain_re": float(G.real), "gain_im": float(G.imag),
+        "magnitude_db": float(20 * np.log10(abs(G))) if abs(G) > 0 else float("-inf"),
+        "magnitude_db_std": DB * rel, "phase_deg": float(np.degrees(np.angle(G))),
+        "phase_deg_std": float(np.degrees(rel)),
+        "quality": float(fund / vy) if vy > 0 else 0.0,
+        "thd": (float(np.sqrt(np.sum(np.abs(Y[1:]) ** 2)) / abs(Y[0]))
+                if abs(Y[0]) > 0 else float("nan")),
+        "n_cycles": ncyc, "command_amplitude": float(abs(U[0])),
+        "output_amplitude": float(abs(Y[0])),
+        "command_quality": float(0.5 * abs(U[0]) ** 2 / vu) if vu > 0 else 0.0}
+
+
+def _response_figures(freqs: np.ndarray, mag: np.ndarray, rows: Dict[str, list],
+                      skipped: List[float]) -> Tuple[Dict[str, Any], Dict[str, Any]]:
+    """The -3 dB bandwidth (with its std from the magnitude's), the resonant peak, and the
+    quality flags of a measured response."""
     est = {}
     flags: Dict = {"n_frequencies": int(freqs.size), "skipped": ",".join(f"{f:g}" for f in skipped)}
     if freqs.size >= 2:
@@ -250,12 +267,7 @@ def stepped_sine_response(t, command, output, frequencies_hz: Optional[Sequence[
     flags["min_quality"] = float(np.min(rows["quality"]))
     flags["max_thd"] = float(np.max(rows["thd"]))
     flags["distorted"] = bool(flags["max_thd"] > 0.1 or flags["min_quality"] < 0.9)
-    msg = f"{freqs.size} frequencies {freqs[0]:.3g}-{freqs[-1]:.3g} Hz"
-    if "bandwidth_3db" in est:
-        msg += f"; -3 dB at {est['bandwidth_3db'].value:.3g} Hz"
-    if flags["distorted"]:
-        msg += f"; distortion up to {100 * flags['max_thd']:.1f} % THD (nonlinearity)"
-    return ExperimentResult("stepped_sine_response", est, flags, True, msg, rows)
+    return est, flags
 
 
 def bandwidth_3db(freqs, mag_db, reference_db: Optional[float] = None) -> Optional[float]:

@@ -18,14 +18,14 @@ signals backlash.
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from scipy import optimize, signal
 
 from .result import (Estimate, ExperimentError, ExperimentResult, check_positive,
-                     check_signals, linear_fit, make_estimate, noise_std, refine_extremum,
-                     sample_period, schmitt_lobes)
+                     check_signals, jacobian_covariance, linear_fit, make_estimate, noise_std,
+                     refine_extremum, sample_period, schmitt_lobes)
 
 __all__ = ["detect_impulses", "ring_down", "frequency_vs_amplitude"]
 
@@ -110,12 +110,10 @@ def _fit_ring(tt: np.ndarray, y: np.ndarray, amp: float, sig0: float, w0: float)
         return None
     if not sol.success or not np.all(np.isfinite(sol.x)):
         return None
-    dof = max(1, y.size - 7)
-    s2 = float(np.sum(sol.fun ** 2)) / dof
-    try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * s2
-    except np.linalg.LinAlgError:
+    fit = jacobian_covariance(sol)
+    if fit is None:
         return None
+    cov, s2, dof = fit
     return sol.x, cov, math.sqrt(s2), dof
 
 
@@ -133,6 +131,41 @@ def _analyse_one(t: np.ndarray, ft: np.ndarray, i0: int, i1: int, sig_f: float,
         f_guess = float(fr[int(np.argmax(Y))])
     if f_guess <= 0:
         return {"ok": False, "reason": "no oscillation found"}
+    good = _ring_peaks(tt, y0, f_guess, dt, sig_f)
+    if len(good) < min_peaks:
+        return {"ok": False, "reason": f"only {len(good)} peaks above 5x noise"}
+    tp = np.array([p[0] for p in good])
+    vp = np.array([p[1] for p in good])
+    vs = np.array([p[2] for p in good])
+    pp = np.abs(np.diff(vp))                      # peak-to-peak, offset-free
+    pp_std = np.sqrt(vs[:-1] ** 2 + vs[1:] ** 2)
+    # decrement over the peaks: ln pp vs half-cycle index, slope = -delta/2
+    out: Dict = {"ok": True, "n_peaks": int(len(good))}
+    if pp.size >= 3:
+        X = np.column_stack([np.ones(pp.size), np.arange(pp.size, dtype=float)])
+        lf = linear_fit(X, np.log(pp), sigma=pp_std / pp)
+        d = -2 * float(lf.coef[1])
+        out["delta_peaks"] = d
+        out["zeta_peaks"] = d / math.sqrt(TWO_PI ** 2 + d * d) if d > 0 else float("nan")
+    # per-cycle frequency and amplitude (same-sign peaks two apart)
+    cf, ca = [], []
+    for i in range(len(good) - 2):
+        cf.append(1.0 / (tp[i + 2] - tp[i]))
+        ca.append(0.25 * (pp[i] + pp[i + 1]))
+    out["cycle_frequency_hz"] = cf
+    out["cycle_amplitude_N"] = ca
+    out["amplitude_N"] = 0.5 * float(pp[0])
+    out.update(_ring_fit(tt, y0, y.size, tp, vp, pp, f_guess, sig_f))
+    if "frequency_hz" not in out:
+        out.update({"frequency_hz": 1.0 / (2.0 * float(np.mean(np.diff(tp)))),
+                    "frequency_hz_std": float("nan"),
+                    "zeta": out.get("zeta_peaks", float("nan")), "zeta_std": float("nan")})
+    return out
+
+
+def _ring_peaks(tt: np.ndarray, y0: np.ndarray, f_guess: float, dt: float,
+                sig_f: float) -> List[Tuple[float, float, float]]:
+    """The leading run of the ring's extrema well above the noise: (t, value, std) each."""
     # parabola over +/- a tenth of a period: wide enough to average the noise on small
     # peaks (its bias is the same fraction of every peak, so ratios are unaffected)
     half_w = max(3, int(round(1.0 / (f_guess * dt) / 10)))
@@ -164,57 +197,35 @@ def _analyse_one(t: np.ndarray, ft: np.ndarray, i0: int, i1: int, sig_f: float,
         if abs(p[1]) < 5 * sig_f:
             break
         good.append(p)
-    if len(good) < min_peaks:
-        return {"ok": False, "reason": f"only {len(good)} peaks above 5x noise"}
-    tp = np.array([p[0] for p in good])
-    vp = np.array([p[1] for p in good])
-    vs = np.array([p[2] for p in good])
-    pp = np.abs(np.diff(vp))                      # peak-to-peak, offset-free
-    pp_std = np.sqrt(vs[:-1] ** 2 + vs[1:] ** 2)
-    # decrement over the peaks: ln pp vs half-cycle index, slope = -delta/2
-    out: Dict = {"ok": True, "n_peaks": int(len(good))}
-    if pp.size >= 3:
-        X = np.column_stack([np.ones(pp.size), np.arange(pp.size, dtype=float)])
-        lf = linear_fit(X, np.log(pp), sigma=pp_std / pp)
-        d = -2 * float(lf.coef[1])
-        out["delta_peaks"] = d
-        out["zeta_peaks"] = d / math.sqrt(TWO_PI ** 2 + d * d) if d > 0 else float("nan")
-    # per-cycle frequency and amplitude (same-sign peaks two apart)
-    cf, ca = [], []
-    for i in range(len(good) - 2):
-        cf.append(1.0 / (tp[i + 2] - tp[i]))
-        ca.append(0.25 * (pp[i] + pp[i + 1]))
-    out["cycle_frequency_hz"] = cf
-    out["cycle_amplitude_N"] = ca
-    out["amplitude_N"] = 0.5 * float(pp[0])
-    # damped-sinusoid fit from the first good peak to one half-cycle past the last
+    return good
+
+
+def _ring_fit(tt: np.ndarray, y0: np.ndarray, n: int, tp: np.ndarray, vp: np.ndarray,
+              pp: np.ndarray, f_guess: float, sig_f: float) -> Dict:
+    """The damped-sinusoid fit from the first good peak to one half-cycle past the last:
+    frequency, damping and their stds (nothing when the fit fails or does not decay)."""
     k0 = int(np.searchsorted(tt, tp[0]))
-    k1 = min(y.size, int(np.searchsorted(tt, tp[-1] + 0.5 / f_guess)) + 1)
+    k1 = min(n, int(np.searchsorted(tt, tp[-1] + 0.5 / f_guess)) + 1)
     w0 = math.pi / float(np.mean(np.diff(tp)))
     rr = min(max(pp[1] / pp[0], 1e-3), 0.999) if pp.size >= 2 else 0.5
     s0 = -math.log(rr) * w0 / math.pi
     fit = _fit_ring(tt[k0:k1], y0[k0:k1], vp[0], s0, w0)
-    if fit is not None:
-        p, cov, rms, dof = fit
-        s_, w = p[5], p[6]
-        if s_ > 0 and w > 0:
-            wn = math.hypot(s_, w)
-            zeta = s_ / wn
-            # d zeta / d s = w^2 / wn^3, d zeta / d w = -s w / wn^3
-            g = np.array([w * w / wn ** 3, -s_ * w / wn ** 3])
-            zstd = math.sqrt(max(g @ cov[5:, 5:] @ g, 0.0))
-            out.update({
-                "frequency_hz": w / TWO_PI,
-                "frequency_hz_std": math.sqrt(max(cov[6, 6], 0)) / TWO_PI,
-                "zeta": zeta, "zeta_std": zstd, "fit_rms_N": rms, "fit_dof": dof,
-                "fit_amplitude_N": float(math.hypot(p[3], p[4])),
-                "fit_excess_rms": rms / sig_f,
-            })
-    if "frequency_hz" not in out:
-        out.update({"frequency_hz": 1.0 / (2.0 * float(np.mean(np.diff(tp)))),
-                    "frequency_hz_std": float("nan"),
-                    "zeta": out.get("zeta_peaks", float("nan")), "zeta_std": float("nan")})
-    return out
+    if fit is None:
+        return {}
+    p, cov, rms, dof = fit
+    s_, w = p[5], p[6]
+    if not (s_ > 0 and w > 0):
+        return {}
+    wn = math.hypot(s_, w)
+    zeta = s_ / wn
+    # d zeta / d s = w^2 / wn^3, d zeta / d w = -s w / wn^3
+    g = np.array([w * w / wn ** 3, -s_ * w / wn ** 3])
+    zstd = math.sqrt(max(g @ cov[5:, 5:] @ g, 0.0))
+    return {"frequency_hz": w / TWO_PI,
+            "frequency_hz_std": math.sqrt(max(cov[6, 6], 0)) / TWO_PI,
+            "zeta": zeta, "zeta_std": zstd, "fit_rms_N": rms, "fit_dof": dof,
+            "fit_amplitude_N": float(math.hypot(p[3], p[4])),
+            "fit_excess_rms": rms / sig_f}
 
 
 def ring_down(t, load_force, hammer_force, *, threshold: Optional[float] = None,

@@ -27,8 +27,10 @@ from typing import Dict, Mapping, Optional, Tuple
 import numpy as np
 from scipy import signal
 
+from tvc_plant_sim.linear_model import characteristic_polynomial
+
 from .result import (Estimate, ExperimentError, ExperimentResult, check_positive,
-                     check_signals, make_estimate, sample_period)
+                     check_signals, linear_fit, make_estimate, sample_period)
 
 __all__ = [
     "characteristic_coefficients",
@@ -47,8 +49,6 @@ def characteristic_coefficients(m1: float, m2: float, b1: float, b2: float, k: f
     ``a2 = (m1 b2 + m2 b1)/(m1 m2)``, ``a1 = (m1 k + m2 k + b1 b2)/(m1 m2)``,
     ``a0 = k (b1 + b2)/(m1 m2)``. Use ``numpy.roots`` on it for the poles.
     """
-    from tvc_plant_sim.linear_model import characteristic_polynomial
-
     p = check_positive(m1=m1, m2=m2, k=k)
     return characteristic_polynomial(p["m1"], p["m2"], float(b1), float(b2), p["k"])
 
@@ -329,14 +329,15 @@ def resonance_from_sweep(t, current_command, load_force, *, m1: Optional[float] 
     fx = f[lo_i:hi_i + 1] - f[ip]
     X = np.column_stack([np.ones_like(fx), fx, fx ** 2])
     yy = mdb[lo_i:hi_i + 1]
-    cq, *_ = np.linalg.lstsq(X, yy, rcond=None)
+    # three bins determine the parabola exactly (no residual, no covariance)
+    fit = linear_fit(X, yy) if X.shape[0] > 3 else None
+    cq = fit.coef if fit is not None else np.linalg.lstsq(X, yy, rcond=None)[0]
     if cq[2] < 0 and abs(-cq[1] / (2 * cq[2])) <= (hi_i - lo_i) * df:
         vtx = -cq[1] / (2 * cq[2])
         f_peak = float(f[ip] + vtx)
         peak_db = float(cq[0] + cq[1] * vtx + cq[2] * vtx ** 2)
-        if X.shape[0] > 3:
-            res_q = yy - X @ cq
-            cov_q = np.linalg.pinv(X.T @ X) * float(np.sum(res_q ** 2)) / (X.shape[0] - 3)
+        if fit is not None:
+            cov_q = fit.unscaled_cov * fit.rss / fit.dof
             gq = np.array([0.0, -1 / (2 * cq[2]), cq[1] / (2 * cq[2] ** 2)])
             f_peak_std = max(math.sqrt(max(gq @ cov_q @ gq, 0.0)), df / math.sqrt(12))
         else:

@@ -29,6 +29,7 @@ __all__ = [
     "make_estimate",
     "LinearFit",
     "linear_fit",
+    "jacobian_covariance",
     "check_signals",
     "check_positive",
     "noise_std",
@@ -277,6 +278,9 @@ class LinearFit:
 
     ``cov`` is the coefficient covariance scaled by the residual variance (or, with known
     ``sigma``, by ``max(1, reduced chi^2)``); ``dof`` = samples - parameters.
+    ``unscaled_cov`` is ``(X^T W X)^-1`` and ``residual_variance`` the weighted residual sum
+    of squares over ``dof`` (the reduced chi^2 with ``sigma``), for callers that scale the
+    covariance their own way (a noise floor, a sum of two variances).
     """
 
     coef: np.ndarray
@@ -285,6 +289,8 @@ class LinearFit:
     residuals: np.ndarray
     rss: float
     r2: float
+    unscaled_cov: np.ndarray
+    residual_variance: float
 
     @property
     def std(self) -> np.ndarray:
@@ -334,7 +340,21 @@ def linear_fit(X: np.ndarray, y: np.ndarray, sigma: Optional[np.ndarray] = None)
     ss_tot = float(np.sum(w * (y - np.average(y, weights=w)) ** 2))
     r2 = 1.0 - rss_w / ss_tot if ss_tot > 0 else float("nan")
     return LinearFit(coef=coef, cov=cov, dof=dof, residuals=res, rss=float(np.sum(res ** 2)),
-                     r2=r2)
+                     r2=r2, unscaled_cov=XtX_inv, residual_variance=rss_w / dof)
+
+
+def jacobian_covariance(solution: Any) -> Optional[Tuple[np.ndarray, float, int]]:
+    """Covariance of a nonlinear least-squares fit (a ``scipy.optimize.least_squares``
+    solution) from its Jacobian at the optimum: ``(J^T J)^-1 s^2`` with the residual variance
+    ``s^2 = sum(r^2) / dof``. Returns (covariance, s^2, dof), or None if ``J^T J`` is
+    singular."""
+    dof = max(1, solution.fun.size - solution.x.size)
+    s2 = float(np.sum(solution.fun ** 2)) / dof
+    try:
+        cov = np.linalg.inv(solution.jac.T @ solution.jac) * s2
+    except np.linalg.LinAlgError:
+        return None
+    return cov, s2, dof
 
 
 # ----------------------------------------------------------------------------------------
@@ -429,8 +449,8 @@ def refine_extremum(t: np.ndarray, x: np.ndarray, i: int, half_width: int,
     scale = max(float(np.max(np.abs(tt))), 1e-12)
     u = tt / scale
     X = np.column_stack([np.ones_like(u), u, u ** 2])
-    coef, *_ = np.linalg.lstsq(X, x[lo:hi], rcond=None)
-    c0, c1, c2 = coef
+    fit = linear_fit(X, x[lo:hi])
+    c0, c1, c2 = fit.coef
     if c2 == 0 or not np.isfinite(c2):
         return float(t[i]), float(x[i]), float(noise), False
     u0 = -c1 / (2 * c2)
@@ -439,9 +459,9 @@ def refine_extremum(t: np.ndarray, x: np.ndarray, i: int, half_width: int,
         return float(t[i]), float(x[i]), float(noise), False
     val = c0 + c1 * u0 + c2 * u0 ** 2
     g = np.array([1.0, u0, u0 ** 2])
-    res = x[lo:hi] - X @ coef
-    s2 = max(noise ** 2, float(np.sum(res ** 2)) / max(1, (hi - lo - 3)))
-    cov = np.linalg.pinv(X.T @ X) * s2
+    # the stated noise is the floor: a parabola that fits too well does not shrink it
+    s2 = max(noise ** 2, fit.rss / fit.dof)
+    cov = fit.unscaled_cov * s2
     vstd = float(np.sqrt(max(g @ cov @ g, 0.0)))
     return float(t[i] + u0 * scale), float(val), vstd, True
 
