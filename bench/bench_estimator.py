@@ -7,30 +7,24 @@ a 0.3 A offset, load-cell noise 0.2 % of 20 kN rms, a 12-bit resolver, a 5 um st
 For each experiment it reports the coverage (share of runs whose 95 % interval holds the
 truth; the target is 0.90-0.98), and the bias and spread of each method.
 
+    source scripts/env.sh                               # the built workspace on the path
     python bench/bench_estimator.py --runs 200          # ~8 min on 2 cores
     python bench/bench_estimator.py --runs 20 --experiments decrement resonance
 """
 import argparse
 import json
-import math
-import os
 import sys
 import time
 from multiprocessing import Pool
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for pkg in ("tvc_plant_sim", "tvc_controller", "tvc_estimator"):
-    sys.path.insert(0, os.path.join(ROOT, "src", pkg))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from tvc_controller.parameters import ControllerParameters  # noqa: E402
-from tvc_controller.profiles import Profile  # noqa: E402
-from tvc_estimator.model.closed_loop import simulate  # noqa: E402
-from tvc_estimator.experiments.campaign import Run, analyse_friction, analyse_run  # noqa: E402
-from tvc_estimator.experiments import protocols  # noqa: E402
-from tvc_plant_sim.parameters import PlantParameters  # noqa: E402
-from tvc_controller.parameters import paper_controller_values
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
+from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.experiments.campaign import Run, analyse_friction, analyse_run
+from tvc_estimator.experiments import protocols
+from tvc_plant_sim.parameters import PlantParameters
 
 NOISY = dict(current_noise=0.15, current_offset=0.3, load_noise=40.0, resolver_bits=12,
              position_noise=5e-6)
@@ -119,8 +113,8 @@ def main() -> int:
                      "spread_percent": 100 * float(np.std(rel)),
                      "rms_error_percent": 100 * float(np.sqrt(np.mean(rel ** 2))),
                      "coverage_95": float(cover)})
-    print(f"| experiment | method | runs | bias % | spread % | rms error % | 95 % coverage |")
-    print(f"| --- | --- | --- | --- | --- | --- | --- |")
+    print("| experiment | method | runs | bias % | spread % | rms error % | 95 % coverage |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         if "bias_percent" in r:
             print(f"| {r['experiment']} | {r['method']} | {r['n']} | {r['bias_percent']:+.3f} | "

@@ -5,26 +5,21 @@ Reported as ratios against a reference measured in the same run: a bare loop of 
 number of zero-order-hold matrix-vector steps (``x = Ad @ x + Bd @ u``), the floor any Python
 stepper of this plant pays. Not a test: it asserts nothing about speed.
 
+    source scripts/env.sh                      # the built workspace on the path
     python bench/bench_inprocess.py            # prints one JSON line
 """
 import json
-import os
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for pkg in ("tvc_plant_sim", "tvc_controller", "tvc_estimator"):
-    sys.path.insert(0, os.path.join(ROOT, "src", pkg))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from tvc_controller.parameters import ControllerParameters  # noqa: E402
-from tvc_controller.profiles import Profile  # noqa: E402
-from tvc_estimator.model.closed_loop import simulate  # noqa: E402
-from tvc_plant_sim.linear_model import linear_plant  # noqa: E402
-from tvc_plant_sim.parameters import PlantParameters  # noqa: E402
-from tvc_controller.parameters import paper_controller_values
-from tvc_plant_sim.simulator import zoh_discretise  # noqa: E402
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
+from tvc_estimator.model.closed_loop import simulate
+from tvc_plant_sim.linear_model import linear_plant
+from tvc_plant_sim.parameters import PlantParameters
+from tvc_plant_sim.simulator import zoh_discretise
 
 
 def bare_loop(n: int, period: float) -> float:

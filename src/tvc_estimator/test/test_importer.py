@@ -3,16 +3,19 @@
 Every input file is written here, in tmp_path, by the test itself."""
 
 import os
+import sys
+import types
 
 import numpy as np
 import pytest
 import scipy.io
 import yaml
 
-from tvc_estimator.recording.bag import read_bag
+from tvc_common.errors import BagWriteError
 from tvc_estimator.apps.importing import main as import_main
-from tvc_estimator.recording.importer import (EMPS_MAPPING, ImportFailed, convert, import_file,
-                                              import_files, load_mapping)
+from tvc_estimator.recording.bag import read_bag
+from tvc_estimator.recording.import_mapping import ImportFailed, load_mapping
+from tvc_estimator.recording.importer import EMPS_MAPPING, convert, import_file, import_files
 from tvc_estimator.recording.reader import load_recording
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
@@ -247,7 +250,7 @@ def test_mat_v73_without_h5py_is_one_line(tmp_path):
     head = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024 HDF5"
     path.write_bytes(head.ljust(512, b" ") + b"\x89HDF\r\n\x1a\n" + bytes(64))
     try:
-        import h5py  # noqa: F401
+        import h5py  # noqa: F401  (optional: only asks whether it is installed)
         pytest.skip("h5py is installed: v7.3 files are read, not refused")
     except ImportError:
         pass
@@ -323,10 +326,9 @@ def test_failed_write_leaves_no_output(tmp_path, monkeypatch):
     def boom(path, samples, description=None):
         os.makedirs(path)
         open(os.path.join(path, "half.mcap"), "w").write("x")
-        from tvc_common.errors import BagWriteError
         raise BagWriteError(path, "disk full")
 
-    monkeypatch.setattr("tvc_estimator.recording.bag.write_bag", boom)
+    monkeypatch.setattr("tvc_estimator.recording.importer.write_bag", boom)
     with pytest.raises(ImportFailed) as exc:
         import_file(src, CSV_MAPPING, tmp_path / "o" / "run")
     assert "disk full" in _one_line(exc, src)
@@ -336,9 +338,6 @@ def test_failed_write_leaves_no_output(tmp_path, monkeypatch):
 def test_mat_v73_is_read_through_h5py_when_installed(tmp_path, monkeypatch):
     """The v7.3 branch with a stand-in h5py (the real one is optional and may be absent):
     datasets are read transposed (MATLAB's column-major order), groups are structs."""
-    import sys
-    import types
-
     s = _signals()
 
     class Dataset:

@@ -1,35 +1,41 @@
-"""Command lines of the suite. Each prints one clear line and exits non-zero on bad input."""
+"""Command lines of the suite: ``tvc-model-report``, ``tvc-estimate``, ``tvc-demo``.
+
+Each parses its arguments, calls the library (:mod:`tvc_estimator.model.report`,
+:mod:`tvc_estimator.experiments.campaign`, :mod:`tvc_estimator.apps.demo`), prints what it
+returns and exits non-zero with one clear line on bad input.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from typing import List, Optional, Sequence
 
-from tvc_common.errors import fail
-from tvc_common.output import json_safe, write_json
+from tvc_common.errors import InvalidParameter, fail
+from tvc_common.output import json_safe
+from tvc_controller.parameters import ControllerParameters
+from tvc_estimator.apps import demo
+from tvc_estimator.experiments.campaign import (Campaign, estimate_campaign, load_design_data,
+                                                load_runs)
+from tvc_estimator.experiments.campaign_report import (experiment_line, parameter_line,
+                                                       write_outputs)
+from tvc_estimator.experiments.protocols import LIVE_SENSORS, all_protocols
+from tvc_estimator.experiments.result import ExperimentError
+from tvc_estimator.model.paper_params import load_models
+from tvc_estimator.model.report import model_report, summarise_report, write_report
+from tvc_estimator.ros.live import run_protocols, terminal_progress
+from tvc_plant_sim.parameters import PlantParameters
 
 
 class UsageError(ValueError):
     """Input a command cannot use; the message is the one line the user sees."""
 
 
-def _load_models(params_file: Optional[str]):
-    from tvc_controller.parameters import ControllerParameters
-    from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, load_params_file
-    from tvc_plant_sim.parameters import PlantParameters
-    from tvc_controller.parameters import paper_controller_values
-
-    if params_file is None:
-        return PlantParameters(), ControllerParameters.from_mapping(paper_controller_values())
-    sections = load_params_file(params_file)
-    plant = PlantParameters.from_mapping(sections.get(PLANT_SECTION, {}), where=params_file)
-    ctrl_values = {**paper_controller_values(), **sections.get(CONTROLLER_SECTION, {})}
-    return plant, ControllerParameters.from_mapping(ctrl_values)
-
+# ------------------------------------------------------------------------------------------
+# tvc-model-report
+# ------------------------------------------------------------------------------------------
 
 def model_report_main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(
@@ -45,91 +51,22 @@ def model_report_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--no-sim", action="store_true",
                         help="skip the in-process stepped-sine check (faster)")
     args = parser.parse_args(argv)
-    from tvc_controller.parameters import InvalidParameter as CtrlInvalid
-    from tvc_common.errors import InvalidParameter
-
     try:
-        plant, ctrl = _load_models(args.params)
-    except (InvalidParameter, CtrlInvalid) as exc:
+        plant, ctrl, _ = load_models(args.params)
+    except InvalidParameter as exc:
         return fail(str(exc))
-    from tvc_estimator.model.report import model_report, plot_report
-
     report = model_report(plant, ctrl, simulate_check=not args.no_sim)
-    plots = plot_report(report, args.out)
-    curves = report.pop("_curves")
-    write_json(os.path.join(args.out, "report.json"), {**report, "curves": curves})
-    summary = summarise_report(report)
-    print(json.dumps(json_safe(summary), indent=2))
-    print(f"wrote {os.path.join(args.out, 'report.json')} and {', '.join(plots)}")
+    written = write_report(report, args.out)
+    print(json.dumps(json_safe(summarise_report(report)), indent=2))
+    print(f"wrote {written[-1]} and {', '.join(written[:-1])}")
     return 0
 
 
-def summarise_report(r: dict) -> dict:
-    """The figures a reader compares with the paper, SI with paper units beside."""
-    from tvc_common.paper import UNIT_TO_SI
+# ------------------------------------------------------------------------------------------
+# tvc-estimate
+# ------------------------------------------------------------------------------------------
 
-    res = r["resonance_eq15"]
-    out = {
-        "resonance_f_n_hz": res["f_n"], "resonance_zeta": res["zeta"],
-        "eq20_k_error_percent": res["eq20_error_percent"],
-        "bandwidth_pendulum_hz": {"no_dff": r["no_dff"]["bandwidth_pendulum_hz"],
-                                  "dff": r["dff"]["bandwidth_pendulum_hz"]},
-        "bandwidth_actuator_hz": {"no_dff": r["no_dff"]["bandwidth_actuator_hz"],
-                                  "dff": r["dff"]["bandwidth_actuator_hz"]},
-        "resonant_peak_no_dff": r["no_dff"]["resonant_peak_pendulum"],
-        "dff_at_that_frequency_db": r["dff"]["pendulum_db_at_no_dff_resonance"],
-        "dff_peak_reduction_db": r["dff_peak_reduction_db"],
-        "phase_margin_deg": {"no_dff": r["no_dff"]["margins"]["phase_margin_deg"],
-                             "dff": r["dff"]["margins"]["phase_margin_deg"]},
-        "gain_margin_db": {"no_dff": r["no_dff"]["margins"]["gain_margin_db"],
-                           "dff": r["dff"]["margins"]["gain_margin_db"]},
-        "current_loop": {k: r["current_loop"][k] for k in
-                         ("analog_pm_deg", "digital_pm_deg", "analog_crossover_hz")},
-        "spring_rate": {"true_N_per_m": res["true_spring_rate_N_per_m"],
-                        "true_lb_per_in": res["true_spring_rate_N_per_m"] / UNIT_TO_SI["lb/in"],
-                        "eq20_N_per_m": res["eq20_spring_rate_N_per_m"],
-                        "eq20_lb_per_in": res["eq20_spring_rate_N_per_m"] / UNIT_TO_SI["lb/in"]},
-        "paper_claims": r["paper_claims"],
-        "note": "null margin = infinite (no phase crossover)",
-    }
-    sc = r.get("simulation_check")
-    if sc:
-        out["simulation_check"] = {
-            "max_abs_db_error_vs_sampled_linear": max(sc["no_dff"]["max_abs_db_error"],
-                                                      sc["dff"]["max_abs_db_error"]),
-            "max_abs_deg_error_vs_sampled_linear": max(sc["no_dff"]["max_abs_deg_error"],
-                                                       sc["dff"]["max_abs_deg_error"]),
-            "digital_vs_continuous_max_db": max(
-                sc[k][n]["digital_vs_continuous_max_db"] for k in ("no_dff", "dff")
-                for n in ("pendulum_position",)),
-            "dff_peak_reduction_db": sc["dff_peak_reduction_db"],
-        }
-    return out
-
-
-def demo_main(argv: Optional[Sequence[str]] = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="tvc-demo",
-        description="The main job: model report, then a demonstration of the closed loop "
-                    "(position step, sine sweep, hammer impulse), each without and with a "
-                    "nonlinear effect (mount backlash and Coulomb friction). Runs over ROS 2 "
-                    "(plant and controller as separate processes, recorded to a bag) unless "
-                    "--in-process is given. Writes plots and prints where they are.",
-        epilog="example: tvc-demo --out out/demo    (tvc-demo --in-process for no ROS)")
-    parser.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
-    parser.add_argument("--in-process", action="store_true",
-                        help="run plant and controller cores in this process, no ROS")
-    parser.add_argument("--skip-report", action="store_true", help="skip the model report")
-    args = parser.parse_args(argv)
-    try:
-        from tvc_estimator.apps.demo import run_demo
-
-        return run_demo(args.out, ros=not args.in_process, report=not args.skip_report)
-    except UsageError as exc:
-        return fail(str(exc))
-
-
-def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
+def _estimate_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tvc-estimate",
         description="Estimate the model's parameters from recorded experiments (bags or .npz "
@@ -159,32 +96,15 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--params", help="prior model (parameters YAML); default: the paper's")
     parser.add_argument("--design", help="design-data YAML for eq. 1, 2, 8 (masses)")
     parser.add_argument("--mapping", help="mapping YAML for recordings with other topics")
-    args = parser.parse_args(argv)
-    from tvc_controller.parameters import InvalidParameter as CtrlInvalid
-    from tvc_estimator.experiments.campaign import (Run, estimate_parameters, provenance,
-                                                    updated_model)
-    from tvc_estimator.experiments.campaign_report import write_outputs
-    from tvc_estimator.experiments.result import ExperimentError
-    from tvc_common.errors import RecordingError
-    from tvc_estimator.recording.reader import load_recording
-    from tvc_common.errors import InvalidParameter
+    return parser
 
+
+def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
+    args = _estimate_parser().parse_args(argv)
     try:
-        prior, ctrl = _load_models(args.params)
-        design = None
-        if args.design:
-            import yaml
-
-            try:
-                with open(args.design, encoding="utf-8") as fh:
-                    design = yaml.safe_load(fh)
-            except OSError as exc:
-                return fail(f"{args.design}: cannot read design data ({exc.strerror})")
-            except yaml.YAMLError:
-                return fail(f"{args.design}: design data is not valid YAML")
-            if not isinstance(design, dict):
-                return fail(f"{args.design}: design data must be a mapping of names to values")
-    except (InvalidParameter, CtrlInvalid) as exc:
+        prior, ctrl, _ = load_models(args.params)
+        design = load_design_data(args.design) if args.design else None
+    except (InvalidParameter, ExperimentError) as exc:
         return fail(str(exc))
     if not args.recordings and not args.live:
         return fail("give recordings (bags, .npz) or --live; see --help")
@@ -194,52 +114,39 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
             recordings += _live_runs(args, ctrl)
         except Exception as exc:  # a failed run: one line, not a traceback
             return fail(f"live run failed: {' '.join(str(exc).split())}", 1)
-    runs, bad = [], 0
-    for path in recordings:
-        try:
-            runs.append(Run(path, load_recording(path, args.mapping)))
-        except RecordingError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            bad += 1
+    runs, unreadable = load_runs(recordings, args.mapping)
+    for line in unreadable:
+        print(f"error: {line}", file=sys.stderr)
     if not runs and not design:
         return fail("no usable recording", 1)
+    params_text = open(args.params, encoding="utf-8").read() if args.params else ""
     try:
-        rep = estimate_parameters(runs, prior, design)
+        campaign = estimate_campaign(runs, prior, design, params_text)
     except ExperimentError as exc:
         return fail(f"{args.design or 'design data'}: {exc}")
-    for line in rep.errors:
+    for line in campaign.report.errors:
         print(f"error: {line}", file=sys.stderr)
-    bad += len(rep.errors)
-    updated = updated_model(prior, rep)
-    params_text = open(args.params, encoding="utf-8").read() if args.params else ""
-    prov = provenance([r.source for r in runs], params_text)
-    written = write_outputs(rep, args.out, prior, updated, ctrl.to_mapping(), prov, ctrl)
-    rows = []
-    for name, p in rep.parameters.items():
-        rows.append(f"  {name:18s} {p['value']:12.6g} {p['unit']:6s} "
-                    f"95% [{p['ci95'][0]:.6g}, {p['ci95'][1]:.6g}]  ({p['source']})")
-    print("estimates:")
-    print("\n".join(rows) if rows else "  (none)")
-    print("experiments:")
-    for name, results in rep.results.items():
-        for r in results:
-            print(f"  {name}: {'' if r.ok else 'NOT USABLE: '}{r.message}")
+    written = write_outputs(campaign, args.out, ctrl)
+    print("\n".join(campaign_lines(campaign)))
     print("wrote " + ", ".join(written))
-    return 1 if bad else 0
+    return 1 if unreadable or campaign.report.errors else 0
 
 
-#: The issue's sensor imperfections, for a simulated rig run live.
-LIVE_SENSORS = dict(current_noise=0.15, current_offset=0.3, load_noise=40.0, resolver_bits=12,
-                    position_noise=5e-6)
+def campaign_lines(campaign: Campaign) -> List[str]:
+    """What tvc-estimate prints: every estimate, then every experiment's result."""
+    rep = campaign.report
+    lines = ["estimates:"]
+    lines += [f"  {parameter_line(name, p)}" for name, p in rep.parameters.items()] or [
+        "  (none)"]
+    lines.append("experiments:")
+    lines += [f"  {experiment_line(name, r)}" for name, results in rep.results.items()
+              for r in results]
+    return lines
 
 
-def _live_runs(args, ctrl) -> List[str]:
-    from tvc_estimator.ros.live import run_protocols, terminal_progress
-    from tvc_estimator.experiments.protocols import all_protocols
-    from tvc_plant_sim.parameters import PlantParameters
-
+def _live_runs(args, ctrl: ControllerParameters) -> List[str]:
     if args.rig:
-        rig, _ = _load_models(args.rig)
+        rig, _, _ = load_models(args.rig)
     else:
         rig = PlantParameters(**LIVE_SENSORS)
     table = all_protocols()
@@ -251,3 +158,112 @@ def _live_runs(args, ctrl) -> List[str]:
     protos = [p for n in names for p in table[n]]
     return run_protocols(protos, os.path.join(args.out, "bags"), rig, ctrl,
                          composed=args.composed, progress=terminal_progress)
+
+
+# ------------------------------------------------------------------------------------------
+# tvc-demo
+# ------------------------------------------------------------------------------------------
+
+def demo_main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="tvc-demo",
+        description="The main job: model report, then a demonstration of the closed loop "
+                    "(position step, sine sweep, hammer impulse), each without and with a "
+                    "nonlinear effect (mount backlash and Coulomb friction). Runs over ROS 2 "
+                    "(plant and controller as separate processes, recorded to a bag) unless "
+                    "--in-process is given. Writes plots and prints where they are.",
+        epilog="example: tvc-demo --out out/demo    (tvc-demo --in-process for no ROS)")
+    parser.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
+    parser.add_argument("--in-process", action="store_true",
+                        help="run plant and controller cores in this process, no ROS")
+    parser.add_argument("--skip-report", action="store_true", help="skip the model report")
+    args = parser.parse_args(argv)
+    result = demo.run_demo(args.out, ros=not args.in_process, report=not args.skip_report,
+                           progress=_print_stage)
+    print("demonstration, peak load-cell force [N]:")
+    for name, peaks in result.peaks.items():
+        print(f"  {name:7s} " + ", ".join(f"{k} {v:.0f}" for k, v in peaks.items()))
+    print(f"wrote ({result.elapsed_s:.0f} s):")
+    for p in result.written:
+        print(f"  {p}")
+    return 0
+
+
+def _print_stage(stage: object) -> None:
+    for line in stage_lines(stage):
+        print(line)
+
+
+def stage_lines(stage: object) -> List[str]:
+    """What tvc-demo prints for one finished stage of the main job."""
+    if isinstance(stage, demo.ReportStage):
+        return _report_lines(stage)
+    if isinstance(stage, demo.ScenarioRun):
+        return _scenario_lines(stage)
+    if isinstance(stage, demo.ConcealedEstimation):
+        return _concealed_estimation_lines(stage)
+    if isinstance(stage, demo.ConcealedDiagnosis):
+        return _concealed_diagnosis_lines(stage)
+    raise TypeError(f"no lines for a {type(stage).__name__}")
+
+
+def _report_lines(stage: "demo.ReportStage") -> List[str]:
+    s = stage.summary
+    return [
+        "model report (linear model; simulated stepped sine agrees to "
+        f"{s['simulation_check']['max_abs_db_error_vs_sampled_linear']:.1e} dB):",
+        f"  resonance eq. 15: {s['resonance_f_n_hz']:.2f} Hz, zeta {s['resonance_zeta']:.3f}"
+        f"; eq. 20 overestimates k by {s['eq20_k_error_percent']:.1f} %",
+        f"  bandwidth x2/xc: {s['bandwidth_pendulum_hz']['no_dff']:.2f} Hz without DFF, "
+        f"{s['bandwidth_pendulum_hz']['dff']:.2f} Hz with (paper: 5 Hz)",
+        f"  resonant peak {s['resonant_peak_no_dff']['magnitude_db']:.1f} dB at "
+        f"{s['resonant_peak_no_dff']['frequency_hz']:.1f} Hz; DFF cuts it by "
+        f"{s['dff_peak_reduction_db']:.1f} dB (paper: 20 dB measured)"]
+
+
+def _scenario_lines(stage: "demo.ScenarioRun") -> List[str]:
+    r = stage.ros
+    if r is None:
+        return []
+    return [f"  {stage.scenario.name}: over ROS (plant, controller, recorder as 3 processes) "
+            f"{stage.scenario.duration:.1f} sim s in {r.wall_s:.1f} s; max |x1 ROS - "
+            f"in-process| = {r.max_abs_x1_difference_m:.1e} m; bag {r.bag}"]
+
+
+def _concealed_estimation_lines(stage: "demo.ConcealedEstimation") -> List[str]:
+    rep = stage.campaign.report
+    lines = [f"estimation on a rig with concealed effects: {len(stage.bags)} experiments "
+             f"recorded over ROS ({stage.recording_s:.0f} s), estimated from the paper's "
+             "model as prior:"]
+    lines += [f"  {parameter_line(name, rep.parameters[name]).strip()}"
+              for name in rep.parameters if name in demo.SHOWN_ESTIMATES]
+    lines += [f"  {experiment_line(name, r).strip()}" for name, results in rep.results.items()
+              if name in demo.SHOWN_EXPERIMENTS for r in results]
+    return lines
+
+
+def _effect_parameters(e: dict) -> str:
+    return ", ".join(f"{k} {v['value']:.4g} {v['unit']} [{v['ci95'][0]:.4g}, "
+                     f"{v['ci95'][1]:.4g}]" for k, v in e["parameters"].items()
+                     if v is not None and v.get("value") is not None and v.get("ci95"))
+
+
+def _concealed_diagnosis_lines(stage: "demo.ConcealedDiagnosis") -> List[str]:
+    d, extra = stage.contract, stage.diagnostics
+    lines = [f"diagnosis of {len(stage.bags)} recordings made over ROS "
+             f"({stage.recording_s:.0f} s), against the estimated model ({stage.model}):",
+             f"  verdict: {d['verdict']}"]
+    lines += [f"  effect: {e['name']} at {e['where']}: {_effect_parameters(e)}"
+              for e in d["effects"]]
+    lines += [f"  significant but below the fit gate: {e['name']} at {e['where']}: "
+              f"{_effect_parameters(e)}" for e in extra.get("below_fit_gate", [])]
+    lines += [f"  re-estimated with them: {name} {sh['from']:.6g} -> {sh['to']:.6g} "
+              f"[{sh['ci95'][0]:.6g}, {sh['ci95'][1]:.6g}]"
+              for name, sh in extra.get("linked_shifts", {}).items()]
+    before, after = d["fit"]["before"], d["fit"]["after"]
+    lines.append("  held-out NRMSE before -> after: " + ", ".join(
+        f"{k} {before[k]:.3g} -> {after.get(k, float('nan')):.3g}" for k in before))
+    lines.append(f"  plots and the fitted parameters: {stage.directory}")
+    lines.append(f"  (hidden in the rig: {stage.hidden}; its linear part: "
+                 + ", ".join(f"{k} {v:.6g}" for k, v in stage.truth.items()) + ")")
+    return lines

@@ -1,26 +1,40 @@
-"""The main job's demonstration: step, sine sweep and hammer impulse, linear and nonlinear.
+"""The main job, in stages that return their results (``tvc-demo`` prints them).
 
-Each scenario runs on the in-process closed loop (and, when ROS is requested, over ROS 2 with
-plant and controller as separate processes, see :mod:`tvc_estimator.ros.runner`); the plots
-overlay the linear plant and the plant with a nonlinear effect switched on.
+1. the model report (:mod:`tvc_estimator.model.report`);
+2. the demonstration: step, sine sweep and hammer impulse, each on the in-process closed loop
+   with the linear plant and with a nonlinear effect switched on (and, when ROS is requested,
+   that nonlinear plant over ROS 2 with plant and controller as separate processes, see
+   :mod:`tvc_estimator.ros.runner`); the plots overlay them;
+3. over ROS, a rig with concealed effects: the paper's estimation experiments and the model
+   estimated from them (:mod:`tvc_estimator.experiments.campaign`), then the diagnosis suite
+   diagnosed against that model, blind (:mod:`tvc_estimator.apps.diagnose`).
 """
 
 from __future__ import annotations
 
+import io
 import os
 import time
-from dataclasses import dataclass
-from typing import Dict, List, Tuple
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from tvc_controller.parameters import ControllerParameters
-from tvc_controller.profiles import Profile
-from tvc_common.trace import HammerBlow, Trace
-from tvc_estimator.model.closed_loop import simulate
 from tvc_common import paper
+from tvc_common.output import atomic_write_bytes
+from tvc_common.trace import HammerBlow, Trace
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
+from tvc_estimator.apps.diagnose import diagnose_pendulum, write_pendulum_diagnosis
+from tvc_estimator.diagnosis import generator
+from tvc_estimator.experiments.campaign import Campaign, estimate_campaign, load_runs
+from tvc_estimator.experiments.campaign_report import write_outputs
+from tvc_estimator.experiments.protocols import LIVE_SENSORS, all_protocols
+from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.model.paper_params import load_models
+from tvc_estimator.model.report import model_report, summarise_report, write_report
+from tvc_estimator.ros.live import run_over_ros, run_protocols
 from tvc_plant_sim.parameters import PlantParameters
-from tvc_controller.parameters import paper_controller_values
 
 #: The nonlinear variant of the demonstration (Fig. 5 effects, magnitudes chosen to show).
 NONLINEAR_EFFECTS = {"mount_backlash": 50e-6, "coulomb_friction": 300.0,
@@ -55,13 +69,12 @@ def run_in_process(plant: PlantParameters, ctrl: ControllerParameters,
 
 
 def plot_scenario(scenario: Scenario, traces: Dict[str, Trace], path: str) -> None:
-    import io
-
+    """Positions, load force, current and voltage of each trace over time, one PNG."""
+    # matplotlib only when plotting: it is slow to import, and its backend must be chosen
+    # before pyplot is imported
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from tvc_common.output import atomic_write_bytes
 
     fig, axes = plt.subplots(4, 1, sharex=True, figsize=(8, 8))
     for label, tr in traces.items():
@@ -95,46 +108,142 @@ HIDDEN_EFFECTS = {"coulomb_friction": 150.0, "mount_backlash": 5e-6}
 #: give the linear model (friction, spring rate) the diagnosis then starts from.
 ESTIMATION_EXPERIMENTS = ("friction", "spring_braced", "resonance", "decrement")
 
+#: What the main job shows of that estimation: the linear model the diagnosis starts from,
+#: and the two experiments that say why (the overdamped swing, the braced test's dead band).
+SHOWN_ESTIMATES = ("b1", "b2", "coulomb_friction", "spring_rate")
+SHOWN_EXPERIMENTS = ("spring_braced", "decrement")
 
-def run_concealed_diagnosis(out: str, ctrl: ControllerParameters) -> List[str]:
-    """On a rig with concealed effects: run the estimation experiments live over ROS and
-    estimate the model from them; record the diagnosis suite live over ROS; diagnose the
-    suite against the estimated model, blind (the effects above are printed only after the
-    verdict)."""
-    import contextlib
-    import io
-    import json
 
-    from tvc_estimator.apps.cli import LIVE_SENSORS, estimate_main
-    from tvc_estimator.diagnosis import generator
-    from tvc_estimator.apps.diagnose import main as diagnose_main
-    from tvc_estimator.ros.live import run_over_ros, run_protocols
-    from tvc_estimator.experiments.protocols import all_protocols
+# ------------------------------------------------------------------------------------------
+# the stages
+# ------------------------------------------------------------------------------------------
 
-    rig = PlantParameters(**LIVE_SENSORS, seed=11).with_(**HIDDEN_EFFECTS)
-    written = []
-    # 1. the paper's experiments, live (plant and controller composed in one process: 2.5x
-    #    faster than three processes, the same topics and lockstep)
+@dataclass
+class ReportStage:
+    """1. The model report: its summary (:func:`~tvc_estimator.model.report.summarise_report`)
+    and the files written."""
+
+    summary: Dict[str, Any]
+    written: List[str]
+
+
+def report_stage(out: str) -> ReportStage:
+    """The paper's model report: Bode plots and ``model_report.json`` in ``out``."""
+    rep = model_report()
+    written = write_report(rep, out, "model_report.json")
+    return ReportStage(summarise_report(rep), written)
+
+
+@dataclass
+class RosCheck:
+    """A scenario run over ROS, against the same run in process."""
+
+    bag: str
+    wall_s: float
+    max_abs_x1_difference_m: float
+
+
+@dataclass
+class ScenarioRun:
+    """2. One scenario: the peak load-cell force of each variant, its plot, the ROS check."""
+
+    scenario: Scenario
+    peaks: Dict[str, float]
+    plot: str
+    ros: Optional[RosCheck] = None
+
+
+def scenario_stage(sc: Scenario, plant_lin: PlantParameters, plant_nl: PlantParameters,
+                   ctrl: ControllerParameters, out: str, ros: bool) -> ScenarioRun:
+    """The scenario in process on the linear and the nonlinear plant, and (``ros``) the
+    nonlinear plant over ROS; the plot ``demo_<name>.png`` of all of them."""
+    traces = {"linear": run_in_process(plant_lin, ctrl, sc),
+              "backlash+friction": run_in_process(plant_nl, ctrl, sc)}
+    check = None
+    if ros:
+        bag = os.path.join(out, "bags", sc.name)
+        t0 = time.monotonic()
+        ros_trace = run_over_ros(plant_nl, ctrl, sc.profile, sc.duration, bag,
+                                 sc.hammer, {"experiment": "demo", "scenario": sc.name})
+        wall = time.monotonic() - t0
+        # the ROS path runs the same cores: it must reproduce the in-process run
+        n = min(len(ros_trace.t), len(traces["backlash+friction"].t))
+        diff = float(np.max(np.abs(ros_trace["actuator_position"][:n]
+                                   - traces["backlash+friction"]["actuator_position"][:n])))
+        traces["backlash+friction, over ROS"] = ros_trace
+        check = RosCheck(bag, wall, diff)
+    path = os.path.join(out, f"demo_{sc.name}.png")
+    plot_scenario(sc, traces, path)
+    peaks = {label: float(np.max(np.abs(tr["load_force"]))) for label, tr in traces.items()}
+    return ScenarioRun(sc, peaks, path, check)
+
+
+def concealed_rig() -> PlantParameters:
+    """The rig of stage 3: the issue's sensor imperfections and :data:`HIDDEN_EFFECTS`."""
+    return PlantParameters(**LIVE_SENSORS, seed=11).with_(**HIDDEN_EFFECTS)
+
+
+@dataclass
+class ConcealedEstimation:
+    """3a. The paper's experiments recorded over ROS on the concealed rig, and the model
+    estimated from them (the paper's model as prior)."""
+
+    bags: List[str]
+    recording_s: float
+    campaign: Campaign
+    directory: str              # the estimation's outputs (params.yaml, summary.json, plots)
+    model: str                  # its params.yaml
+    bag_dir: str
+
+
+def estimate_concealed(out: str, rig: PlantParameters,
+                       ctrl: ControllerParameters) -> ConcealedEstimation:
+    """Run :data:`ESTIMATION_EXPERIMENTS` live (plant and controller composed in one process:
+    2.5x faster than three processes, the same topics and lockstep) and estimate the model
+    from their bags into ``out/estimate``, as tvc-estimate would. Raises RuntimeError if a
+    recording or run is unusable."""
     t0 = time.monotonic()
     table = all_protocols()
-    est_bags = run_protocols([p for n in ESTIMATION_EXPERIMENTS for p in table[n]],
-                             os.path.join(out, "bags", "estimation"), rig, ctrl, composed=True)
-    t_est_rec = time.monotonic() - t0
+    bag_dir = os.path.join(out, "bags", "estimation")
+    bags = run_protocols([p for n in ESTIMATION_EXPERIMENTS for p in table[n]], bag_dir, rig,
+                         ctrl, composed=True)
+    recording_s = time.monotonic() - t0
     est_dir = os.path.join(out, "estimate")
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        code = estimate_main([*est_bags, "--out", est_dir])
-    if code != 0:
-        raise RuntimeError(f"tvc-estimate exited {code}: {buf.getvalue()[-500:]}")
-    model = os.path.join(est_dir, "params.yaml")
-    print(f"estimation on a rig with concealed effects: {len(est_bags)} experiments recorded "
-          f"over ROS ({t_est_rec:.0f} s), estimated from the paper's model as prior:")
-    keep = ("b1 ", "b2 ", "coulomb_friction", "spring_rate ", "spring_braced", "decrement")
-    for line in buf.getvalue().splitlines():
-        if line.strip().startswith(keep):
-            print("  " + line.strip())
-    written += [os.path.join(out, "bags", "estimation"), est_dir]
-    # 2. the diagnosis suite, live (three processes, as every scenario above)
+    runs, unreadable = load_runs(bags)
+    if not runs:
+        raise RuntimeError("estimation: no usable recording: " + "; ".join(unreadable))
+    prior, paper_ctrl, _ = load_models(None)
+    campaign = estimate_campaign(runs, prior)
+    write_outputs(campaign, est_dir, paper_ctrl)
+    errors = unreadable + campaign.report.errors
+    if errors:
+        raise RuntimeError("estimation: unusable recordings: " + "; ".join(errors))
+    return ConcealedEstimation(bags, recording_s, campaign, est_dir,
+                               os.path.join(est_dir, "params.yaml"), bag_dir)
+
+
+@dataclass
+class ConcealedDiagnosis:
+    """3b. The diagnosis suite recorded over ROS on the concealed rig, diagnosed against the
+    estimated model; and, for after the verdict, what the rig hid."""
+
+    bags: List[str]
+    recording_s: float
+    model: str
+    contract: Dict[str, Any]          # as in diagnosis.json
+    diagnostics: Dict[str, Any]       # as in diagnosis/diagnostics.json
+    json_path: str
+    directory: str
+    bag_dir: str
+    hidden: Dict[str, float] = field(default_factory=dict)
+    truth: Dict[str, float] = field(default_factory=dict)   # the rig's linear part
+
+
+def diagnose_concealed(out: str, rig: PlantParameters, ctrl: ControllerParameters,
+                       model: str) -> ConcealedDiagnosis:
+    """Record :data:`~tvc_estimator.diagnosis.generator.SUITE` over ROS (three processes, as
+    every scenario) and diagnose it against ``model`` (a parameters file), writing
+    ``out/diagnosis.json`` and ``out/diagnosis/`` as tvc-diagnose would."""
     bag_dir = os.path.join(out, "bags", "concealed")
     bags = []
     t0 = time.monotonic()
@@ -143,105 +252,60 @@ def run_concealed_diagnosis(out: str, ctrl: ControllerParameters) -> List[str]:
         run_over_ros(rig.with_(**dict(exp.rig)), ctrl, exp.profile, exp.duration, bag,
                      exp.hammer, exp.describe())
         bags.append(bag)
-    t_rec = time.monotonic() - t0
-    # 3. the diagnosis, against the estimated model
+    recording_s = time.monotonic() - t0
     json_path = os.path.join(out, "diagnosis.json")
     diag_dir = os.path.join(out, "diagnosis")
-    code = diagnose_main(["--params", model, "--json", json_path, "--out", diag_dir,
-                          "--quiet", *bags])
-    if code != 0:
-        raise RuntimeError(f"tvc-diagnose exited {code}")
-    with open(json_path, encoding="utf-8") as fh:
-        d = json.load(fh)
-    with open(os.path.join(diag_dir, "diagnostics.json"), encoding="utf-8") as fh:
-        extra = json.load(fh)
-    print(f"diagnosis of {len(bags)} recordings made over ROS ({t_rec:.0f} s), against the "
-          f"estimated model ({model}):")
-    print(f"  verdict: {d['verdict']}")
-
-    def pars(e):
-        return ", ".join(f"{k} {v['value']:.4g} {v['unit']} [{v['ci95'][0]:.4g}, "
-                         f"{v['ci95'][1]:.4g}]" for k, v in e["parameters"].items()
-                         if v is not None and v.get("value") is not None and v.get("ci95"))
-
-    for e in d["effects"]:
-        print(f"  effect: {e['name']} at {e['where']}: {pars(e)}")
-    for e in extra.get("below_fit_gate", []):
-        print(f"  significant but below the fit gate: {e['name']} at {e['where']}: {pars(e)}")
-    for name, sh in extra.get("linked_shifts", {}).items():
-        print(f"  re-estimated with them: {name} {sh['from']:.6g} -> {sh['to']:.6g} "
-              f"[{sh['ci95'][0]:.6g}, {sh['ci95'][1]:.6g}]")
-    before, after = d["fit"]["before"], d["fit"]["after"]
-    print("  held-out NRMSE before -> after: " + ", ".join(
-        f"{k} {before[k]:.3g} -> {after.get(k, float('nan')):.3g}" for k in before))
-    print(f"  plots and the fitted parameters: {diag_dir}")
-    truth = {"b1": rig.b1, "b2": rig.b2, "spring_rate": rig.spring_rate}
-    print(f"  (hidden in the rig: {HIDDEN_EFFECTS}; its linear part: "
-          + ", ".join(f"{k} {v:.6g}" for k, v in truth.items()) + ")")
-    return written + [json_path, diag_dir, bag_dir]
+    result = diagnose_pendulum(bags, model)
+    write_pendulum_diagnosis(result, json_path, diag_dir)
+    return ConcealedDiagnosis(
+        bags, recording_s, model, result.contract(), result.diagnostics(), json_path,
+        diag_dir, bag_dir, dict(HIDDEN_EFFECTS),
+        {"b1": rig.b1, "b2": rig.b2, "spring_rate": rig.spring_rate})
 
 
-def run_demo(out: str, ros: bool = True, report: bool = True, diagnose: bool = True) -> int:
-    """The README's first command. Returns the exit code."""
-    from tvc_estimator.apps.cli import summarise_report
-    from tvc_common.output import write_json
+# ------------------------------------------------------------------------------------------
+# the main job
+# ------------------------------------------------------------------------------------------
 
+@dataclass
+class DemoResult:
+    """The demonstration's peak load-cell force per scenario and variant [N], every path
+    written, and how long it all took."""
+
+    peaks: Dict[str, Dict[str, float]]
+    written: List[str]
+    elapsed_s: float
+
+
+def run_demo(out: str, ros: bool = True, report: bool = True, diagnose: bool = True,
+             progress: Optional[Callable[[object], None]] = None) -> DemoResult:
+    """The README's first command: the stages in turn, each handed to ``progress`` as it
+    finishes (:class:`ReportStage`, :class:`ScenarioRun`, :class:`ConcealedEstimation`,
+    :class:`ConcealedDiagnosis`). Stage 3 needs ``ros``."""
+    emit = progress or (lambda stage: None)
     os.makedirs(out, exist_ok=True)
     written: List[str] = []
     t_start = time.monotonic()
     if report:
-        from tvc_estimator.model.report import model_report, plot_report
-
-        rep = model_report()
-        written += plot_report(rep, out)
-        curves = rep.pop("_curves")
-        write_json(os.path.join(out, "model_report.json"), {**rep, "curves": curves})
-        written.append(os.path.join(out, "model_report.json"))
-        s = summarise_report(rep)
-        print("model report (linear model; simulated stepped sine agrees to "
-              f"{s['simulation_check']['max_abs_db_error_vs_sampled_linear']:.1e} dB):")
-        print(f"  resonance eq. 15: {s['resonance_f_n_hz']:.2f} Hz, zeta {s['resonance_zeta']:.3f}"
-              f"; eq. 20 overestimates k by {s['eq20_k_error_percent']:.1f} %")
-        print(f"  bandwidth x2/xc: {s['bandwidth_pendulum_hz']['no_dff']:.2f} Hz without DFF, "
-              f"{s['bandwidth_pendulum_hz']['dff']:.2f} Hz with (paper: 5 Hz)")
-        print(f"  resonant peak {s['resonant_peak_no_dff']['magnitude_db']:.1f} dB at "
-              f"{s['resonant_peak_no_dff']['frequency_hz']:.1f} Hz; DFF cuts it by "
-              f"{s['dff_peak_reduction_db']:.1f} dB (paper: 20 dB measured)")
+        stage = report_stage(out)
+        emit(stage)
+        written += stage.written
     plant_lin = PlantParameters()
     plant_nl = plant_lin.with_(**NONLINEAR_EFFECTS)
     ctrl = ControllerParameters.from_mapping(paper_controller_values())
-    summary: Dict[str, Dict[str, float]] = {}
+    peaks: Dict[str, Dict[str, float]] = {}
     for sc in SCENARIOS:
-        traces = {"linear": run_in_process(plant_lin, ctrl, sc),
-                  "backlash+friction": run_in_process(plant_nl, ctrl, sc)}
-        if ros:
-            from tvc_estimator.ros.live import run_over_ros
-
-            bag = os.path.join(out, "bags", sc.name)
-            t0 = time.monotonic()
-            ros_trace = run_over_ros(plant_nl, ctrl, sc.profile, sc.duration, bag,
-                                     sc.hammer, {"experiment": "demo", "scenario": sc.name})
-            wall = time.monotonic() - t0
-            # the ROS path runs the same cores: it must reproduce the in-process run
-            n = min(len(ros_trace.t), len(traces["backlash+friction"].t))
-            diff = float(np.max(np.abs(ros_trace["actuator_position"][:n]
-                                       - traces["backlash+friction"]["actuator_position"][:n])))
-            print(f"  {sc.name}: over ROS (plant, controller, recorder as 3 processes) "
-                  f"{sc.duration:.1f} sim s in {wall:.1f} s; max |x1 ROS - in-process| = "
-                  f"{diff:.1e} m; bag {bag}")
-            traces["backlash+friction, over ROS"] = ros_trace
-            written.append(bag)
-        path = os.path.join(out, f"demo_{sc.name}.png")
-        plot_scenario(sc, traces, path)
-        written.append(path)
-        summary[sc.name] = {label: float(np.max(np.abs(tr["load_force"])))
-                            for label, tr in traces.items()}
+        run = scenario_stage(sc, plant_lin, plant_nl, ctrl, out, ros)
+        emit(run)
+        if run.ros is not None:
+            written.append(run.ros.bag)
+        written.append(run.plot)
+        peaks[sc.name] = run.peaks
     if ros and diagnose:
-        written += run_concealed_diagnosis(out, ctrl)
-    print("demonstration, peak load-cell force [N]:")
-    for name, peaks in summary.items():
-        print(f"  {name:7s} " + ", ".join(f"{k} {v:.0f}" for k, v in peaks.items()))
-    print(f"wrote ({time.monotonic() - t_start:.0f} s):")
-    for p in written:
-        print(f"  {p}")
-    return 0
+        rig = concealed_rig()
+        est = estimate_concealed(out, rig, ctrl)
+        emit(est)
+        dia = diagnose_concealed(out, rig, ctrl, est.model)
+        emit(dia)
+        written += [est.bag_dir, est.directory, dia.json_path, dia.directory, dia.bag_dir]
+    return DemoResult(peaks, written, time.monotonic() - t_start)

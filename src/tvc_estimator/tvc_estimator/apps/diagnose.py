@@ -13,7 +13,21 @@ import argparse
 import json
 import os
 import sys
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+from tvc_common.errors import InvalidParameter, UnusableInput, fail
+from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe
+from tvc_common.params_file import load_params_file, write_params_file
+from tvc_common.trace import Trace
+from tvc_estimator.diagnosis import residuals as R
+from tvc_estimator.diagnosis import rigid as G
+from tvc_estimator.diagnosis.report import Diagnosis, diagnose, plot, write_params
+from tvc_estimator.model.paper_params import load_models
+from tvc_estimator.model.rigid_axis import AxisRecording, IdimOptions, idim_ls
+from tvc_estimator.recording.importer import trace_from_file
+from tvc_estimator.recording.reader import load_recording
+from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
 
 EPILOG = """\
 example:
@@ -44,35 +58,245 @@ or a bag whose description has drive_gain_N_per_V and a cascaded_p_pv controller
   diagnostics.json.
 """
 
+Log = Optional[Callable[[str], None]]
 
 
-
-from tvc_common.errors import fail  # noqa: E402  (one policy)
-from tvc_estimator.recording.reader import load_recording  # noqa: E402
-from tvc_common.output import json_safe
-
-
-def load_model(path: Optional[str]):
-    """(plant, controller, controller values as in the file) from a parameters YAML."""
-    from tvc_controller.parameters import ControllerParameters
-    from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, load_params_file
-    from tvc_plant_sim.parameters import PlantParameters
-    from tvc_controller.parameters import paper_controller_values
-
-    if path is None:
-        values = paper_controller_values()
-        return PlantParameters(), ControllerParameters.from_mapping(values), values
-    sections = load_params_file(path)
-    if PLANT_SECTION not in sections:
-        from tvc_common.errors import InvalidParameter
-
-        raise InvalidParameter(f"{path}: no {PLANT_SECTION} section")
-    plant = PlantParameters.from_mapping(sections.get(PLANT_SECTION, {}), where=path)
-    values = {**paper_controller_values(), **sections.get(CONTROLLER_SECTION, {})}
-    return plant, ControllerParameters.from_mapping(values), values
+def _unique_name(base: str, stem: str, names: set) -> str:
+    """``stem``, or ``base#2``, ``base#3``, ... when a recording of that name came before."""
+    name, k = stem, 2
+    while name in names:
+        name = f"{base}#{k}"
+        k += 1
+    names.add(name)
+    return name
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+# ------------------------------------------------------------------------------------------
+# the pendulum rig
+# ------------------------------------------------------------------------------------------
+
+@dataclass
+class PendulumDiagnosis:
+    """A diagnosis of pendulum-rig recordings against a model, with what its outputs need."""
+
+    diagnosis: Diagnosis
+    recordings: List[Tuple[str, Trace]]
+    controller_values: Dict[str, Any]
+    model_source: str             # the parameters file, or "the paper's model"
+
+    def contract(self) -> Dict[str, Any]:
+        """The contract JSON (verdict, located, effects, fit), JSON-safe."""
+        return json_safe(self.diagnosis.contract(with_diagnostics=False))
+
+    def diagnostics(self) -> Dict[str, Any]:
+        """The diagnostics (``diagnostics.json``), JSON-safe."""
+        return json_safe(self.diagnosis.diagnostics)
+
+
+def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
+                      block: float = 0.3, holdout: str = "blocks", max_effects: int = 3,
+                      simulate_fit: bool = True, log: Log = None,
+                      preloaded: Optional[Dict[str, Trace]] = None) -> PendulumDiagnosis:
+    """Read the recordings (``preloaded``: path -> trace already read), load the model
+    (``params``: a parameters YAML with a plant section; None: the paper's) and diagnose.
+
+    Raises :class:`~tvc_common.errors.InvalidParameter` or
+    :class:`~tvc_common.errors.UnusableInput` (one line) for input that cannot be used.
+    """
+    plant, ctrl, ctrl_values = load_models(params, require_plant=True)
+    preloaded = {} if preloaded is None else preloaded
+    recs: List[Tuple[str, Trace]] = []
+    names: set = set()
+    for path in paths:
+        tr = preloaded.pop(path, None) or load_recording(path, **R.READ_OPTIONS)
+        base = os.path.basename(os.path.normpath(path))
+        recs.append((_unique_name(base, base[:-4] if base.endswith(".npz") else base, names),
+                     tr))
+    diag = diagnose(recs, plant, ctrl, block=block, holdout=holdout, max_effects=max_effects,
+                    simulate_fit=simulate_fit, log=log)
+    return PendulumDiagnosis(diag, recs, ctrl_values, params or "the paper's model")
+
+
+def write_pendulum_diagnosis(result: PendulumDiagnosis, json_path: str,
+                             out: Optional[str] = None, block: float = 0.3,
+                             plots: bool = True) -> None:
+    """The contract JSON; with ``out``, params_fitted.yaml, diagnostics.json and (``plots``)
+    the plots there. Raises OSError."""
+    atomic_write_text(json_path, json.dumps(result.contract(), indent=2) + "\n")
+    if not out:
+        return
+    os.makedirs(out, exist_ok=True)
+    write_params(os.path.join(out, "params_fitted.yaml"), result.diagnosis,
+                 result.controller_values, source=result.model_source)
+    atomic_write_text(os.path.join(out, "diagnostics.json"),
+                      json.dumps(result.diagnostics(), indent=1) + "\n")
+    if plots:
+        plot(result.diagnosis, result.recordings, out, block)
+
+
+# ------------------------------------------------------------------------------------------
+# the rigid single-axis rig (EMPS)
+# ------------------------------------------------------------------------------------------
+
+def is_rigid_request(recordings: Sequence[str], params: Optional[str], viscous_only: bool,
+                     preloaded: Dict[str, Any]) -> bool:
+    """Whether a tvc-diagnose invocation is for the rigid axis: --viscous-only, a model file
+    with a tvc_rigid_axis section, a .mat/.csv recording, or a bag whose description is a
+    rigid axis's. Bags read here are kept in ``preloaded`` (path -> Trace) for the caller;
+    anything unreadable is left for the caller's own error handling."""
+    if viscous_only:
+        return True
+    if params:
+        try:
+            if G.MODEL_SECTION in load_params_file(params):
+                return True
+        except Exception:
+            pass
+    rigid = False
+    for path in recordings:
+        if path.lower().endswith(SOURCE_EXTENSIONS):
+            rigid = True
+            continue
+        try:
+            tr = load_recording(path, **R.READ_OPTIONS)
+        except Exception:
+            continue
+        preloaded[path] = tr
+        rigid = rigid or G.is_rigid_description(tr.description)
+    return rigid
+
+
+def load_rigid_model(params: Optional[str], viscous_only: bool) -> Optional[G.RigidModel]:
+    """The rigid-axis model of a parameters file's tvc_rigid_axis section; None with
+    ``viscous_only`` (each recording's own viscous fit). Raises ValueError (one line)."""
+    if params and viscous_only:
+        raise UnusableInput("give either --params (a tvc_rigid_axis model) or --viscous-only, "
+                            "not both")
+    if params:
+        sections = load_params_file(params)
+        if G.MODEL_SECTION not in sections:
+            raise UnusableInput(f"{params}: no {G.MODEL_SECTION} section; a rigid-axis "
+                                "recording needs a rigid-axis model (M, Fv, Fc, offset), e.g. "
+                                "from tvc-emps --viscous-only-model, or --viscous-only")
+        return G.model_from_mapping(sections[G.MODEL_SECTION], where=params)
+    if not viscous_only:
+        raise UnusableInput("rigid-axis recording: give its model with --params (a "
+                            "tvc_rigid_axis section, e.g. from tvc-emps --viscous-only-model) "
+                            "or --viscous-only")
+    return None
+
+
+@dataclass
+class RigidResult:
+    """One rigid-axis recording's diagnosis, from the model it started from."""
+
+    name: str
+    path: str
+    recording: AxisRecording
+    model: G.RigidModel
+    diagnosis: G.RigidDiagnosis
+
+
+def _read_rigid(path: str, mapping: Optional[str], preloaded: Dict[str, Any]) -> Trace:
+    if path.lower().endswith(SOURCE_EXTENSIONS):
+        trace = trace_from_file(path, mapping)
+    else:
+        trace = preloaded.get(path) or load_recording(path, **R.READ_OPTIONS)
+    if not G.is_rigid_description(trace.description):
+        raise UnusableInput(f"{path}: not a rigid-axis recording (its description has no "
+                            "drive_gain_N_per_V and cascaded_p_pv controller); diagnose "
+                            "pendulum-rig and rigid-axis recordings separately")
+    return trace
+
+
+def diagnose_rigid(paths: Sequence[str], model: Optional[G.RigidModel], *,
+                   mapping: Optional[str] = None, block: float = 1.0, max_effects: int = 3,
+                   simulate_fit: bool = True, log: Log = None,
+                   preloaded: Optional[Dict[str, Any]] = None) -> List[RigidResult]:
+    """Diagnose each rigid-axis recording (:mod:`tvc_estimator.diagnosis.rigid`) from
+    ``model``, or, if None, from its own viscous-only IDIM-LS fit (M, Fv). Raises ValueError
+    (one line) at the first recording that cannot be used."""
+    preloaded = {} if preloaded is None else preloaded
+    results = []
+    names: set = set()
+    for path in paths:
+        base = os.path.basename(os.path.normpath(path))
+        stem = os.path.splitext(base)[0] if base.lower().endswith(
+            SOURCE_EXTENSIONS + (".npz",)) else base
+        name = _unique_name(base, stem, names)
+        trace = _read_rigid(path, mapping, preloaded)
+        rec = AxisRecording.from_trace(trace, source=path)
+        m = model if model is not None else (lambda p: G.RigidModel(M=p.M, Fv=p.Fv))(
+            idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0).params)
+        if log:
+            log(f"{name}: diagnosing from M = {m.M:.6g} kg, Fv = {m.Fv:.6g} N s/m, "
+                f"Fc = {m.Fc:.6g} N, offset = {m.offset:.6g} N")
+        diag = G.diagnose_axis(rec, m, name, block=block, max_effects=max_effects,
+                               simulate_fit=simulate_fit, log=log)
+        diag.diagnostics["subsystems"] = G.subsystem_coverage(sorted(trace.signals))
+        if log:
+            for row in diag.diagnostics["subsystems"]:
+                if not row["assessable"]:
+                    log(f"{name}: {row['subsystem']} not assessable: {row['why_not']}")
+        results.append(RigidResult(name, path, rec, m, diag))
+    return results
+
+
+def rigid_contract(results: Sequence[RigidResult]) -> Dict[str, Any]:
+    """One contract for the recordings: one's own; for several, verdict mismatch if any is,
+    effects and fits per recording."""
+    if len(results) == 1:
+        return results[0].diagnosis.contract()
+    cs = [r.diagnosis.contract() for r in results]
+    return {"verdict": "mismatch" if any(c["verdict"] == "mismatch" for c in cs)
+            else "consistent",
+            "located": [w for c in cs for w in c["located"]],
+            "effects": [{**e, "evidence": f"{r.name}: {e['evidence']}"}
+                        for r, c in zip(results, cs) for e in c["effects"]],
+            "fit": {"before": {f"{r.name}:{k}": v for r, c in zip(results, cs)
+                               for k, v in c["fit"]["before"].items()},
+                    "after": {f"{r.name}:{k}": v for r, c in zip(results, cs)
+                              for k, v in c["fit"]["after"].items()},
+                    "held_out": True}}
+
+
+def write_rigid_diagnosis(results: Sequence[RigidResult], json_path: str,
+                          out: Optional[str] = None, model_source: Optional[str] = None,
+                          plots: bool = True) -> None:
+    """The contract JSON; with ``out``, params_fitted.yaml (a tvc_rigid_axis model file, from
+    the first recording), diagnostics.json and (``plots``) fit_<name>.png there. Raises
+    OSError."""
+    atomic_write_text(json_path, json.dumps(json_safe(rigid_contract(results)), indent=2)
+                      + "\n")
+    if not out:
+        return
+    os.makedirs(out, exist_ok=True)
+    first = results[0]
+    diag = first.diagnosis
+    effects = ", ".join(e["name"] for e in diag.effects) or "none"
+    write_params_file(
+        os.path.join(out, "params_fitted.yaml"),
+        {G.MODEL_SECTION: G.model_to_mapping(diag.model_after)},
+        header=(f"Updated by tvc-diagnose from {model_source or 'a viscous-only fit'} on "
+                f"{first.path}" + (f" (the first of {len(results)} recordings)"
+                                   if len(results) > 1 else "")
+                + f": verdict {diag.verdict}; effects {effects}.\n"
+                "Linear parameters re-fitted on the held-in blocks; run again with "
+                "tvc-diagnose --params this file."))
+    atomic_write_text(os.path.join(out, "diagnostics.json"),
+                      json.dumps(json_safe({r.name: r.diagnosis.diagnostics for r in results}),
+                                 indent=1) + "\n")
+    if plots:
+        for r in results:
+            atomic_write_bytes(os.path.join(out, f"fit_{r.name}.png"),
+                               G.plot_png(r.diagnosis, r.recording))
+
+
+# ------------------------------------------------------------------------------------------
+# tvc-diagnose
+# ------------------------------------------------------------------------------------------
+
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="tvc-diagnose",
         description="Compare a simulation model (parameters YAML) with recordings: locate "
@@ -101,64 +325,35 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                          "(viscous friction only) instead of --params")
     ap.add_argument("--mapping", help="rigid axis: importer mapping for a .mat/.csv "
                                       "(default for .mat: the EMPS mapping)")
-    args = ap.parse_args(argv)
+    return ap
 
+
+def _stderr_log(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = _parser().parse_args(argv)
+    log = None if args.quiet else _stderr_log
     # the rigid single-axis rig has its own diagnosis (tvc_estimator.diagnosis.rigid)
     preloaded: dict = {}
-    if is_rigid_request(args, preloaded):
-        return diagnose_rigid(args, preloaded)
-    if args.block is None:
-        args.block = 0.3
-
-    from tvc_controller.parameters import InvalidParameter as CtrlInvalid
-    from tvc_common.errors import InvalidParameter
-    from tvc_common.output import atomic_write_text
-
-    from tvc_estimator.diagnosis import residuals as R
-
-    if not (args.block > 0):
-        return fail(f"--block {args.block!r}: must be > 0 s")
+    if is_rigid_request(args.recordings, args.params, args.viscous_only, preloaded):
+        return _rigid_main(args, preloaded, log)
+    block = 0.3 if args.block is None else args.block
+    if not (block > 0):
+        return fail(f"--block {block!r}: must be > 0 s")
     try:
-        plant, ctrl, ctrl_values = load_model(args.params)
-    except (InvalidParameter, CtrlInvalid) as exc:
+        result = diagnose_pendulum(args.recordings, args.params, block=block,
+                                   holdout=args.holdout, max_effects=args.max_effects,
+                                   simulate_fit=not args.no_sim, log=log, preloaded=preloaded)
+    except (UnusableInput, InvalidParameter) as exc:
         return fail(str(exc))
-    recs: List[Tuple[str, object]] = []
-    names = set()
     try:
-        for path in args.recordings:
-            tr = preloaded.pop(path, None) or load_recording(path, **R.READ_OPTIONS)
-            base = os.path.basename(os.path.normpath(path))
-            name = base[:-4] if base.endswith(".npz") else base
-            k = 2
-            while name in names:
-                name = f"{base}#{k}"
-                k += 1
-            names.add(name)
-            recs.append((name, tr))
-    except R.UnusableInput as exc:
-        return fail(str(exc))
-    log = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    from tvc_estimator.diagnosis.report import diagnose, plot, write_params
-
-    try:
-        diag = diagnose(recs, plant, ctrl, block=args.block, holdout=args.holdout,
-                        max_effects=args.max_effects, simulate_fit=not args.no_sim, log=log)
-    except (R.UnusableInput, InvalidParameter, CtrlInvalid) as exc:
-        return fail(str(exc))
-    contract = json_safe(diag.contract(with_diagnostics=False))
-    try:
-        atomic_write_text(args.json, json.dumps(contract, indent=2) + "\n")
-        if args.out:
-            os.makedirs(args.out, exist_ok=True)
-            write_params(os.path.join(args.out, "params_fitted.yaml"), diag, ctrl_values,
-                         source=args.params or "the paper's model")
-            atomic_write_text(os.path.join(args.out, "diagnostics.json"),
-                              json.dumps(json_safe(diag.diagnostics), indent=1) + "\n")
-            if not args.no_sim:
-                plot(diag, recs, args.out, args.block)
+        write_pendulum_diagnosis(result, args.json, args.out, block, plots=not args.no_sim)
     except OSError as exc:
         return fail(f"cannot write output: {exc}")
     if log:
+        diag = result.diagnosis
         eff = ", ".join(f"{e['name']}@{e['where']}" for e in diag.effects) or "none"
         below = ", ".join(f"{e['name']}@{e['where']}"
                           for e in diag.diagnostics.get("below_fit_gate", []))
@@ -168,58 +363,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     return 0
 
 
-# ------------------------------------------------------------------------------------------
-# tvc-diagnose on a rigid single-axis recording (dispatched from diagnosis/cli.py)
-# ------------------------------------------------------------------------------------------
-
-_RIGID_SUFFIXES = (".mat", ".csv", ".tsv", ".txt", ".dat")
-
-
-def is_rigid_request(args, preloaded: Dict[str, Any]) -> bool:
-    """Whether a tvc-diagnose invocation is for the rigid axis: --viscous-only, a model file
-    with a tvc_rigid_axis section, a .mat/.csv recording, or a bag whose description is a
-    rigid axis's. Bags read here are kept in ``preloaded`` (path -> Trace) for the caller;
-    anything unreadable is left for the caller's own error handling."""
-    from tvc_estimator.diagnosis import residuals as R
-    from tvc_estimator.diagnosis.rigid import MODEL_SECTION, is_rigid_description
-
-    if getattr(args, "viscous_only", False):
-        return True
-    if args.params:
-        try:
-            from tvc_common.params_file import load_params_file
-
-            if MODEL_SECTION in load_params_file(args.params):
-                return True
-        except Exception:
-            pass
-    rigid = False
-    for path in args.recordings:
-        if path.lower().endswith(_RIGID_SUFFIXES):
-            rigid = True
-            continue
-        try:
-            tr = load_recording(path, **R.READ_OPTIONS)
-        except Exception:
-            continue
-        preloaded[path] = tr
-        rigid = rigid or is_rigid_description(tr.description)
-    return rigid
-
-
-def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
-    """tvc-diagnose for rigid-axis recordings: read, diagnose (diagnosis.rigid), write the
-    contract JSON, and with --out the before/after plot, params_fitted.yaml (a tvc_rigid_axis
-    model file) and diagnostics.json. One line and exit 2 on unusable input."""
-    from tvc_common.trace import Trace
-    from tvc_estimator.diagnosis import rigid as G
-    from tvc_estimator.recording.importer import EMPS_MAPPING, ImportFailed, convert
-    from tvc_common.errors import RecordingError
-    from tvc_estimator.model.rigid_axis import AxisError, AxisRecording, IdimOptions, idim_ls
-    from tvc_common.errors import InvalidParameter
-    from tvc_common.output import atomic_write_bytes, atomic_write_text
-    from tvc_common.params_file import load_params_file, write_params_file
-
+def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
+    """tvc-diagnose for rigid-axis recordings: the contract JSON, and with --out the
+    before/after plot, params_fitted.yaml (a tvc_rigid_axis model file) and
+    diagnostics.json. One line and exit 2 on unusable input."""
     block = 1.0 if args.block is None else args.block
     if not (block > 0):
         return fail(f"--block {block!r}: must be > 0 s")
@@ -227,111 +374,23 @@ def diagnose_rigid(args, preloaded: Dict[str, Any]) -> int:
         return fail(f"--max-effects {args.max_effects}: must be >= 0")
     if args.holdout != "blocks":
         return fail("--holdout recordings: the rigid-axis diagnosis holds out blocks of each "
-                     "recording (--block seconds); drop --holdout")
-    if args.params and args.viscous_only:
-        return fail("give either --params (a tvc_rigid_axis model) or --viscous-only, not both")
-    model = None
-    if args.params:
-        try:
-            sections = load_params_file(args.params)
-            if G.MODEL_SECTION not in sections:
-                return fail(f"{args.params}: no {G.MODEL_SECTION} section; a rigid-axis "
-                             "recording needs a rigid-axis model (M, Fv, Fc, offset), e.g. from "
-                             "tvc-emps --viscous-only-model, or --viscous-only")
-            model = G.model_from_mapping(sections[G.MODEL_SECTION], where=args.params)
-        except (InvalidParameter, ValueError) as exc:
-            return fail(str(exc))
-    elif not args.viscous_only:
-        return fail("rigid-axis recording: give its model with --params (a tvc_rigid_axis "
-                     "section, e.g. from tvc-emps --viscous-only-model) or --viscous-only")
-    from tvc_estimator.diagnosis import residuals as R
-
-    log = None if args.quiet else (lambda s_: print(s_, file=sys.stderr, flush=True))
-    results = []
-    names = set()
-    for path in args.recordings:
-        base = os.path.basename(os.path.normpath(path))
-        name = os.path.splitext(base)[0] if base.lower().endswith(
-            _RIGID_SUFFIXES + (".npz",)) else base
-        k = 2
-        while name in names:
-            name = f"{base}#{k}"
-            k += 1
-        names.add(name)
-        try:
-            if path.lower().endswith(_RIGID_SUFFIXES):
-                if not os.path.exists(path):
-                    return fail(f"{path}: no such file; check the path")
-                if args.mapping is None and not path.lower().endswith(".mat"):
-                    return fail(f"{path}: a CSV file needs --mapping")
-                samples, desc = convert(path, args.mapping or EMPS_MAPPING)
-                t = samples.pop("t")
-                trace = Trace(t=t, signals=samples, description=desc)
-            else:
-                trace = preloaded.get(path) or load_recording(path, **R.READ_OPTIONS)
-            if not G.is_rigid_description(trace.description):
-                return fail(f"{path}: not a rigid-axis recording (its description has no "
-                             "drive_gain_N_per_V and cascaded_p_pv controller); diagnose "
-                             "pendulum-rig and rigid-axis recordings separately")
-            rec = AxisRecording.from_trace(trace, source=path)
-            m = model if model is not None else (lambda p: G.RigidModel(M=p.M, Fv=p.Fv))(
-                idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0).params)
-            if log:
-                log(f"{name}: diagnosing from M = {m.M:.6g} kg, Fv = {m.Fv:.6g} N s/m, "
-                    f"Fc = {m.Fc:.6g} N, offset = {m.offset:.6g} N")
-            diag = G.diagnose_axis(rec, m, name, block=block, max_effects=args.max_effects,
-                                   simulate_fit=not args.no_sim, log=log)
-            diag.diagnostics["subsystems"] = G.subsystem_coverage(sorted(trace.signals))
-            if log:
-                for row in diag.diagnostics["subsystems"]:
-                    if not row["assessable"]:
-                        log(f"{name}: {row['subsystem']} not assessable: {row['why_not']}")
-        except (ImportFailed, RecordingError, R.UnusableInput, AxisError, ValueError) as exc:
-            return fail(str(exc))
-        results.append((name, path, rec, m, diag))
-    if len(results) == 1:
-        contract = results[0][4].contract()
-    else:
-        # several recordings: one contract; verdict mismatch if any is, fits per bag
-        cs = [r[4].contract() for r in results]
-        contract = {"verdict": "mismatch" if any(c["verdict"] == "mismatch" for c in cs)
-                    else "consistent",
-                    "located": [w for c in cs for w in c["located"]],
-                    "effects": [{**e, "evidence": f"{r[0]}: {e['evidence']}"}
-                                for r, c in zip(results, cs) for e in c["effects"]],
-                    "fit": {"before": {f"{r[0]}:{k}": v for r, c in zip(results, cs)
-                                       for k, v in c["fit"]["before"].items()},
-                            "after": {f"{r[0]}:{k}": v for r, c in zip(results, cs)
-                                      for k, v in c["fit"]["after"].items()},
-                            "held_out": True}}
+                    "recording (--block seconds); drop --holdout")
     try:
-        atomic_write_text(args.json, json.dumps(json_safe(contract), indent=2) + "\n")
-        if args.out:
-            os.makedirs(args.out, exist_ok=True)
-            name, path, rec, m, diag = results[0]
-            effects = ", ".join(e["name"] for e in diag.effects) or "none"
-            write_params_file(
-                os.path.join(args.out, "params_fitted.yaml"),
-                {G.MODEL_SECTION: G.model_to_mapping(diag.model_after)},
-                header=(f"Updated by tvc-diagnose from {args.params or 'a viscous-only fit'} on "
-                        f"{path}" + (f" (the first of {len(results)} recordings)"
-                                     if len(results) > 1 else "")
-                        + f": verdict {diag.verdict}; effects {effects}.\n"
-                        "Linear parameters re-fitted on the held-in blocks; run again with "
-                        "tvc-diagnose --params this file."))
-            atomic_write_text(os.path.join(args.out, "diagnostics.json"),
-                              json.dumps(json_safe({r[0]: r[4].diagnostics for r in results}),
-                                         indent=1) + "\n")
-            if not args.no_sim:
-                for name, path, rec, m, diag in results:
-                    atomic_write_bytes(os.path.join(args.out, f"fit_{name}.png"),
-                                       G.plot_png(diag, rec))
+        model = load_rigid_model(args.params, args.viscous_only)
+        results = diagnose_rigid(args.recordings, model, mapping=args.mapping, block=block,
+                                 max_effects=args.max_effects, simulate_fit=not args.no_sim,
+                                 log=log, preloaded=preloaded)
+    except ValueError as exc:    # unusable input of every kind: one line
+        return fail(str(exc))
+    try:
+        write_rigid_diagnosis(results, args.json, args.out, args.params,
+                              plots=not args.no_sim)
     except OSError as exc:
         return fail(f"cannot write output: {exc}")
     if log:
-        for name, path, rec, m, diag in results:
-            eff = ", ".join(f"{e['name']}@{e['where']}" for e in diag.effects) or "none"
-            log(f"{name}: verdict: {diag.verdict}; effects: {eff}")
+        for r in results:
+            eff = ", ".join(f"{e['name']}@{e['where']}" for e in r.diagnosis.effects) or "none"
+            log(f"{r.name}: verdict: {r.diagnosis.verdict}; effects: {eff}")
     return 0
 
 

@@ -1,5 +1,6 @@
 """Command lines for real data: ``tvc-import`` (CSV/.mat -> bags) and ``tvc-emps`` (the EMPS
-benchmark: IDIM-LS estimate with uncertainties and the closed-loop comparison)."""
+benchmark: IDIM-LS estimate with uncertainties and the closed-loop comparison), around
+:func:`~tvc_estimator.recording.importer.import_files` and :func:`emps_benchmark`."""
 
 from __future__ import annotations
 
@@ -9,13 +10,25 @@ import json
 import math
 import os
 import sys
-from typing import Any, Dict, List, Optional, Sequence
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
+import numpy as np
 
-
-
-from tvc_common.errors import fail  # noqa: E402  (one policy)
-from tvc_common.output import json_safe
+from tvc_common.errors import fail
+from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe
+from tvc_common.params_file import write_params_file
+from tvc_common.trace import Trace
+from tvc_estimator.diagnosis.rigid import MODEL_SECTION, RigidModel, model_to_mapping
+from tvc_estimator.model.rigid_axis import (PARAM_UNITS, PUBLISHED_EMPS, PUBLISHED_EMPS_REL_ERROR,
+                                            PUBLISHED_EMPS_REL_STD, AxisError, AxisRecording,
+                                            IdimOptions, IdimResult, compare_closed_loop,
+                                            idim_ls, idim_regressors, negative_control,
+                                            sensor_coverage, velocity_estimate)
+from tvc_estimator.recording.import_mapping import ImportFailed, load_mapping
+from tvc_estimator.recording.importer import import_files, trace_from_file
+from tvc_estimator.recording.reader import load_recording
+from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
 
 
 # ------------------------------------------------------------------------------------------
@@ -42,8 +55,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help="output directory for the bags (default out/bags/import)")
     parser.add_argument("--force", action="store_true", help="replace existing bags")
     args = parser.parse_args(argv)
-    from tvc_estimator.recording.importer import ImportFailed, import_files, load_mapping
-
     try:
         mapping = load_mapping(args.mapping)
     except ImportFailed as exc:
@@ -63,29 +74,111 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 # ------------------------------------------------------------------------------------------
-# tvc-emps
+# tvc-emps: the library
 # ------------------------------------------------------------------------------------------
 
-def _load_axis(path: str, mapping: Optional[str], drive_gain: Optional[float],
-               force_constant: Optional[float] = None):
-    """A recording -> AxisRecording: .mat/.csv through the importer (EMPS mapping by default
-    for .mat), a bag or .npz through recordings.load_recording."""
-    from tvc_common.trace import Trace
-    from tvc_estimator.recording.importer import EMPS_MAPPING, convert
-    from tvc_estimator.recording.reader import load_recording
-    from tvc_estimator.model.rigid_axis import AxisRecording
-
-    if path.lower().endswith((".mat", ".csv", ".tsv", ".txt", ".dat")):
-        if mapping is None and not path.lower().endswith(".mat"):
-            raise ValueError(f"{path}: a CSV file needs --mapping")
-        samples, desc = convert(path, mapping if mapping is not None else EMPS_MAPPING)
-        t = samples.pop("t")
-        trace = Trace(t=t, signals=samples, description=desc)
+def load_axis(path: str, mapping: Optional[str], drive_gain: Optional[float],
+              force_constant: Optional[float] = None) -> Tuple[AxisRecording, Trace]:
+    """A recording -> (AxisRecording, its trace): .mat/.csv through the importer (EMPS
+    mapping by default for .mat), a bag or .npz through the recording reader."""
+    if path.lower().endswith(SOURCE_EXTENSIONS):
+        trace = trace_from_file(path, mapping)
     else:
         trace = load_recording(path, mapping)
     return AxisRecording.from_trace(trace, source=path, drive_gain=drive_gain,
                                     force_constant=force_constant), trace
 
+
+@dataclass
+class EmpsRun:
+    """What tvc-emps found: the summary (``emps.json``) and what its plots need."""
+
+    summary: Dict[str, Any]
+    recording: AxisRecording
+    estimate: IdimResult
+    viscous: IdimResult
+    traces: Dict[str, Any]        # closed-loop simulations (with keep_traces), for plots
+
+
+def emps_benchmark(path: str, *, mapping: Optional[str] = None,
+                   drive_gain: Optional[float] = None, force_constant: Optional[float] = None,
+                   draws: int = 500, block_s: float = 1.0, seed: int = 0,
+                   published: bool = True, closed_loop: bool = True,
+                   keep_traces: bool = True, command: str = "") -> EmpsRun:
+    """IDIM-LS of a rigid-axis recording (with block bootstrap), the viscous-only fit, the
+    negative control, the published EMPS values (when the recording is EMPS and
+    ``published``), the sensors' coverage and the closed-loop comparison.
+
+    Raises ValueError (one line): ImportFailed, RecordingError, AxisError.
+    """
+    rec, trace = load_axis(path, mapping, drive_gain, force_constant)
+    is_emps = published and (trace.description.get("source") == "EMPS")
+    try:
+        est = idim_ls(rec, IdimOptions(), draws=draws, block_s=block_s, seed=seed)
+        visc = idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0)
+        neg = negative_control(rec)
+    except AxisError as exc:
+        raise AxisError(f"{path}: {exc}") from None
+    summary: Dict[str, Any] = {
+        "recording": path,
+        "command": command,
+        "estimate": est.to_dict(),
+        "viscous_only": {**{k: v for k, v in visc.params.to_dict().items()
+                            if k in ("M", "Fv")},
+                         "relative_force_error": visc.relative_error},
+        "negative_control": {"shift_s": (len(rec.t) // 10) * rec.dt,
+                             "estimates": neg.params.to_dict(),
+                             "relative_force_error": neg.relative_error},
+    }
+    if is_emps:
+        summary["published"] = {"params": PUBLISHED_EMPS.to_dict(),
+                                "rel_std": PUBLISHED_EMPS_REL_STD,
+                                "relative_force_error": PUBLISHED_EMPS_REL_ERROR}
+    present = [n for n, v in trace.signals.items()
+               if getattr(v, "dtype", None) is not None and v.dtype.kind == "f"
+               and bool((v == v).any())]
+    summary["coverage"] = sensor_coverage(present, rigid=True, drive_force=True)
+    traces: Dict[str, Any] = {}
+    if closed_loop:
+        traces = _closed_loop(summary, rec, est, visc, is_emps, keep_traces)
+    return EmpsRun(summary, rec, est, visc, traces)
+
+
+def _closed_loop(summary: Dict[str, Any], rec: AxisRecording, est: IdimResult,
+                 visc: IdimResult, is_emps: bool, keep_traces: bool) -> Dict[str, Any]:
+    """The closed-loop comparison into ``summary`` (or why it was skipped); the traces."""
+    if rec.controller is None or rec.q_ref is None:
+        summary["closed_loop_skipped"] = (
+            "no cascaded_p_pv controller in the description" if rec.controller is None
+            else "no position_command (reference)")
+        return {}
+    models = {}
+    if is_emps:
+        models["published"] = PUBLISHED_EMPS
+    models["this estimate"] = est.params
+    models["viscous only (M, Fv fitted)"] = visc.params
+    cl = compare_closed_loop(rec, models, keep_traces=keep_traces)
+    traces = cl.pop("_traces", {})
+    summary["closed_loop"] = {"controller": rec.controller.to_dict(),
+                              "quantum_m": rec.quantum, "models": cl,
+                              "velocity_note": "measured and simulated velocity both "
+                              "from position: Butterworth filtfilt 100 Hz + central "
+                              "differences"}
+    return traces
+
+
+def write_viscous_model(path: str, run: EmpsRun, recording: str) -> None:
+    """The viscous-only model (M, Fv) as a tvc_rigid_axis parameters file. Raises OSError."""
+    m = RigidModel(M=run.viscous.params.M, Fv=run.viscous.params.Fv)
+    write_params_file(path, {MODEL_SECTION: model_to_mapping(m)},
+                      header=f"Viscous-only rigid-axis model (M, Fv by IDIM-LS) of "
+                             f"{recording}, written by tvc-emps; start model for "
+                             "tvc-diagnose --params.")
+
+
+# ------------------------------------------------------------------------------------------
+# tvc-emps: what it prints and plots
+# ------------------------------------------------------------------------------------------
 
 def _fmt(x: float, digits: int = 4) -> str:
     if x is None or not math.isfinite(x):
@@ -95,8 +188,6 @@ def _fmt(x: float, digits: int = 4) -> str:
 
 def emps_tables(summary: Dict[str, Any]) -> str:
     """The Markdown tables tvc-emps prints (estimates, negative control, closed loop)."""
-    from tvc_estimator.model.rigid_axis import PARAM_UNITS
-
     est = summary["estimate"]["estimates"]
     pub = summary.get("published") or {}
     lines = [
@@ -154,15 +245,16 @@ def emps_tables(summary: Dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _plots(out: str, rec, est, traces: Dict[str, Any]) -> List[str]:
+def emps_plots(out: str, rec: AxisRecording, est: IdimResult, traces: Dict[str, Any]
+               ) -> List[str]:
+    """force_fit.png (the IDIM-LS fit of the drive force) and, with closed-loop ``traces``,
+    closed_loop.png; returns the paths written."""
+    # matplotlib only when plotting: it is slow to import, and its backend must be chosen
+    # before pyplot is imported
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
-    from tvc_estimator.model.rigid_axis import idim_regressors
-    from tvc_common.output import atomic_write_bytes
 
     written = []
 
@@ -193,8 +285,6 @@ def _plots(out: str, rec, est, traces: Dict[str, Any]) -> List[str]:
         ax[1].axhline(0.0, color="k", lw=0.8)
         ax[2].plot(t, traces["measured_velocity"], "k", lw=1.0, label="measured")
         ax[3].plot(t, rec.force, "k", lw=0.6, label="measured")
-        from tvc_estimator.model.rigid_axis import velocity_estimate
-
         for name, sim in traces.items():
             if name == "measured_velocity":
                 continue
@@ -213,7 +303,11 @@ def _plots(out: str, rec, est, traces: Dict[str, Any]) -> List[str]:
     return written
 
 
-def emps_main(argv: Optional[Sequence[str]] = None) -> int:
+# ------------------------------------------------------------------------------------------
+# tvc-emps: the command line
+# ------------------------------------------------------------------------------------------
+
+def _emps_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tvc-emps",
         description="The EMPS benchmark (or any rigid single-axis recording): estimate mass, "
@@ -247,91 +341,34 @@ def emps_main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--viscous-only-model", metavar="YAML",
                         help="also write the viscous-only model (M, Fv) as a tvc_rigid_axis "
                              "parameters file, the starting model for tvc-diagnose")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def emps_main(argv: Optional[Sequence[str]] = None) -> int:
+    args = _emps_parser().parse_args(argv)
     if args.draws < 0 or args.block_s <= 0:
         return fail("--draws must be >= 0 and --block-s > 0")
-
-    from tvc_estimator.recording.importer import ImportFailed
-    from tvc_common.errors import RecordingError
-    from tvc_estimator.model.rigid_axis import (PUBLISHED_EMPS, PUBLISHED_EMPS_REL_ERROR,
-                                                PUBLISHED_EMPS_REL_STD, AxisError, IdimOptions,
-                                                compare_closed_loop, idim_ls, negative_control,
-                                                sensor_coverage)
-    from tvc_common.output import atomic_write_text
-
     if not os.path.exists(args.recording):
         return fail(f"{args.recording}: no such file or directory; check the path", 1)
     try:
-        rec, trace = _load_axis(args.recording, args.mapping, args.drive_gain,
-                                args.force_constant)
-    except (ImportFailed, RecordingError, AxisError, ValueError) as exc:
+        run = emps_benchmark(
+            args.recording, mapping=args.mapping, drive_gain=args.drive_gain,
+            force_constant=args.force_constant, draws=args.draws, block_s=args.block_s,
+            seed=args.seed, published=not args.no_published, closed_loop=not args.no_sim,
+            keep_traces=not args.no_plots,
+            command="tvc-emps " + " ".join(sys.argv[1:] if argv is None else argv))
+    except ValueError as exc:     # ImportFailed, RecordingError, AxisError: one line
         return fail(str(exc), 1)
-    is_emps = not args.no_published and (trace.description.get("source") == "EMPS")
-    try:
-        est = idim_ls(rec, IdimOptions(), draws=args.draws, block_s=args.block_s,
-                      seed=args.seed)
-        visc = idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0)
-        neg = negative_control(rec)
-    except AxisError as exc:
-        return fail(f"{args.recording}: {exc}", 1)
-    summary: Dict[str, Any] = {
-        "recording": args.recording,
-        "command": "tvc-emps " + " ".join(sys.argv[1:] if argv is None else argv),
-        "estimate": est.to_dict(),
-        "viscous_only": {**{k: v for k, v in visc.params.to_dict().items()
-                            if k in ("M", "Fv")},
-                         "relative_force_error": visc.relative_error},
-        "negative_control": {"shift_s": (len(rec.t) // 10) * rec.dt,
-                             "estimates": neg.params.to_dict(),
-                             "relative_force_error": neg.relative_error},
-    }
-    if is_emps:
-        summary["published"] = {"params": PUBLISHED_EMPS.to_dict(),
-                                "rel_std": PUBLISHED_EMPS_REL_STD,
-                                "relative_force_error": PUBLISHED_EMPS_REL_ERROR}
-    present = [n for n, v in trace.signals.items()
-               if getattr(v, "dtype", None) is not None and v.dtype.kind == "f"
-               and bool((v == v).any())]
-    summary["coverage"] = sensor_coverage(present, rigid=True, drive_force=True)
-    traces: Dict[str, Any] = {}
-    if not args.no_sim:
-        if rec.controller is None or rec.q_ref is None:
-            summary["closed_loop_skipped"] = (
-                "no cascaded_p_pv controller in the description" if rec.controller is None
-                else "no position_command (reference)")
-        else:
-            models = {}
-            if is_emps:
-                models["published"] = PUBLISHED_EMPS
-            models["this estimate"] = est.params
-            models["viscous only (M, Fv fitted)"] = visc.params
-            try:
-                cl = compare_closed_loop(rec, models, keep_traces=not args.no_plots)
-            except AxisError as exc:
-                return fail(str(exc), 1)
-            traces = cl.pop("_traces", {})
-            summary["closed_loop"] = {"controller": rec.controller.to_dict(),
-                                      "quantum_m": rec.quantum, "models": cl,
-                                      "velocity_note": "measured and simulated velocity both "
-                                      "from position: Butterworth filtfilt 100 Hz + central "
-                                      "differences"}
-    print(emps_tables(summary))
+    print(emps_tables(run.summary))
     os.makedirs(args.out, exist_ok=True)
     json_path = os.path.join(args.out, "emps.json")
-    atomic_write_text(json_path, json.dumps(json_safe(summary), indent=2) + "\n")
+    atomic_write_text(json_path, json.dumps(json_safe(run.summary), indent=2) + "\n")
     written = [json_path]
     if not args.no_plots:
-        written += _plots(args.out, rec, est, traces)
+        written += emps_plots(args.out, run.recording, run.estimate, run.traces)
     if args.viscous_only_model:
-        from tvc_estimator.diagnosis.rigid import MODEL_SECTION, RigidModel, model_to_mapping
-        from tvc_common.params_file import write_params_file
-
-        m = RigidModel(M=visc.params.M, Fv=visc.params.Fv)
         try:
-            write_params_file(args.viscous_only_model, {MODEL_SECTION: model_to_mapping(m)},
-                              header=f"Viscous-only rigid-axis model (M, Fv by IDIM-LS) of "
-                                     f"{args.recording}, written by tvc-emps; start model for "
-                                     "tvc-diagnose --params.")
+            write_viscous_model(args.viscous_only_model, run, args.recording)
         except OSError as exc:
             return fail(f"cannot write {args.viscous_only_model}: {exc}", 1)
         written.append(args.viscous_only_model)

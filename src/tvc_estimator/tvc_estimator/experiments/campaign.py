@@ -17,17 +17,24 @@ the way the paper does:
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import math
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
+import yaml
 
+from tvc_common.errors import RecordingError
 from tvc_common.trace import Trace
+from tvc_estimator import __version__
 from tvc_estimator.experiments import (decrement, frequency_response, friction, hammer,
                                        masses, resonance, reversal, spring_braced)
-from tvc_estimator.experiments.result import ExperimentError, ExperimentResult, to_jsonable
+from tvc_estimator.experiments.result import (ExperimentError, ExperimentResult, make_estimate,
+                                              to_jsonable)
+from tvc_estimator.model import rigid_axis
+from tvc_estimator.recording.reader import load_recording
 from tvc_plant_sim.parameters import PlantParameters
 
 #: Which signals each experiment's analysis needs (an imported recording may lack some).
@@ -142,9 +149,6 @@ def analyse_rigid_axis(run: Run, model: PlantParameters) -> ExperimentResult:
     The block-bootstrap spread is the stated uncertainty: the residuals of a real axis are
     correlated, and the regression covariance then understates it (EMPS: 2-6x).
     """
-    from tvc_estimator.model import rigid_axis
-    from tvc_estimator.experiments.result import make_estimate
-
     try:
         rec = rigid_axis.AxisRecording.from_trace(
             run.trace, run.source, force_constant=run.description.get(
@@ -220,33 +224,66 @@ def estimate_parameters(runs: Sequence[Run], model: PlantParameters,
     A run that cannot be used is reported in ``errors`` (one line each) and skipped; the
     others go on.
     """
-    rep = EstimationReport()
-    usable: Dict[str, List[Run]] = {}
+    chain = _Chain(model)
     for run in runs:
         try:
             check_run(run)
         except (UnusableRun, ExperimentError) as exc:
-            rep.errors.append(str(exc))
+            chain.rep.errors.append(str(exc))
             continue
-        usable.setdefault(run.experiment, []).append(run)
-    params: Dict[str, Dict[str, Any]] = {}
-
-    def keep(name, estimate, source):
-        params[name] = {"value": estimate.value, "unit": estimate.unit, "std": estimate.std,
-                        "ci95": list(estimate.ci95), "source": source}
-
+        chain.usable.setdefault(run.experiment, []).append(run)
     if design:
+        chain.masses(design)
+    chain.friction()
+    chain.analyse("decrement", "spring_braced")
+    chain.friction_split()
+    chain.spring_rate()
+    chain.rigid_axis()
+    chain.analyse("reversal", "hammer", "verification")
+    chain.rep.parameters = chain.params
+    return chain.rep
+
+
+class _Chain:
+    """The steps of :func:`estimate_parameters`, in the paper's order: each adds its results
+    to the report and its estimates to the parameters the next steps use."""
+
+    def __init__(self, model: PlantParameters):
+        self.model = model
+        self.rep = EstimationReport()
+        self.usable: Dict[str, List[Run]] = {}
+        self.params: Dict[str, Dict[str, Any]] = {}
+
+    def keep(self, name: str, estimate: Any, source: str) -> None:
+        self.params[name] = {"value": estimate.value, "unit": estimate.unit,
+                             "std": estimate.std, "ci95": list(estimate.ci95),
+                             "source": source}
+
+    def values(self) -> Dict[str, float]:
+        return {k: v["value"] for k, v in self.params.items()}
+
+    def analyse(self, *names: str) -> None:
+        """Each usable run of these experiments on its own, with the estimates so far."""
+        for name in names:
+            for run in self.usable.get(name, []):
+                self.rep.results.setdefault(name, []).append(
+                    _safe(run, self.model, self.values()))
+
+    def masses(self, design: Mapping[str, Any]) -> None:
+        """1. masses from design data (eq. 1, 2, 8)."""
         mres = masses.masses_from_design_data(design)
-        rep.results["masses"] = [mres]
+        self.rep.results["masses"] = [mres]
         for name in ("m1", "m2"):
             if _pick(mres, name) is not None:
-                keep(name, mres.estimates[name], "design data, eq. 1/8")
-        rep.chain.append("masses from design data (eq. 1, 2, 8)")
-    values = lambda: {k: v["value"] for k, v in params.items()}  # noqa: E731
+                self.keep(name, mres.estimates[name], "design data, eq. 1/8")
+        self.rep.chain.append("masses from design data (eq. 1, 2, 8)")
 
-    if "friction" in usable:
-        fr = analyse_friction(usable["friction"], model)
-        rep.results["friction"] = list(fr.values())
+    def friction(self) -> None:
+        """2. b1 + b2 and the Coulomb force from the triangles; b2 from the load cell."""
+        if "friction" not in self.usable:
+            return
+        fr = analyse_friction(self.usable["friction"], self.model)
+        self.rep.results["friction"] = list(fr.values())
         # the fit the experiment prefers: with a significant Coulomb offset the slope of the
         # fit through the origin is biased (150 N of Coulomb friction put b1 + b2 10 % high)
         with_offset = bool(fr["friction"] and fr["friction"].flags.get("preferred_fit")
@@ -254,58 +291,61 @@ def estimate_parameters(runs: Sequence[Run], model: PlantParameters,
         total = _pick(fr["friction"], "b1_plus_b2_offset_fit" if with_offset
                       else "b1_plus_b2")
         if total is not None:
-            keep("b1_plus_b2", total, "friction triangles (Fig. 7), " + (
+            self.keep("b1_plus_b2", total, "friction triangles (Fig. 7), " + (
                 "fit with the Coulomb offset" if with_offset else "fit through the origin"))
         coul = _pick(fr["friction"], "F_coulomb")
         if coul is not None and with_offset:
-            keep("coulomb_friction", coul, "friction triangles, static offset (Fig. 7)")
+            self.keep("coulomb_friction", coul, "friction triangles, static offset (Fig. 7)")
         b2_lc = _pick(fr.get("pendulum_damping_load_cell"), "b2")
         if b2_lc is not None:
-            keep("b2_load_cell", b2_lc, "load cell during constant velocity")
-    for name in ("decrement", "spring_braced"):
-        for run in usable.get(name, []):
-            rep.results.setdefault(name, []).append(_safe(run, model, values()))
-    dec = next((r for r in rep.results.get("decrement", []) if r.ok), None)
-    b2 = _pick(dec, "b2")
-    if b2 is not None:
-        keep("b2", b2, "log decrement, all peaks (eq. 13, 14)")
-        rep.chain.append("b2 from the free swing's decrement")
-    elif "b2_load_cell" in params:
-        params["b2"] = dict(params["b2_load_cell"])
-        why = next((r.message for r in rep.results.get("decrement", [])), "no free swing")
-        rep.chain.append(f"b2 from the load cell (decrement unusable: {why})")
-    if "b1_plus_b2" in params and "b2" in params:
-        tot, b2v = params["b1_plus_b2"], params["b2"]
-        std = math.hypot(tot["std"], b2v["std"])
-        val = tot["value"] - b2v["value"]
-        params["b1"] = {"value": val, "unit": "N s/m", "std": std,
-                        "ci95": [val - 1.96 * std, val + 1.96 * std],
-                        "source": "b1 = (b1 + b2) - b2"}
-    braced = next((r for r in rep.results.get("spring_braced", []) if r.ok), None)
-    k_b = _pick(braced, "k")
-    if k_b is not None:
-        keep("spring_rate", k_b, "braced pendulum, F vs x1 - x2")
-    for run in usable.get("resonance", []):
-        res = _safe(run, model, values())
-        rep.results.setdefault("resonance", []).append(res)
-        k_r = _pick(res, "k_eq16")
-        if k_r is not None:
-            keep("spring_rate_eq16", k_r, "resonance, eq. 16")
-            if "spring_rate" not in params:
-                params["spring_rate"] = dict(params["spring_rate_eq16"])
-        k_20 = _pick(res, "k_eq20")
-        if k_20 is not None:
-            keep("spring_rate_eq20", k_20, "resonance, eq. 20")
-    for run in usable.get("rigid_axis", []):
-        res = _safe(run, model, values())
-        rep.results.setdefault("rigid_axis", []).append(res)
-        for key, e in res.estimates.items():
-            keep(key, e, "rigid axis, IDIM-LS")
-    for name in ("reversal", "hammer", "verification"):
-        for run in usable.get(name, []):
-            rep.results.setdefault(name, []).append(_safe(run, model, values()))
-    rep.parameters = params
-    return rep
+            self.keep("b2_load_cell", b2_lc, "load cell during constant velocity")
+
+    def friction_split(self) -> None:
+        """3. b2 from the decrement, else from the load cell; b1 = (b1 + b2) - b2."""
+        params = self.params
+        dec = next((r for r in self.rep.results.get("decrement", []) if r.ok), None)
+        b2 = _pick(dec, "b2")
+        if b2 is not None:
+            self.keep("b2", b2, "log decrement, all peaks (eq. 13, 14)")
+            self.rep.chain.append("b2 from the free swing's decrement")
+        elif "b2_load_cell" in params:
+            params["b2"] = dict(params["b2_load_cell"])
+            why = next((r.message for r in self.rep.results.get("decrement", [])),
+                       "no free swing")
+            self.rep.chain.append(f"b2 from the load cell (decrement unusable: {why})")
+        if "b1_plus_b2" in params and "b2" in params:
+            tot, b2v = params["b1_plus_b2"], params["b2"]
+            std = math.hypot(tot["std"], b2v["std"])
+            val = tot["value"] - b2v["value"]
+            params["b1"] = {"value": val, "unit": "N s/m", "std": std,
+                            "ci95": [val - 1.96 * std, val + 1.96 * std],
+                            "source": "b1 = (b1 + b2) - b2"}
+
+    def spring_rate(self) -> None:
+        """4. the spring rate braced, else from the resonance by eq. 16 (eq. 20 beside)."""
+        braced = next((r for r in self.rep.results.get("spring_braced", []) if r.ok), None)
+        k_b = _pick(braced, "k")
+        if k_b is not None:
+            self.keep("spring_rate", k_b, "braced pendulum, F vs x1 - x2")
+        for run in self.usable.get("resonance", []):
+            res = _safe(run, self.model, self.values())
+            self.rep.results.setdefault("resonance", []).append(res)
+            k_r = _pick(res, "k_eq16")
+            if k_r is not None:
+                self.keep("spring_rate_eq16", k_r, "resonance, eq. 16")
+                if "spring_rate" not in self.params:
+                    self.params["spring_rate"] = dict(self.params["spring_rate_eq16"])
+            k_20 = _pick(res, "k_eq20")
+            if k_20 is not None:
+                self.keep("spring_rate_eq20", k_20, "resonance, eq. 20")
+
+    def rigid_axis(self) -> None:
+        """The rigid single-axis rig: every parameter from IDIM-LS."""
+        for run in self.usable.get("rigid_axis", []):
+            res = _safe(run, self.model, self.values())
+            self.rep.results.setdefault("rigid_axis", []).append(res)
+            for key, e in res.estimates.items():
+                self.keep(key, e, "rigid axis, IDIM-LS")
 
 
 def _safe(run: Run, model: PlantParameters, est: Mapping[str, float]) -> ExperimentResult:
@@ -329,11 +369,63 @@ def updated_model(model: PlantParameters, rep: EstimationReport) -> PlantParamet
 
 
 def provenance(sources: Sequence[str], params_text: str) -> Dict[str, Any]:
-    from tvc_estimator import __version__
-
-    import datetime
-
+    """Where an estimate came from: version, time, the prior's hash, the recordings."""
     return {"project_version": __version__,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "params_sha256": hashlib.sha256(params_text.encode()).hexdigest()[:16],
             "sources": list(sources)}
+
+
+# ------------------------------------------------------------------------------------------
+# a campaign: recordings in, the estimated model out (what tvc-estimate and the demo run)
+# ------------------------------------------------------------------------------------------
+
+def load_runs(paths: Sequence[str], mapping_file: Optional[str] = None
+              ) -> Tuple[List[Run], List[str]]:
+    """Read each recording (:func:`~tvc_estimator.recording.reader.load_recording`): the runs,
+    and one line per recording that cannot be read (the others are still used)."""
+    runs: List[Run] = []
+    errors: List[str] = []
+    for path in paths:
+        try:
+            runs.append(Run(path, load_recording(path, mapping_file)))
+        except RecordingError as exc:
+            errors.append(str(exc))
+    return runs, errors
+
+
+def load_design_data(path: str) -> Dict[str, Any]:
+    """The design-data YAML of eq. 1, 2, 8 as a mapping. Raises :class:`ExperimentError`
+    (one line naming the file) when it cannot be read or is not a mapping."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            design = yaml.safe_load(fh)
+    except OSError as exc:
+        raise ExperimentError(f"{path}: cannot read design data ({exc.strerror})") from None
+    except yaml.YAMLError:
+        raise ExperimentError(f"{path}: design data is not valid YAML") from None
+    if not isinstance(design, dict):
+        raise ExperimentError(f"{path}: design data must be a mapping of names to values")
+    return design
+
+
+@dataclass
+class Campaign:
+    """An estimation from recordings: the chained report, the prior model and the model with
+    every estimate in it (what the plant sim loads), and where it all came from."""
+
+    report: EstimationReport
+    prior: PlantParameters
+    updated: PlantParameters
+    provenance: Dict[str, Any]
+
+
+def estimate_campaign(runs: Sequence[Run], prior: PlantParameters,
+                      design: Optional[Mapping[str, Any]] = None,
+                      params_text: str = "") -> Campaign:
+    """:func:`estimate_parameters`, the updated model and the provenance (``params_text``:
+    the prior's parameters file, hashed). Raises :class:`ExperimentError` for unusable
+    design data; unusable runs are in ``report.errors``."""
+    rep = estimate_parameters(runs, prior, design)
+    return Campaign(rep, prior, updated_model(prior, rep),
+                    provenance([r.source for r in runs], params_text))

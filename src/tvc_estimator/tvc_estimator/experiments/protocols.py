@@ -11,8 +11,18 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from tvc_common.trace import HammerBlow
 from tvc_common import paper
+from tvc_common.trace import HammerBlow
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
+from tvc_estimator.model.report import safe_amplitude
+from tvc_plant_sim.parameters import PlantParameters
+
+#: The issue's sensor imperfections, for a simulated rig run live (``tvc-estimate --live``'s
+#: default rig, and the main job's): current noise 0.5 % of 30 A rms and a 0.3 A offset,
+#: load-cell noise 0.2 % of 20 kN rms, a 12-bit resolver, 5 um of string-pot noise.
+LIVE_SENSORS = dict(current_noise=0.15, current_offset=0.3, load_noise=40.0, resolver_bits=12,
+                    position_noise=5e-6)
 
 #: Names of the experiments, in the order the paper presents them (+ the reversal test).
 EXPERIMENTS = ("friction", "decrement", "spring_braced", "resonance", "masses",
@@ -99,11 +109,6 @@ def verification_protocols(freqs: Sequence[float] = VERIFICATION_FREQUENCIES,
     current command or the command rate would pass half their limits (as the paper reduced
     it near the resonance to protect the hardware).
     """
-    from tvc_controller.parameters import ControllerParameters
-    from tvc_estimator.model.report import safe_amplitude
-    from tvc_plant_sim.parameters import PlantParameters
-    from tvc_controller.parameters import paper_controller_values
-
     model = model or PlantParameters()
     ctrl = ctrl or ControllerParameters.from_mapping(paper_controller_values())
     out = []
@@ -113,8 +118,6 @@ def verification_protocols(freqs: Sequence[float] = VERIFICATION_FREQUENCIES,
                 "amplitudes": amps,
                 "frequencies": list(freqs), "cycles": 6, "settle_cycles": 3,
                 "min_settle": 1.0, "min_segment": 0.6, "dff": dff}
-        from tvc_controller.profiles import Profile
-
         duration = Profile.from_spec(spec).duration
         out.append(Protocol("verification", f"stepped sine, DFF {'on' if dff else 'off'}",
                             duration=duration, profile=spec,

@@ -15,7 +15,6 @@ are the default::
 
 from __future__ import annotations
 
-import json
 import os
 from typing import Any, Dict, Mapping, Optional, Tuple
 

@@ -1,0 +1,273 @@
+"""The source files of an import: CSV (any delimiter, optional header) and MATLAB .mat
+(v5/v7 through scipy; v7.3 through h5py when it is installed), as named 1-D columns.
+
+Every problem is an :class:`~tvc_estimator.recording.import_mapping.ImportFailed` with one
+line: the file, what is wrong, what to do.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from typing import Any, Dict, List, Mapping, Tuple, Union
+
+import numpy as np
+import scipy.io
+
+from tvc_estimator.recording.import_mapping import (ImportFailed, ImportMapping, SignalSpec,
+                                                    load_mapping)
+
+__all__ = ["CSV_EXTENSIONS", "MAT_EXTENSIONS", "SOURCE_EXTENSIONS", "SourceTable", "read_csv",
+           "read_mat", "read_source", "format_of"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+CSV_EXTENSIONS = (".csv", ".tsv", ".txt", ".dat")
+MAT_EXTENSIONS = (".mat",)
+#: what a source file is called (anything else is read as a bag or a trace)
+SOURCE_EXTENSIONS = MAT_EXTENSIONS + CSV_EXTENSIONS
+
+
+def format_of(path: str, mapping: ImportMapping) -> str:
+    if mapping.format:
+        return mapping.format
+    ext = os.path.splitext(path)[1].lower()
+    if ext in MAT_EXTENSIONS:
+        return "mat"
+    if ext in CSV_EXTENSIONS:
+        return "csv"
+    raise ImportFailed(f"{path}: unknown file type {ext or '(no extension)'!r}; name it .csv "
+                       "or .mat, or set format: csv|mat in the mapping")
+
+
+class SourceTable:
+    """Named 1-D columns of one source file, converted to float on demand."""
+
+    def __init__(self, path: str, kind: str):
+        self.path, self.kind = path, kind
+        self.header: List[str] = []
+        self.rows: List[List[str]] = []       # CSV cells as text
+        self.lines: List[int] = []            # CSV line number of each row
+        self.vars: Dict[str, Any] = {}        # .mat variables
+        self.h5 = None
+
+    def names(self) -> List[str]:
+        if self.kind == "csv":
+            return self.header or [str(i) for i in range(max((len(r) for r in self.rows),
+                                                             default=0))]
+        return sorted(k for k in self.vars if not k.startswith("__"))
+
+    def describe(self, spec: SignalSpec) -> str:
+        where = "column" if self.kind == "csv" else "variable"
+        if isinstance(spec.source, int):
+            return f"column {spec.source}"
+        return f"{where} {spec.label()}"
+
+    # ---------------------------------------------------------------- CSV
+    def csv_column(self, spec: SignalSpec) -> Tuple[np.ndarray, int]:
+        """(values, length): length is up to the last non-empty cell (trailing empty cells
+        mean the column is shorter); empty cells inside are NaN."""
+        if isinstance(spec.source, int):
+            idx = spec.source
+            ncol = max((len(r) for r in self.rows), default=0)
+            if idx >= ncol:
+                raise ImportFailed(f"{self.path}: column {idx} (for {spec.signal}) not found; "
+                                   f"the file has {ncol} columns (0-based); fix the mapping")
+        else:
+            if not self.header:
+                raise ImportFailed(f"{self.path}: column {spec.source!r} (for {spec.signal}) "
+                                   "named but the file has no header row; use a 0-based "
+                                   "column index, or set csv: {header: true}")
+            if spec.source not in self.header:
+                raise ImportFailed(f"{self.path}: column {spec.source!r} (for {spec.signal}) "
+                                   f"not found; columns present: {', '.join(self.header)}; "
+                                   "fix the mapping")
+            idx = self.header.index(spec.source)
+        cells = [r[idx].strip() if idx < len(r) else "" for r in self.rows]
+        length = len(cells)
+        while length and cells[length - 1] == "":
+            length -= 1
+        out = np.empty(length)
+        for i in range(length):
+            c = cells[i]
+            if c == "":
+                out[i] = math.nan
+                continue
+            try:
+                out[i] = float(c)
+            except ValueError:
+                raise ImportFailed(f"{self.path}: line {self.lines[i]}: {self.describe(spec)} "
+                                   f"(for {spec.signal}) holds {c!r}, not a number; fix the "
+                                   "file or map another column") from None
+        return out, length
+
+    # ---------------------------------------------------------------- .mat
+    def mat_variable(self, spec: SignalSpec, scalar: bool = False) -> np.ndarray:
+        name = str(spec.source)
+        obj: Any = self.vars
+        for part in name.split("."):
+            if isinstance(obj, Mapping) and part in obj:
+                obj = obj[part]
+            elif hasattr(obj, "dtype") and getattr(obj.dtype, "names", None) and \
+                    part in obj.dtype.names:
+                obj = obj[part]
+            else:
+                raise ImportFailed(f"{self.path}: variable {name!r} (for {spec.signal}) not "
+                                   f"found; variables present: {', '.join(self.names())}; "
+                                   "fix the mapping")
+        if self.h5 is not None and hasattr(obj, "shape") and not isinstance(obj, np.ndarray):
+            obj = np.asarray(obj[()]).T          # HDF5 stores MATLAB arrays transposed
+        try:
+            arr = np.asarray(obj, dtype=float)
+        except (TypeError, ValueError):
+            raise ImportFailed(f"{self.path}: variable {name!r} (for {spec.signal}) is not "
+                               "numeric; map a numeric variable") from None
+        if scalar:
+            if arr.size != 1:
+                raise ImportFailed(f"{self.path}: variable {name!r} (for {spec.signal}) has "
+                                   f"{arr.size} elements, a scalar is needed")
+            return arr.reshape(())
+        if spec.column is not None:
+            if arr.ndim != 2 or spec.column >= arr.shape[1]:
+                raise ImportFailed(f"{self.path}: variable {name!r} is "
+                                   f"{'x'.join(map(str, arr.shape))}, it has no column "
+                                   f"{spec.column} (0-based); fix the mapping")
+            return arr[:, spec.column]
+        if arr.ndim == 2 and 1 in arr.shape:
+            return arr.ravel()
+        if arr.ndim != 1:
+            raise ImportFailed(f"{self.path}: variable {name!r} (for {spec.signal}) is "
+                               f"{'x'.join(map(str, arr.shape))}, not a vector; add column: K "
+                               "(0-based) to the mapping")
+        return arr
+
+    def sample_where(self, k: int) -> str:
+        """Sample ``k``, with its line number in a CSV file."""
+        if self.kind == "csv" and k < len(self.lines):
+            return f"sample {k} (line {self.lines[k]})"
+        return f"sample {k}"
+
+    def vector(self, spec: SignalSpec) -> Tuple[np.ndarray, int]:
+        if self.kind == "csv":
+            return self.csv_column(spec)
+        arr = self.mat_variable(spec)
+        return arr, arr.size
+
+
+def read_csv(path: str, opts: Mapping[str, Any]) -> SourceTable:
+    try:
+        with open(path, "r", encoding="utf-8-sig", newline="") as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise ImportFailed(f"{path}: cannot read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ImportFailed(f"{path}: not a text (UTF-8) file; is it really CSV?") from None
+    comment = opts.get("comment", "#")
+    skip = int(opts.get("skip_rows", 0) or 0)
+    lines = text.splitlines()
+    numbered = [(i + 1, ln) for i, ln in enumerate(lines)][skip:]
+    numbered = [(i, ln) for i, ln in numbered
+                if ln.strip() and not (comment and ln.lstrip().startswith(comment))]
+    if not numbered:
+        raise ImportFailed(f"{path}: no data rows; is the file empty?")
+    delim = opts.get("delimiter")
+    if delim is None:
+        sample = "\n".join(ln for _, ln in numbered[:20])
+        try:
+            delim = csv.Sniffer().sniff(sample, delimiters=",;\t ").delimiter
+        except csv.Error:
+            delim = ","
+    table = SourceTable(path, "csv")
+    if delim in (" ", "whitespace"):
+        rows = [ln.split() for _, ln in numbered]
+    else:
+        rows = list(csv.reader(io.StringIO("\n".join(ln for _, ln in numbered)),
+                               delimiter=str(delim)))
+    header_opt = opts.get("header", "auto")
+    first = rows[0]
+
+    def numeric(cell: str) -> bool:
+        try:
+            float(cell)
+            return True
+        except ValueError:
+            return cell.strip() == ""
+
+    if header_opt in ("auto", None):
+        has_header = not all(numeric(c) for c in first)
+    elif isinstance(header_opt, str):
+        has_header = header_opt.strip().lower() in ("true", "yes", "1")
+    else:
+        has_header = bool(header_opt)
+    if has_header:
+        table.header = [c.strip() for c in first]
+        rows, numbered = rows[1:], numbered[1:]
+    table.rows = rows
+    table.lines = [i for i, _ in numbered]
+    if not rows:
+        raise ImportFailed(f"{path}: header only, no data rows")
+    return table
+
+
+def _is_v73(path: str) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(528)
+    except OSError:
+        return False
+    return b"MATLAB 7.3" in head[:128] or head[512:520] == b"\x89HDF\r\n\x1a\n"
+
+
+def read_mat(path: str) -> SourceTable:
+    table = SourceTable(path, "mat")
+    if not os.path.isfile(path):
+        raise ImportFailed(f"{path}: no such file; check the path")
+    if _is_v73(path):
+        try:
+            # h5py is optional: only MATLAB v7.3 (HDF5) files need it
+            import h5py
+        except ImportError:
+            raise ImportFailed(f"{path}: MATLAB v7.3 (HDF5) file, which needs h5py and h5py "
+                               "is not installed; pip install h5py, or re-save it in MATLAB "
+                               "with save(file, '-v7')") from None
+        try:
+            fh = h5py.File(path, "r")
+        except Exception as exc:
+            raise ImportFailed(f"{path}: cannot open the v7.3 (HDF5) file ({exc})") from None
+        table.h5 = fh
+        table.vars = _H5Vars(fh)
+        return table
+    try:
+        table.vars = scipy.io.loadmat(path, simplify_cells=True)
+    except NotImplementedError as exc:     # scipy's message for v7.3
+        raise ImportFailed(f"{path}: {exc}; pip install h5py, or re-save with "
+                           "save(file, '-v7')") from None
+    except Exception as exc:
+        raise ImportFailed(f"{path}: not a readable MATLAB .mat file ({type(exc).__name__}: "
+                           f"{exc}); check the file") from None
+    return table
+
+
+class _H5Vars(dict):
+    """Lazy view of a v7.3 file's datasets as nested mappings (groups = structs)."""
+
+    def __init__(self, group: Any):
+        super().__init__()
+        for k in group.keys():
+            if k.startswith("#"):
+                continue
+            item = group[k]
+            self[k] = _H5Vars(item) if hasattr(item, "keys") else item
+
+
+def read_source(path: PathLike, mapping: Union[PathLike, Mapping[str, Any], ImportMapping]
+                ) -> SourceTable:
+    """Open a source file (CSV or .mat) for the mapping; errors are :class:`ImportFailed`."""
+    m = load_mapping(mapping)
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise ImportFailed(f"{path}: no such file; check the path")
+    fmt = format_of(path, m)
+    return read_mat(path) if fmt == "mat" else read_csv(path, m.csv)
