@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 import numpy as np
 from scipy import signal
@@ -313,41 +313,56 @@ def resonance_from_sweep(t, current_command, load_force, *, m1: Optional[float] 
         raise ExperimentError(
             f"the largest response is at the edge of the excited band ({f[ip]:.3g} Hz); sweep "
             "past the resonance on both sides")
-    # Peak: vertex of a parabola fitted to the dB magnitude over the contiguous bins within
-    # 1 dB of the maximum (a three-bin interpolation is at the mercy of the estimator's
-    # ripple when the resonance spans many bins).
-    mdb = np.full(f.size, -np.inf)
-    mdb[excited] = 20 * np.log10(np.abs(H[excited]))
-    lo_i = ip
-    while lo_i - 1 >= 0 and excited[lo_i - 1] and mdb[lo_i - 1] >= mdb[ip] - 1.0:
-        lo_i -= 1
-    hi_i = ip
-    while hi_i + 1 < f.size and excited[hi_i + 1] and mdb[hi_i + 1] >= mdb[ip] - 1.0:
-        hi_i += 1
-    lo_i, hi_i = min(lo_i, ip - 1), max(hi_i, ip + 1)
-    df = float(f[1] - f[0])
-    fx = f[lo_i:hi_i + 1] - f[ip]
-    X = np.column_stack([np.ones_like(fx), fx, fx ** 2])
-    yy = mdb[lo_i:hi_i + 1]
-    # three bins determine the parabola exactly (no residual, no covariance)
-    fit = linear_fit(X, yy) if X.shape[0] > 3 else None
-    cq = fit.coef if fit is not None else np.linalg.lstsq(X, yy, rcond=None)[0]
-    if cq[2] < 0 and abs(-cq[1] / (2 * cq[2])) <= (hi_i - lo_i) * df:
-        vtx = -cq[1] / (2 * cq[2])
-        f_peak = float(f[ip] + vtx)
-        peak_db = float(cq[0] + cq[1] * vtx + cq[2] * vtx ** 2)
-        if fit is not None:
-            cov_q = fit.unscaled_cov * fit.rss / fit.dof
-            gq = np.array([0.0, -1 / (2 * cq[2]), cq[1] / (2 * cq[2] ** 2)])
-            f_peak_std = max(math.sqrt(max(gq @ cov_q @ gq, 0.0)), df / math.sqrt(12))
-        else:
-            f_peak_std = df / math.sqrt(12)
-    else:
-        f_peak, peak_db, f_peak_std = float(f[ip]), float(mdb[ip]), df / math.sqrt(12)
+    f_peak, peak_db, f_peak_std = _magnitude_peak(f, H, excited, ip)
     flags["coherence_at_peak"] = float(coh[ip])
     flags["low_coherence"] = bool(coh[ip] < min_coherence)
 
-    # local second-order fit around the peak
+    lf = _local_fit(t, current_command, load_force, f, H, var, excited, f_peak, band)
+    d0, d1, n0, n1, chi2 = lf["d0"], lf["d1"], lf["n0"], lf["n1"], lf["chi2"]
+    wn, wn_stat, wn_sys, wn_std = lf["wn"], lf["wn_stat"], lf["wn_sys"], lf["wn_std"]
+    zeta, zeta_std = lf["zeta"], lf["zeta_std"]
+    flags["local_fit_chi2"] = chi2
+    flags["omega_n_std_statistical"] = wn_stat
+    flags["omega_n_std_resolution"] = wn_sys
+    flags["fit_bins"] = lf["bins"]
+    # the peak estimate's uncertainty: a fraction of a bin; take the bin width / sqrt(12)
+    est: Dict[str, Estimate] = {
+        "omega_n": make_estimate("omega_n", wn, "rad/s", wn_std, "fit"),
+        "f_n": make_estimate("f_n", wn / (2 * np.pi), "Hz", wn_std / (2 * np.pi), "fit"),
+        "omega_peak": make_estimate("omega_peak", 2 * np.pi * f_peak, "rad/s",
+                                    2 * np.pi * f_peak_std, "regression"),
+        "zeta_resonance": make_estimate("zeta_resonance", zeta, "1", zeta_std, "fit"),
+    }
+    flags["peak_magnitude_db"] = peak_db
+
+    sd = dict(param_std or {})
+    for key in sd:
+        if key not in ("m1", "m2", "b1", "b2"):
+            raise ExperimentError(f"param_std has unknown key {key!r}; use m1, m2, b1, b2")
+    msg = f"resonance {wn / (2 * np.pi):.4g} Hz (peak {f_peak:.4g} Hz), zeta {zeta:.3g}"
+    k_msg, k_ok, details_q = _spring_rates(est, flags, m1, m2, b1, b2, wn, wn_std, sd)
+    msg += k_msg
+    ok = not flags["low_coherence"] and k_ok
+    if flags["low_coherence"]:
+        msg += (f"; coherence at the peak only {coh[ip]:.2f}: raise the sweep amplitude or "
+                "average more")
+    keep = excited
+    details = {
+        "f_hz": f[keep].tolist(),
+        "magnitude_db": (20 * np.log10(np.abs(H[keep]))).tolist(),
+        "phase_deg": np.degrees(np.angle(H[keep])).tolist(),
+        "coherence": coh[keep].tolist(),
+        "f_peak_hz": f_peak,
+        "local_fit": {"d0": d0, "d1": d1, "n0": n0, "n1": n1},
+        "eq16": details_q,
+    }
+    return ExperimentResult("resonance_from_sweep", est, flags, ok, msg, details)
+
+
+def _local_fit(t, current_command, load_force, f: np.ndarray, H: np.ndarray, var: np.ndarray,
+               excited: np.ndarray, f_peak: float, band: float) -> Dict[str, Any]:
+    """The local second-order fit within ``band`` of the peak: its coefficients, omega_n
+    with its statistical and resolution errors, zeta with its std, the bins used."""
     sel = excited & (f >= f_peak * (1 - band)) & (f <= f_peak * (1 + band))
     if np.sum(sel) < 5:
         raise ExperimentError(
@@ -365,9 +380,83 @@ def resonance_from_sweep(t, current_command, load_force, *, m1: Optional[float] 
             f"({w.min() / (2 * np.pi):.3g}-{w.max() / (2 * np.pi):.3g} Hz); sweep across the "
             "resonance or widen f_range")
     wn_stat = math.sqrt(max(cov[2, 2], 0.0)) / (2 * wn)
-    # Sensitivity to the spectral resolution: repeat with half-length segments. Window
-    # leakage and the sweep's non-stationarity move the estimate with the segment length;
-    # that movement is added to the statistical error as a systematic term.
+    wn_sys = _resolution_error(t, current_command, load_force, f, f_peak, band, wn)
+    wn_std = math.sqrt(wn_stat ** 2 + wn_sys ** 2)
+    zeta = d1 / (2 * wn)
+    g = np.array([0, 0, -d1 / (4 * wn ** 3), 1 / (2 * wn)])
+    zeta_std = math.sqrt(max(g @ cov @ g, 0.0))
+    return {"d0": d0, "d1": d1, "n0": n0, "n1": n1, "chi2": chi2, "wn": wn, "wn_stat": wn_stat,
+            "wn_sys": wn_sys, "wn_std": wn_std, "zeta": zeta, "zeta_std": zeta_std,
+            "bins": int(np.sum(sel))}
+
+
+def _spring_rates(est: Dict[str, Estimate], flags: Dict, m1, m2, b1, b2, wn: float,
+                  wn_std: float, sd: Mapping[str, float]) -> Tuple[str, bool, Dict]:
+    """k by eq. 20 (with m2) and eq. 16 (with all four parameters) into ``est``: (what the
+    message adds, whether eq. 16 gave a root, eq. 16's details)."""
+    if m2 is not None:
+        m2f = check_positive(m2=m2)["m2"]
+        k20 = spring_rate_approx(m2f, wn)
+        rel = math.sqrt((2 * wn_std / wn) ** 2 + (sd.get("m2", 0.0) / m2f) ** 2)
+        est["k_eq20"] = make_estimate("k_eq20", k20, "N/m", k20 * rel, "propagated")
+    if None in (m1, m2, b1, b2):
+        return "", True, {}
+    q = spring_rate_quadratic(m1, m2, b1, b2, wn)
+    flags["eq16_status"] = q.status
+    details_q = {"c1": q.c1, "c2": q.c2, "c3": q.c3,
+                 "roots": [[r.real, r.imag] for r in q.roots]}
+    if q.k is None:
+        return "; eq. 16: " + q.message, False, details_q
+    est["k_eq16"] = make_estimate("k_eq16", q.k, "N/m",
+                                  _k_eq16_std(m1, m2, b1, b2, wn, wn_std, sd), "propagated")
+    if "k_eq20" in est:
+        flags["eq20_error_pct"] = 100.0 * (est["k_eq20"].value / q.k - 1.0)
+    msg = f"; k = {q.k:.4g} N/m (eq. 16)"
+    if "eq20_error_pct" in flags:
+        msg += f", eq. 20 is {flags['eq20_error_pct']:+.1f} % off"
+    return msg, True, details_q
+
+
+def _magnitude_peak(f: np.ndarray, H: np.ndarray, excited: np.ndarray,
+                    ip: int) -> Tuple[float, float, float]:
+    """(frequency, dB, frequency std) of the magnitude peak at bin ``ip``: the vertex of a
+    parabola fitted to the dB magnitude over the contiguous bins within 1 dB of the maximum
+    (a three-bin interpolation is at the mercy of the estimator's ripple when the resonance
+    spans many bins); the bin itself when the parabola has no vertex there."""
+    mdb = np.full(f.size, -np.inf)
+    mdb[excited] = 20 * np.log10(np.abs(H[excited]))
+    lo_i = ip
+    while lo_i - 1 >= 0 and excited[lo_i - 1] and mdb[lo_i - 1] >= mdb[ip] - 1.0:
+        lo_i -= 1
+    hi_i = ip
+    while hi_i + 1 < f.size and excited[hi_i + 1] and mdb[hi_i + 1] >= mdb[ip] - 1.0:
+        hi_i += 1
+    lo_i, hi_i = min(lo_i, ip - 1), max(hi_i, ip + 1)
+    df = float(f[1] - f[0])
+    fx = f[lo_i:hi_i + 1] - f[ip]
+    X = np.column_stack([np.ones_like(fx), fx, fx ** 2])
+    yy = mdb[lo_i:hi_i + 1]
+    # three bins determine the parabola exactly (no residual, no covariance)
+    fit = linear_fit(X, yy) if X.shape[0] > 3 else None
+    cq = fit.coef if fit is not None else np.linalg.lstsq(X, yy, rcond=None)[0]
+    if not (cq[2] < 0 and abs(-cq[1] / (2 * cq[2])) <= (hi_i - lo_i) * df):
+        return float(f[ip]), float(mdb[ip]), df / math.sqrt(12)
+    vtx = -cq[1] / (2 * cq[2])
+    f_peak = float(f[ip] + vtx)
+    peak_db = float(cq[0] + cq[1] * vtx + cq[2] * vtx ** 2)
+    if fit is None:
+        return f_peak, peak_db, df / math.sqrt(12)
+    cov_q = fit.unscaled_cov * fit.rss / fit.dof
+    gq = np.array([0.0, -1 / (2 * cq[2]), cq[1] / (2 * cq[2] ** 2)])
+    return f_peak, peak_db, max(math.sqrt(max(gq @ cov_q @ gq, 0.0)), df / math.sqrt(12))
+
+
+def _resolution_error(t, current_command, load_force, f: np.ndarray, f_peak: float,
+                      band: float, wn: float) -> float:
+    """Sensitivity of omega_n to the spectral resolution: the local fit repeated with
+    half-length segments. Window leakage and the sweep's non-stationarity move the estimate
+    with the segment length; that movement is added to the statistical error as a
+    systematic term (0 when the repeat is not possible)."""
     wn_half = None
     nseg = int(2 * (f.size - 1))
     if nseg >= 64:
@@ -384,81 +473,29 @@ def resonance_from_sweep(t, current_command, load_force, *, m1: Optional[float] 
                     wn_half = math.sqrt(r2[0])
         except ExperimentError:
             wn_half = None
-    wn_sys = abs(wn_half - wn) if wn_half is not None else 0.0
-    wn_std = math.sqrt(wn_stat ** 2 + wn_sys ** 2)
-    zeta = d1 / (2 * wn)
-    g = np.array([0, 0, -d1 / (4 * wn ** 3), 1 / (2 * wn)])
-    zeta_std = math.sqrt(max(g @ cov @ g, 0.0))
-    flags["local_fit_chi2"] = chi2
-    flags["omega_n_std_statistical"] = wn_stat
-    flags["omega_n_std_resolution"] = wn_sys
-    flags["fit_bins"] = int(np.sum(sel))
-    # the peak estimate's uncertainty: a fraction of a bin; take the bin width / sqrt(12)
-    est: Dict[str, Estimate] = {
-        "omega_n": make_estimate("omega_n", wn, "rad/s", wn_std, "fit"),
-        "f_n": make_estimate("f_n", wn / (2 * np.pi), "Hz", wn_std / (2 * np.pi), "fit"),
-        "omega_peak": make_estimate("omega_peak", 2 * np.pi * f_peak, "rad/s",
-                                    2 * np.pi * f_peak_std, "regression"),
-        "zeta_resonance": make_estimate("zeta_resonance", zeta, "1", zeta_std, "fit"),
-    }
-    flags["peak_magnitude_db"] = peak_db
+    return abs(wn_half - wn) if wn_half is not None else 0.0
 
-    sd = dict(param_std or {})
-    for key in sd:
-        if key not in ("m1", "m2", "b1", "b2"):
-            raise ExperimentError(f"param_std has unknown key {key!r}; use m1, m2, b1, b2")
-    msg = f"resonance {wn / (2 * np.pi):.4g} Hz (peak {f_peak:.4g} Hz), zeta {zeta:.3g}"
-    ok = not flags["low_coherence"]
-    if m2 is not None:
-        m2f = check_positive(m2=m2)["m2"]
-        k20 = spring_rate_approx(m2f, wn)
-        rel = math.sqrt((2 * wn_std / wn) ** 2 + (sd.get("m2", 0.0) / m2f) ** 2)
-        est["k_eq20"] = make_estimate("k_eq20", k20, "N/m", k20 * rel, "propagated")
-    if None not in (m1, m2, b1, b2):
-        q = spring_rate_quadratic(m1, m2, b1, b2, wn)
-        flags["eq16_status"] = q.status
-        details_q = {"c1": q.c1, "c2": q.c2, "c3": q.c3,
-                     "roots": [[r.real, r.imag] for r in q.roots]}
-        if q.k is not None:
-            base = {"m1": float(m1), "m2": float(m2), "b1": float(b1), "b2": float(b2)}
-            var_k = 0.0
-            h = 1e-6 * wn
-            kp = _k_from_eq16(base["m1"], base["m2"], base["b1"], base["b2"], wn + h)
-            km = _k_from_eq16(base["m1"], base["m2"], base["b1"], base["b2"], wn - h)
-            if kp is not None and km is not None:
-                var_k += ((kp - km) / (2 * h) * wn_std) ** 2
-            for name, sdev in sd.items():
-                if sdev <= 0:
-                    continue
-                pp = dict(base); pm = dict(base)
-                hh = 1e-6 * max(abs(base[name]), 1.0)
-                pp[name] += hh; pm[name] -= hh
-                a_ = _k_from_eq16(pp["m1"], pp["m2"], pp["b1"], pp["b2"], wn)
-                b_ = _k_from_eq16(pm["m1"], pm["m2"], pm["b1"], pm["b2"], wn)
-                if a_ is not None and b_ is not None:
-                    var_k += ((a_ - b_) / (2 * hh) * sdev) ** 2
-            est["k_eq16"] = make_estimate("k_eq16", q.k, "N/m", math.sqrt(var_k), "propagated")
-            if "k_eq20" in est:
-                flags["eq20_error_pct"] = 100.0 * (est["k_eq20"].value / q.k - 1.0)
-            msg += f"; k = {q.k:.4g} N/m (eq. 16)"
-            if "eq20_error_pct" in flags:
-                msg += f", eq. 20 is {flags['eq20_error_pct']:+.1f} % off"
-        else:
-            ok = False
-            msg += "; eq. 16: " + q.message
-    else:
-        details_q = {}
-    if flags["low_coherence"]:
-        msg += (f"; coherence at the peak only {coh[ip]:.2f}: raise the sweep amplitude or "
-                "average more")
-    keep = excited
-    details = {
-        "f_hz": f[keep].tolist(),
-        "magnitude_db": (20 * np.log10(np.abs(H[keep]))).tolist(),
-        "phase_deg": np.degrees(np.angle(H[keep])).tolist(),
-        "coherence": coh[keep].tolist(),
-        "f_peak_hz": f_peak,
-        "local_fit": {"d0": d0, "d1": d1, "n0": n0, "n1": n1},
-        "eq16": details_q,
-    }
-    return ExperimentResult("resonance_from_sweep", est, flags, ok, msg, details)
+
+def _k_eq16_std(m1, m2, b1, b2, wn: float, wn_std: float, sd: Mapping[str, float]) -> float:
+    """Standard uncertainty of eq. 16's k: central differences in omega_n and in each
+    parameter with a stated uncertainty."""
+    base = {"m1": float(m1), "m2": float(m2), "b1": float(b1), "b2": float(b2)}
+    var_k = 0.0
+    h = 1e-6 * wn
+    kp = _k_from_eq16(base["m1"], base["m2"], base["b1"], base["b2"], wn + h)
+    km = _k_from_eq16(base["m1"], base["m2"], base["b1"], base["b2"], wn - h)
+    if kp is not None and km is not None:
+        var_k += ((kp - km) / (2 * h) * wn_std) ** 2
+    for name, sdev in sd.items():
+        if sdev <= 0:
+            continue
+        pp = dict(base)
+        pm = dict(base)
+        hh = 1e-6 * max(abs(base[name]), 1.0)
+        pp[name] += hh
+        pm[name] -= hh
+        a_ = _k_from_eq16(pp["m1"], pp["m2"], pp["b1"], pp["b2"], wn)
+        b_ = _k_from_eq16(pm["m1"], pm["m2"], pm["b1"], pm["b2"], wn)
+        if a_ is not None and b_ is not None:
+            var_k += ((a_ - b_) / (2 * hh) * sdev) ** 2
+    return math.sqrt(var_k)

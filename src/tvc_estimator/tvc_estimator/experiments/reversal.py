@@ -159,64 +159,79 @@ def lost_motion(t, x1, load_force, *, resolver_step: float = RESOLVER_STEP,
             f"found {len(revs)} reversals of x1; need at least {min_reversals} - command more "
             "triangle cycles")
     dt = sample_period(t)
-    rows: List[Dict] = []
-    for j, r in enumerate(revs):
-        i_next = revs[j + 1]["first"] if j + 1 < len(revs) else x.size
-        s_new = -1.0 if r["kind"] == "top" else 1.0
-        x_ext = x[r["index"]]
-        # travel since the reversal; start once the resolver has left the extreme step
-        stop = r["last"] + int(window_fraction * (i_next - r["last"]))
-        idx = np.arange(r["last"], max(r["last"] + 1, stop))
-        u = s_new * (x[idx] - x_ext)
-        moved = np.flatnonzero(u >= 0.5 * resolver_step)
-        if moved.size < 20:
-            rows.append({"t": r["t"], "kind": r["kind"], "resolved": False,
-                         "reason": "too few samples after the reversal"})
-            continue
-        start = int(moved[0])
-        idx, u = idx[start:], u[start:]
-        y = F[idx]
-        # force before the reversal: last 30 % of the previous leg
-        prev_first = revs[j - 1]["last"] if j > 0 else 0
-        pb = F[max(prev_first, r["first"] - int(0.3 * (r["first"] - prev_first))):r["first"]]
-        f_before = float(np.median(pb)) if pb.size else float("nan")
-        m, lvl1, lvl2, sse, sse0 = _change_point(y, min_tail=max(10, y.size // 4))
-        # Evidence for a dead band: the fit improvement of the split, in noise variances.
-        # A pure-noise record reaches ~10-15 (the split is searched over every sample);
-        # a real dead band of m samples and step D gives ~ m D^2 / sigma^2.
-        evidence = (sse0 - sse) / sig ** 2 if m > 0 else 0.0
-        resolved_step = bool(m > 0 and evidence > min_evidence)
-        if not resolved_step:
-            m, lvl1 = 0, float("nan")
-            kk = np.arange(y.size, dtype=float)
-            lvl2 = float(np.polyval(np.polyfit(kk, y, 1), 0.0))
-        lm = 0.5 * (u[m - 1] + u[m]) if m > 0 else 0.0
-        # travel per sample at the split: the re-engagement is only located to this
-        du = abs(float(u[m] - u[m - 1])) if m > 0 else 0.0
-        elastic = abs(lvl2 - f_before) / k if (k is not None and np.isfinite(f_before)) else 0.0
-        row = {"t": r["t"], "kind": r["kind"], "resolved": True,
-               "lost_motion": max(lm - elastic, 0.0),
-               "lost_motion_raw": lm, "samples_in_band": int(m), "force_before": f_before,
-               "force_in_band": float(lvl1) if m > 0 else float("nan"),
-               "force_after": float(lvl2), "band_distinct": bool(resolved_step),
-               "evidence": float(evidence), "travel_per_sample": du}
-        # break-away: overshoot of the smoothed force just after re-engagement
-        w = max(3, int(round(0.01 / dt)) | 1)
-        ys = moving_average(y, w)
-        seg = ys[m:m + max(w * 4, int(0.1 * (y.size - m)))]
-        ref = lvl1 if m > 0 else f_before
-        sgn = math.copysign(1.0, lvl2 - ref) if np.isfinite(ref) and lvl2 != ref else 1.0
-        if seg.size:
-            over = float(np.max(sgn * (seg - lvl2)))
-            row["overshoot_N"] = over
-            row["breakaway_visible"] = bool(over > 4 * sig / math.sqrt(w))
-            zero = lvl1 if (m > 0 and resolved_step) else 0.0
-            row["breakaway_force"] = float(abs(lvl2 + sgn * over - zero))
-        rows.append(row)
+    rows = [_reversal(x, F, revs, j, resolver_step, window_fraction, sig, dt, k, min_evidence)
+            for j in range(len(revs))]
     good = [rw for rw in rows if rw.get("resolved")]
     if len(good) < min_reversals:
         raise ExperimentError(
             f"only {len(good)} usable reversals; need {min_reversals} - lengthen the legs")
+    return _lost_motion_result(rows, good, resolver_step, sig)
+
+
+def _reversal(x: np.ndarray, F: np.ndarray, revs: List[Dict], j: int, resolver_step: float,
+              window_fraction: float, sig: float, dt: float, k: Optional[float],
+              min_evidence: float) -> Dict:
+    """One reversal: the dead band after it (a change point in the force against the travel
+    since the reversal, kept when the evidence is strong enough), the lost motion less the
+    elastic travel, and the break-away overshoot."""
+    r = revs[j]
+    i_next = revs[j + 1]["first"] if j + 1 < len(revs) else x.size
+    s_new = -1.0 if r["kind"] == "top" else 1.0
+    x_ext = x[r["index"]]
+    # travel since the reversal; start once the resolver has left the extreme step
+    stop = r["last"] + int(window_fraction * (i_next - r["last"]))
+    idx = np.arange(r["last"], max(r["last"] + 1, stop))
+    u = s_new * (x[idx] - x_ext)
+    moved = np.flatnonzero(u >= 0.5 * resolver_step)
+    if moved.size < 20:
+        return {"t": r["t"], "kind": r["kind"], "resolved": False,
+                "reason": "too few samples after the reversal"}
+    start = int(moved[0])
+    idx, u = idx[start:], u[start:]
+    y = F[idx]
+    # force before the reversal: last 30 % of the previous leg
+    prev_first = revs[j - 1]["last"] if j > 0 else 0
+    pb = F[max(prev_first, r["first"] - int(0.3 * (r["first"] - prev_first))):r["first"]]
+    f_before = float(np.median(pb)) if pb.size else float("nan")
+    m, lvl1, lvl2, sse, sse0 = _change_point(y, min_tail=max(10, y.size // 4))
+    # Evidence for a dead band: the fit improvement of the split, in noise variances.
+    # A pure-noise record reaches ~10-15 (the split is searched over every sample);
+    # a real dead band of m samples and step D gives ~ m D^2 / sigma^2.
+    evidence = (sse0 - sse) / sig ** 2 if m > 0 else 0.0
+    resolved_step = bool(m > 0 and evidence > min_evidence)
+    if not resolved_step:
+        m, lvl1 = 0, float("nan")
+        kk = np.arange(y.size, dtype=float)
+        lvl2 = float(np.polyval(np.polyfit(kk, y, 1), 0.0))
+    lm = 0.5 * (u[m - 1] + u[m]) if m > 0 else 0.0
+    # travel per sample at the split: the re-engagement is only located to this
+    du = abs(float(u[m] - u[m - 1])) if m > 0 else 0.0
+    elastic = abs(lvl2 - f_before) / k if (k is not None and np.isfinite(f_before)) else 0.0
+    row = {"t": r["t"], "kind": r["kind"], "resolved": True,
+           "lost_motion": max(lm - elastic, 0.0),
+           "lost_motion_raw": lm, "samples_in_band": int(m), "force_before": f_before,
+           "force_in_band": float(lvl1) if m > 0 else float("nan"),
+           "force_after": float(lvl2), "band_distinct": bool(resolved_step),
+           "evidence": float(evidence), "travel_per_sample": du}
+    # break-away: overshoot of the smoothed force just after re-engagement
+    w = max(3, int(round(0.01 / dt)) | 1)
+    ys = moving_average(y, w)
+    seg = ys[m:m + max(w * 4, int(0.1 * (y.size - m)))]
+    ref = lvl1 if m > 0 else f_before
+    sgn = math.copysign(1.0, lvl2 - ref) if np.isfinite(ref) and lvl2 != ref else 1.0
+    if seg.size:
+        over = float(np.max(sgn * (seg - lvl2)))
+        row["overshoot_N"] = over
+        row["breakaway_visible"] = bool(over > 4 * sig / math.sqrt(w))
+        zero = lvl1 if (m > 0 and resolved_step) else 0.0
+        row["breakaway_force"] = float(abs(lvl2 + sgn * over - zero))
+    return row
+
+
+def _lost_motion_result(rows: List[Dict], good: List[Dict], resolver_step: float,
+                        sig: float) -> ExperimentResult:
+    """The mean lost motion over the usable reversals (with the resolver's and the
+    sampling's shared errors), whether a dead band is resolved, the break-away force."""
     lms = np.array([rw["lost_motion"] for rw in good])
     n = lms.size
     mean = float(np.mean(lms))

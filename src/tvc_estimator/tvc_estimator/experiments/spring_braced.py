@@ -25,7 +25,7 @@ this is corrected with the noise estimated from the data.
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 from scipy import stats
@@ -116,23 +116,9 @@ def spring_rate_braced(t, x1, x2, load_force, *, low_force_fraction: float = 0.2
     t, s = check_signals(t, min_samples=30, x1=x1, x2=x2, load_force=load_force)
     d = s["x1"] - s["x2"]
     F = s["load_force"]
-    check_positive(low_force_fraction=low_force_fraction, resolver_step=resolver_step)
-    if not 0 < low_force_fraction < 0.8:
-        raise ExperimentError("low_force_fraction must be between 0 and 0.8")
+    sig_F, sig_d, Fmax = _braced_noise(d, F, low_force_fraction, resolver_step,
+                                       deflection_noise)
     n = d.size
-    sig_F = noise_std(F, order=2)
-    # not the robust (MAD) estimate: it underestimates the (non-Gaussian) quantisation noise
-    sig_d = (float(deflection_noise) if deflection_noise is not None
-             else noise_std(d, order=2, robust=False))
-    Fmax = float(np.max(np.abs(F)))
-    if Fmax < 20 * sig_F:
-        raise ExperimentError(
-            f"peak load force {Fmax:.3g} N is under 20x the load-cell noise ({sig_F:.3g} N); "
-            "ramp the motor torque higher")
-    if np.ptp(d) < 20 * resolver_step:
-        raise ExperimentError(
-            f"spring compression spans only {np.ptp(d):.3g} m (< 20 resolver steps); load higher")
-
     flags: Dict = {"noise_F_N": sig_F, "noise_deflection_m": sig_d}
     details: Dict = {}
     thr = low_force_fraction * Fmax
@@ -145,46 +131,24 @@ def spring_rate_braced(t, x1, x2, load_force, *, low_force_fraction: float = 0.2
     branch = np.where(F >= 0, 1, -1)          # +1 compression, -1 tension
 
     # 1) dead band from the offset between the compression and tension branches
-    dead_band = False
     db_est = None
     if bipolar:
-        fb = _fit_branches(d[upper], F[upper], branch[upper], sig_d, errors_in_variables)
-        c_neg, c_pos = fb["offsets"]          # labels sorted: -1, +1
-        kb = fb["k"]
-        # F = k (d - a+) on compression, k (d - a-) on tension: width = a+ - a- = (c- - c+)/k
-        width = (c_neg - c_pos) / kb
-        cv = fb["cov"][1:, 1:]              # intercept covariance
-        wstd = math.sqrt(max(cv[0, 0] + cv[1, 1] - 2 * cv[0, 1], 0.0)) / kb
-        db_est = make_estimate("dead_band_width", width, "m", wstd, "regression",
-                               fb["fit"].dof)
-        dead_band = bool(width > max(3 * wstd, 2 * resolver_step))
-        flags["dead_band_width_m"] = float(width)
+        db_est = _dead_band_width(d[upper], F[upper], branch[upper], sig_d,
+                                  errors_in_variables)
+    dead_band = bool(db_est is not None
+                     and db_est.value > max(3 * db_est.std, 2 * resolver_step))
+    if db_est is not None:
+        flags["dead_band_width_m"] = float(db_est.value)
     flags["dead_band"] = dead_band
 
     # 2) soft region near zero force: local slope vs the slope above it
-    ratio = float("nan")
-    if np.sum(low) >= 20 and np.ptp(d[low]) > 4 * resolver_step and np.sum(upper) >= 20:
-        f_lo = _fit_branches(d[low], F[low], np.ones(int(np.sum(low))), sig_d,
-                             errors_in_variables)
-        f_hi = _fit_branches(d[upper], F[upper], branch[upper], sig_d, errors_in_variables)
-        ratio = f_lo["k"] / f_hi["k"] if f_hi["k"] != 0 else float("nan")
+    ratio = _low_force_slope_ratio(d, F, low, upper, branch, sig_d, errors_in_variables,
+                                   resolver_step)
     flags["low_force_slope_ratio"] = ratio
-
-    def curvature(sel):
-        dd = d[sel] - np.mean(d[sel])
-        grp = branch[sel] if (bipolar and sel is not None) else np.ones(int(np.sum(sel)))
-        labels = np.unique(grp)
-        X = np.column_stack([d[sel], dd ** 2] + [(grp == g).astype(float) for g in labels])
-        fq = linear_fit(X, F[sel])
-        q_std = math.sqrt(fq.cov[1, 1]) * _lag1_inflation(fq.residuals)
-        tq = fq.coef[1] / q_std if q_std > 0 else 0.0
-        rel = float(2 * fq.coef[1] * np.ptp(d[sel]) / fq.coef[0]) if fq.coef[0] != 0 else 0.0
-        sig = bool(abs(rel) > 0.05 and 2 * stats.t.sf(abs(tq), fq.dof) < 0.01)
-        return rel, sig
-
     everything = np.ones(n, bool)
-    rel_all, curved_all = curvature(everything)
-    rel_up, curved_up = curvature(upper) if np.sum(upper) >= 20 else (rel_all, curved_all)
+    rel_all, curved_all = _curvature(d, F, branch, bipolar, everything)
+    rel_up, curved_up = (_curvature(d, F, branch, bipolar, upper) if np.sum(upper) >= 20
+                         else (rel_all, curved_all))
     soft = (not dead_band) and (bool(ratio < 0.9) or (curved_all and not curved_up))
     flags["soft_near_zero"] = soft
 
@@ -200,17 +164,7 @@ def spring_rate_braced(t, x1, x2, load_force, *, low_force_fraction: float = 0.2
     fit = ff["fit"]
     k = ff["k"]
     flags["eiv_correction"] = float(1.0 / ff["lam"] - 1.0)
-    est: Dict[str, Estimate] = {"k": make_estimate("k", k, "N/m", ff["k_std"], "regression",
-                                                   fit.dof)}
-    cov = ff["cov"]
-    if len(ff["labels"]) == 1:
-        est["force_offset"] = make_estimate("force_offset", float(ff["offsets"][0]), "N",
-                                            math.sqrt(cov[1, 1]), "regression", fit.dof)
-    else:
-        for j, (lab, name) in enumerate(((-1, "force_offset_tension"),
-                                         (1, "force_offset_compression"))):
-            est[name] = make_estimate(name, float(ff["offsets"][j]), "N",
-                                      math.sqrt(cov[1 + j, 1 + j]), "regression", fit.dof)
+    est = _spring_estimates(ff)
     if db_est is not None:
         est["dead_band_width"] = db_est
 
@@ -237,3 +191,83 @@ def spring_rate_braced(t, x1, x2, load_force, *, low_force_fraction: float = 0.2
     if flags["nonlinear"]:
         msg += f"; slope changes {100 * rel_change:+.1f} % over the range (nonlinear spring)"
     return ExperimentResult("spring_rate_braced", est, flags, True, msg, details)
+
+
+def _low_force_slope_ratio(d: np.ndarray, F: np.ndarray, low: np.ndarray, upper: np.ndarray,
+                           branch: np.ndarray, sig_d: float, eiv: bool,
+                           resolver_step: float) -> float:
+    """Slope near zero force over the slope above it (nan when either region is too
+    small): well below 1 for a soft, progressive contact."""
+    if not (np.sum(low) >= 20 and np.ptp(d[low]) > 4 * resolver_step and np.sum(upper) >= 20):
+        return float("nan")
+    f_lo = _fit_branches(d[low], F[low], np.ones(int(np.sum(low))), sig_d, eiv)
+    f_hi = _fit_branches(d[upper], F[upper], branch[upper], sig_d, eiv)
+    return f_lo["k"] / f_hi["k"] if f_hi["k"] != 0 else float("nan")
+
+
+def _braced_noise(d: np.ndarray, F: np.ndarray, low_force_fraction: float,
+                  resolver_step: float, deflection_noise: Optional[float]
+                  ) -> Tuple[float, float, float]:
+    """(load-cell noise, deflection noise, peak |F|) of a usable braced record. Raises
+    ExperimentError when the ramp is too small for the noise or the resolver."""
+    check_positive(low_force_fraction=low_force_fraction, resolver_step=resolver_step)
+    if not 0 < low_force_fraction < 0.8:
+        raise ExperimentError("low_force_fraction must be between 0 and 0.8")
+    sig_F = noise_std(F, order=2)
+    # not the robust (MAD) estimate: it underestimates the (non-Gaussian) quantisation noise
+    sig_d = (float(deflection_noise) if deflection_noise is not None
+             else noise_std(d, order=2, robust=False))
+    Fmax = float(np.max(np.abs(F)))
+    if Fmax < 20 * sig_F:
+        raise ExperimentError(
+            f"peak load force {Fmax:.3g} N is under 20x the load-cell noise ({sig_F:.3g} N); "
+            "ramp the motor torque higher")
+    if np.ptp(d) < 20 * resolver_step:
+        raise ExperimentError(
+            f"spring compression spans only {np.ptp(d):.3g} m (< 20 resolver steps); load higher")
+    return sig_F, sig_d, Fmax
+
+
+def _dead_band_width(d: np.ndarray, F: np.ndarray, branch: np.ndarray, sig_d: float,
+                     eiv: bool) -> Estimate:
+    """The dead band between the compression and tension branches, from their offsets."""
+    fb = _fit_branches(d, F, branch, sig_d, eiv)
+    c_neg, c_pos = fb["offsets"]          # labels sorted: -1, +1
+    kb = fb["k"]
+    # F = k (d - a+) on compression, k (d - a-) on tension: width = a+ - a- = (c- - c+)/k
+    width = (c_neg - c_pos) / kb
+    cv = fb["cov"][1:, 1:]              # intercept covariance
+    wstd = math.sqrt(max(cv[0, 0] + cv[1, 1] - 2 * cv[0, 1], 0.0)) / kb
+    return make_estimate("dead_band_width", width, "m", wstd, "regression", fb["fit"].dof)
+
+
+def _curvature(d: np.ndarray, F: np.ndarray, branch: np.ndarray, bipolar: bool,
+               sel: np.ndarray) -> Tuple[float, bool]:
+    """(relative slope change over the range, whether significant) of ``F`` against ``d`` on
+    ``sel``, from a quadratic term."""
+    dd = d[sel] - np.mean(d[sel])
+    grp = branch[sel] if (bipolar and sel is not None) else np.ones(int(np.sum(sel)))
+    labels = np.unique(grp)
+    X = np.column_stack([d[sel], dd ** 2] + [(grp == g).astype(float) for g in labels])
+    fq = linear_fit(X, F[sel])
+    q_std = math.sqrt(fq.cov[1, 1]) * _lag1_inflation(fq.residuals)
+    tq = fq.coef[1] / q_std if q_std > 0 else 0.0
+    rel = float(2 * fq.coef[1] * np.ptp(d[sel]) / fq.coef[0]) if fq.coef[0] != 0 else 0.0
+    sig = bool(abs(rel) > 0.05 and 2 * stats.t.sf(abs(tq), fq.dof) < 0.01)
+    return rel, sig
+
+
+def _spring_estimates(ff: Dict) -> Dict[str, Estimate]:
+    """k and the force offset(s) of the chosen fit (one per branch when fitted apart)."""
+    fit, cov = ff["fit"], ff["cov"]
+    est: Dict[str, Estimate] = {"k": make_estimate("k", ff["k"], "N/m", ff["k_std"],
+                                                   "regression", fit.dof)}
+    if len(ff["labels"]) == 1:
+        est["force_offset"] = make_estimate("force_offset", float(ff["offsets"][0]), "N",
+                                            math.sqrt(cov[1, 1]), "regression", fit.dof)
+    else:
+        for j, (lab, name) in enumerate(((-1, "force_offset_tension"),
+                                         (1, "force_offset_compression"))):
+            est[name] = make_estimate(name, float(ff["offsets"][j]), "N",
+                                      math.sqrt(cov[1 + j, 1 + j]), "regression", fit.dof)
+    return est
