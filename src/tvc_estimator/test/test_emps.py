@@ -20,10 +20,12 @@ import pytest
 from tvc_common.trace import Trace
 from tvc_estimator.recording.importer import EMPS_MAPPING, convert, import_file
 from tvc_estimator.recording.reader import load_recording
+from tvc_common.trace import save_trace
+from tvc_estimator.apps.importing import emps_benchmark
 from tvc_estimator.model.rigid_axis import (PUBLISHED_EMPS, PUBLISHED_EMPS_REL_STD, AxisError,
-                                            AxisRecording, CascadedPPV, IdimOptions,
-                                            RigidAxisParams, compare_closed_loop, idim_ls,
-                                            negative_control, sensor_coverage,
+                                            AxisExtension, AxisRecording, CascadedPPV,
+                                            IdimOptions, RigidAxisParams, compare_closed_loop,
+                                            idim_ls, negative_control, sensor_coverage,
                                             simulate_closed_loop)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
@@ -177,3 +179,54 @@ def test_trace_without_drive_force_is_one_line():
         AxisRecording.from_trace(tr, source="run.mcap")
     msg = str(exc.value)
     assert "\n" not in msg and msg.startswith("run.mcap: no drive force")
+
+
+def test_extension_with_the_benchmark_values_is_the_benchmark_simulation():
+    """The one simulator: its extended friction law, given the benchmark's symmetric
+    values, reproduces the benchmark model exactly; a voltage limit of 0 V holds the axis."""
+    p = RigidAxisParams(M=50.0, Fv=120.0, Fc=15.0, offset=0.0)
+    ctrl = CascadedPPV(kp=150.0, kv=200.0, gain=30.0)
+    qref = _trapezoid(4000, ctrl.dt)
+    a = simulate_closed_loop(p, ctrl, qref, quantum=5e-8)
+    b = simulate_closed_loop(p, ctrl, qref, quantum=5e-8,
+                             extension=AxisExtension(Fv_neg=120.0, Fc_neg=15.0))
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.u, b.u)
+    assert np.ptp(a.q) > 0.05
+    held = simulate_closed_loop(p, ctrl, qref, extension=AxisExtension(
+        Fv_neg=120.0, Fc_neg=15.0, voltage_limit=0.0))
+    assert np.all(held.q == 0.0)
+    late = simulate_closed_loop(p, ctrl, qref, extension=AxisExtension(
+        Fv_neg=120.0, Fc_neg=15.0, delay_s=0.005))
+    assert not np.array_equal(late.q, a.q)
+
+
+def test_emps_benchmark_on_a_synthetic_recording(tmp_path):
+    """tvc-emps's library function on a recording it has never seen: estimates near the
+    truth, no published comparison (not EMPS), the closed loop against the estimate."""
+    true = RigidAxisParams(M=50.0, Fv=120.0, Fc=15.0, offset=-2.0)
+    ctrl = CascadedPPV(kp=150.0, kv=200.0, gain=30.0)
+    qref = _trapezoid(12000, ctrl.dt)
+    sim = simulate_closed_loop(true, ctrl, qref, quantum=5e-8)
+    path = str(tmp_path / "axis.npz")
+    save_trace(path, Trace(t=sim.t, signals={"actuator_position": sim.q,
+                                             "position_command": qref, "motor_voltage": sim.u},
+                           description={"drive_gain_N_per_V": ctrl.gain,
+                                        "controller": ctrl.to_dict(),
+                                        "encoder_resolution_m": 5e-8}))
+    run = emps_benchmark(path, draws=20, command="tvc-emps axis.npz")
+    est = run.summary["estimate"]["estimates"]
+    assert est["M"]["value"] == pytest.approx(true.M, rel=0.02)
+    assert est["Fc"]["value"] == pytest.approx(true.Fc, rel=0.05)
+    assert "published" not in run.summary and run.summary["command"] == "tvc-emps axis.npz"
+    models = run.summary["closed_loop"]["models"]
+    assert list(models) == ["this estimate", "viscous only (M, Fv fitted)"]
+    assert models["this estimate"]["nrmse"]["tracking_error"] < \
+        models["viscous only (M, Fv fitted)"]["nrmse"]["tracking_error"]
+    assert set(run.traces) == {"measured_velocity", *models}
+    short = str(tmp_path / "short.npz")
+    save_trace(short, Trace(t=sim.t[:200], signals={"actuator_position": sim.q[:200],
+                                                     "motor_voltage": sim.u[:200]},
+                            description={"drive_gain_N_per_V": ctrl.gain}))
+    with pytest.raises(AxisError) as exc:
+        emps_benchmark(short, draws=0)
+    assert str(exc.value).startswith(short + ": only 200 samples")

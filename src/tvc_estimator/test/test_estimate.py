@@ -5,7 +5,10 @@ import pytest
 from tvc_controller.parameters import ControllerParameters
 from tvc_controller.profiles import Profile
 from tvc_estimator.model.closed_loop import simulate
-from tvc_estimator.experiments.campaign import Run, estimate_parameters, updated_model
+from tvc_common.trace import save_trace
+from tvc_estimator.experiments.campaign import (Run, estimate_campaign, estimate_parameters,
+                                                load_design_data, load_runs, updated_model)
+from tvc_estimator.experiments.result import ExperimentError
 from tvc_estimator.experiments.protocols import (decrement_protocol, friction_protocols,
                                                  resonance_protocol, spring_braced_protocol)
 from tvc_plant_sim.parameters import PlantParameters
@@ -100,3 +103,28 @@ def test_coulomb_friction_does_not_bias_the_viscous_estimate():
     assert total["ci95"][0] <= truth.b1 + truth.b2 <= total["ci95"][1]
     assert "Coulomb offset" in total["source"]
     assert rep.parameters["coulomb_friction"]["value"] == pytest.approx(150.0, rel=0.05)
+
+
+def test_campaign_from_files_reports_unreadable_recordings_and_goes_on(tmp_path):
+    truth = PlantParameters(**NOISY)
+    good = str(tmp_path / "braced.npz")
+    save_trace(good, record(truth, [spring_braced_protocol()])[0].trace)
+    missing = str(tmp_path / "missing.npz")
+    runs, unreadable = load_runs([missing, good])
+    assert [r.source for r in runs] == [good]
+    assert len(unreadable) == 1 and unreadable[0].startswith(missing)
+    c = estimate_campaign(runs, PlantParameters(), params_text="prior")
+    assert c.updated.spring_rate == c.report.parameters["spring_rate"]["value"]
+    assert c.updated.spring_rate != c.prior.spring_rate
+    assert c.provenance["sources"] == [good] and len(c.provenance["params_sha256"]) == 16
+
+
+def test_design_data_that_is_not_a_mapping_is_one_line(tmp_path):
+    path = tmp_path / "design.yaml"
+    path.write_text("- 1\n- 2\n")
+    with pytest.raises(ExperimentError) as exc:
+        load_design_data(str(path))
+    assert str(exc.value) == f"{path}: design data must be a mapping of names to values"
+    path.write_text("J_m: [1, 2\n")
+    with pytest.raises(ExperimentError, match="not valid YAML"):
+        load_design_data(str(path))

@@ -50,7 +50,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("files", nargs="+", metavar="FILE", help="CSV or .mat files")
     parser.add_argument("--mapping", required=True,
                         help="mapping YAML (signals, scales, time base); see "
-                             "tvc_estimator/importer.py")
+                             "tvc_estimator/recording/importer.py")
     parser.add_argument("--out", default="out/bags/import",
                         help="output directory for the bags (default out/bags/import)")
     parser.add_argument("--force", action="store_true", help="replace existing bags")

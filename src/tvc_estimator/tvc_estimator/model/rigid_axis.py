@@ -323,6 +323,9 @@ def idim_ls(rec: AxisRecording, options: IdimOptions = IdimOptions(), draws: int
     W, y, names = idim_regressors(rec.q, rec.force, dt, options)
     theta = _lstsq(W, y)
     r = y - W @ theta
+    # the benchmark's regression covariance, as the benchmark writes it (sigma^2 (W^T W)^-1;
+    # experiments.result.linear_fit, above this layer, uses the pseudo-inverse, which differs
+    # from this in the 12th digit)
     dof = max(len(y) - W.shape[1], 1)
     sigma2 = float(r @ r) / dof
     cov = sigma2 * np.linalg.inv(W.T @ W)
