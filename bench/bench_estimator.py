@@ -26,8 +26,7 @@ from tvc_estimator.experiments.campaign import Run, analyse_friction, analyse_ru
 from tvc_estimator.experiments import protocols
 from tvc_plant_sim.parameters import PlantParameters
 
-NOISY = dict(current_noise=0.15, current_offset=0.3, load_noise=40.0, resolver_bits=12,
-             position_noise=5e-6)
+NOISY = protocols.LIVE_SENSORS      # the sensor imperfections (module docstring)
 C = ControllerParameters.from_mapping(paper_controller_values())
 
 
