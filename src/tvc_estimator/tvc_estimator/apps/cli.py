@@ -119,7 +119,10 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"error: {line}", file=sys.stderr)
     if not runs and not design:
         return fail("no usable recording", 1)
-    params_text = open(args.params, encoding="utf-8").read() if args.params else ""
+    params_text = ""
+    if args.params:
+        with open(args.params, encoding="utf-8") as fh:
+            params_text = fh.read()
     try:
         campaign = estimate_campaign(runs, prior, design, params_text)
     except ExperimentError as exc:
