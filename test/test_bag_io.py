@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from tvc_common.cdr import stamp_ns
-from tvc_common.contract import DEFAULT_MAPPING, TOPICS
+from tvc_common.contract import DEFAULT_MAPPING
 from tvc_common.errors import BagError, BagReadError, BagWriteError
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
