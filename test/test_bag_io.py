@@ -1,14 +1,22 @@
-"""bag_io: write arrays as a bag in the topic contract, read them back (pure, no rclpy)."""
+"""recording.bag: write arrays as a bag in the topic contract, read them back (pure, no
+rclpy)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+from rosbags.rosbag2 import Reader
 
-from tvc_common.contract import DEFAULT_MAPPING, TOPICS
 from tvc_common.cdr import stamp_ns
-from tvc_estimator.recording.bag import BagWriter, read_bag, write_bag
+from tvc_common.contract import DEFAULT_MAPPING, TOPICS
 from tvc_common.errors import BagError, BagReadError, BagWriteError
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
+from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.recording.bag import BagWriter, read_bag, typestore, write_bag
+from tvc_plant_sim.parameters import PlantParameters
 
 PERIOD = 2.5e-4
 
@@ -45,7 +53,6 @@ def test_rigid_rig_has_no_pendulum_or_load_cell_topics(tmp_path):
     rec = read_bag(tmp_path / "bag")
     assert "pendulum_position" not in rec.signals and "load_force" not in rec.signals
     assert "actuator_position" in rec.signals
-    from rosbags.rosbag2 import Reader
     with Reader(tmp_path / "bag") as reader:
         topics = set(reader.topics)
     assert "/tvc/string_pot" not in topics and "/tvc/load_cell" not in topics
@@ -69,12 +76,6 @@ def test_nan_sample_is_skipped_and_controller_state_kept_on_change(tmp_path):
 
 
 def test_a_closed_loop_trace_round_trips(tmp_path):
-    from tvc_controller.parameters import ControllerParameters
-    from tvc_controller.profiles import Profile
-    from tvc_estimator.model.closed_loop import simulate
-    from tvc_plant_sim.parameters import PlantParameters
-    from tvc_controller.parameters import paper_controller_values
-
     trace = simulate(PlantParameters(), ControllerParameters.from_mapping(
         paper_controller_values()), Profile.from_spec(
         {"kind": "step", "amplitude": 0.00254, "t_start": 0.01}), 0.05)
@@ -88,8 +89,7 @@ def test_a_closed_loop_trace_round_trips(tmp_path):
 def test_stream_writer_raw_messages_resent_samples_kept_once(tmp_path):
     """What the recorder does: raw CDR in, log time = header stamp; a re-sent sample (same
     stamp) is read back once."""
-    from rosbags.typesys import Stores, get_typestore
-    ts = get_typestore(Stores.ROS2_JAZZY)
+    ts = typestore()
     V3S = ts.types["geometry_msgs/msg/Vector3Stamped"]
     Header = ts.types["std_msgs/msg/Header"]
     Time = ts.types["builtin_interfaces/msg/Time"]
@@ -154,29 +154,32 @@ def test_errors_name_the_bag(tmp_path):
 
 
 def test_topic_table_matches_the_docs():
-    """docs/topics.md lists every topic of bag_io.TOPICS with its type."""
-    from pathlib import Path
+    """docs/topics.md lists every topic of the contract's TOPICS with its type."""
     doc = (Path(__file__).resolve().parents[1] / "docs" / "topics.md").read_text()
     for topic, spec in TOPICS.items():
         assert f"`{topic}`" in doc, topic
         assert spec.msgtype.replace("/msg/", "/") in doc, spec.msgtype
 
 
-def test_fast_write_path_writes_the_same_bytes_as_rosbags(tmp_path):
-    """BagWriter's fast path (the recorder's) against rosbags' own Writer.write."""
-    write_bag(tmp_path / "src", _samples(3000))          # > 1 MiB: several chunks
-    from rosbags.rosbag2 import Reader
+def test_stream_writer_keeps_every_raw_message_over_several_chunks(tmp_path):
+    """BagWriter (the recorder's writer) on more than 1 MiB of messages (several MCAP
+    chunks): every message back, bytes, log time and order, and the counts in the metadata
+    and in BagWriter.counts."""
+    write_bag(tmp_path / "src", _samples(3000))
     with Reader(tmp_path / "src") as reader:
         msgs = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
-    outputs = []
-    for fast in (True, False):
-        path = tmp_path / f"fast_{int(fast)}"        # same length: same metadata
-        with BagWriter(path, description={"x": 1}, fast=fast) as bag:
-            assert bag._fast is fast
-            for topic, ts, raw in msgs:
-                bag.write(topic, raw, ts)
-        outputs.append(((path / path.name).with_suffix(".mcap").read_bytes().replace(
-                            path.name.encode(), b"X"),
-                        (path / "metadata.yaml").read_text().replace(path.name, "X")))
-    assert outputs[0] == outputs[1]
-    assert len(outputs[0][0]) > 2**20
+    with BagWriter(tmp_path / "copy", description={"x": 1}) as bag:
+        for topic, ts, raw in msgs:
+            bag.write(topic, raw, ts)
+        counts = dict(bag.counts)
+    assert (tmp_path / "copy" / "copy.mcap").stat().st_size > 2**20
+    with Reader(tmp_path / "copy") as reader:
+        back = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
+        per_topic = {t: info.msgcount for t, info in reader.topics.items()}
+    assert back == msgs
+    expected = {}
+    for topic, _, _ in msgs:
+        expected[topic] = expected.get(topic, 0) + 1
+    assert counts == per_topic == expected
+    with pytest.raises(BagWriteError, match="closed"):
+        bag.write("/clock", msgs[0][2])

@@ -18,9 +18,8 @@ import pytest
 
 from tvc_common import contract
 from tvc_estimator.experiments import protocols
-from tvc_estimator.recording.bag import read_bag, write_bag
+from tvc_estimator.recording.bag import read_bag, recording_from_messages, write_bag
 from tvc_estimator.experiments.campaign import Run, analyse_run
-from tvc_estimator.ros.estimator_node import recording_from_messages
 from tvc_estimator.experiments.result import to_jsonable
 from tvc_estimator.recording.reader import load_recording, trace_from_recording
 from tvc_estimator.ros.runner import LockstepRun, resolve_executable
@@ -111,7 +110,7 @@ def test_recording_from_messages_equals_read_bag(tmp_path):
     from rosbags.rosbag2 import Reader
 
     with Reader(bag) as reader:
-        msgs = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
+        msgs = [(c.topic, c.msgtype, ts, bytes(raw)) for c, ts, raw in reader.messages()]
     # a re-sent sample (duplicate) must be kept once, as read_bag does
     msgs.insert(50, next(m for m in msgs if m[0] == "/tvc/resolver"))
     direct = read_bag(bag)

@@ -2,9 +2,12 @@
 
 The topic contract (``docs/topics.md``) maps every signal of the foundation's signal table to
 one topic and field. :func:`read_bag` turns a bag back into named SI arrays, each with its own
-sample times (``header.stamp``, sim time); :func:`write_bag` does the reverse for arrays (tests,
-the importer). :class:`BagWriter` is the streaming writer the ``recorder`` node uses: it takes
-the serialized (CDR) bytes as received, so nothing is decoded while recording.
+sample times (``header.stamp``, sim time); :func:`recording_from_messages` does the same for
+serialized messages received live (the estimator node), by the same code, so a bag and the
+same messages received over ROS give the same :class:`Recording`. :func:`write_bag` does the
+reverse for arrays (tests, the importer). :class:`BagWriter` is the streaming writer the
+``recorder`` node uses: it takes the serialized (CDR) bytes as received, so nothing is decoded
+while recording; it writes through ``rosbags``' public ``Writer.write``.
 
 Log time of every message is its ``header.stamp`` (sim time, ns) when it has a header, else
 the time given by the writer (the recorder's latest ``/clock``), so a bag sorted by log time
@@ -16,44 +19,55 @@ path in the message, whatever ``rosbags`` raised underneath.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
+from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
+                                QosTime)
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
 
-from tvc_common.cdr import stamp_ns
+from tvc_common.cdr import NS_PER_S, stamp_ns
 from tvc_common.contract import (DEFAULT_MAPPING, DESCRIPTION_KEY, DESCRIPTION_TOPIC,
                                  EVENT_TOPICS, QOS_PROFILES, RECORDER_KEY, TOPICS)
 from tvc_common.errors import BagError, BagReadError, BagWriteError
 
-__all__ = ["Recording", "BagWriter", "write_bag", "read_bag"]
+__all__ = ["Recording", "BagWriter", "write_bag", "read_bag", "recording_from_messages",
+           "wanted_topics", "typestore", "bag_custom_data", "BAGS_DIR", "INCOMPLETE_KEY",
+           "REASON_KEY", "LAST_STAMP_KEY", "STATE_SIGNALS"]
 
 PathLike = Union[str, "os.PathLike[str]"]
+#: One serialized message: (topic, message type, log time ns, CDR bytes).
+RawMessage = Tuple[str, str, int, Union[bytes, memoryview]]
+
+#: Default output directory of the recorder and the live tools, relative to the current
+#: directory (an explicit path is used as given).
+BAGS_DIR = "bags"
+#: metadata.yaml ``custom_data`` keys of a bag recovered by ``tvc-bag-recover``.
+INCOMPLETE_KEY = "tvc_incomplete"
+REASON_KEY = "tvc_incomplete_reason"
+LAST_STAMP_KEY = "tvc_last_stamp_ns"
+#: The signals ``/tvc/controller_state`` gives, from its JSON keys.
+STATE_SIGNALS = ("controller_mode", "dff_enabled", "controller_fault")
 
 # ------------------------------------------------------------------------------------------
-# The topic contract
+# The topic contract in rosbags' terms
 # ------------------------------------------------------------------------------------------
 
 
-_STORES = None
+@functools.lru_cache(maxsize=1)
+def typestore() -> Any:
+    """The ROS 2 Jazzy message types (built once, on first use: about 0.3 s)."""
+    return get_typestore(Stores.ROS2_JAZZY)
 
 
-def _typestore():
-    global _STORES
-    if _STORES is None:
-        from rosbags.typesys import Stores, get_typestore
-        _STORES = get_typestore(Stores.ROS2_JAZZY)
-    return _STORES
-
-
-def _qos(profile: str):
-    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                    QosReliability, QosTime)
+def _qos(profile: str) -> Qos:
     reliable, transient_local, depth = QOS_PROFILES[profile]
     inf = QosTime(sec=9223372036, nsec=854775807)
     return Qos(history=QosHistory.KEEP_LAST, depth=depth,
@@ -62,6 +76,13 @@ def _qos(profile: str):
                            else QosDurability.VOLATILE),
                deadline=inf, lifespan=inf, liveliness=QosLiveliness.AUTOMATIC,
                liveliness_lease_duration=inf, avoid_ros_namespace_conventions=False)
+
+
+def bag_custom_data(reader: Reader) -> Dict[str, str]:
+    """The ``custom_data`` of an open bag's metadata (the run's description, the recorder's
+    statistics, a recovery's marks); empty if none."""
+    metadata = getattr(getattr(reader, "storage", None), "metadata", None)
+    return dict(getattr(metadata, "custom", None) or {})
 
 
 # ------------------------------------------------------------------------------------------
@@ -81,24 +102,19 @@ class BagWriter:
     Topics of :data:`TOPICS` are registered on first use; others need :meth:`add_topic`.
     """
 
-    def __init__(self, path: PathLike, description: Optional[Mapping[str, Any]] = None,
-                 fast: bool = True):
+    def __init__(self, path: PathLike, description: Optional[Mapping[str, Any]] = None):
         self.path = Path(path)
         self._description = dict(description or {})
         self._info: Dict[str, Any] = {}
-        self._writer = None
+        self._writer: Optional[Writer] = None
         self._connections: Dict[str, Any] = {}
         self.counts: Dict[str, int] = {}
         try:
-            from rosbags.rosbag2 import StoragePlugin, Writer
-            self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
-            self._writer.open()
-        except BagError:
-            raise
+            writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+            writer.open()
         except Exception as exc:  # rosbags WriterError, OSError
-            self._writer = None
             raise BagWriteError(self.path, f"cannot create bag ({exc})") from None
-        self._fast = fast and _fast_path_available(self._writer)
+        self._writer = writer
 
     # -------------------------------------------------------------- context manager
     def __enter__(self) -> "BagWriter":
@@ -115,17 +131,17 @@ class BagWriter:
         """Register a topic (done automatically for the contract's topics)."""
         if topic in self._connections:
             return
-        self._check_open()
+        writer = self._open_writer()
         try:
-            self._connections[topic] = self._writer.add_connection(
-                topic, msgtype, typestore=_typestore(), offered_qos_profiles=[_qos(qos)])
+            self._connections[topic] = writer.add_connection(
+                topic, msgtype, typestore=typestore(), offered_qos_profiles=[_qos(qos)])
         except Exception as exc:
             raise BagWriteError(self.path, f"cannot add topic {topic} ({exc})") from None
         self.counts[topic] = 0
 
-    def connection(self, topic: str):
+    def connection(self, topic: str) -> Any:
         """The handle of ``topic`` for :meth:`write_to` (registered on first use)."""
-        self._check_open()
+        self._open_writer()
         conn = self._connections.get(topic)
         if conn is None:
             spec = TOPICS.get(topic)
@@ -145,10 +161,7 @@ class BagWriter:
         if self._writer is None:
             raise BagWriteError(self.path, "bag is closed")
         try:
-            if self._fast:
-                _fast_write(self._writer, conn, t_ns, raw)
-            else:
-                self._writer.write(conn, t_ns, raw)
+            self._writer.write(conn, t_ns, raw)
         except Exception as exc:
             raise BagWriteError(self.path, f"cannot write to {conn.topic} ({exc})") from None
         self.counts[conn.topic] += 1
@@ -156,12 +169,12 @@ class BagWriter:
     def write_message(self, topic: str, msg: Any, t_ns: Optional[int] = None) -> None:
         """Serialize a ``rosbags`` message object and append it."""
         conn_type = TOPICS[topic].msgtype if topic in TOPICS else msg.__msgtype__
-        raw = _typestore().serialize_cdr(msg, conn_type)
+        raw = typestore().serialize_cdr(msg, conn_type)
         self.write(topic, raw, t_ns)
 
     def write_json(self, topic: str, obj: Any, t_ns: int) -> None:
         """Append a std_msgs/String holding ``obj`` as JSON (description, events)."""
-        String = _typestore().types["std_msgs/msg/String"]
+        String = typestore().types["std_msgs/msg/String"]
         self.write_message(topic, String(data=json.dumps(obj, sort_keys=True)), t_ns)
 
     def set_description(self, description: Mapping[str, Any]) -> None:
@@ -187,71 +200,10 @@ class BagWriter:
         except Exception as exc:
             raise BagWriteError(self.path, f"cannot close bag ({exc})") from None
 
-    def _check_open(self) -> None:
+    def _open_writer(self) -> Writer:
         if self._writer is None:
             raise BagWriteError(self.path, "bag is closed")
-
-
-#: MCAP Message record: opcode, record length, channel id, sequence, log time, publish time.
-_MCAP_MESSAGE = struct.Struct("<BQHIQQ")
-
-
-def _fast_path_available(writer: Any) -> bool:
-    """Whether :func:`_fast_write` may stand in for ``rosbags`` ``Writer.write``: an
-    uncompressed MCAP writer with the (rosbags 0.11) internals it updates."""
-    try:
-        from rosbags.rosbag2.enums import CompressionMode
-        st = writer.storage
-        ch = st.chunk
-        return (writer.compression_mode == CompressionMode.NONE
-                and type(st).__name__ == "McapWriter"
-                and all(hasattr(st, a) for a in ("message_start_time", "message_end_time",
-                                                 "channel_stats", "close_chunk"))
-                and all(hasattr(ch, a) for a in ("message_start_time", "message_end_time",
-                                                 "bio", "msgs"))
-                and all(hasattr(writer, a) for a in ("counts", "min_timestamp",
-                                                     "max_timestamp")))
-    except Exception:
-        return False
-
-
-def _fast_write(writer: Any, conn: Any, ts: int, data: Union[bytes, memoryview]) -> None:
-    """``rosbags`` ``Writer.write`` for an uncompressed MCAP bag, same bytes, ~4x cheaper:
-    one packed record header instead of a BytesIO per field (the recorder's hot path)."""
-    st = writer.storage
-    ch = st.chunk
-    cid = conn.id
-    if ts < st.message_start_time:
-        st.message_start_time = ts
-    if ts > st.message_end_time:
-        st.message_end_time = ts
-    st.channel_stats[cid] += 1
-    if ts < ch.message_start_time:
-        ch.message_start_time = ts
-    if ts > ch.message_end_time:
-        ch.message_end_time = ts
-    bio = ch.bio
-    ch.msgs[cid].append((ts, bio.tell()))
-    bio.write(_MCAP_MESSAGE.pack(0x05, 22 + len(data), cid, 0, ts, ts))
-    bio.write(data)
-    if bio.tell() > 2**20:
-        st.close_chunk()
-    writer.counts[cid] += 1
-    if ts < writer.min_timestamp:
-        writer.min_timestamp = ts
-    if ts > writer.max_timestamp:
-        writer.max_timestamp = ts
-
-
-def _ros_time(ns: int):
-    ts = _typestore()
-    Time = ts.types["builtin_interfaces/msg/Time"]
-    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
-
-
-def _header(ns: int):
-    Header = _typestore().types["std_msgs/msg/Header"]
-    return Header(stamp=_ros_time(ns), frame_id="")
+        return self._writer
 
 
 def _samples_as_mapping(samples: Any) -> Dict[str, Any]:
@@ -262,23 +214,8 @@ def _samples_as_mapping(samples: Any) -> Dict[str, Any]:
     return dict(samples)
 
 
-def write_bag(path: PathLike, samples: Mapping[str, Any],
-              description: Optional[Mapping[str, Any]] = None) -> Path:
-    """Write sampled signals as a bag in the topic contract.
-
-    Parameters
-    ----------
-    path : bag directory to create (must not exist).
-    samples : ``"t"`` (sample times, s, sim time) and any signals of :data:`DEFAULT_MAPPING`,
-        each an array of the same length as ``t`` (a ``closed_loop.Trace`` works too). A NaN
-        sample is not written (the rigid rig's absent sensors, a dropped sample). Optional
-        ``"controller_mode"`` (str) and ``"dff_enabled"`` (bool) arrays become
-        ``/tvc/controller_state`` messages on change.
-    description : stored as ``/tvc/description`` (at t[0]) and in the metadata.
-
-    Returns the bag's path.
-    """
-    path = Path(path)
+def _checked_samples(path: Path, samples: Any) -> Tuple[np.ndarray, Dict[str, np.ndarray]]:
+    """(sample times, signal arrays) of :func:`write_bag`'s ``samples``, checked."""
     data = _samples_as_mapping(samples)
     if "t" not in data:
         raise BagWriteError(path, "samples need 't' (sample times in s)")
@@ -299,70 +236,111 @@ def write_bag(path: PathLike, samples: Mapping[str, Any],
             raise BagWriteError(path, f"signal {name!r} has {arr.shape[0] if arr.ndim else 0} "
                                       f"samples, t has {t.shape[0]}")
         arrays[name] = arr
-    stamps = np.rint(t * 1e9).astype(np.int64)
-    ts = _typestore()
-    JointState = ts.types["sensor_msgs/msg/JointState"]
-    V3S = ts.types["geometry_msgs/msg/Vector3Stamped"]
-    V3 = ts.types["geometry_msgs/msg/Vector3"]
-    WS = ts.types["geometry_msgs/msg/WrenchStamped"]
-    Wrench = ts.types["geometry_msgs/msg/Wrench"]
-    String = ts.types["std_msgs/msg/String"]
-    Clock = ts.types["rosgraph_msgs/msg/Clock"]
-    empty = np.zeros(0, dtype=np.float64)
+    return t, arrays
 
-    def val(name: str, k: int) -> float:
-        arr = arrays.get(name)
+
+class _SampleMessages:
+    """The contract's messages of one sample of :func:`write_bag`'s arrays, as ``rosbags``
+    message objects, in the order the plant and the controller publish them."""
+
+    def __init__(self, arrays: Mapping[str, np.ndarray]):
+        self.arrays = arrays
+        types = typestore().types
+        self.Time = types["builtin_interfaces/msg/Time"]
+        self.Header = types["std_msgs/msg/Header"]
+        self.JointState = types["sensor_msgs/msg/JointState"]
+        self.V3S = types["geometry_msgs/msg/Vector3Stamped"]
+        self.V3 = types["geometry_msgs/msg/Vector3"]
+        self.WS = types["geometry_msgs/msg/WrenchStamped"]
+        self.Wrench = types["geometry_msgs/msg/Wrench"]
+        self.Clock = types["rosgraph_msgs/msg/Clock"]
+        self.empty = np.zeros(0, dtype=np.float64)
+
+    def val(self, name: str, k: int) -> float:
+        arr = self.arrays.get(name)
         return math.nan if arr is None else float(arr[k])
 
+    def time(self, ns: int) -> Any:
+        return self.Time(sec=int(ns // NS_PER_S), nanosec=int(ns % NS_PER_S))
+
+    def header(self, ns: int) -> Any:
+        return self.Header(stamp=self.time(ns), frame_id="")
+
+    def vector(self, ns: int, x: float, y: float = 0.0) -> Any:
+        return self.V3S(header=self.header(ns), vector=self.V3(x=x, y=y, z=0.0))
+
+    def of_sample(self, k: int, ns: int) -> Iterator[Tuple[str, Any]]:
+        """(topic, message) of sample ``k`` (stamp ``ns``); a NaN value is not sent."""
+        yield "/clock", self.Clock(clock=self.time(ns))
+        x1, v1 = self.val("actuator_position", k), self.val("actuator_velocity", k)
+        if not math.isnan(x1):
+            yield "/tvc/resolver", self.JointState(
+                header=self.header(ns), name=["actuator"], position=np.array([x1]),
+                velocity=self.empty if math.isnan(v1) else np.array([v1]), effort=self.empty)
+        x2 = self.val("pendulum_position", k)
+        if not math.isnan(x2):
+            yield "/tvc/string_pot", self.JointState(
+                header=self.header(ns), name=["pendulum"], position=np.array([x2]),
+                velocity=self.empty, effort=self.empty)
+        for name, topic in (("load_force", "/tvc/load_cell"), ("hammer_force", "/tvc/hammer")):
+            f = self.val(name, k)
+            if not math.isnan(f):
+                yield topic, self.WS(header=self.header(ns), wrench=self.Wrench(
+                    force=self.V3(x=f, y=0.0, z=0.0), torque=self.V3(x=0.0, y=0.0, z=0.0)))
+        for name, topic in (("motor_current", "/tvc/motor_current"),
+                            ("motor_voltage", "/tvc/motor_voltage"),
+                            ("position_command", "/tvc/position_command")):
+            x = self.val(name, k)
+            if not math.isnan(x):
+                yield topic, self.vector(ns, x)
+        ic = self.val("current_command", k)
+        if not math.isnan(ic):
+            dff = self.val("dff_term", k)
+            yield "/tvc/current_command", self.vector(ns, ic, 0.0 if math.isnan(dff) else dff)
+
+    def controller_state(self, k: int) -> Optional[Dict[str, Any]]:
+        """The controller state of sample ``k``, if the arrays have one."""
+        a = self.arrays
+        if "controller_mode" not in a and "dff_enabled" not in a:
+            return None
+        return {"mode": str(a["controller_mode"][k]) if "controller_mode" in a else "position",
+                "dff_enabled": bool(a["dff_enabled"][k]) if "dff_enabled" in a else False,
+                "fault": str(a["controller_fault"][k]) if "controller_fault" in a else ""}
+
+
+def write_bag(path: PathLike, samples: Mapping[str, Any],
+              description: Optional[Mapping[str, Any]] = None) -> Path:
+    """Write sampled signals as a bag in the topic contract.
+
+    Parameters
+    ----------
+    path : bag directory to create (must not exist).
+    samples : ``"t"`` (sample times, s, sim time) and any signals of :data:`DEFAULT_MAPPING`,
+        each an array of the same length as ``t`` (a ``closed_loop.Trace`` works too). A NaN
+        sample is not written (the rigid rig's absent sensors, a dropped sample). Optional
+        ``"controller_mode"`` (str) and ``"dff_enabled"`` (bool) arrays become
+        ``/tvc/controller_state`` messages on change.
+    description : stored as ``/tvc/description`` (at t[0]) and in the metadata.
+
+    Returns the bag's path.
+    """
+    path = Path(path)
+    t, arrays = _checked_samples(path, samples)
+    stamps = np.rint(t * 1e9).astype(np.int64)
+    messages = _SampleMessages(arrays)
     desc = dict(description or {})
     with BagWriter(path, desc) as bag:
         if desc and len(t):
-            bag.write_message(DESCRIPTION_TOPIC, String(data=json.dumps(desc, sort_keys=True)),
-                              int(stamps[0]))
+            bag.write_json(DESCRIPTION_TOPIC, desc, int(stamps[0]))
         last_state = None
         for k in range(len(t)):
             ns = int(stamps[k])
-            bag.write_message("/clock", Clock(clock=_ros_time(ns)), ns)
-            x1, v1 = val("actuator_position", k), val("actuator_velocity", k)
-            if not math.isnan(x1):
-                bag.write_message("/tvc/resolver", JointState(
-                    header=_header(ns), name=["actuator"], position=np.array([x1]),
-                    velocity=empty if math.isnan(v1) else np.array([v1]), effort=empty))
-            x2 = val("pendulum_position", k)
-            if not math.isnan(x2):
-                bag.write_message("/tvc/string_pot", JointState(
-                    header=_header(ns), name=["pendulum"], position=np.array([x2]),
-                    velocity=empty, effort=empty))
-            for name, topic in (("load_force", "/tvc/load_cell"),
-                                ("hammer_force", "/tvc/hammer")):
-                f = val(name, k)
-                if not math.isnan(f):
-                    bag.write_message(topic, WS(header=_header(ns), wrench=Wrench(
-                        force=V3(x=f, y=0.0, z=0.0), torque=V3(x=0.0, y=0.0, z=0.0))))
-            for name, topic in (("motor_current", "/tvc/motor_current"),
-                                ("motor_voltage", "/tvc/motor_voltage"),
-                                ("position_command", "/tvc/position_command")):
-                x = val(name, k)
-                if not math.isnan(x):
-                    bag.write_message(topic, V3S(header=_header(ns), vector=V3(x=x, y=0.0,
-                                                                                 z=0.0)))
-            ic = val("current_command", k)
-            if not math.isnan(ic):
-                dff = val("dff_term", k)
-                bag.write_message("/tvc/current_command", V3S(header=_header(ns), vector=V3(
-                    x=ic, y=0.0 if math.isnan(dff) else dff, z=0.0)))
-            if "controller_mode" in arrays or "dff_enabled" in arrays:
-                state = {"mode": str(arrays["controller_mode"][k])
-                         if "controller_mode" in arrays else "position",
-                         "dff_enabled": bool(arrays["dff_enabled"][k])
-                         if "dff_enabled" in arrays else False,
-                         "fault": str(arrays["controller_fault"][k])
-                         if "controller_fault" in arrays else ""}
-                if state != last_state:
-                    state_t = dict(state, t=float(t[k]))
-                    bag.write_message("/tvc/controller_state",
-                                      String(data=json.dumps(state_t, sort_keys=True)), ns)
-                    last_state = state
+            for topic, msg in messages.of_sample(k, ns):
+                bag.write_message(topic, msg)          # log time: its stamp
+            state = messages.controller_state(k)
+            if state is not None and state != last_state:
+                bag.write_json("/tvc/controller_state", dict(state, t=float(t[k])), ns)
+                last_state = state
     return path
 
 
@@ -417,8 +395,11 @@ class Recording:
         return out
 
 
-def _compile_path(path: str):
-    parts = []
+FieldPath = List[Tuple[str, Union[None, int, str]]]
+
+
+def _compile_path(path: str) -> FieldPath:
+    parts: FieldPath = []
     for part in path.split("."):
         if "[" in part:
             name, _, rest = part.partition("[")
@@ -429,7 +410,7 @@ def _compile_path(path: str):
     return parts
 
 
-def _extract(msg: Any, compiled) -> float:
+def _extract(msg: Any, compiled: FieldPath) -> float:
     obj = msg
     for name, index in compiled:
         obj = getattr(obj, name)
@@ -452,6 +433,128 @@ def _json_or_text(text: str) -> Any:
         return text
 
 
+def wanted_topics(mapping: Mapping[str, Tuple[str, str]]) -> set:
+    """The topics :func:`recording_from_messages` reads for ``mapping``: the mapped signals'
+    and the event topics."""
+    return {topic for topic, _ in mapping.values()} | set(EVENT_TOPICS)
+
+
+def recording_from_messages(messages: Iterable[RawMessage],
+                            mapping: Optional[Mapping[str, Tuple[str, str]]] = None, *,
+                            path: PathLike = "ros",
+                            description: Optional[Mapping[str, Any]] = None) -> Recording:
+    """A :class:`Recording` from serialized messages, in the order recorded or received.
+
+    This is how :func:`read_bag` reads a bag and how the estimator node reads what it
+    received, so the two cannot differ: every message decoded with the Jazzy typestore, the
+    mapped fields extracted (a NaN is no sample), sorted by ``header.stamp`` (log time for a
+    message without a header), one sample per stamp (the first of a re-sent sample kept);
+    ``/tvc/description`` messages set the description, ``/tvc/controller_state`` gives
+    :data:`STATE_SIGNALS` (one sample per message, at its log time).
+
+    Parameters
+    ----------
+    messages : ``(topic, message type, log time ns, CDR bytes)``; topics outside
+        :func:`wanted_topics` are skipped.
+    mapping : signal -> (topic, field path); default :data:`DEFAULT_MAPPING`.
+    path : names the source in the Recording and in errors.
+    description : the metadata's description, overridden by description messages as in a bag.
+
+    Raises :class:`BagReadError` (naming ``path``) for a message that does not decode or a
+    field its type does not have.
+    """
+    mapping = dict(DEFAULT_MAPPING if mapping is None else mapping)
+    rec = Recording(path=str(path), description=dict(description or {}))
+    ts = typestore()
+    by_topic: Dict[str, List[Tuple[str, FieldPath]]] = {}
+    for signal, (topic, fpath) in mapping.items():
+        by_topic.setdefault(topic, []).append((signal, _compile_path(fpath)))
+    wanted = wanted_topics(mapping)
+    stamps: Dict[str, List[int]] = {s: [] for s in mapping}
+    values: Dict[str, List[float]] = {s: [] for s in mapping}
+    states: List[Tuple[int, Dict[str, Any]]] = []
+    for topic, msgtype, log_ns, raw in messages:
+        if topic not in wanted:
+            continue
+        try:
+            msg = ts.deserialize_cdr(raw, msgtype)
+        except Exception as exc:
+            raise BagReadError(path, f"cannot decode a {msgtype} message on {topic} at "
+                                     f"t={log_ns * 1e-9:.9g} s ({exc})") from None
+        if topic in EVENT_TOPICS:
+            payload = _json_or_text(getattr(msg, "data", ""))
+            rec.events.setdefault(topic, []).append((log_ns * 1e-9, payload))
+            if topic == DESCRIPTION_TOPIC and isinstance(payload, dict):
+                rec.description = payload
+            elif topic == "/tvc/controller_state" and isinstance(payload, dict):
+                states.append((log_ns, payload))
+        if topic in by_topic:
+            header = getattr(msg, "header", None)
+            ns = (header.stamp.sec * NS_PER_S + header.stamp.nanosec
+                  if header is not None else log_ns)
+            for signal, compiled in by_topic[topic]:
+                try:
+                    v = _extract(msg, compiled)
+                except (AttributeError, TypeError, ValueError) as exc:
+                    raise BagReadError(path, f"signal {signal}: field {mapping[signal][1]!r} "
+                                             f"not in {msgtype} ({exc})") from None
+                if not math.isnan(v):
+                    stamps[signal].append(ns)
+                    values[signal].append(v)
+    _set_signals(rec, stamps, values)
+    _set_controller_state(rec, states)
+    return rec
+
+
+def _set_signals(rec: Recording, stamps: Mapping[str, List[int]],
+                 values: Mapping[str, List[float]]) -> None:
+    """Sorted by stamp, one sample per stamp (the first received of a re-sent one)."""
+    for signal, sig_stamps in stamps.items():
+        if not sig_stamps:
+            continue
+        s = np.asarray(sig_stamps, dtype=np.int64)
+        v = np.asarray(values[signal], dtype=float)
+        order = np.argsort(s, kind="stable")
+        s, v = s[order], v[order]
+        s, first = np.unique(s, return_index=True)     # a re-sent sample once
+        v = v[first]
+        rec.stamps_ns[signal] = s
+        rec.signals[signal] = (s * 1e-9, v)
+
+
+def _set_controller_state(rec: Recording, states: List[Tuple[int, Dict[str, Any]]]) -> None:
+    """:data:`STATE_SIGNALS` from the ``/tvc/controller_state`` payloads."""
+    if not states:
+        return
+    s = np.asarray([ns for ns, _ in states], dtype=np.int64)
+    for name in STATE_SIGNALS:
+        rec.stamps_ns[name] = s
+    tt = s * 1e-9
+    payloads = [p for _, p in states]
+    rec.signals["controller_mode"] = (tt, np.array([str(p.get("mode", "")) for p in payloads],
+                                                   dtype=object))
+    rec.signals["dff_enabled"] = (tt, np.array([bool(p.get("dff_enabled", False))
+                                                for p in payloads]))
+    rec.signals["controller_fault"] = (tt, np.array([str(p.get("fault", "")) for p in payloads],
+                                                    dtype=object))
+
+
+def _metadata(reader: Reader) -> Tuple[Dict[str, Any], Dict[str, Any]]:
+    """(description, info) from the bag's metadata ``custom_data``."""
+    custom = bag_custom_data(reader)
+    description: Dict[str, Any] = {}
+    info: Dict[str, Any] = {}
+    if DESCRIPTION_KEY in custom:
+        description = dict(_json_or_text(custom[DESCRIPTION_KEY]) or {})
+    if RECORDER_KEY in custom:
+        info = dict(_json_or_text(custom[RECORDER_KEY]) or {})
+    if str(custom.get(INCOMPLETE_KEY, "")).lower() == "true":   # tvc-bag-recover
+        last = str(custom.get(LAST_STAMP_KEY, ""))
+        info.update(incomplete=True, incomplete_reason=str(custom.get(REASON_KEY, "")),
+                    last_stamp_ns=int(last) if last.isdigit() else None)
+    return description, info
+
+
 def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = None
              ) -> Recording:
     """Read a bag into a :class:`Recording`, message by message (never the whole file).
@@ -467,63 +570,18 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
     if not path.exists():
         raise BagReadError(path, "no such bag")
     try:
-        from rosbags.rosbag2 import Reader
         reader = Reader(path)
         reader.open()
     except Exception as exc:
         raise BagReadError(path, f"cannot open bag ({exc})") from None
-    rec = Recording(path=str(path))
     try:
-        ts = _typestore()
-        custom = dict(getattr(getattr(getattr(reader, "storage", None), "metadata", None),
-                              "custom", None) or {})
-        if DESCRIPTION_KEY in custom:
-            rec.description = dict(_json_or_text(custom[DESCRIPTION_KEY]) or {})
-        if RECORDER_KEY in custom:
-            rec.info = dict(_json_or_text(custom[RECORDER_KEY]) or {})
-        if str(custom.get("tvc_incomplete", "")).lower() == "true":   # tvc-bag-recover
-            last = str(custom.get("tvc_last_stamp_ns", ""))
-            rec.info.update(incomplete=True,
-                            incomplete_reason=str(custom.get("tvc_incomplete_reason", "")),
-                            last_stamp_ns=int(last) if last.isdigit() else None)
-        by_topic: Dict[str, List[Tuple[str, Any]]] = {}
-        for signal, (topic, fpath) in mapping.items():
-            by_topic.setdefault(topic, []).append((signal, _compile_path(fpath)))
-        wanted = set(by_topic) | set(EVENT_TOPICS)
+        description, info = _metadata(reader)
+        wanted = wanted_topics(mapping)
         conns = [c for c in reader.connections if c.topic in wanted]
-        stamps: Dict[str, List[int]] = {s: [] for s in mapping}
-        values: Dict[str, List[float]] = {s: [] for s in mapping}
-        state_t: List[int] = []
-        state_vals: List[Dict[str, Any]] = []
-        for conn, log_ns, raw in reader.messages(connections=conns):
-            topic = conn.topic
-            try:
-                msg = ts.deserialize_cdr(raw, conn.msgtype)
-            except Exception as exc:
-                raise BagReadError(path, f"cannot decode a {conn.msgtype} message on "
-                                         f"{topic} at t={log_ns * 1e-9:.9g} s ({exc})") from None
-            if topic in EVENT_TOPICS:
-                payload = _json_or_text(getattr(msg, "data", ""))
-                rec.events.setdefault(topic, []).append((log_ns * 1e-9, payload))
-                if topic == DESCRIPTION_TOPIC and isinstance(payload, dict):
-                    rec.description = payload
-                elif topic == "/tvc/controller_state" and isinstance(payload, dict):
-                    state_t.append(log_ns)
-                    state_vals.append(payload)
-            if topic in by_topic:
-                header = getattr(msg, "header", None)
-                ns = (header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
-                      if header is not None else log_ns)
-                for signal, compiled in by_topic[topic]:
-                    try:
-                        v = _extract(msg, compiled)
-                    except (AttributeError, TypeError, ValueError) as exc:
-                        raise BagReadError(path, f"signal {signal}: field "
-                                                 f"{mapping[signal][1]!r} not in {conn.msgtype} "
-                                                 f"({exc})") from None
-                    if not math.isnan(v):
-                        stamps[signal].append(ns)
-                        values[signal].append(v)
+        messages = ((conn.topic, conn.msgtype, log_ns, raw)
+                    for conn, log_ns, raw in reader.messages(connections=conns))
+        rec = recording_from_messages(messages, mapping, path=path, description=description)
+        rec.info = info
     except BagError:
         raise
     except Exception as exc:
@@ -533,27 +591,4 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
             reader.close()
         except Exception:
             pass
-    for signal in mapping:
-        if not stamps[signal]:
-            continue
-        s = np.asarray(stamps[signal], dtype=np.int64)
-        v = np.asarray(values[signal], dtype=float)
-        order = np.argsort(s, kind="stable")
-        s, v = s[order], v[order]
-        s, first = np.unique(s, return_index=True)     # a re-sent sample once
-        v = v[first]
-        rec.stamps_ns[signal] = s
-        rec.signals[signal] = (s * 1e-9, v)
-    if state_t:
-        s = np.asarray(state_t, dtype=np.int64)
-        rec.stamps_ns["controller_mode"] = s
-        rec.stamps_ns["dff_enabled"] = s
-        rec.stamps_ns["controller_fault"] = s
-        tt = s * 1e-9
-        rec.signals["controller_mode"] = (tt, np.array([str(p.get("mode", "")) for p in state_vals],
-                                                       dtype=object))
-        rec.signals["dff_enabled"] = (tt, np.array([bool(p.get("dff_enabled", False))
-                                                    for p in state_vals]))
-        rec.signals["controller_fault"] = (tt, np.array([str(p.get("fault", ""))
-                                                         for p in state_vals], dtype=object))
     return rec

@@ -3,7 +3,8 @@
 A rosbag2 MCAP bag is only readable once its writer closed it: the ``.mcap`` file then ends
 with a summary section and a footer, and ``metadata.yaml`` is written beside it. A writer
 killed mid-run (SIGKILL, power loss) leaves the file without either, maybe with a truncated
-last record, and no ``metadata.yaml``: ``rosbags`` (hence :func:`bag_io.read_bag`) refuses it.
+last record, and no ``metadata.yaml``: ``rosbags`` (hence :func:`~tvc_estimator.recording.bag.read_bag`)
+refuses it.
 
 Recovery, without the ``mcap`` package (pure Python, ``rosbags`` for the output):
 
@@ -28,22 +29,26 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import errno
 import json
 import os
+import shutil
 import struct
 import sys
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+
+import yaml
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.rosbag2.metadata import parse_qos
+
+from tvc_common.cdr import string_json
+from tvc_common.contract import DESCRIPTION_KEY, DESCRIPTION_TOPIC
+from tvc_estimator.recording.bag import INCOMPLETE_KEY, LAST_STAMP_KEY, REASON_KEY, typestore
 
 MAGIC = b"\x89MCAP0\r\n"
-#: custom_data keys of a recovered bag (read back by bag_io.read_bag)
-INCOMPLETE_KEY = "tvc_incomplete"
-REASON_KEY = "tvc_incomplete_reason"
-LAST_STAMP_KEY = "tvc_last_stamp_ns"
-DESCRIPTION_KEY = "tvc_description"
-DESCRIPTION_TOPIC = "/tvc/description"
 
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 OP_DATA_END = 0x0F
@@ -147,6 +152,7 @@ class _Reader:
 def _decompress(data: memoryview, compression: str, size: int) -> bytes:
     if compression == "":
         return bytes(data)
+    # zstd and lz4 are optional: only a bag with compressed chunks needs them
     try:
         if compression == "zstd":
             try:
@@ -167,102 +173,121 @@ def _decompress(data: memoryview, compression: str, size: int) -> bytes:
 Sink = Callable[[Channel, Schema, int, bytes], None]
 
 
-def scan_mcap(data: bytes, on_message: Sink) -> ScanResult:
-    """Scan an MCAP file's bytes from the start; call ``on_message(channel, schema, log_ns,
-    raw)`` for every complete message, in file order, until the first unreadable record."""
-    res = ScanResult(size=len(data))
-    if data[:8] != MAGIC:
-        raise _Corrupt("does not start with the MCAP magic")
-    schemas: Dict[int, Schema] = {}
-    channels: Dict[int, Channel] = {}
-    buf = memoryview(data)
+def _records(view: memoryview, base: int) -> Iterator[Tuple[int, int, memoryview]]:
+    """(offset, opcode, body) of the complete records of ``view`` (``base``: its offset in
+    the file); raises :class:`_Corrupt` (offset in ``.args[1]``) at the first bad one."""
+    pos = 0
+    n = len(view)
+    while pos < n:
+        if pos + 9 > n:
+            raise _Corrupt("file ends inside a record header", base + pos)
+        op = view[pos]
+        (length,) = _U64.unpack_from(view, pos + 1)
+        if op == 0 or (0x10 < op < 0x80):
+            raise _Corrupt(f"invalid record opcode 0x{op:02x}", base + pos)
+        end = pos + 9 + length
+        if end > n:
+            raise _Corrupt(f"{OP_NAMES.get(op, 'record')} record truncated "
+                           f"({n - pos - 9} of {length} bytes)", base + pos)
+        yield base + pos, op, view[pos + 9:end]
+        pos = end
 
-    def handle(op: int, body: memoryview, in_chunk: bool) -> None:
+
+def _chunk_records(offset: int, body: memoryview) -> List[Tuple[int, memoryview]]:
+    """(opcode, body) of every record of the Chunk at ``offset``: the chunk is taken whole
+    (decompressed, CRC checked, parsed) before any of it is passed on."""
+    r = _Reader(body)
+    try:
+        _start, _end, usize, crc = _CHUNK.unpack(r.take(_CHUNK.size))
+        compression = r.string()
+        inner = _decompress(r.take(r.u64()), compression, usize)
+        if len(inner) != usize:
+            raise _Corrupt(f"chunk holds {len(inner)} bytes, its header says {usize}")
+        if crc and zlib.crc32(inner) != crc:
+            raise _Corrupt("chunk fails its CRC")
+        return [(iop, ibody) for _o, iop, ibody in _records(memoryview(inner), 0)]
+    except _Corrupt as exc:
+        raise _Corrupt(f"chunk at byte {offset} is damaged: {exc.args[0]}", offset) from None
+
+
+class _Scan:
+    """One scan of an MCAP file's bytes: the schemas and channels defined so far, the
+    messages passed on."""
+
+    def __init__(self, data: bytes, on_message: Sink):
+        self.data = data
+        self.on_message = on_message
+        self.res = ScanResult(size=len(data))
+        self.schemas: Dict[int, Schema] = {}
+        self.channels: Dict[int, Channel] = {}
+
+    def handle(self, op: int, body: memoryview, in_chunk: bool) -> None:
+        """One Schema, Channel or Message record (others are skipped)."""
         r = _Reader(body)
         if op == OP_SCHEMA:
             sid = r.u16()
-            schemas[sid] = Schema(sid, r.string(), r.string(), r.blob())
+            self.schemas[sid] = Schema(sid, r.string(), r.string(), r.blob())
         elif op == OP_CHANNEL:
             cid = r.u16()
-            channels[cid] = Channel(cid, r.u16(), r.string(), r.string(), r.str_map())
+            self.channels[cid] = Channel(cid, r.u16(), r.string(), r.string(), r.str_map())
         elif op == OP_MESSAGE:
-            if len(body) < _MSG.size:
-                raise _Corrupt("message record shorter than its header")
-            cid, _seq, log_ns, _pub = _MSG.unpack_from(body, 0)
-            ch = channels.get(cid)
-            if ch is None:
-                res.orphans += 1
-                return
-            schema = schemas.get(ch.schema_id, Schema(0, "", "", b""))
-            on_message(ch, schema, log_ns, bytes(body[_MSG.size:]))
-            res.messages += 1
-            res.counts[ch.topic] = res.counts.get(ch.topic, 0) + 1
-            if res.first_ns is None or log_ns < res.first_ns:
-                res.first_ns = log_ns
-            if res.last_ns is None or log_ns > res.last_ns:
-                res.last_ns = log_ns
+            self.message(body)
         elif op == OP_CHUNK and in_chunk:
             raise _Corrupt("chunk nested in a chunk")
 
-    def records(view: memoryview, base: int, in_chunk: bool):
-        """Yield (offset, op, body) of the complete records of ``view``; raise _Corrupt
-        (with the offset in .args[1]) at the first bad one."""
-        pos = 0
-        n = len(view)
-        while pos < n:
-            if pos + 9 > n:
-                raise _Corrupt("file ends inside a record header", base + pos)
-            op = view[pos]
-            (length,) = _U64.unpack_from(view, pos + 1)
-            if op == 0 or (0x10 < op < 0x80):
-                raise _Corrupt(f"invalid record opcode 0x{op:02x}", base + pos)
-            end = pos + 9 + length
-            if end > n:
-                raise _Corrupt(f"{OP_NAMES.get(op, 'record')} record truncated "
-                               f"({n - pos - 9} of {length} bytes)", base + pos)
-            yield base + pos, op, view[pos + 9:end]
-            pos = end
+    def message(self, body: memoryview) -> None:
+        res = self.res
+        if len(body) < _MSG.size:
+            raise _Corrupt("message record shorter than its header")
+        cid, _seq, log_ns, _pub = _MSG.unpack_from(body, 0)
+        ch = self.channels.get(cid)
+        if ch is None:
+            res.orphans += 1
+            return
+        schema = self.schemas.get(ch.schema_id, Schema(0, "", "", b""))
+        self.on_message(ch, schema, log_ns, bytes(body[_MSG.size:]))
+        res.messages += 1
+        res.counts[ch.topic] = res.counts.get(ch.topic, 0) + 1
+        if res.first_ns is None or log_ns < res.first_ns:
+            res.first_ns = log_ns
+        if res.last_ns is None or log_ns > res.last_ns:
+            res.last_ns = log_ns
 
-    pos = 8
-    try:
-        for offset, op, body in records(buf[8:], 8, False):
-            pos = offset
-            if op in (OP_DATA_END, OP_FOOTER):
-                res.complete = True
-                res.stop_offset = offset
-                return res
-            if op == OP_CHUNK:
-                r = _Reader(body)
-                try:
-                    _start, _end, usize, crc = _CHUNK.unpack(r.take(_CHUNK.size))
-                    compression = r.string()
-                    inner = _decompress(r.take(r.u64()), compression, usize)
-                    if len(inner) != usize:
-                        raise _Corrupt(f"chunk holds {len(inner)} bytes, its header says {usize}")
-                    if crc and zlib.crc32(inner) != crc:
-                        raise _Corrupt("chunk fails its CRC")
-                    # a chunk is taken whole: parse it before passing any of it on
-                    pending = [(iop, ibody) for _o, iop, ibody in
-                               records(memoryview(inner), 0, True)]
-                except _Corrupt as exc:
-                    raise _Corrupt(f"chunk at byte {offset} is damaged: {exc.args[0]}",
-                                   offset) from None
-                for iop, ibody in pending:
-                    handle(iop, ibody, True)
-            else:
-                try:
-                    handle(op, body, False)
-                except _Corrupt as exc:
-                    raise _Corrupt(f"{OP_NAMES.get(op, 'record')} record at byte {offset}: "
-                                   f"{exc.args[0]}", offset) from None
-            pos = offset + 9 + len(body)
-    except _Corrupt as exc:
-        res.reason = exc.args[0]
-        res.stop_offset = exc.args[1] if len(exc.args) > 1 else pos
+    def run(self) -> ScanResult:
+        res = self.res
+        if self.data[:8] != MAGIC:
+            raise _Corrupt("does not start with the MCAP magic")
+        pos = 8
+        try:
+            for offset, op, body in _records(memoryview(self.data)[8:], 8):
+                pos = offset
+                if op in (OP_DATA_END, OP_FOOTER):
+                    res.complete = True
+                    res.stop_offset = offset
+                    return res
+                if op == OP_CHUNK:
+                    for iop, ibody in _chunk_records(offset, body):
+                        self.handle(iop, ibody, True)
+                else:
+                    try:
+                        self.handle(op, body, False)
+                    except _Corrupt as exc:
+                        raise _Corrupt(f"{OP_NAMES.get(op, 'record')} record at byte "
+                                       f"{offset}: {exc.args[0]}", offset) from None
+                pos = offset + 9 + len(body)
+        except _Corrupt as exc:
+            res.reason = exc.args[0]
+            res.stop_offset = exc.args[1] if len(exc.args) > 1 else pos
+            return res
+        res.reason = "file ends without its summary (the writer did not close it)"
+        res.stop_offset = len(self.data)
         return res
-    res.reason = "file ends without its summary (the writer did not close it)"
-    res.stop_offset = len(data)
-    return res
+
+
+def scan_mcap(data: bytes, on_message: Sink) -> ScanResult:
+    """Scan an MCAP file's bytes from the start; call ``on_message(channel, schema, log_ns,
+    raw)`` for every complete message, in file order, until the first unreadable record."""
+    return _Scan(data, on_message).run()
 
 
 # ------------------------------------------------------------------------------------------
@@ -303,8 +328,6 @@ def _old_metadata(bag: Path) -> Dict[str, Any]:
     if not meta.exists():
         return {}
     try:
-        import yaml
-
         doc = yaml.safe_load(meta.read_text(encoding="utf-8")) or {}
         return dict(doc.get("rosbag2_bagfile_information") or {})
     except Exception:
@@ -314,8 +337,6 @@ def _old_metadata(bag: Path) -> Dict[str, Any]:
 def _readable(bag: Path) -> Optional[str]:
     """None if rosbags opens the bag as it is, else why not."""
     try:
-        from rosbags.rosbag2 import Reader
-
         with Reader(bag):
             return None
     except Exception as exc:
@@ -336,16 +357,12 @@ def _exchange(a: Path, b: Path) -> bool:
     if rc == 0:
         return True
     err = ctypes.get_errno()
-    import errno
-
     if err in (errno.EINVAL, errno.ENOSYS, errno.EPERM, errno.ENOTSUP):
         return False
     raise OSError(err, os.strerror(err), str(a))
 
 
-def _qos_of(channel: Channel):
-    from rosbags.rosbag2.metadata import parse_qos
-
+def _qos_of(channel: Channel) -> List[Any]:
     text = channel.metadata.get("offered_qos_profiles", "")
     try:
         return parse_qos(text) if text else []
@@ -357,22 +374,12 @@ class _Rewriter:
     """Writes recovered messages into a fresh bag with rosbags' writer."""
 
     def __init__(self, out: Path):
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
         self.out = out
         self.writer = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
         self.writer.open()
         self.conns: Dict[int, Any] = {}
         self.by_key: Dict[Tuple[str, str], Any] = {}
         self.description: Optional[Dict[str, Any]] = None
-        self._store = None
-
-    def _typestore(self):
-        if self._store is None:
-            from rosbags.typesys import Stores, get_typestore
-
-            self._store = get_typestore(Stores.ROS2_JAZZY)
-        return self._store
 
     def _connection(self, ch: Channel, schema: Schema):
         conn = self.conns.get(ch.id)
@@ -385,7 +392,7 @@ class _Rewriter:
         conn = self.by_key.get(key)
         if conn is None:
             qos = _qos_of(ch)
-            store = self._typestore()
+            store = typestore()
             if msgtype in store.types:
                 conn = self.writer.add_connection(ch.topic, msgtype, typestore=store,
                                                   serialization_format=ch.encoding or "cdr",
@@ -403,7 +410,7 @@ class _Rewriter:
     def __call__(self, ch: Channel, schema: Schema, log_ns: int, raw: bytes) -> None:
         self.writer.write(self._connection(ch, schema), log_ns, raw)
         if ch.topic == DESCRIPTION_TOPIC:
-            desc = _string_payload(raw)
+            desc = string_json(raw)
             if isinstance(desc, dict):
                 self.description = desc
 
@@ -413,29 +420,16 @@ class _Rewriter:
         self.writer.close()
 
     def abort(self) -> None:
-        import shutil
-
+        """Give up: the staging bag is removed (closed first, so no file stays open)."""
         try:
-            self.writer.storage.abort() if self.writer.storage else None
-        except Exception:
+            self.writer.close()
+        except Exception:        # a writer that failed mid-way: its files go anyway
             pass
         shutil.rmtree(self.out, ignore_errors=True)
 
 
-def _string_payload(raw: bytes) -> Any:
-    """JSON payload of a serialized std_msgs/String (None if it is not one)."""
-    try:
-        e = "<" if raw[1] == 1 else ">"
-        (n,) = struct.unpack_from(e + "I", raw, 4)
-        return json.loads(raw[8:8 + n - 1].decode("utf-8"))
-    except Exception:
-        return None
-
-
 def _rename_storage(out: Path, name: str) -> None:
     """Give the recovered bag's .mcap the original's file name (metadata.yaml updated)."""
-    import yaml
-
     src = out / f"{out.name}.mcap"
     if src.name == name:
         return

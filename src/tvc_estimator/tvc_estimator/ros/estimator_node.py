@@ -36,7 +36,7 @@ import signal
 import struct
 import sys
 import time
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 NODE_NAME = "tvc_estimator"
 #: Reader history depth (as the recorder's): how far this node may fall behind.
@@ -82,94 +82,6 @@ class StartupError(Exception):
 
 class RunFailed(Exception):
     """No usable run; one line (exit 1)."""
-
-
-# ------------------------------------------------------------------------------------------
-# Received messages -> Recording, the way read_bag does it
-# ------------------------------------------------------------------------------------------
-
-
-def recording_from_messages(messages: Iterable[Tuple[str, int, bytes]],
-                            path: str = "ros", mapping: Optional[Mapping[str, Tuple[str, str]]]
-                            = None, description: Optional[Mapping[str, Any]] = None):
-    """A :class:`bag_io.Recording` from ``(topic, log_ns, raw CDR)`` messages, in the order
-    received: what ``bag_io.read_bag`` returns for a bag holding those messages (same
-    decoder, same field extraction, sorted by stamp, one sample per stamp, the first kept;
-    ``/tvc/description`` messages set the description, ``/tvc/controller_state`` gives
-    ``controller_mode``, ``dff_enabled``, ``controller_fault``). ``description``: the
-    metadata's, overridden by description messages as in a bag."""
-    import numpy as np
-
-    from tvc_common import contract
-    from tvc_estimator.recording import bag as bag_io
-    from tvc_common.errors import BagReadError
-
-    mapping = dict(contract.DEFAULT_MAPPING if mapping is None else mapping)
-    ts = bag_io._typestore()
-    rec = bag_io.Recording(path=str(path))
-    rec.description = dict(description or {})
-    by_topic: Dict[str, List[Tuple[str, Any]]] = {}
-    for sig, (topic, fpath) in mapping.items():
-        by_topic.setdefault(topic, []).append((sig, bag_io._compile_path(fpath)))
-    wanted = set(by_topic) | set(contract.EVENT_TOPICS)
-    msgtypes = {t: s.msgtype for t, s in contract.TOPICS.items()}
-    stamps: Dict[str, List[int]] = {s: [] for s in mapping}
-    values: Dict[str, List[float]] = {s: [] for s in mapping}
-    state_t: List[int] = []
-    state_vals: List[Dict[str, Any]] = []
-    for topic, log_ns, raw in messages:
-        if topic not in wanted or topic not in msgtypes:
-            continue
-        msgtype = msgtypes[topic]
-        try:
-            msg = ts.deserialize_cdr(raw, msgtype)
-        except Exception as exc:
-            raise BagReadError(path, f"cannot decode a {msgtype} message on {topic} at "
-                                     f"t={log_ns * 1e-9:.9g} s ({exc})") from None
-        if topic in contract.EVENT_TOPICS:
-            payload = bag_io._json_or_text(getattr(msg, "data", ""))
-            rec.events.setdefault(topic, []).append((log_ns * 1e-9, payload))
-            if topic == contract.DESCRIPTION_TOPIC and isinstance(payload, dict):
-                rec.description = payload
-            elif topic == "/tvc/controller_state" and isinstance(payload, dict):
-                state_t.append(log_ns)
-                state_vals.append(payload)
-        if topic in by_topic:
-            header = getattr(msg, "header", None)
-            ns = (header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
-                  if header is not None else log_ns)
-            for sig, compiled in by_topic[topic]:
-                try:
-                    v = bag_io._extract(msg, compiled)
-                except (AttributeError, TypeError, ValueError) as exc:
-                    raise BagReadError(path, f"signal {sig}: field {mapping[sig][1]!r} not in "
-                                             f"{msgtype} ({exc})") from None
-                if not math.isnan(v):
-                    stamps[sig].append(ns)
-                    values[sig].append(v)
-    for sig in mapping:
-        if not stamps[sig]:
-            continue
-        s = np.asarray(stamps[sig], dtype=np.int64)
-        v = np.asarray(values[sig], dtype=float)
-        order = np.argsort(s, kind="stable")
-        s, v = s[order], v[order]
-        s, first = np.unique(s, return_index=True)
-        v = v[first]
-        rec.stamps_ns[sig] = s
-        rec.signals[sig] = (s * 1e-9, v)
-    if state_t:
-        s = np.asarray(state_t, dtype=np.int64)
-        for name in ("controller_mode", "dff_enabled", "controller_fault"):
-            rec.stamps_ns[name] = s
-        tt = s * 1e-9
-        rec.signals["controller_mode"] = (tt, np.array([str(p.get("mode", ""))
-                                                        for p in state_vals], dtype=object))
-        rec.signals["dff_enabled"] = (tt, np.array([bool(p.get("dff_enabled", False))
-                                                    for p in state_vals]))
-        rec.signals["controller_fault"] = (tt, np.array([str(p.get("fault", ""))
-                                                         for p in state_vals], dtype=object))
-    return rec
 
 
 # ------------------------------------------------------------------------------------------
@@ -295,7 +207,7 @@ def _make_node():
             self.params_file = str(p["params_file"] or "")
             self.model = load_model(self.params_file)
             _check_writable(self.output or "out/estimator/result.json")
-            self.messages: List[Tuple[str, int, bytes]] = []
+            self.messages: List[Tuple[str, str, int, bytes]] = []
             self.description: Optional[Dict[str, Any]] = None
             self.first_ns: Optional[int] = None
             self.last_ns: Optional[int] = None
@@ -314,6 +226,7 @@ def _make_node():
 
         def _callback(self, topic: str, spec):
             store = self.messages.append
+            msgtype = spec.msgtype
             duration_ns = int(round(self.duration * 1e9))
             per_sample = spec.qos == "lockstep"
             monotonic = time.monotonic
@@ -338,7 +251,7 @@ def _make_node():
                 self.samples += 1
                 if self.last_ns is None or ns > self.last_ns:
                     self.last_ns = ns
-                store((topic, ns, raw))
+                store((topic, msgtype, ns, raw))
 
             def on_plain(raw: bytes) -> None:
                 if self.ended:
@@ -351,7 +264,7 @@ def _make_node():
                             self.ended = "new run"       # the next run's description
                             return
                         self.description = desc
-                store((topic, self._clock_ns, raw))
+                store((topic, msgtype, self._clock_ns, raw))
 
             return on_sample if (spec.stamped or topic == "/clock") and per_sample \
                 else on_plain
@@ -383,6 +296,7 @@ def _make_node():
             source = f"ROS topics (node {self.get_fully_qualified_name()}, domain " \
                      f"{os.environ.get('ROS_DOMAIN_ID', '0')})"
             from tvc_common.errors import BagError
+            from tvc_estimator.recording.bag import recording_from_messages
 
             try:
                 rec = recording_from_messages(self.messages, path=source)
