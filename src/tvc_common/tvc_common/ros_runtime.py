@@ -1,6 +1,7 @@
 """What every node of the suite needs from rclpy, in one place: the topic contract as rclpy
 objects (message classes by type name, the contract's QoS profiles as ``QoSProfile``), the
-executor, the stop flag that lets a node flush before it exits, and the one-line error.
+executor and how to spin it until a node's run is done, the stop flag that lets a node flush
+before it exits, and the one-line error.
 
 Imports rclpy: nodes only. The pure cores never import this module.
 """
@@ -11,6 +12,7 @@ import importlib
 import signal
 from typing import Any, Optional
 
+import rclpy
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from tvc_common.contract import QOS_PROFILES
@@ -63,3 +65,19 @@ def one_line(exc: BaseException) -> str:
     """The first line of an exception's message, whitespace folded (for a node's log)."""
     text = str(exc).strip().splitlines()
     return " ".join(text[0].split()) if text else type(exc).__name__
+
+
+#: Wall seconds of one :func:`spin_until_done` slice.
+SPIN_SLICE = 1.0
+
+
+def spin_until_done(executor: Any, future: Any, context: Optional[Any] = None) -> None:
+    """Run ``executor``'s callbacks until ``future`` is done (a node's end of run); a context
+    shut down meanwhile raises ``ExternalShutdownException``, as any spin does.
+
+    The EventsExecutor of rclpy 7.1 (Jazzy) never returns from ``spin_until_future_complete``
+    without a timeout, even once the future is done (and it spins a core meanwhile), so it is
+    given slices of :data:`SPIN_SLICE` s; a done future returns at once either way.
+    """
+    while not future.done() and rclpy.ok(context=context):
+        executor.spin_until_future_complete(future, timeout_sec=SPIN_SLICE)
