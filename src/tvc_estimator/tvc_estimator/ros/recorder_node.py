@@ -10,57 +10,76 @@ Log time of a message = its ``header.stamp`` (``/clock``: its clock), i.e. sim t
 messages without a header (profile, requests, controller state) get the latest ``/clock``
 received. Parameters:
 
-``output``       bag directory to create (default ``bags/tvc_<wall time>``); must not exist.
+``output``       bag directory to create (default ``bags/tvc_<wall time>``, under
+                 :data:`~tvc_estimator.recording.bag.BAGS_DIR` of the current directory);
+                 must not exist.
 ``duration``     stop once ``/clock`` has reached this sim time and nothing arrived for
                  ``idle_timeout`` wall seconds (0: record until shut down).
 ``idle_timeout`` wall seconds of silence after ``duration`` before closing (default 0.5).
 ``description``  JSON object describing the run, stored as ``/tvc/description`` and in the
                  bag's metadata (a ``/tvc/description`` message received is stored too).
 
+``output`` and ``description`` are read-only once the node runs (they name the open bag);
+``duration`` and ``idle_timeout`` may be changed with ``ros2 param set`` (checked first).
+
 On SIGINT/SIGTERM it first takes every message already received (drain), then closes the
 bag (index and metadata.yaml written), so a run stopped right after the plant exits is
 complete. Recorder statistics go to the metadata's ``custom_data`` (``tvc_recorder``):
 messages per topic, repeated stamps (re-sent samples), and samples missing per topic (gaps in
 the stamps, one sample per period expected; logged as a warning, never silent).
+
+The node's phases are methods, as a lifecycle node's would be: :meth:`RecorderNode.configure`
+(parameters, open the bag), :meth:`~RecorderNode.activate` (subscriptions, the watch timer),
+:meth:`~RecorderNode.deactivate`, :meth:`~RecorderNode.close` (statistics, close the bag).
 """
 
 from __future__ import annotations
 
 import json
-import signal
-import struct
+import os
 import sys
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from tvc_common.contract import TOPICS
-from tvc_common.cdr import stamp_ns
-from tvc_estimator.recording.bag import BagWriter
+from tvc_common.cdr import stamp_ns, string_json
+from tvc_common.contract import DESCRIPTION_TOPIC, TOPICS
 from tvc_common.errors import BagError
-from tvc_common.ros_runtime import contract_qos, message_class
+from tvc_common.ros_runtime import (StopFlag, contract_qos, make_executor, message_class,
+                                    one_line, spin_until_done)
+from tvc_estimator.recording.bag import BAGS_DIR, BagWriter
 
 NODE_NAME = "tvc_recorder"
 #: Reader history depth: how far the recorder may fall behind without losing a sample.
 READER_DEPTH = 100000
+#: Wall s between two looks at the stop flag and the end-of-run condition.
+WATCH_PERIOD = 0.05
+#: Drain: wall s without a message that end it, and at most this long in all.
+DRAIN_QUIET = 0.2
+DRAIN_LIMIT = 30.0
+_NO_PERIOD = 1 << 62                  # no /clock step seen yet
 
+#: name -> (default, description, read-only while running)
 PARAMETERS = {
-    "output": ("", "bag directory to create (default bags/tvc_<wall time>)"),
-    "duration": (0.0, "sim s after which to stop, once idle (0: until shut down)"),
-    "idle_timeout": (0.5, "wall s without messages, after duration, before closing"),
-    "description": ("", "JSON object describing the run (stored in the bag)"),
+    "output": ("", "bag directory to create (default bags/tvc_<wall time>)", True),
+    "duration": (0.0, "sim s after which to stop, once idle (0: until shut down)", False),
+    "idle_timeout": (0.5, "wall s without messages, after duration, before closing", False),
+    "description": ("", "JSON object describing the run (stored in the bag)", True),
 }
 
 
-def _message_class(msgtype: str):
-    return message_class(msgtype)
+class StartupError(Exception):
+    """The recorder cannot start; one line."""
 
 
 def _reader_qos(profile: str) -> QoSProfile:
@@ -68,76 +87,146 @@ def _reader_qos(profile: str) -> QoSProfile:
                         else None)
 
 
-class StartupError(Exception):
-    """The recorder cannot start; one line."""
+def check_timing(values: Mapping[str, Any]) -> None:
+    """``duration`` and ``idle_timeout`` usable; StartupError (one line) otherwise."""
+    if float(values["duration"]) < 0 or float(values["idle_timeout"]) <= 0:
+        raise StartupError("duration must be >= 0 and idle_timeout > 0 (s)")
+
+
+def parse_description(text: str) -> Dict[str, Any]:
+    """The ``description`` parameter as a dict ({} if empty); StartupError otherwise."""
+    if not text:
+        return {}
+    try:
+        description = json.loads(text)
+    except ValueError as exc:
+        raise StartupError(f"description is not valid JSON ({exc})") from None
+    if not isinstance(description, dict):
+        raise StartupError("description must be a JSON object")
+    return description
+
+
+def default_output() -> str:
+    """``bags/tvc_<wall time>``, relative to the current directory."""
+    return os.path.join(BAGS_DIR, time.strftime("tvc_%Y%m%d_%H%M%S"))
 
 
 class RecorderNode(Node):
-    def __init__(self, **kwargs: Any) -> None:
+    """The recorder; ``stop`` (a :class:`StopFlag`) asks it to drain and finish.
+
+    :attr:`finished` is done once the recording is over (stop asked, or the duration
+    reached and idle) and every message received was taken: then :meth:`close`.
+    """
+
+    def __init__(self, stop: Optional[StopFlag] = None, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        for name, (default, desc) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(name=name,
-                                                                      description=desc))
-        output = str(self.get_parameter("output").value or "")
-        if not output:
-            output = time.strftime("bags/tvc_%Y%m%d_%H%M%S")
-        self.duration = float(self.get_parameter("duration").value)
-        self.idle_timeout = float(self.get_parameter("idle_timeout").value)
-        if self.duration < 0 or self.idle_timeout <= 0:
-            raise StartupError("duration must be >= 0 and idle_timeout > 0 (s)")
-        text = str(self.get_parameter("description").value or "")
-        description: Dict[str, Any] = {}
-        if text:
-            try:
-                description = json.loads(text)
-            except ValueError as exc:
-                raise StartupError(f"description is not valid JSON ({exc})") from None
-            if not isinstance(description, dict):
-                raise StartupError("description must be a JSON object")
+        for name, (default, desc, read_only) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(
+                name=name, description=desc, read_only=read_only))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._stop = stop
+        self.finished = Future()
+        self.bag: Optional[BagWriter] = None
+        self.output = ""
+        self._subs: List[Any] = []
+        self._timer: Any = None
+        self._reset_statistics()
+
+    # ------------------------------------------------------------------ parameters
+    def _values(self) -> Dict[str, Any]:
+        return {name: self.get_parameter(name).value for name in PARAMETERS}
+
+    def _on_set_parameters(self, params: List[Parameter]) -> SetParametersResult:
+        values = self._values()
+        values.update({p.name: p.value for p in params})
+        try:
+            check_timing(values)
+        except StartupError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.duration = float(values["duration"])
+        self.idle_timeout = float(values["idle_timeout"])
+        self._duration_ns = int(round(self.duration * 1e9))
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------------ phases
+    def configure(self) -> None:
+        """Check the parameters and open the bag; StartupError (one line) otherwise."""
+        values = self._values()
+        check_timing(values)
+        self.duration = float(values["duration"])
+        self.idle_timeout = float(values["idle_timeout"])
+        self._duration_ns = int(round(self.duration * 1e9))
+        description = parse_description(str(values["description"] or ""))
+        output = str(values["output"] or "") or default_output()
         try:
             self.bag = BagWriter(output, description)
         except BagError as exc:
             raise StartupError(str(exc)) from None
         self.output = output
         if description:
-            self.bag.write_json("/tvc/description", description, 0)
+            self.bag.write_json(DESCRIPTION_TOPIC, description, 0)
+
+    def activate(self) -> None:
+        """Subscribe to every topic of the contract and start watching for the end."""
+        self._last_rx = time.monotonic()
+        for topic, spec in TOPICS.items():
+            self._subs.append(self.create_subscription(
+                message_class(spec.msgtype), topic, self._callback(topic, spec.stamped),
+                _reader_qos(spec.qos), raw=True))
+        self._timer = self.create_timer(WATCH_PERIOD, self._watch,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(f"recording {len(TOPICS)} topics to {self.output}")
+
+    def deactivate(self) -> None:
+        """Stop receiving (what was received is in the bag)."""
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+
+    def close(self) -> None:
+        """Statistics into the metadata, close the bag (idempotent); BagError if it fails."""
+        if self.bag is None or not self.bag.is_open:
+            return
+        missing = self.missing()
+        self.bag.set_info(counts=dict(self.bag.counts), repeated_stamps=dict(self.repeated),
+                          missing_samples=missing, last_clock_ns=self._clock_ns,
+                          period_ns=self._period_ns if self._period_ns < _NO_PERIOD else None)
+        self.bag.close()
+        if missing:
+            self.get_logger().warning(f"samples missing from the bag: {missing}")
+        self.get_logger().info(f"bag closed: {self.output} ({self.received} messages)")
+
+    # ------------------------------------------------------------------ receiving
+    def _reset_statistics(self) -> None:
         self._clock_ns = 0
-        self._period_ns = 1 << 62          # smallest /clock step seen: the sample period
+        self._period_ns = _NO_PERIOD       # smallest /clock step seen: the sample period
         self._last_stamp: Dict[str, int] = {}
         self._first_stamp: Dict[str, int] = {}
         self._unique: Dict[str, int] = {}
         self.repeated: Dict[str, int] = {}
         self.received = 0
         self._last_rx = time.monotonic()
-        self._duration_ns = int(round(self.duration * 1e9))
-        self.done = False
-        self._subs = []
-        for topic, spec in TOPICS.items():
-            self._subs.append(self.create_subscription(
-                _message_class(spec.msgtype), topic, self._callback(topic, spec.stamped),
-                _reader_qos(spec.qos), raw=True))
-        self.get_logger().info(f"recording {len(TOPICS)} topics to {output}")
+        self._drain_since: Optional[float] = None
+        self._drain_count = 0
+        self._drain_change = 0.0
 
-    def _callback(self, topic: str, stamped: bool):
-        """The raw callback for ``topic``: stamp, bookkeeping, one fast bag write."""
+    def _callback(self, topic: str, stamped: bool) -> Callable[[bytes], None]:
+        """The raw callback for ``topic``: stamp, bookkeeping, one bag write (the hot path:
+        everything it needs is bound once here)."""
+        assert self.bag is not None
         conn = self.bag.connection(topic)
         write = self.bag.write_to
         last = self._last_stamp
-        repeated = self.repeated
-        unpack = struct.Struct("<iI").unpack_from
-        monotonic = time.monotonic
-
-        def stamp(raw: bytes) -> int:
-            if raw[1] == 1:
-                sec, nsec = unpack(raw, 4)
-                return sec * 1_000_000_000 + nsec
-            return stamp_ns(raw)
-
         first = self._first_stamp
         unique = self._unique
+        repeated = self.repeated
+        monotonic = time.monotonic
 
         def on_stamped(raw: bytes) -> None:
-            ns = stamp(raw)
+            ns = stamp_ns(raw)
             self.received += 1
             self._last_rx = monotonic()
             if ns <= last.get(topic, -1):
@@ -150,7 +239,7 @@ class RecorderNode(Node):
             write(conn, raw, ns)
 
         def on_clock(raw: bytes) -> None:
-            ns = stamp(raw)
+            ns = stamp_ns(raw)
             step = ns - self._clock_ns
             if 0 < step < self._period_ns:
                 self._period_ns = step
@@ -160,28 +249,38 @@ class RecorderNode(Node):
         def on_plain(raw: bytes) -> None:
             self.received += 1
             self._last_rx = monotonic()
-            if topic == "/tvc/description":
-                try:
-                    desc = json.loads(_string_data(raw))
-                    if isinstance(desc, dict):
-                        self.bag.set_description(desc)
-                except ValueError:
-                    pass
+            if topic == DESCRIPTION_TOPIC:
+                desc = string_json(raw)
+                if isinstance(desc, dict):
+                    self.bag.set_description(desc)
             write(conn, raw, self._clock_ns)
 
         if topic == "/clock":
             return on_clock
         return on_stamped if stamped else on_plain
 
-    def poll(self) -> None:
-        if self._duration_ns and self._clock_ns >= self._duration_ns and \
-                time.monotonic() - self._last_rx > self.idle_timeout:
-            self.done = True
+    def _watch(self) -> None:
+        """Timer: the end of the recording (stop asked, or duration reached and idle), then
+        the drain (every message already received taken) until :attr:`finished`."""
+        now = time.monotonic()
+        if self._drain_since is None:
+            stop = self._stop is not None and self._stop.stop
+            done = self._duration_ns and self._clock_ns >= self._duration_ns and \
+                now - self._last_rx > self.idle_timeout
+            if stop or done:
+                self._drain_since = self._drain_change = now
+                self._drain_count = self.received
+            return
+        if self.received != self._drain_count:
+            self._drain_count, self._drain_change = self.received, now
+        elif now - self._drain_change > DRAIN_QUIET or now - self._drain_since > DRAIN_LIMIT:
+            if not self.finished.done():
+                self.finished.set_result(True)
 
     def missing(self) -> Dict[str, int]:
         """Per stamped topic, samples missing between its first and last stamp (a sample
         every period, the smallest /clock step). Lockstep: must be all zero."""
-        if self._period_ns >= 1 << 62:
+        if self._period_ns >= _NO_PERIOD:
             return {}
         out = {}
         for topic, n in self._unique.items():
@@ -190,96 +289,44 @@ class RecorderNode(Node):
                 out[topic] = int(expected - n)
         return out
 
-    def close(self) -> None:
-        missing = self.missing()
-        self.bag.set_info(counts=dict(self.bag.counts), repeated_stamps=dict(self.repeated),
-                          missing_samples=missing, last_clock_ns=self._clock_ns,
-                          period_ns=self._period_ns if self._period_ns < 1 << 62 else None)
-        self.bag.close()
-        if missing:
-            self.get_logger().warning(f"samples missing from the bag: {missing}")
-        self.get_logger().info(f"bag closed: {self.output} ({self.received} messages)")
-
-
-def _string_data(raw: bytes) -> str:
-    """std_msgs/String payload of a serialized message."""
-    e = "<" if raw[1] == 1 else ">"
-    (n,) = struct.unpack_from(e + "I", raw, 4)
-    return raw[8:8 + n - 1].decode("utf-8", "replace")
-
-
-def make_executor():
-    try:
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
-    except Exception:  # pragma: no cover
-        from rclpy.executors import SingleThreadedExecutor
-        return SingleThreadedExecutor()
-
-
-class StopFlag:
-    def __init__(self) -> None:
-        self.stop = False
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handler)
-
-    def _handler(self, signum, frame) -> None:
-        if self.stop:
-            raise KeyboardInterrupt
-        self.stop = True
-
-
-def drain(executor, node: RecorderNode, quiet: float = 0.2, limit: float = 30.0) -> None:
-    """Take every message already received: spin until ``quiet`` wall s pass without one."""
-    t_end = time.monotonic() + limit
-    last_count, last_change = node.received, time.monotonic()
-    while time.monotonic() < t_end:
-        executor.spin_once(timeout_sec=0.02)
-        if node.received != last_count:
-            last_count, last_change = node.received, time.monotonic()
-        elif time.monotonic() - last_change > quiet:
-            return
-
 
 def main(args: Optional[List[str]] = None) -> int:
+    """Record until stopped (SIGINT/SIGTERM) or the duration is reached; exit 0, 1 if the
+    bag cannot be written, 2 for a bad configuration."""
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:
-        line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        print(f"[ERROR] [{NODE_NAME}]: cannot start: {line}", file=sys.stderr)
+        print(f"[ERROR] [{NODE_NAME}]: cannot start: {one_line(exc)}", file=sys.stderr)
         return 2
-    flag = StopFlag()
+    log = rclpy.logging.get_logger(NODE_NAME)
+    stop = StopFlag()
     node = None
     code = 0
     try:
-        try:
-            node = RecorderNode()
-        except StartupError as exc:
-            rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {exc}")
-            return 2
+        node = RecorderNode(stop)
+        node.configure()
+        node.activate()
         executor = make_executor()
         executor.add_node(node)
-        never = Future()          # spin in C++ for up to 50 ms at a time (cheaper per message)
-        while not flag.stop and not node.done and rclpy.ok():
-            executor.spin_until_future_complete(never, timeout_sec=0.05)
-            node.poll()
-        if rclpy.ok():
-            drain(executor, node)
+        spin_until_done(executor, node.finished)
+    except (StartupError, ParameterException) as exc:
+        log.error(f"invalid configuration: {one_line(exc)}")
+        code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
     except BagError as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(str(exc))
+        log.error(str(exc))
         code = 1
     finally:
         if node is not None:
+            node.deactivate()
             try:
                 node.close()
             except BagError as exc:
-                rclpy.logging.get_logger(NODE_NAME).error(str(exc))
+                log.error(str(exc))
                 code = 1
             node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        rclpy.try_shutdown()
     return code
 
 
