@@ -117,7 +117,8 @@ def _role(role: str, n: int, raw: bool) -> int:
 
 # --------------------------------------------------------------------------- runs
 def pingpong(n: int, raw: bool, work: str) -> float:
-    from tvc_estimator.ros.runner import ProcessGroup, allocate_domain_id, isolated_env
+    from tvc_estimator.ros.domain import allocate_domain_id, isolated_env
+    from tvc_estimator.ros.processes import ProcessGroup
 
     with allocate_domain_id() as lease:
         env = isolated_env(lease.domain_id, os.path.join(work, "ros_log"))
@@ -157,7 +158,7 @@ def main() -> int:
 
     import tempfile
 
-    from tvc_estimator.ros.runner import stale_install_files
+    from tvc_estimator.ros.processes import stale_install_files
     stale = stale_install_files()
     if stale:
         print(f"warning: install/ is older than src/ ({len(stale)} files, e.g. {stale[0]}): "

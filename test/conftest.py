@@ -16,7 +16,10 @@ from typing import Any, Dict
 import pytest
 
 from tvc_common.errors import RunError
-from tvc_estimator.ros import runner as ros_runner
+from tvc_estimator.ros.domain import allocate_domain_id, isolated_env
+from tvc_estimator.ros.processes import (ProcessGroup, resolve_executable,
+                                         stale_install_files, workspace_env)
+from tvc_estimator.ros.runner import NODES
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,13 +38,13 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def ros_workspace() -> Dict[str, str]:
     """The environment with the built workspace; fails if it is not built or out of date."""
-    env = ros_runner.workspace_env()
+    env = workspace_env()
     try:
-        for package, executable in ros_runner.NODES.values():
-            ros_runner.resolve_executable(package, executable, env)
+        for package, executable in NODES.values():
+            resolve_executable(package, executable, env)
     except RunError as exc:
         pytest.fail(f"ROS workspace not built: {exc}", pytrace=False)
-    stale = ros_runner.stale_install_files()
+    stale = stale_install_files()
     if stale:
         pytest.fail(f"install/ is out of date with src/ ({len(stale)} files, e.g. "
                     f"{os.path.relpath(stale[0], ROOT)}): run colcon build", pytrace=False)
@@ -54,7 +57,7 @@ class RosEnv:
 
     domain_id: int
     env: Dict[str, str]
-    group: ros_runner.ProcessGroup
+    group: ProcessGroup
     tmp: Path
 
     def node_context(self):
@@ -105,9 +108,9 @@ def ros_env(tmp_path, monkeypatch, ros_workspace):
     teardown, and the Fast DDS shared memory they left behind is removed; nothing else is
     touched.
     """
-    lease = ros_runner.allocate_domain_id()
-    env = ros_runner.isolated_env(lease.domain_id, tmp_path / "ros_log", base=ros_workspace)
-    group = ros_runner.ProcessGroup(env, tmp_path / "logs")
+    lease = allocate_domain_id()
+    env = isolated_env(lease.domain_id, tmp_path / "ros_log", base=ros_workspace)
+    group = ProcessGroup(env, tmp_path / "logs")
     # an rclpy node in the test process joins the same isolated domain
     monkeypatch.setenv("ROS_DOMAIN_ID", str(lease.domain_id))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

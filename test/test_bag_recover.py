@@ -19,16 +19,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
+from rosgraph_msgs.msg import Clock
 
+from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.errors import BagReadError
+from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, load_params_file
 from tvc_controller.parameters import ControllerParameters
 from tvc_controller.profiles import Profile
-from tvc_common.contract import DEFAULT_MAPPING
-from tvc_estimator.recording.bag import read_bag, write_bag
-from tvc_estimator.recording.recover import scan_mcap
 from tvc_estimator.model.closed_loop import simulate
-from tvc_common.errors import BagReadError
-from tvc_estimator.ros.runner import LockstepRun, repo_root, workspace_env
-from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, load_params_file
+from tvc_estimator.recording.bag import read_bag, typestore, write_bag
+from tvc_estimator.recording.recover import scan_mcap
+from tvc_estimator.ros.processes import repo_root, workspace_env
+from tvc_estimator.ros.runner import LockstepRun
 from tvc_plant_sim.parameters import PlantParameters
 
 from conftest import PARAMS_FILE
@@ -44,7 +48,7 @@ PROFILE = {"kind": "sine", "mode": "position", "offset": 0.00254, "amplitude": 0
 @pytest.fixture
 def up_to_date(ros_workspace):
     """The executables must run what is in src/: conftest's ros_workspace fails otherwise
-    (ros_runner.stale_install_files checks every installed module of the three packages)."""
+    (processes.stale_install_files checks every installed module of the packages)."""
 
 
 def _cli(*args, timeout=60):
@@ -151,8 +155,6 @@ def test_cut_bags_recover_up_to_the_last_complete_chunk(tmp_path, up_to_date):
 def test_zstd_chunks_and_a_damaged_tail(tmp_path, up_to_date):
     """Compressed chunks (rosbags' 'storage' compression) are decompressed; garbage after the
     last complete chunk (zeros, as a crashed filesystem may leave) stops the scan there."""
-    from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
-
     full = _samples()
     write_bag(tmp_path / "plain", full, {"experiment": "x"})
     with Reader(tmp_path / "plain") as reader:
@@ -161,9 +163,7 @@ def test_zstd_chunks_and_a_damaged_tail(tmp_path, up_to_date):
     writer = Writer(tmp_path / "z", version=9, storage_plugin=StoragePlugin.MCAP)
     writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
     writer.open()
-    from rosbags.typesys import Stores, get_typestore
-
-    store = get_typestore(Stores.ROS2_JAZZY)
+    store = typestore()
     out = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=store,
                                        offered_qos_profiles=c.ext.offered_qos_profiles)
            for c in conns}
@@ -227,9 +227,6 @@ def test_killed_recorder_bag_is_recovered(ros_env, up_to_date):
     """Plant + controller + recorder in the test's domain; after ~1 s of sim time SIGKILL
     the recorder (its process group only), stop the others; recover; the recovered samples
     are the in-process closed loop's from t = 0 on, and read_bag reports incomplete."""
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from rosgraph_msgs.msg import Clock
-
     bag = ros_env.tmp / "bag"
     run = LockstepRun(PARAMS_FILE, 4.0, profile=PROFILE, bag=bag, group=ros_env.group,
                       work_dir=ros_env.tmp / "run", timeout=50)

@@ -15,14 +15,20 @@ import json
 
 import numpy as np
 import pytest
+from rclpy.parameter import Parameter
+from rosbags.rosbag2 import Reader
 
 from tvc_common import contract
 from tvc_estimator.experiments import protocols
-from tvc_estimator.recording.bag import read_bag, recording_from_messages, write_bag
 from tvc_estimator.experiments.campaign import Run, analyse_run
 from tvc_estimator.experiments.result import to_jsonable
+from tvc_estimator.recording.bag import read_bag, recording_from_messages, write_bag
 from tvc_estimator.recording.reader import load_recording, trace_from_recording
-from tvc_estimator.ros.runner import LockstepRun, resolve_executable
+from tvc_estimator.ros.estimator_node import EstimatorNode
+from tvc_estimator.ros.recorder_node import RecorderNode
+from tvc_estimator.ros.replay_node import ReplayNode
+from tvc_estimator.ros.processes import resolve_executable
+from tvc_estimator.ros.runner import LockstepRun
 from tvc_common.params_file import (CONTROLLER_SECTION, PLANT_SECTION, load_params_file,
                                     write_params_file)
 from tvc_plant_sim.parameters import PlantParameters
@@ -36,7 +42,7 @@ PERIOD = 2.5e-4
 @pytest.fixture
 def up_to_date(ros_workspace):
     """The executables must run what is in src/: conftest's ros_workspace fails otherwise
-    (ros_runner.stale_install_files checks every installed module of the three packages)."""
+    (processes.stale_install_files checks every installed module of the packages)."""
 
 
 def _model() -> PlantParameters:
@@ -107,8 +113,6 @@ def test_recording_from_messages_equals_read_bag(tmp_path):
     desc = {"experiment": "spring_braced", "profile": {"kind": "hold"}, "x": 0.1}
     bag = tmp_path / "bag"
     write_bag(bag, samples, desc)
-    from rosbags.rosbag2 import Reader
-
     with Reader(bag) as reader:
         msgs = [(c.topic, c.msgtype, ts, bytes(raw)) for c, ts, raw in reader.messages()]
     # a re-sent sample (duplicate) must be kept once, as read_bag does
@@ -187,6 +191,36 @@ def test_paced_replay_and_duration_limit(ros_env, up_to_date):
     assert result["t_last"] == pytest.approx(0.3, abs=1e-12)
     assert result["wall_s"] >= 0.95 * 0.3 / 0.5, result["wall_s"]
     assert result["results"]["spring_braced"] == to_jsonable(direct)
+
+
+# ------------------------------------------------------------------------------------------
+# Parameters changed at run time are checked as at start; the bag's and output's are fixed
+# ------------------------------------------------------------------------------------------
+
+
+def test_parameters_set_at_run_time_are_checked(ros_env):
+    cases = [  # node, parameter, refused value and why, accepted value and where it shows
+        (RecorderNode, "idle_timeout", 0.0, "idle_timeout > 0", 1.5, "idle_timeout"),
+        (RecorderNode, "duration", -1.0, "duration must be >= 0", 2.0, "duration"),
+        (EstimatorNode, "start_timeout", -1.0, "start_timeout must be >= 0", 4.0,
+         "start_timeout"),
+        (EstimatorNode, "experiment", "nope", "not one of", "spring_braced", "experiment"),
+        (ReplayNode, "ack_timeout", 0.0, "ack_timeout > 0", 7.0, "ack_timeout"),
+    ]
+    with ros_env.node_context() as ctx:
+        for cls, name, bad, why, good, attribute in cases:
+            node = cls(context=ctx.context)
+            try:
+                refused = node.set_parameters([Parameter(name, value=bad)])[0]
+                assert not refused.successful and why in refused.reason, (name, refused)
+                assert node.get_parameter(name).value != bad
+                accepted = node.set_parameters([Parameter(name, value=good)])[0]
+                assert accepted.successful, (name, accepted.reason)
+                assert getattr(node, attribute) == good
+                fixed = {RecorderNode: "output", EstimatorNode: "output", ReplayNode: "bag"}[cls]
+                assert not node.set_parameters([Parameter(fixed, value="x")])[0].successful
+            finally:
+                node.destroy_node()
 
 
 # ------------------------------------------------------------------------------------------

@@ -12,15 +12,18 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
 from typing import Callable, Dict, List, Mapping, Optional, Sequence
 
-from tvc_controller.parameters import ControllerParameters
-from tvc_common.trace import HammerBlow, Trace
-from tvc_estimator.experiments.protocols import Protocol
 from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
+from tvc_common.trace import HammerBlow, Trace
+from tvc_controller.parameters import ControllerParameters
+from tvc_estimator.experiments.protocols import Protocol
+from tvc_estimator.recording.reader import load_recording
+from tvc_estimator.ros.runner import run_lockstep
 from tvc_plant_sim.parameters import PlantParameters
 
 
@@ -36,13 +39,8 @@ def run_over_ros(plant: PlantParameters, ctrl: ControllerParameters, profile: Op
                  description: Optional[Mapping] = None, composed: bool = False,
                  timeout: Optional[float] = None) -> Trace:
     """One lockstep run recorded to ``bag``; returns the recording as a :class:`Trace`."""
-    from tvc_estimator.recording.reader import load_recording
-    from tvc_estimator.ros.runner import run_lockstep
-
     os.makedirs(os.path.dirname(os.path.abspath(bag)) or ".", exist_ok=True)
     if os.path.exists(bag):
-        import shutil
-
         shutil.rmtree(bag)
     with tempfile.TemporaryDirectory(prefix="tvc_live_") as tmp:
         params = _params_file(tmp, plant, ctrl)
