@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 
 import numpy as np
 import pytest
@@ -221,6 +222,24 @@ def test_parameters_set_at_run_time_are_checked(ros_env):
                 assert not node.set_parameters([Parameter(fixed, value="x")])[0].successful
             finally:
                 node.destroy_node()
+
+
+def test_recorder_writes_under_bags_of_the_current_directory_by_default(ros_env, up_to_date):
+    """No ``output``: the bag is ``bags/tvc_<wall time>`` under the recorder's current
+    directory; stopped by SIGINT, it is closed (metadata written) and exits 0."""
+    work = ros_env.tmp / "cwd"
+    work.mkdir()
+    exe = resolve_executable(PKG, "recorder", ros_env.env)
+    ros_env.group.start_command("recorder", ["env", "-C", str(work), exe])
+    deadline = time.monotonic() + 30
+    while not list(work.glob("bags/tvc_*")) and time.monotonic() < deadline:
+        assert ros_env.group.running("recorder"), ros_env.group.stderr("recorder")
+        time.sleep(0.05)
+    assert ros_env.group.stop("recorder") == 0, ros_env.group.stderr("recorder")
+    bags = list(work.glob("bags/tvc_*"))
+    assert len(bags) == 1 and (bags[0] / "metadata.yaml").exists(), bags
+    counts = read_bag(bags[0]).info["counts"]
+    assert set(counts) == set(contract.TOPICS) and sum(counts.values()) == 0, counts
 
 
 # ------------------------------------------------------------------------------------------
