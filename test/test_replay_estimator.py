@@ -2,8 +2,8 @@
 separate process) into the estimator node (another process) give the same numbers.
 
 The bag is recorded live first (plant + controller + recorder processes, lockstep) with the
-braced-spring protocol shortened to 0.5 s. Direct path: ``estimate.analyse_run(Run(bag,
-recordings.load_recording(bag)), model)``. ROS path: ``estimator_node`` started, then
+braced-spring protocol shortened to 0.5 s. Direct path: ``campaign.analyse_run(Run(bag,
+reader.load_recording(bag)), model)``. ROS path: ``estimator_node`` started, then
 ``replay BAG``; its JSON results must equal the direct ones exactly (JSON keeps floats to
 the bit), every estimate, interval, flag and detail.
 """

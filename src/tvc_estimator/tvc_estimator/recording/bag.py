@@ -25,7 +25,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Set, Tuple, Union
 
 import numpy as np
 from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
@@ -433,7 +433,7 @@ def _json_or_text(text: str) -> Any:
         return text
 
 
-def wanted_topics(mapping: Mapping[str, Tuple[str, str]]) -> set:
+def wanted_topics(mapping: Mapping[str, Tuple[str, str]]) -> Set[str]:
     """The topics :func:`recording_from_messages` reads for ``mapping``: the mapped signals'
     and the event topics."""
     return {topic for topic, _ in mapping.values()} | set(EVENT_TOPICS)
