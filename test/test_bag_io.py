@@ -1,20 +1,21 @@
-"""bag_io: write arrays as a bag in the topic contract, read them back (pure, no rclpy)."""
+"""recording.bag: write arrays as a bag in the topic contract, read them back (pure, no
+rclpy)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 
 import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader
-from rosbags.typesys import Stores, get_typestore
 
 from tvc_common.cdr import stamp_ns
-from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.contract import DEFAULT_MAPPING, TOPICS
 from tvc_common.errors import BagError, BagReadError, BagWriteError
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
 from tvc_estimator.model.closed_loop import simulate
-from tvc_estimator.recording.bag import BagWriter, read_bag, write_bag
+from tvc_estimator.recording.bag import BagWriter, read_bag, typestore, write_bag
 from tvc_plant_sim.parameters import PlantParameters
 
 PERIOD = 2.5e-4
@@ -88,7 +89,7 @@ def test_a_closed_loop_trace_round_trips(tmp_path):
 def test_stream_writer_raw_messages_resent_samples_kept_once(tmp_path):
     """What the recorder does: raw CDR in, log time = header stamp; a re-sent sample (same
     stamp) is read back once."""
-    ts = get_typestore(Stores.ROS2_JAZZY)
+    ts = typestore()
     V3S = ts.types["geometry_msgs/msg/Vector3Stamped"]
     Header = ts.types["std_msgs/msg/Header"]
     Time = ts.types["builtin_interfaces/msg/Time"]
@@ -152,20 +153,33 @@ def test_errors_name_the_bag(tmp_path):
     assert str(trunc) in str(err.value)
 
 
-def test_fast_write_path_writes_the_same_bytes_as_rosbags(tmp_path):
-    """BagWriter's fast path (the recorder's) against rosbags' own Writer.write."""
-    write_bag(tmp_path / "src", _samples(3000))          # > 1 MiB: several chunks
+def test_topic_table_matches_the_docs():
+    """docs/topics.md lists every topic of the contract's TOPICS with its type."""
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "topics.md").read_text()
+    for topic, spec in TOPICS.items():
+        assert f"`{topic}`" in doc, topic
+        assert spec.msgtype.replace("/msg/", "/") in doc, spec.msgtype
+
+
+def test_stream_writer_keeps_every_raw_message_over_several_chunks(tmp_path):
+    """BagWriter (the recorder's writer) on more than 1 MiB of messages (several MCAP
+    chunks): every message back, bytes, log time and order, and the counts in the metadata
+    and in BagWriter.counts."""
+    write_bag(tmp_path / "src", _samples(3000))
     with Reader(tmp_path / "src") as reader:
         msgs = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
-    outputs = []
-    for fast in (True, False):
-        path = tmp_path / f"fast_{int(fast)}"        # same length: same metadata
-        with BagWriter(path, description={"x": 1}, fast=fast) as bag:
-            assert bag._fast is fast
-            for topic, ts, raw in msgs:
-                bag.write(topic, raw, ts)
-        outputs.append(((path / path.name).with_suffix(".mcap").read_bytes().replace(
-                            path.name.encode(), b"X"),
-                        (path / "metadata.yaml").read_text().replace(path.name, "X")))
-    assert outputs[0] == outputs[1]
-    assert len(outputs[0][0]) > 2**20
+    with BagWriter(tmp_path / "copy", description={"x": 1}) as bag:
+        for topic, ts, raw in msgs:
+            bag.write(topic, raw, ts)
+        counts = dict(bag.counts)
+    assert (tmp_path / "copy" / "copy.mcap").stat().st_size > 2**20
+    with Reader(tmp_path / "copy") as reader:
+        back = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
+        per_topic = {t: info.msgcount for t, info in reader.topics.items()}
+    assert back == msgs
+    expected = {}
+    for topic, _, _ in msgs:
+        expected[topic] = expected.get(topic, 0) + 1
+    assert counts == per_topic == expected
+    with pytest.raises(BagWriteError, match="closed"):
+        bag.write("/clock", msgs[0][2])

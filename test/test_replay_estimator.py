@@ -2,8 +2,8 @@
 separate process) into the estimator node (another process) give the same numbers.
 
 The bag is recorded live first (plant + controller + recorder processes, lockstep) with the
-braced-spring protocol shortened to 0.5 s. Direct path: ``estimate.analyse_run(Run(bag,
-recordings.load_recording(bag)), model)``. ROS path: ``estimator_node`` started, then
+braced-spring protocol shortened to 0.5 s. Direct path: ``campaign.analyse_run(Run(bag,
+reader.load_recording(bag)), model)``. ROS path: ``estimator_node`` started, then
 ``replay BAG``; its JSON results must equal the direct ones exactly (JSON keeps floats to
 the bit), every estimate, interval, flag and detail.
 """
@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 
 import numpy as np
 import pytest
+from rclpy.parameter import Parameter
 from rosbags.rosbag2 import Reader
 
 from tvc_common import contract
@@ -27,10 +29,13 @@ from tvc_common.params_file import (
 from tvc_estimator.experiments import protocols
 from tvc_estimator.experiments.campaign import Run, analyse_run
 from tvc_estimator.experiments.result import to_jsonable
-from tvc_estimator.recording.bag import read_bag, write_bag
+from tvc_estimator.recording.bag import read_bag, recording_from_messages, write_bag
 from tvc_estimator.recording.reader import load_recording, trace_from_recording
-from tvc_estimator.ros.estimator_node import recording_from_messages
-from tvc_estimator.ros.runner import LockstepRun, resolve_executable
+from tvc_estimator.ros.estimator_node import EstimatorNode
+from tvc_estimator.ros.processes import resolve_executable
+from tvc_estimator.ros.recorder_node import RecorderNode
+from tvc_estimator.ros.replay_node import ReplayNode
+from tvc_estimator.ros.runner import LockstepRun
 from tvc_plant_sim.parameters import PlantParameters
 
 from conftest import PARAMS_FILE
@@ -42,7 +47,7 @@ PERIOD = 2.5e-4
 @pytest.fixture
 def up_to_date(ros_workspace):
     """The executables must run what is in src/: conftest's ros_workspace fails otherwise
-    (ros_runner.stale_install_files checks every installed module of the three packages)."""
+    (processes.stale_install_files checks every installed module of the packages)."""
 
 
 def _model() -> PlantParameters:
@@ -114,7 +119,7 @@ def test_recording_from_messages_equals_read_bag(tmp_path):
     bag = tmp_path / "bag"
     write_bag(bag, samples, desc)
     with Reader(bag) as reader:
-        msgs = [(c.topic, ts, bytes(raw)) for c, ts, raw in reader.messages()]
+        msgs = [(c.topic, c.msgtype, ts, bytes(raw)) for c, ts, raw in reader.messages()]
     # a re-sent sample (duplicate) must be kept once, as read_bag does
     msgs.insert(50, next(m for m in msgs if m[0] == "/tvc/resolver"))
     direct = read_bag(bag)
@@ -195,6 +200,54 @@ def test_paced_replay_and_duration_limit(ros_env, up_to_date):
     assert result["t_last"] == pytest.approx(0.3, abs=1e-12)
     assert result["wall_s"] >= 0.95 * 0.3 / 0.5, result["wall_s"]
     assert result["results"]["spring_braced"] == to_jsonable(direct)
+
+
+# ------------------------------------------------------------------------------------------
+# Parameters changed at run time are checked as at start; the bag's and output's are fixed
+# ------------------------------------------------------------------------------------------
+
+
+def test_parameters_set_at_run_time_are_checked(ros_env):
+    cases = [  # node, parameter, refused value and why, accepted value and where it shows
+        (RecorderNode, "idle_timeout", 0.0, "idle_timeout > 0", 1.5, "idle_timeout"),
+        (RecorderNode, "duration", -1.0, "duration must be >= 0", 2.0, "duration"),
+        (EstimatorNode, "start_timeout", -1.0, "start_timeout must be >= 0", 4.0,
+         "start_timeout"),
+        (EstimatorNode, "experiment", "nope", "not one of", "spring_braced", "experiment"),
+        (ReplayNode, "ack_timeout", 0.0, "ack_timeout > 0", 7.0, "ack_timeout"),
+    ]
+    with ros_env.node_context() as ctx:
+        for cls, name, bad, why, good, attribute in cases:
+            node = cls(context=ctx.context)
+            try:
+                refused = node.set_parameters([Parameter(name, value=bad)])[0]
+                assert not refused.successful and why in refused.reason, (name, refused)
+                assert node.get_parameter(name).value != bad
+                accepted = node.set_parameters([Parameter(name, value=good)])[0]
+                assert accepted.successful, (name, accepted.reason)
+                assert getattr(node, attribute) == good
+                fixed = {RecorderNode: "output", EstimatorNode: "output", ReplayNode: "bag"}[cls]
+                assert not node.set_parameters([Parameter(fixed, value="x")])[0].successful
+            finally:
+                node.destroy_node()
+
+
+def test_recorder_writes_under_bags_of_the_current_directory_by_default(ros_env, up_to_date):
+    """No ``output``: the bag is ``bags/tvc_<wall time>`` under the recorder's current
+    directory; stopped by SIGINT, it is closed (metadata written) and exits 0."""
+    work = ros_env.tmp / "cwd"
+    work.mkdir()
+    exe = resolve_executable(PKG, "recorder", ros_env.env)
+    ros_env.group.start_command("recorder", ["env", "-C", str(work), exe])
+    deadline = time.monotonic() + 30
+    while not list(work.glob("bags/tvc_*")) and time.monotonic() < deadline:
+        assert ros_env.group.running("recorder"), ros_env.group.stderr("recorder")
+        time.sleep(0.05)
+    assert ros_env.group.stop("recorder") == 0, ros_env.group.stderr("recorder")
+    bags = list(work.glob("bags/tvc_*"))
+    assert len(bags) == 1 and (bags[0] / "metadata.yaml").exists(), bags
+    counts = read_bag(bags[0]).info["counts"]
+    assert set(counts) == set(contract.TOPICS) and sum(counts.values()) == 0, counts
 
 
 # ------------------------------------------------------------------------------------------
