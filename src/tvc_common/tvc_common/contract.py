@@ -13,7 +13,8 @@ from typing import Dict, Tuple
 
 __all__ = [
     "TopicSpec", "TOPICS", "QOS_PROFILES", "DEFAULT_MAPPING", "SIGNAL_TOPICS", "SIGNAL_UNITS",
-    "EVENT_TOPICS", "DESCRIPTION_TOPIC", "DESCRIPTION_KEY", "RECORDER_KEY",
+    "EVENT_TOPICS", "DESCRIPTION_TOPIC", "CLOCK_TOPIC", "PROFILE_TOPIC", "CONTROLLER_STATE_TOPIC",
+    "HAMMER_REQUEST_TOPIC", "RIG_CONFIG_TOPIC", "DESCRIPTION_KEY", "RECORDER_KEY",
 ]
 
 
@@ -24,7 +25,8 @@ class TopicSpec:
     ``qos`` names a profile: ``lockstep`` (reliable, transient-local, keep last 10000: the
     per-step samples), ``latched`` (reliable, transient-local, keep last 1: profile and run
     description), ``state`` (reliable, transient-local, keep last 100: controller state on
-    change), ``event`` (reliable, volatile, keep last 100: requests).
+    change), ``event`` (reliable, volatile, keep last 100: requests). ``QOS_PROFILES`` also
+    names the readers' profile that differs from the writers': ``node_reader``.
     """
 
     topic: str
@@ -63,6 +65,9 @@ QOS_PROFILES: Dict[str, Tuple[bool, bool, int]] = {
     "latched": (True, True, 1),
     "state": (True, True, 100),
     "event": (True, False, 100),
+    # the plant's voltage reader and the controller's sensor readers: volatile, so a
+    # restarted node is never fed old samples from the writers' history
+    "node_reader": (True, False, 1000),
 }
 
 #: signal -> (topic, field path) for the topic contract. A path is dotted attribute names,
@@ -91,7 +96,13 @@ SIGNAL_UNITS: Dict[str, str] = {
 EVENT_TOPICS = ("/tvc/controller_state", "/tvc/profile", "/tvc/hammer_request",
                 "/tvc/rig_config", "/tvc/description")
 
+#: The topics that carry no signal, by role (the signals' topics: ``SIGNAL_TOPICS``).
 DESCRIPTION_TOPIC = "/tvc/description"
+CLOCK_TOPIC = "/clock"
+PROFILE_TOPIC = "/tvc/profile"
+CONTROLLER_STATE_TOPIC = "/tvc/controller_state"
+HAMMER_REQUEST_TOPIC = "/tvc/hammer_request"
+RIG_CONFIG_TOPIC = "/tvc/rig_config"
 #: metadata.yaml custom_data keys
 DESCRIPTION_KEY = "tvc_description"
 RECORDER_KEY = "tvc_recorder"

@@ -42,6 +42,11 @@ class InvalidParameter(ValueError):
     """A parameter value that cannot be simulated or used; the message is one line naming it."""
 
 
+class StartupError(Exception):
+    """A node cannot start with the configuration it was given; the message is the one line
+    it logs before it exits 2."""
+
+
 class UnusableInput(ValueError):
     """A recording or model an analysis cannot use; the message is one line."""
 
