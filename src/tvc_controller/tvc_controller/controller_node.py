@@ -34,14 +34,19 @@ controller (it re-enters its mode from rest when samples resume).
 
 Parameters: every field of :class:`~tvc_controller.parameters.ControllerParameters`; the gains
 have no default, so a missing gain stops the node with one line (exit 2). Run-time changes are
-validated the same way and take effect at the next sample with the controller reset.
+validated the same way and take effect at the next sample with the controller reset. A
+parameter the node does not have is refused the same way. ``use_sim_time`` is true unless given.
+
+Life cycle: :meth:`ControllerNode.configure` (parameters, controller core, profile),
+:meth:`~ControllerNode.activate` (publishers, subscriptions, the watchdog timer),
+:meth:`~ControllerNode.deactivate`, :meth:`~ControllerNode.cleanup`; the constructor configures
+and activates. SIGINT/SIGTERM: the node waits until its answers are acknowledged and exits 0.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import signal
 import struct
 import sys
 import time
@@ -51,20 +56,24 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterException)
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
-
-from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
+from tvc_common.cdr import decode_first_vector, decode_joint_state, encode_vector3_stamped
+from tvc_common.config import config_file
+from tvc_common.contract import CONTROLLER_STATE_TOPIC, PROFILE_TOPIC, SIGNAL_TOPICS, TOPICS
+from tvc_common.errors import StartupError
+from tvc_common.ros_runtime import (StopFlag, contract_qos, declare_with_descriptor,
+                                    given_parameters, make_executor, message_class, one_line,
+                                    spin_until_done, unknown_parameters)
 from tvc_controller.controller import Controller, ControllerInputs, ControllerOutput, Mode, \
     Setpoint
 from tvc_controller.parameters import (BOOLEAN_PARAMETERS, PARAMETER_CHOICES, PARAMETER_RANGES,
@@ -73,19 +82,13 @@ from tvc_controller.profiles import InvalidProfile, Profile
 
 NODE_NAME = "tvc_controller"
 
-# QoS: docs/topics.md
-LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                        reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
-STATE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# The contract's topics this node uses (tvc_common.contract, docs/topics.md).
+RESOLVER, MOTOR_CURRENT, LOAD_CELL, STRING_POT, MOTOR_VOLTAGE, POSITION_COMMAND, \
+    CURRENT_COMMAND = (SIGNAL_TOPICS[s][0] for s in (
+        "actuator_position", "motor_current", "load_force", "pendulum_position",
+        "motor_voltage", "position_command", "current_command"))
+#: Wall s between two looks at the watchdog and a stop request.
+POLL_PERIOD = 0.05
 
 _FIELDS = {f.name: f for f in fields(ControllerParameters)}
 #: Fields without a default: the gains, which must come from a parameters file.
@@ -97,9 +100,13 @@ NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
     "real_time": (False, "real-time mode: samples may be skipped, wall watchdog active", True),
     "profile": ("", "command profile as JSON (same as /tvc/profile); empty: none", False),
     "wait_for_profile": (False, "answer no sample before a profile is set", False),
+    # the plant's sim time (/clock); rclpy's own parameter, with this node's default
+    "use_sim_time": (True, "take the node's time from /clock (the plant's sim time)", False),
 }
 HOLD = Setpoint(mode=Mode.POSITION, position=0.0)
 _CACHE = 16             # answered stamps kept for re-sending
+#: sample key -> the topic it comes from (for the log)
+_SAMPLE_TOPICS = {"x1": RESOLVER, "I": MOTOR_CURRENT, "Ft": LOAD_CELL, "x2": STRING_POT}
 
 
 def _descriptor(name: str) -> ParameterDescriptor:
@@ -113,94 +120,56 @@ def _descriptor(name: str) -> ParameterDescriptor:
         choices, desc = PARAMETER_CHOICES[name]
         return ParameterDescriptor(name=name, description=f"{desc}: {' | '.join(choices)}",
                                    additional_constraints=f"one of {', '.join(choices)}")
+    if name in NODE_PARAMETERS:
+        _, desc, read_only = NODE_PARAMETERS[name]
+        return ParameterDescriptor(name=name, description=desc, read_only=read_only)
     return ParameterDescriptor(name=name, description=BOOLEAN_PARAMETERS.get(name, name))
 
 
-def cli_parameter_overrides(node: Node) -> Dict[str, Any]:
-    """Parameters given to this node on the command line / params file (name -> value)."""
-    overrides = getattr(node, "_parameter_overrides", {}) or {}
-    return {name: p.value for name, p in overrides.items()}
+def _declarations() -> List[Tuple[str, Any, ParameterDescriptor]]:
+    """(name, default, descriptor): the controller's fields (the gains without a default:
+    they come from the parameters file), then the node's own."""
+    out = [(n, None if n in _REQUIRED else f.default, _descriptor(n)) for n, f in _FIELDS.items()]
+    out += [(n, default, _descriptor(n)) for n, (default, _, _) in NODE_PARAMETERS.items()]
+    return out
 
 
-# ------------------------------------------------------------------------------------------
-# CDR (XCDR1) decoders for the sensor messages, encoder for Vector3Stamped
-# ------------------------------------------------------------------------------------------
-
-def _header(raw: bytes) -> Tuple[str, int, int]:
-    """(endianness prefix, stamp ns, body offset after the header)."""
-    e = "<" if raw[1] == 1 else ">"
-    sec, nsec, n = struct.unpack_from(e + "iII", raw, 4)
-    return e, sec * 1_000_000_000 + nsec, 12 + n
+def _example_params_file() -> str:
+    try:
+        return config_file("tvc_plant_sim", "paper.yaml")
+    except InvalidParameter:
+        return "tvc_plant_sim's config/paper.yaml"
 
 
-def decode_joint_state(raw: bytes, joint: str) -> Tuple[int, float, float]:
-    """(stamp ns, position, velocity) of ``joint`` in a serialized sensor_msgs/JointState
-    (the only joint if the names do not say; NaN where absent)."""
-    e, stamp, off = _header(raw)
-    off += (-off) % 4
-    (count,) = struct.unpack_from(e + "I", raw, 4 + off)
-    off += 4
-    names = []
-    for _ in range(count):
-        off += (-off) % 4
-        (n,) = struct.unpack_from(e + "I", raw, 4 + off)
-        names.append(raw[4 + off + 4: 4 + off + 3 + n].decode("utf-8", "replace"))
-        off += 4 + n
-    if joint in names:
-        idx = names.index(joint)
-    elif len(names) <= 1:
-        idx = 0
-    else:
-        return stamp, math.nan, math.nan
-    out = []
-    for _ in range(2):                  # position, velocity
-        off += (-off) % 4
-        (n,) = struct.unpack_from(e + "I", raw, 4 + off)
-        off += 4
-        if n:
-            off += (-off) % 8
-        value = struct.unpack_from(e + "d", raw, 4 + off + 8 * idx)[0] if idx < n else math.nan
-        out.append(value)
-        off += 8 * n
-    return stamp, out[0], out[1]
-
-
-def decode_first_vector(raw: bytes) -> Tuple[int, float, float, float]:
-    """(stamp ns, x, y, z) of the first Vector3 after the header: Vector3Stamped.vector,
-    WrenchStamped.wrench.force."""
-    e, stamp, off = _header(raw)
-    off += (-off) % 8
-    x, y, z = struct.unpack_from(e + "3d", raw, 4 + off)
-    return stamp, x, y, z
-
-
-_V3 = struct.Struct("<4siII4x3d")
-
-
-def encode_vector3_stamped(stamp_ns: int, x: float, y: float = 0.0, z: float = 0.0) -> bytes:
-    """Serialized geometry_msgs/Vector3Stamped with an empty frame_id."""
-    sec, nsec = divmod(stamp_ns, 1_000_000_000)
-    return _V3.pack(b"\x00\x01\x00\x00", sec, nsec, 1, x, y, z)
-
-
-# ------------------------------------------------------------------------------------------
-# The node
-# ------------------------------------------------------------------------------------------
-
-
-class StartupError(Exception):
-    """The node cannot start; the message is the one line to log."""
+def _steady() -> Clock:
+    # the node's own clock is the plant's sim time: its timers run on the wall clock
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 class ControllerNode(Node):
     """The controller; see the module docstring."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(NODE_NAME, **kwargs)
-        if "use_sim_time" not in cli_parameter_overrides(self):
-            self.set_parameters([Parameter("use_sim_time", value=True)])
-        self._declare_parameters()
-        self._check_unknown_overrides()
+        # every override is declared, so the ones this node does not have can be refused
+        super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True,
+                         **kwargs)
+        self._declared = False
+        self._parameters_callback = None
+        self._outputs: List[Any] = []
+        self._inputs: List[Any] = []
+        self._poll_timer = None
+        self.configure()
+        self.activate()
+
+    # ------------------------------------------------------------------ life cycle
+    def configure(self) -> None:
+        """Parameters, the controller core and the profile (lifecycle: on_configure).
+
+        Raises :class:`~tvc_common.errors.StartupError` (one line) on a value it refuses.
+        """
+        if not self._declared:
+            self._declare_parameters()
+            self._declared = True
         self.params = self._read_params({n: self.get_parameter(n).value for n in _FIELDS})
         self.controller = Controller(self.params)
         self.period = float(self.params.period)
@@ -216,27 +185,74 @@ class ControllerNode(Node):
             except InvalidProfile as exc:
                 raise StartupError(str(exc)) from None
         self._pending_params: Optional[ControllerParameters] = None
+        self._reset_state()
+        self.answered = 0
+        self.resent = 0
+        self.stale = 0
+        self.finished = Future()          # done on a stop request (what main spins for)
+        self._stop_requested = False
+        self._parameters_callback = self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.get_logger().info(
+            f"period={self.period:g} s, feedback={self.params.position_feedback}, "
+            f"dff_enabled={self.params.dff_enabled}, profile="
+            f"{self.profile.spec.get('kind') if self.profile else 'none (hold 0)'}, "
+            f"mode={'real time' if self.real_time else 'lockstep'}")
 
-        self._pub_voltage = self.create_publisher(Vector3Stamped, "/tvc/motor_voltage",
-                                                  LOCKSTEP_QOS)
-        self._pub_position = self.create_publisher(Vector3Stamped, "/tvc/position_command",
-                                                   LOCKSTEP_QOS)
-        self._pub_current = self.create_publisher(Vector3Stamped, "/tvc/current_command",
-                                                  LOCKSTEP_QOS)
-        self._pub_state = self.create_publisher(String, "/tvc/controller_state", STATE_QOS)
-        self._publishers_all = [self._pub_voltage, self._pub_position, self._pub_current,
-                                self._pub_state]
-        self.create_subscription(JointState, "/tvc/resolver", self._on_resolver, SENSOR_QOS,
-                                 raw=True)
-        self.create_subscription(Vector3Stamped, "/tvc/motor_current", self._on_current,
-                                 SENSOR_QOS, raw=True)
-        self.create_subscription(WrenchStamped, "/tvc/load_cell", self._on_load_cell,
-                                 SENSOR_QOS, raw=True)
-        self.create_subscription(JointState, "/tvc/string_pot", self._on_string_pot,
-                                 SENSOR_QOS, raw=True)
-        self.create_subscription(String, "/tvc/profile", self._on_profile, LATCHED_QOS)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+    def activate(self) -> None:
+        """Publishers, subscriptions and the watchdog timer (lifecycle: on_activate)."""
+        def publisher(topic: str):
+            spec = TOPICS[topic]
+            return self.create_publisher(message_class(spec.msgtype), topic,
+                                         contract_qos(spec.qos))
 
+        def sensor(topic: str, callback):
+            return self.create_subscription(message_class(TOPICS[topic].msgtype), topic,
+                                            callback, contract_qos("node_reader"), raw=True)
+
+        self._pub_voltage = publisher(MOTOR_VOLTAGE)
+        self._pub_position = publisher(POSITION_COMMAND)
+        self._pub_current = publisher(CURRENT_COMMAND)
+        self._pub_state = publisher(CONTROLLER_STATE_TOPIC)
+        self._outputs = [self._pub_voltage, self._pub_position, self._pub_current,
+                         self._pub_state]
+        self._inputs = [
+            sensor(RESOLVER, self._on_resolver),
+            sensor(MOTOR_CURRENT, self._on_current),
+            sensor(LOAD_CELL, self._on_load_cell),
+            sensor(STRING_POT, self._on_string_pot),
+            self.create_subscription(String, PROFILE_TOPIC, self._on_profile,
+                                     contract_qos(TOPICS[PROFILE_TOPIC].qos)),
+        ]
+        # also what lets SIGINT/SIGTERM be seen while no sample arrives (StopFlag)
+        self._poll_timer = self.create_timer(POLL_PERIOD, self.poll, clock=_steady())
+
+    def deactivate(self) -> None:
+        """Stop answering (lifecycle: on_deactivate): the timer and the subscriptions go;
+        the publishers stay, so the answers sent can still be acknowledged (:meth:`flush`)."""
+        if self._poll_timer is not None:
+            self.destroy_timer(self._poll_timer)
+            self._poll_timer = None
+        for sub in self._inputs:
+            self.destroy_subscription(sub)
+        self._inputs = []
+
+    def cleanup(self) -> None:
+        """Drop the publishers and the controller core (lifecycle: on_cleanup)."""
+        for pub in self._outputs:
+            self.destroy_publisher(pub)
+        self._outputs = []
+        if self._parameters_callback is not None:
+            self.remove_on_set_parameters_callback(self._parameters_callback)
+            self._parameters_callback = None
+        self.controller = None
+        self._pending_params = None
+
+    def stop(self) -> None:
+        """End the spin at the next poll (SIGINT/SIGTERM). Only sets a flag, so it may be
+        called from a signal handler."""
+        self._stop_requested = True
+
+    def _reset_state(self) -> None:
         self._samples: Dict[int, Dict[str, float]] = {}
         self._answers: "OrderedDict[int, bytes]" = OrderedDict()
         self._last_answered: Optional[int] = None
@@ -245,26 +261,14 @@ class ControllerNode(Node):
         self._last_sample_wall = -math.inf
         self._watchdog_tripped = False
         self._waiting_logged = False
-        self.answered = 0
-        self.resent = 0
-        self.stale = 0
-        self.get_logger().info(
-            f"period={self.period:g} s, feedback={self.params.position_feedback}, "
-            f"dff_enabled={self.params.dff_enabled}, profile="
-            f"{self.profile.spec.get('kind') if self.profile else 'none (hold 0)'}, "
-            f"mode={'real time' if self.real_time else 'lockstep'}")
+        self._incomplete_logged = -math.inf
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
-        given = cli_parameter_overrides(self)
-        # the gains have no default: they come from the parameters file
-        todo = [(n, None if n in _REQUIRED else f.default, _descriptor(n))
-                for n, f in _FIELDS.items()]
-        todo += [(n, d, ParameterDescriptor(name=n, description=t, read_only=ro))
-                 for n, (d, t, ro) in NODE_PARAMETERS.items()]
-        for name, default, descriptor in todo:
+        given = given_parameters(self)
+        for name, default, descriptor in _declarations():
             try:
-                self.declare_parameter(name, default, descriptor)
+                declare_with_descriptor(self, name, default, descriptor)
             except InvalidParameterValueException:
                 if name in PARAMETER_RANGES:
                     lo, hi, unit, desc = PARAMETER_RANGES[name]
@@ -276,12 +280,7 @@ class ControllerNode(Node):
                                    f"{type(default).__name__})") from None
             except ParameterException as exc:
                 raise StartupError(" ".join(str(exc).split())) from None
-
-    def _check_unknown_overrides(self) -> None:
-        known = set(_FIELDS) | set(NODE_PARAMETERS) | {"use_sim_time",
-                                                        "start_type_description_service"}
-        unknown = sorted(n for n in cli_parameter_overrides(self) if n not in known
-                         and not n.startswith("qos_overrides."))
+        unknown = unknown_parameters(self, set(_FIELDS) | set(NODE_PARAMETERS))
         if unknown:
             raise StartupError(f"unknown parameter(s) {', '.join(unknown)} for {NODE_NAME} "
                                "(not fields of ControllerParameters nor node parameters)")
@@ -294,7 +293,7 @@ class ControllerNode(Node):
             raise StartupError(
                 f"missing controller gain(s) {', '.join(missing)}: give them with --ros-args "
                 "--params-file <file with a tvc_controller section>, e.g. "
-                "tvc_plant_sim/config/paper.yaml")
+                f"{_example_params_file()}")
         try:
             return ControllerParameters.from_mapping(mapping)
         except InvalidParameter as exc:
@@ -426,13 +425,11 @@ class ControllerNode(Node):
         """The plant re-sent a sample this node still cannot answer: say what is missing
         (e.g. DFF on with a rig that has no load cell), at most every 5 s."""
         now = time.monotonic()
-        if now - getattr(self, "_incomplete_logged", -math.inf) < 5.0:
+        if now - self._incomplete_logged < 5.0:
             return
         self._incomplete_logged = now
         s = self._samples.get(stamp, {})
-        topics = {"x1": "/tvc/resolver", "I": "/tvc/motor_current", "Ft": "/tvc/load_cell",
-                  "x2": "/tvc/string_pot"}
-        missing = [f"{k} ({t})" for k, t in topics.items() if k not in s]
+        missing = [f"{k} ({t})" for k, t in _SAMPLE_TOPICS.items() if k not in s]
         why = ("waiting for a profile (wait_for_profile)" if self.profile is None and
                self.get_parameter("wait_for_profile").value else
                f"still missing {', '.join(missing)}" if missing else "")
@@ -512,8 +509,13 @@ class ControllerNode(Node):
             self.get_logger().warning(f"t={t:.6f} s: {out.fault}")
 
     # ------------------------------------------------------------------ watchdog
+
+    # ------------------------------------------------------------------ watchdog, the end
     def poll(self) -> None:
-        """Real time: stop the motor when sensors stop for ``watchdog_timeout`` (wall)."""
+        """The poll timer: end the spin on a stop request; real time: stop the motor when
+        sensors stop for ``watchdog_timeout`` (wall)."""
+        if self._stop_requested and not self.finished.done():
+            self.finished.set_result(True)
         if not self.real_time or self._last_answered is None or self._watchdog_tripped:
             return
         if time.monotonic() - self._last_sample_wall > self.params.watchdog_timeout:
@@ -529,76 +531,47 @@ class ControllerNode(Node):
         """Wait until the published messages are acknowledged (or ``timeout`` wall s)."""
         deadline = time.monotonic() + timeout
         ok = True
-        for pub in self._publishers_all:
+        for pub in self._outputs:
             ok &= pub.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
         return ok
 
-
-# ------------------------------------------------------------------------------------------
-# main
-# ------------------------------------------------------------------------------------------
-
-
-def make_executor():
-    try:
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
-    except Exception:  # pragma: no cover
-        from rclpy.executors import SingleThreadedExecutor
-        return SingleThreadedExecutor()
-
-
-class StopFlag:
-    """SIGINT/SIGTERM set a flag (flush, then exit); a second one raises KeyboardInterrupt."""
-
-    def __init__(self) -> None:
-        self.stop = False
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handler)
-
-    def _handler(self, signum, frame) -> None:
-        if self.stop:
-            raise KeyboardInterrupt
-        self.stop = True
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return " ".join(text[0].split()) if text else type(exc).__name__
+    def end_run(self) -> None:
+        """After the spin: wait until the answers are acknowledged, log what was done."""
+        self.flush()
+        self.get_logger().info(f"stopping: {self.answered} samples answered, {self.resent} "
+                               f"answers re-sent, {self.stale} stale samples ignored")
 
 
 def main(args: Optional[List[str]] = None) -> int:
+    """``controller_node``: runs until SIGINT/SIGTERM, then 0; 2 on an invalid
+    configuration."""
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as exc:
-        print(f"[ERROR] [{NODE_NAME}]: cannot start: {_one_line(exc)}", file=sys.stderr)
+    except Exception as exc:  # bad --ros-args / params file
+        print(f"[ERROR] [{NODE_NAME}]: cannot start: {one_line(exc)}", file=sys.stderr)
         return 2
-    flag = StopFlag()
+    stop = StopFlag()
     node = None
-    code = 0
     try:
-        try:
-            node = ControllerNode()
-        except StartupError as exc:
-            rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {exc}")
-            return 2
+        node = ControllerNode()
+        stop.notify(node.stop)
         executor = make_executor()
         executor.add_node(node)
-        never = Future()          # callbacks run in C++ for up to 50 ms at a time
-        while not flag.stop and rclpy.ok():
-            executor.spin_until_future_complete(never, timeout_sec=0.05)
-            node.poll()
-        node.flush()
-        node.get_logger().info(f"stopping: {node.answered} samples answered, {node.resent} "
-                               f"answers re-sent, {node.stale} stale samples ignored")
+        spin_until_done(executor, node.finished)
+        node.deactivate()
+        node.end_run()
+        node.cleanup()
+        return 0
+    except StartupError as exc:
+        rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {exc}")
+        return 2
     except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0
+        return 0
     finally:
         if node is not None:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
-    return code
 
 
 if __name__ == "__main__":

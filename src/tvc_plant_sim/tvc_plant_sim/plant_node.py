@@ -35,29 +35,32 @@ queues (``actuation_delay``, ``sensor_delay``) restart empty.
 
 Parameters: every field of :class:`~tvc_plant_sim.parameters.PlantParameters` (defaults
 ``PlantParameters()``, the paper's rig; YAML ``null`` = +inf for ``voltage_limit`` and
-``hard_stop``), plus the node's own (``period``, ``duration``, ...; see ``NODE_PARAMETERS``).
-Invalid values are refused with one line at start (exit code 2, no traceback) and at run time
-(``set_parameters`` result).
+``hard_stop``), plus the node's own (``period``, ``duration``, ...; see
+:mod:`tvc_plant_sim.node_parameters`). Invalid values are refused with one line at start (exit
+code 2, no traceback), and at run time (``set_parameters`` result); so is a parameter the node
+does not have.
 
-The sensor messages are published as serialized CDR built with :mod:`struct` (same bytes as
+Life cycle: :meth:`PlantNode.configure` (parameters, simulator), :meth:`~PlantNode.activate`
+(publishers, subscriptions, timers), :meth:`~PlantNode.deactivate`, :meth:`~PlantNode.cleanup`;
+the constructor configures and activates. SIGINT/SIGTERM end the run: the node waits until
+what it published is acknowledged, writes ``stats_file`` and exits 0 (a second signal: 130).
+
+The sensor messages are published as serialized CDR (:mod:`tvc_common.cdr`: the same bytes as
 the typed messages, about 3x cheaper in Python); the voltage is decoded the same way.
 """
+
 
 from __future__ import annotations
 
 import json
 import math
-import os
-import signal
 import struct
 import sys
 import time
-from dataclasses import fields
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import rclpy
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
@@ -65,268 +68,66 @@ from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterVal
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
-
-from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from tvc_plant_sim.parameters import ATTACHMENTS, RIGS, PlantParameters
-from tvc_common.errors import InvalidParameter
+from tvc_common.cdr import (decode_first_vector, encode_clock, encode_resolver,
+                            encode_string_pot, encode_vector3_stamped, encode_wrench_force)
+from tvc_common.contract import (CLOCK_TOPIC, HAMMER_REQUEST_TOPIC, RIG_CONFIG_TOPIC,
+                                 SIGNAL_TOPICS, TOPICS)
+from tvc_common.errors import InvalidParameter, StartupError
+from tvc_common.output import write_json
+from tvc_common.ros_runtime import (StopFlag, contract_qos, declare_with_descriptor,
+                                    given_parameters, make_executor, message_class, one_line,
+                                    spin_until_done, unknown_parameters)
+from tvc_plant_sim.node_parameters import (NODE_PARAMETERS, PLANT_FIELDS, check_node_values,
+                                           declarations, out_of_range, plant_value)
+from tvc_plant_sim.parameters import PlantParameters
 from tvc_plant_sim.simulator import Measurement, PlantSimulator
 
 NODE_NAME = "tvc_plant_sim"
 
-# ------------------------------------------------------------------------------------------
-# QoS (docs/topics.md)
-# ------------------------------------------------------------------------------------------
-#: Per-step topics: reliable, keep last 10000, transient local (a late-matched recorder still
-#: gets the first samples; a reader that lost a sample in transport gets it re-sent from a
-#: history 2.5 s of sim time deep).
-LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-#: What this node reads per step (the voltage): volatile, so nothing stale is replayed.
-COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
-#: Requests (hammer, rig config).
-EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
-
-# ------------------------------------------------------------------------------------------
-# Parameter descriptors
-# ------------------------------------------------------------------------------------------
-INF = math.inf
-#: Plant fields: name -> (lo, hi, unit, description). Bounds are the descriptor's range
-#: (inclusive); PlantParameters.validate() adds the strict ones (e.g. m1 > 0).
-PLANT_RANGES: Dict[str, Tuple[float, float, str, str]] = {
-    "m1": (0.0, INF, "kg", "actuator equivalent mass at the nut, eq. (1)"),
-    "m2": (0.0, INF, "kg", "pendulum equivalent mass at arm d1, eq. (8)"),
-    "b1": (0.0, INF, "N s/m", "actuator viscous damping"),
-    "b2": (0.0, INF, "N s/m", "pendulum viscous damping"),
-    "spring_rate": (0.0, INF, "N/m", "load-path spring rate k"),
-    "spring_damping": (0.0, INF, "N s/m", "structural damping of the spring"),
-    "d1": (0.0, INF, "m", "actuator arm on the pendulum"),
-    "d2": (0.0, INF, "m", "hammer arm on the pendulum"),
-    "m_p": (0.0, INF, "kg", "pendulum mass (gravity spring)"),
-    "d_cg": (0.0, INF, "m", "pendulum centre-of-gravity arm (gravity spring)"),
-    "load_mass": (0.0, INF, "kg", "rigid rig: load moving with the nut"),
-    "R": (0.0, INF, "ohm", "motor resistance"),
-    "L": (0.0, INF, "H", "motor inductance"),
-    "k_t": (0.0, INF, "N m/A", "motor torque constant"),
-    "k_b": (0.0, INF, "V s/rad", "motor back-emf constant"),
-    "N": (0.0, INF, "m/rad", "screw ratio, nut travel per motor radian, eq. (2)"),
-    "brace_stiffness": (0.0, INF, "N/m", "wooden brace stiffness (attachment=braced)"),
-    "gear_backlash": (0.0, INF, "m", "gear play as nut travel (0: off)"),
-    "gear_motor_fraction": (0.0, 1.0, "1", "share of m1 on the motor side of the gears"),
-    "gear_mesh_stiffness": (0.0, INF, "N/m", "gear-mesh contact stiffness at the nut"),
-    "mount_backlash": (0.0, INF, "m", "play in the spring path (0: off)"),
-    "coulomb_friction": (0.0, INF, "N", "actuator Coulomb friction (0: off)"),
-    "static_friction": (0.0, INF, "N", "actuator break-away friction (0: = coulomb)"),
-    "stick_velocity": (0.0, INF, "m/s", "below this the actuator may stick"),
-    "friction_asymmetry": (0.0, 1.0, "1", "viscous b1 is b1 (1 +/- a) for +/- velocity"),
-    "nonlinear_stiffness": (0.0, INF, "N/m^3", "cubic spring term k3 (0: off)"),
-    "force_offset": (-INF, INF, "N", "load-cell offset"),
-    "voltage_limit": (0.0, INF, "V", "amplifier output limit (null/inf: none)"),
-    "actuation_delay": (0.0, INF, "s", "transport delay on the applied voltage"),
-    "mode_frequency": (0.0, INF, "Hz", "unmodelled structural mode (0: off)"),
-    "mode_damping": (0.0, INF, "1", "damping ratio of the structural mode"),
-    "mode_mass_ratio": (0.0, 1.0, "1", "modal mass as a share of m2"),
-    "hard_stop": (0.0, INF, "m", "end of stroke (null/inf: none)"),
-    "hard_stop_stiffness": (0.0, INF, "N/m", "end-stop contact stiffness"),
-    "hard_stop_damping": (0.0, INF, "N s/m", "end-stop contact damping"),
-    "current_noise": (0.0, INF, "A", "current sensor noise, rms"),
-    "current_offset": (-INF, INF, "A", "current sensor offset"),
-    "load_noise": (0.0, INF, "N", "load-cell noise, rms"),
-    "position_noise": (0.0, INF, "m", "string potentiometer noise, rms"),
-    "screw_lead": (0.0, INF, "m", "screw lead per revolution (resolver quantisation)"),
-    "sensor_delay": (0.0, INF, "s", "transport delay on the load cell"),
-}
-PLANT_INT_RANGES: Dict[str, Tuple[int, int, str]] = {
-    "seed": (0, 2**31 - 1, "sensor-noise generator seed"),
-    "resolver_bits": (0, 32, "resolver bits per screw revolution (0: ideal)"),
-    "substeps": (0, 100000, "integration sub-steps per period (0: automatic)"),
-}
-PLANT_OTHER_DOCS: Dict[str, str] = {
-    "rig": "rig structure: " + " | ".join(RIGS),
-    "attachment": "actuator-pendulum attachment: " + " | ".join(ATTACHMENTS),
-    "gravity_spring": "add the pendulum's gravity spring k2, eq. (12)",
-}
-
-#: The node's own parameters: name -> (default, description, read_only).
-NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
-    "period": (2.5e-4, "control period T [s]: sim time per step; must equal the "
-                       "controller's and be a whole number of ns", True),
-    "duration": (0.0, "sim seconds to run, then exit 0 (0: until shut down)", False),
-    "real_time": (False, "step on a wall timer with the latest voltage instead of lockstep",
-                  True),
-    "wait_for_controller": (True, "start only when the controller's subscriptions are "
-                                  "matched", True),
-    "wait_for_recorder": (False, "also wait for the recorder's subscriptions", True),
-    "start_timeout": (60.0, "wall s to wait for the peers before giving up, exit 1 "
-                            "(0: forever)", True),
-    "resend_timeout": (0.25, "lockstep: wall s without an answer before sample k is "
-                             "published again", False),
-    "command_timeout": (0.05, "real time: wall s without a voltage before 0 V is applied",
-                        False),
-    "stats_file": ("", "write run statistics (JSON) here at exit", True),
-    "hammer_schedule": ("", "JSON list of hammer blows [{t, peak, duration}] in sim time, "
-                            "scheduled before the first sample (deterministic, unlike "
-                            "/tvc/hammer_request, which acts when it arrives)", True),
-}
-
-_FLOAT_FIELDS = tuple(PLANT_RANGES)
-_PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
-_INF_WORDS = ("null", "~", "none", "inf", "+inf", ".inf", "infinity")
+# The contract's topics this node uses (tvc_common.contract, docs/topics.md).
+RESOLVER, STRING_POT, LOAD_CELL, MOTOR_CURRENT, HAMMER, MOTOR_VOLTAGE = (
+    SIGNAL_TOPICS[s][0] for s in ("actuator_position", "pendulum_position", "load_force",
+                                   "motor_current", "hammer_force", "motor_voltage"))
+#: The controller's per-step answers: the recorder must be subscribed to them too.
+CONTROLLER_OUTPUTS = tuple(s.topic for s in TOPICS.values()
+                           if s.publisher == "tvc_controller" and s.qos == "lockstep")
+#: Wall s between two looks at the peers (start), the resend timeout and a stop request.
+POLL_PERIOD = 0.05
 
 
-def _plant_value(name: str, value: Any) -> Any:
-    """A ROS parameter value as PlantParameters.from_mapping expects it (null -> inf)."""
-    if name in _FLOAT_FIELDS and isinstance(value, str) and \
-            value.strip().lower() in _INF_WORDS:
-        return None
-    return value
-
-
-def _descriptor(name: str) -> ParameterDescriptor:
-    if name in PLANT_RANGES:
-        lo, hi, unit, desc = PLANT_RANGES[name]
-        # dynamic typing: a YAML integer (m1: 2400) or null (voltage_limit: null) is accepted
-        # and converted; PlantParameters.from_mapping() checks the type.
-        return ParameterDescriptor(
-            name=name, description=f"{desc} [{unit}]", dynamic_typing=True,
-            floating_point_range=[FloatingPointRange(from_value=lo, to_value=hi, step=0.0)])
-    if name in PLANT_INT_RANGES:
-        lo, hi, desc = PLANT_INT_RANGES[name]
-        return ParameterDescriptor(name=name, description=desc,
-                                   integer_range=[IntegerRange(from_value=lo, to_value=hi,
-                                                               step=1)])
-    return ParameterDescriptor(name=name, description=PLANT_OTHER_DOCS.get(name, name))
-
-
-def cli_parameter_overrides(node: Node) -> Dict[str, Any]:
-    """Parameters given to this node on the command line / params file (name -> value)."""
-    overrides = getattr(node, "_parameter_overrides", {}) or {}
-    return {name: p.value for name, p in overrides.items()}
-
-
-# ------------------------------------------------------------------------------------------
-# CDR (XCDR1, little endian) encoders/decoders for the fixed-shape messages
-# ------------------------------------------------------------------------------------------
-_ENCAPSULATION = b"\x00\x01\x00\x00"
-
-
-class _Layout:
-    """Builds a :class:`struct.Struct` for a message whose shape is fixed; the variable
-    fields are slots filled at pack time, strings and sequence lengths are constants."""
-
-    def __init__(self) -> None:
-        self.fmt = "<4s"
-        self.off = 0                     # offset in the body: CDR alignment origin
-        self.args: List[Any] = [_ENCAPSULATION]
-        self.slots: Dict[str, int] = {}
-
-    def _align(self, n: int) -> None:
-        pad = (-self.off) % n
-        if pad:
-            self.fmt += f"{pad}x"
-            self.off += pad
-
-    def prim(self, code: str, value: Any = 0, slot: Optional[str] = None) -> "_Layout":
-        size = struct.calcsize("<" + code)
-        self._align(size)
-        self.fmt += code
-        self.off += size
-        if slot is not None:
-            self.slots[slot] = len(self.args)
-        self.args.append(value)
-        return self
-
-    def string(self, text: str) -> "_Layout":
-        data = text.encode() + b"\0"
-        self.prim("I", len(data))
-        self.fmt += f"{len(data)}s"
-        self.off += len(data)
-        self.args.append(data)
-        return self
-
-    def header(self) -> "_Layout":
-        return self.prim("i", 0, "sec").prim("I", 0, "nsec").string("")
-
-    def doubles(self, *slots: str) -> "_Layout":
-        for s in slots:
-            self.prim("d", 0.0, s)
-        return self
-
-    def sequence(self, slots: Sequence[str]) -> "_Layout":
-        self.prim("I", len(slots))
-        return self.doubles(*slots)
-
-    def encoder(self, *slot_order: str) -> Callable[..., bytes]:
-        pad = (-self.off) % 4            # whole 4-byte words, as Fast CDR sends them
-        fmt = self.fmt + (f"{pad}x" if pad else "")
-        st = struct.Struct(fmt)
-        base = list(self.args)
-        index = [self.slots[s] for s in slot_order]
-
-        def encode(*values: Any) -> bytes:
-            args = base[:]
-            for i, v in zip(index, values):
-                args[i] = v
-            return st.pack(*args)
-
-        return encode
-
-
-def _joint_state_encoder(joint: str, with_velocity: bool) -> Callable[..., bytes]:
-    lay = _Layout().header()
-    lay.prim("I", 1).string(joint)
-    lay.sequence(["p"])
-    lay.sequence(["v"] if with_velocity else [])
-    lay.sequence([])                   # effort
-    return lay.encoder("sec", "nsec", "p", "v") if with_velocity else \
-        lay.encoder("sec", "nsec", "p")
-
-
-_enc_resolver = _joint_state_encoder("actuator", True)
-_enc_string_pot = _joint_state_encoder("pendulum", False)
-_enc_vector3 = _Layout().header().doubles("x", "y", "z").encoder("sec", "nsec", "x", "y", "z")
-_enc_wrench = _Layout().header().doubles("fx", "fy", "fz", "tx", "ty", "tz").encoder(
-    "sec", "nsec", "fx")
-_enc_clock = _Layout().prim("i", 0, "sec").prim("I", 0, "nsec").encoder("sec", "nsec")
-
-
-def decode_vector3_stamped(raw: bytes) -> Tuple[int, float, float, float]:
-    """(stamp ns, x, y, z) of a serialized geometry_msgs/Vector3Stamped (any frame_id)."""
-    e = "<" if raw[1] == 1 else ">"
-    sec, nsec, n = struct.unpack_from(e + "iII", raw, 4)
-    body = 12 + n
-    body += (-body) % 8
-    x, y, z = struct.unpack_from(e + "3d", raw, 4 + body)
-    return sec * 1_000_000_000 + nsec, x, y, z
-
-
-# ------------------------------------------------------------------------------------------
-# The node
-# ------------------------------------------------------------------------------------------
-
-
-class StartupError(Exception):
-    """The node cannot start; the message is the one line to log."""
+def _steady() -> Clock:
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 class PlantNode(Node):
     """The simulated rig; see the module docstring."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(NODE_NAME, **kwargs)
-        self._declare_parameters()
-        self._check_unknown_overrides()
+        # every override is declared, so the ones this node does not have can be refused
+        super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True,
+                         **kwargs)
+        self._declared = False
+        self._parameters_callback = None
+        self._outputs: List[Any] = []
+        self._inputs: List[Any] = []
+        self._poll_timer = None
+        self._tick_timer = None
+        self.configure()
+        self.activate()
+
+    # ------------------------------------------------------------------ life cycle
+    def configure(self) -> None:
+        """Parameters, the simulator and the run's state (lifecycle: on_configure).
+
+        Raises :class:`~tvc_common.errors.StartupError` (one line) on a value it refuses.
+        """
+        if not self._declared:
+            self._declare_parameters()
+            self._declared = True
         self.plant_params = self._read_plant_parameters()
         self.period = float(self.get_parameter("period").value)
         self.period_ns = int(round(self.period * 1e9))
@@ -334,7 +135,7 @@ class PlantNode(Node):
                 abs(self.period * 1e9 - self.period_ns) > 1e-6 or self.period_ns <= 0:
             raise StartupError(f"period={self.period!r}: must be a positive whole number of "
                                "nanoseconds (e.g. 2.5e-4)")
-        self._check_node_values({n: self.get_parameter(n).value for n in NODE_PARAMETERS})
+        check_node_values({n: self.get_parameter(n).value for n in NODE_PARAMETERS})
         try:
             self.sim = PlantSimulator(self.plant_params, self.period)
         except (InvalidParameter, ValueError) as exc:
@@ -342,39 +143,88 @@ class PlantNode(Node):
         self._schedule_hammer(str(self.get_parameter("hammer_schedule").value))
         self.real_time = bool(self.get_parameter("real_time").value)
         self._pending: Optional[Tuple[PlantParameters, PlantSimulator]] = None
-
-        # publishers: per-step sensor samples (serialized CDR) and the clock
-        self._pub_resolver = self.create_publisher(JointState, "/tvc/resolver", LOCKSTEP_QOS)
-        self._pub_string_pot = self.create_publisher(JointState, "/tvc/string_pot",
-                                                     LOCKSTEP_QOS)
-        self._pub_load_cell = self.create_publisher(WrenchStamped, "/tvc/load_cell",
-                                                    LOCKSTEP_QOS)
-        self._pub_current = self.create_publisher(Vector3Stamped, "/tvc/motor_current",
-                                                  LOCKSTEP_QOS)
-        self._pub_hammer = self.create_publisher(WrenchStamped, "/tvc/hammer", LOCKSTEP_QOS)
-        self._pub_clock = self.create_publisher(ClockMsg, "/clock", LOCKSTEP_QOS)
-        self._publishers_all = [self._pub_resolver, self._pub_string_pot, self._pub_load_cell,
-                                self._pub_current, self._pub_hammer, self._pub_clock]
-        self._sub_voltage = self.create_subscription(
-            Vector3Stamped, "/tvc/motor_voltage", self._on_voltage, COMMAND_QOS, raw=True)
-        self.create_subscription(String, "/tvc/hammer_request", self._on_hammer_request,
-                                 EVENT_QOS)
-        self.create_subscription(String, "/tvc/rig_config", self._on_rig_config, EVENT_QOS)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-
-        # run state
         self.duration = float(self.get_parameter("duration").value)
         self.last_step = (int(round(self.duration / self.period)) if self.duration > 0
                           else None)
+        self._reset_run()
+        self._parameters_callback = self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.get_logger().info(
+            f"rig={self.plant_params.rig} attachment={self.plant_params.attachment} "
+            f"period={self.period:g} s duration={self.duration:g} s "
+            f"mode={'real time' if self.real_time else 'lockstep'}")
+
+    def activate(self) -> None:
+        """Publishers, subscriptions and the poll timer (lifecycle: on_activate): the run
+        starts when the peers are matched."""
+        def publisher(topic: str):
+            spec = TOPICS[topic]
+            return self.create_publisher(message_class(spec.msgtype), topic,
+                                         contract_qos(spec.qos))
+
+        def subscription(topic: str, callback, qos, raw: bool = False):
+            return self.create_subscription(message_class(TOPICS[topic].msgtype), topic,
+                                            callback, qos, raw=raw)
+
+        # per-step sensor samples (serialized CDR) and the clock
+        self._pub_resolver = publisher(RESOLVER)
+        self._pub_string_pot = publisher(STRING_POT)
+        self._pub_load_cell = publisher(LOAD_CELL)
+        self._pub_current = publisher(MOTOR_CURRENT)
+        self._pub_hammer = publisher(HAMMER)
+        self._pub_clock = publisher(CLOCK_TOPIC)
+        self._outputs = [self._pub_resolver, self._pub_string_pot, self._pub_load_cell,
+                         self._pub_current, self._pub_hammer, self._pub_clock]
+        self._sub_voltage = subscription(MOTOR_VOLTAGE, self._on_voltage,
+                                         contract_qos("node_reader"), raw=True)
+        self._inputs = [
+            self._sub_voltage,
+            subscription(HAMMER_REQUEST_TOPIC, self._on_hammer_request,
+                         contract_qos(TOPICS[HAMMER_REQUEST_TOPIC].qos)),
+            subscription(RIG_CONFIG_TOPIC, self._on_rig_config,
+                         contract_qos(TOPICS[RIG_CONFIG_TOPIC].qos)),
+        ]
+        self._t_activated = time.monotonic()
+        self._poll_timer = self.create_timer(POLL_PERIOD, self.poll, clock=_steady())
+
+    def deactivate(self) -> None:
+        """Stop stepping and reading (lifecycle: on_deactivate): the timers and the
+        subscriptions go; the publishers stay, so what they sent can still be acknowledged
+        (:meth:`flush`)."""
+        for timer in (self._poll_timer, self._tick_timer):
+            if timer is not None:
+                self.destroy_timer(timer)
+        self._poll_timer = self._tick_timer = None
+        for sub in self._inputs:
+            self.destroy_subscription(sub)
+        self._inputs = []
+
+    def cleanup(self) -> None:
+        """Drop the publishers and the simulator (lifecycle: on_cleanup); the statistics of
+        the run stay readable."""
+        for pub in self._outputs:
+            self.destroy_publisher(pub)
+        self._outputs = []
+        if self._parameters_callback is not None:
+            self.remove_on_set_parameters_callback(self._parameters_callback)
+            self._parameters_callback = None
+        self.sim = None
+        self._pending = None
+
+    def stop(self) -> None:
+        """End the run at the next poll (SIGINT/SIGTERM). Only sets a flag, so it may be
+        called from a signal handler."""
+        self._stop_requested = True
+
+    def _reset_run(self) -> None:
         self.started = False
         self.done = False
-        self.finished = Future()          # done when the run is (for the spin loop)
+        self.finished = Future()          # done when the run is (what main spins for)
         self.exit_code = 0
+        self._stop_requested = False
         self._k = 0
         self._m: Measurement = self.sim.last
         self._await_ns = 0
         self._t_published = 0.0
-        self._t_created = time.monotonic()
         self._t_start = 0.0
         self._t_end = 0.0
         self.resends = 0
@@ -382,13 +232,8 @@ class PlantNode(Node):
         self._v_latest = 0.0
         self._v_wall = -math.inf
         self._watchdog_tripped = False
-        self._timer = None
         self._behind_logged = False
         self._last_wait_log = 0.0
-        self.get_logger().info(
-            f"rig={self.plant_params.rig} attachment={self.plant_params.attachment} "
-            f"period={self.period:g} s duration={self.duration:g} s "
-            f"mode={'real time' if self.real_time else 'lockstep'}")
 
     # ------------------------------------------------------------------ parameters
     def _schedule_hammer(self, text: str) -> None:
@@ -406,40 +251,24 @@ class PlantNode(Node):
                                f"{{\"t\", \"peak\", \"duration\"}} objects ({exc})") from None
 
     def _declare_parameters(self) -> None:
-        defaults = PlantParameters()
-        given = cli_parameter_overrides(self)
-        todo = [(n, getattr(defaults, n), _descriptor(n)) for n in _PLANT_FIELDS]
-        todo += [(n, d, ParameterDescriptor(name=n, description=t, read_only=ro))
-                 for n, (d, t, ro) in NODE_PARAMETERS.items()]
-        for name, default, descriptor in todo:
+        given = given_parameters(self)
+        for name, default, descriptor in declarations():
             try:
-                self.declare_parameter(name, default, descriptor)
+                declare_with_descriptor(self, name, default, descriptor)
             except InvalidParameterValueException:
-                if name in PLANT_INT_RANGES:
-                    lo, hi, desc = PLANT_INT_RANGES[name]
-                    unit = ""
-                else:
-                    lo, hi, unit, desc = PLANT_RANGES.get(name, (None, None, "", name))
-                raise StartupError(f"{name}={given.get(name)!r}: out of range [{lo:g}, {hi:g}]"
-                                   f"{' ' + unit if unit else ''} ({desc})" if lo is not None
-                                   else f"{name}={given.get(name)!r}: invalid") from None
+                raise StartupError(out_of_range(name, given.get(name))) from None
             except InvalidParameterTypeException:
                 raise StartupError(f"{name}={given.get(name)!r}: wrong type (expected "
                                    f"{type(default).__name__})") from None
             except ParameterException as exc:
                 raise StartupError(" ".join(str(exc).split())) from None
-
-    def _check_unknown_overrides(self) -> None:
-        known = set(_PLANT_FIELDS) | set(NODE_PARAMETERS) | {"use_sim_time",
-                                                              "start_type_description_service"}
-        unknown = sorted(n for n in cli_parameter_overrides(self) if n not in known
-                         and not n.startswith("qos_overrides."))
+        unknown = unknown_parameters(self, set(PLANT_FIELDS) | set(NODE_PARAMETERS))
         if unknown:
             raise StartupError(f"unknown parameter(s) {', '.join(unknown)} for {NODE_NAME} "
                                f"(not fields of PlantParameters nor node parameters)")
 
     def _plant_mapping(self) -> Dict[str, Any]:
-        return {n: _plant_value(n, self.get_parameter(n).value) for n in _PLANT_FIELDS}
+        return {n: plant_value(n, self.get_parameter(n).value) for n in PLANT_FIELDS}
 
     def _read_plant_parameters(self) -> PlantParameters:
         try:
@@ -447,34 +276,20 @@ class PlantNode(Node):
         except InvalidParameter as exc:
             raise StartupError(str(exc)) from None
 
-    @staticmethod
-    def _check_node_values(values: Dict[str, Any]) -> None:
-        for name in ("duration", "start_timeout", "resend_timeout", "command_timeout"):
-            if name in values:
-                v = values[name]
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or \
-                        not math.isfinite(v) or v < 0:
-                    raise StartupError(f"{name}={v!r}: must be a number of seconds >= 0")
-        for name in ("resend_timeout", "command_timeout"):
-            if name in values and not values[name] > 0:
-                raise StartupError(f"{name}={values[name]!r}: must be > 0 s")
-
     def _on_set_parameters(self, params: List[Parameter]) -> SetParametersResult:
-        changes = {p.name: p.value for p in params if p.name in _PLANT_FIELDS}
+        changes = {p.name: p.value for p in params if p.name in PLANT_FIELDS}
         node_changes = {p.name: p.value for p in params if p.name in NODE_PARAMETERS}
         try:
-            self._check_node_values(node_changes)
+            check_node_values(node_changes)
         except StartupError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         if not changes:
             if "duration" in node_changes:
-                self.duration = float(node_changes["duration"])
-                self.last_step = (int(round(self.duration / self.period))
-                                  if self.duration > 0 else None)
+                self._set_duration(node_changes["duration"])
             return SetParametersResult(successful=True)
         mapping = self._plant_mapping() if self._pending is None else \
             self._pending[0].to_mapping()
-        mapping.update({n: _plant_value(n, v) for n, v in changes.items()})
+        mapping.update({n: plant_value(n, v) for n, v in changes.items()})
         try:
             new_params = PlantParameters.from_mapping(mapping, where=NODE_NAME)
             new_sim = PlantSimulator(new_params, self.period)
@@ -482,10 +297,12 @@ class PlantNode(Node):
             return SetParametersResult(successful=False, reason=" ".join(str(exc).split()))
         self._pending = (new_params, new_sim)
         if "duration" in node_changes:
-            self.duration = float(node_changes["duration"])
-            self.last_step = int(round(self.duration / self.period)) if self.duration > 0 \
-                else None
+            self._set_duration(node_changes["duration"])
         return SetParametersResult(successful=True)
+
+    def _set_duration(self, duration: float) -> None:
+        self.duration = float(duration)
+        self.last_step = int(round(self.duration / self.period)) if self.duration > 0 else None
 
     def _apply_pending(self) -> None:
         """Swap in the rebuilt simulator before the next step (module docstring)."""
@@ -538,7 +355,7 @@ class PlantNode(Node):
         except ValueError as exc:
             self.get_logger().error(f"rig_config refused: {exc} (got {msg.data!r})")
             return
-        unknown = sorted(k for k in req if k not in _PLANT_FIELDS)
+        unknown = sorted(k for k in req if k not in PLANT_FIELDS)
         if unknown:
             self.get_logger().error(f"rig_config refused: unknown plant parameter(s) "
                                     f"{', '.join(unknown)}")
@@ -566,7 +383,7 @@ class PlantNode(Node):
 
     def _on_voltage(self, raw: bytes) -> None:
         try:
-            stamp, v, _, _ = decode_vector3_stamped(raw)
+            stamp, v, _, _ = decode_first_vector(raw)
         except (struct.error, IndexError):
             self.ignored_voltages += 1
             return
@@ -584,15 +401,15 @@ class PlantNode(Node):
         ns = m.step * self.period_ns
         sec, nsec = divmod(ns, 1_000_000_000)
         # what the controller always needs first, so it computes while the rest goes out
-        self._pub_resolver.publish(_enc_resolver(sec, nsec, m.actuator_position,
-                                                 m.actuator_velocity))
-        self._pub_current.publish(_enc_vector3(sec, nsec, m.motor_current, 0.0, 0.0))
+        self._pub_resolver.publish(encode_resolver(sec, nsec, m.actuator_position,
+                                                   m.actuator_velocity))
+        self._pub_current.publish(encode_vector3_stamped(ns, m.motor_current))
         if not math.isnan(m.load_force):
-            self._pub_load_cell.publish(_enc_wrench(sec, nsec, m.load_force))
+            self._pub_load_cell.publish(encode_wrench_force(sec, nsec, m.load_force))
         if not math.isnan(m.pendulum_position):
-            self._pub_string_pot.publish(_enc_string_pot(sec, nsec, m.pendulum_position))
-        self._pub_hammer.publish(_enc_wrench(sec, nsec, m.hammer_force))
-        self._pub_clock.publish(_enc_clock(sec, nsec))
+            self._pub_string_pot.publish(encode_string_pot(sec, nsec, m.pendulum_position))
+        self._pub_hammer.publish(encode_wrench_force(sec, nsec, m.hammer_force))
+        self._pub_clock.publish(encode_clock(ns))
         self._await_ns = ns
         self._t_published = time.monotonic()
 
@@ -613,8 +430,8 @@ class PlantNode(Node):
         self.done = True
         self.finished.set_result(True)
         self._t_end = time.monotonic()
-        if self._timer is not None:
-            self._timer.cancel()
+        if self._tick_timer is not None:
+            self._tick_timer.cancel()
         wall = max(self._t_end - self._t_start, 1e-9)
         self.get_logger().info(
             f"done: {self._k + 1} samples ({self._k} steps) in {wall:.3f} s wall, "
@@ -633,10 +450,9 @@ class PlantNode(Node):
         if ctl and self._sub_voltage.get_publisher_count() < 1:
             return False
         if rec:
-            for topic in ("/tvc/motor_voltage", "/tvc/position_command",
-                          "/tvc/current_command"):
-                # the plant's own voltage subscription counts on /tvc/motor_voltage
-                need = 1 + (1 if topic == "/tvc/motor_voltage" else 0)
+            for topic in CONTROLLER_OUTPUTS:
+                # the plant's own voltage subscription counts on the voltage topic
+                need = 1 + (1 if topic == MOTOR_VOLTAGE else 0)
                 if len(self.get_subscriptions_info_by_topic(topic)) < need:
                     return False
         return True
@@ -649,10 +465,10 @@ class PlantNode(Node):
         self.get_logger().info("peers matched: starting at t=0")
         self._publish(self._m)
         if self.real_time:
-            self._timer = self.create_timer(self.period, self._on_tick,
-                                            clock=Clock(clock_type=ClockType.STEADY_TIME))
+            self._tick_timer = self.create_timer(self.period, self._on_tick, clock=_steady())
 
     def _on_tick(self) -> None:
+        """Real time: one step with the latest voltage, 0 V once it is too old."""
         if self.done:
             return
         if self._finished():
@@ -683,25 +499,16 @@ class PlantNode(Node):
                                           f"{1 / self.period:.0f} Hz asked; sim time lags")
 
     def poll(self) -> None:
-        """Periodic work between callbacks: start when peers match, resend on timeout."""
-        if self.done:
+        """The poll timer: end the run on a stop request, start when the peers match (or
+        give up after ``start_timeout``), publish sample k again after ``resend_timeout``."""
+        if self.finished.done():
+            return
+        if self._stop_requested:
+            self.finished.set_result(False)
             return
         now = time.monotonic()
         if not self.started:
-            if self._peers_ready():
-                self._start()
-                return
-            peers = "controller" + (" and recorder" if self.get_parameter(
-                "wait_for_recorder").value else "")
-            timeout = float(self.get_parameter("start_timeout").value)
-            if timeout > 0 and now - self._t_created > timeout:
-                self.get_logger().error(f"no {peers} matched after {timeout:g} s: giving up")
-                self.exit_code = 1
-                self.done = True
-                self.finished.set_result(False)
-            elif now - self._last_wait_log > 5.0:
-                self._last_wait_log = now
-                self.get_logger().info(f"waiting for the {peers} to subscribe")
+            self._wait_for_peers(now)
             return
         if not self.real_time and now - self._t_published > \
                 float(self.get_parameter("resend_timeout").value):
@@ -712,7 +519,25 @@ class PlantNode(Node):
                                           f"publishing the sample again ({self.resends})")
             self._publish(self._m)
 
+    def _wait_for_peers(self, now: float) -> None:
+        if self._peers_ready():
+            self._start()
+            return
+        peers = "controller" + (" and recorder" if self.get_parameter(
+            "wait_for_recorder").value else "")
+        timeout = float(self.get_parameter("start_timeout").value)
+        if timeout > 0 and now - self._t_activated > timeout:
+            self.get_logger().error(f"no {peers} matched after {timeout:g} s: giving up")
+            self.exit_code = 1
+            self.done = True
+            self.finished.set_result(False)
+        elif now - self._last_wait_log > 5.0:
+            self._last_wait_log = now
+            self.get_logger().info(f"waiting for the {peers} to subscribe")
+
+    # ------------------------------------------------------------------ the end
     def stats(self) -> Dict[str, Any]:
+        """What the run did (``stats_file``; the runner reads it)."""
         wall = (self._t_end or time.monotonic()) - self._t_start if self.started else 0.0
         return {"samples": self._k + 1 if self.started else 0, "steps": self._k,
                 "wall_s": wall, "steps_per_s": self._k / wall if wall > 0 else 0.0,
@@ -724,7 +549,7 @@ class PlantNode(Node):
         """Wait until every published message is acknowledged (or ``timeout`` wall s)."""
         deadline = time.monotonic() + timeout
         ok = True
-        for pub in self._publishers_all:
+        for pub in self._outputs:
             left = max(0.0, deadline - time.monotonic())
             ok &= pub.wait_for_all_acked(Duration(seconds=left))
         return ok
@@ -734,88 +559,55 @@ class PlantNode(Node):
         if not path:
             return
         try:
-            tmp = path + ".tmp"
-            with open(tmp, "w", encoding="utf-8") as fh:
-                json.dump(self.stats(), fh)
-            os.replace(tmp, path)
+            write_json(path, self.stats())
         except OSError as exc:
             self.get_logger().error(f"cannot write stats_file {path}: {exc.strerror}")
 
-
-# ------------------------------------------------------------------------------------------
-# main
-# ------------------------------------------------------------------------------------------
-
-
-def make_executor():
-    """The EventsExecutor (about 1.5x the SingleThreadedExecutor here), else the default."""
-    try:
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
-    except Exception:  # pragma: no cover - older rclpy
-        from rclpy.executors import SingleThreadedExecutor
-        return SingleThreadedExecutor()
-
-
-class StopFlag:
-    """SIGINT/SIGTERM set a flag (so the node can flush and exit cleanly); a second one
-    raises KeyboardInterrupt."""
-
-    def __init__(self) -> None:
-        self.stop = False
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handler)
-
-    def _handler(self, signum, frame) -> None:
-        if self.stop:
-            raise KeyboardInterrupt
-        self.stop = True
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return " ".join(text[0].split()) if text else type(exc).__name__
+    def end_run(self) -> int:
+        """After the spin (run done, given up or stopped): wait until what was published is
+        acknowledged, write ``stats_file``; returns the exit code."""
+        if not self.done:
+            self._t_end = time.monotonic()
+        t_flush = time.monotonic()
+        if not self.flush():
+            self.get_logger().warning("not every message was acknowledged before exit")
+        else:
+            self.get_logger().info(f"all messages acknowledged "
+                                   f"({time.monotonic() - t_flush:.3f} s)")
+        self.write_stats()
+        return self.exit_code
 
 
 def main(args: Optional[List[str]] = None) -> int:
+    """``plant_node``: 0 when the run is done or stopped, 1 when the peers never matched, 2
+    on an invalid configuration, 130 on a second SIGINT/SIGTERM."""
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # bad --ros-args / params file
-        print(f"[ERROR] [{NODE_NAME}]: cannot start: {_one_line(exc)}", file=sys.stderr)
+        print(f"[ERROR] [{NODE_NAME}]: cannot start: {one_line(exc)}", file=sys.stderr)
         return 2
-    flag = StopFlag()
+    stop = StopFlag()
     node = None
-    code = 0
     try:
-        try:
-            node = PlantNode()
-        except StartupError as exc:
-            rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {exc}")
-            return 2
+        node = PlantNode()
+        stop.notify(node.stop)
         executor = make_executor()
         executor.add_node(node)
-        while not flag.stop and not node.done and rclpy.ok():
-            # callbacks run in C++ for up to 50 ms (returns at once when the run is done)
-            executor.spin_until_future_complete(node.finished, timeout_sec=0.05)
-            node.poll()
-        code = node.exit_code
-        if not node.done:
-            node._t_end = time.monotonic()
-        t_flush = time.monotonic()
-        if not node.flush():
-            node.get_logger().warning("not every message was acknowledged before exit")
-        else:
-            node.get_logger().info(f"all messages acknowledged "
-                                   f"({time.monotonic() - t_flush:.3f} s)")
-        node.write_stats()
+        spin_until_done(executor, node.finished)
+        node.deactivate()
+        code = node.end_run()
+        node.cleanup()
+        return code
+    except StartupError as exc:
+        rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {exc}")
+        return 2
     except (KeyboardInterrupt, ExternalShutdownException):
-        code = 130 if node is None or not node.done else node.exit_code
+        return 130 if node is None or not node.done else node.exit_code
     finally:
         if node is not None:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
-    return code
 
 
 if __name__ == "__main__":
