@@ -88,19 +88,20 @@ class Layout:
         return self.doubles(*slots)
 
     def encoder(self, *slot_order: str) -> Callable[..., bytes]:
-        """``encode(*values)`` filling the slots in ``slot_order``."""
+        """``encode(*values)`` filling the slots in ``slot_order``; the other slots keep the
+        values the layout gave them."""
         pad = (-self.off) % 4            # whole 4-byte words, as Fast CDR sends them
         st = struct.Struct(self.fmt + (f"{pad}x" if pad else ""))
-        base = list(self.args)
-        index = [self.slots[s] for s in slot_order]
-
-        def encode(*values: Any) -> bytes:
-            args = base[:]
-            for i, v in zip(index, values):
-                args[i] = v
-            return st.pack(*args)
-
-        return encode
+        given = {self.slots[s]: f"v{n}" for n, s in enumerate(slot_order)}
+        params = ", ".join(f"v{n}" for n in range(len(slot_order)))
+        args = ", ".join(given.get(i, f"c{i}") for i in range(len(self.args)))
+        # Generated, as namedtuple and dataclasses do, so that a call is one struct.pack
+        # with the constants in place: filling a copy of the argument list per call took 5x
+        # as long (3 us against 0.6 us a message here), in a loop of several messages a step.
+        namespace: Dict[str, Any] = {f"c{i}": a for i, a in enumerate(self.args)}
+        namespace["pack"] = st.pack
+        exec(f"def encode({params}):\n    return pack({args})", namespace)
+        return namespace["encode"]
 
 
 def _joint_state_encoder(joint: str, with_velocity: bool) -> Callable[..., bytes]:
