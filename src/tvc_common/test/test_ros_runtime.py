@@ -109,7 +109,7 @@ def test_spin_until_done_runs_timers_and_returns_when_the_future_is(context):
         if len(ticks) == 3:
             done.set_result(True)
 
-    node.create_timer(0.01, tick)
+    ros_runtime.wall_timer(node, 0.01, tick)
     executor.add_node(node)
     try:
         ros_runtime.spin_until_done(executor, done, context)

@@ -14,6 +14,7 @@ from typing import Any, Callable, Collection, Dict, List, Optional
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -105,6 +106,12 @@ def make_executor(context: Optional[Context] = None) -> Any:
     except ImportError:  # pragma: no cover - an rclpy without the experimental executor
         from rclpy.executors import SingleThreadedExecutor
         return SingleThreadedExecutor(context=context)
+
+
+def wall_timer(node: Node, period: float, callback: Callable[[], None]) -> Any:
+    """A timer of ``node`` every ``period`` wall seconds (steady clock): the node's own clock
+    may be the plant's sim time, which stands still while the lockstep waits."""
+    return node.create_timer(period, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
 
 def spin_until_done(executor: Any, future: Future, context: Optional[Context] = None) -> None:

@@ -34,8 +34,9 @@ controller (it re-enters its mode from rest when samples resume).
 
 Parameters: every field of :class:`~tvc_controller.parameters.ControllerParameters`; the gains
 have no default, so a missing gain stops the node with one line (exit 2). Run-time changes are
-validated the same way and take effect at the next sample with the controller reset. A
-parameter the node does not have is refused the same way. ``use_sim_time`` is true unless given.
+validated the same way and take effect at the next sample with the controller reset, except
+``period`` (read-only: it is the stamp grid). A parameter the node does not have is refused with
+one line too. ``use_sim_time`` is true unless given.
 
 Life cycle: :meth:`ControllerNode.configure` (parameters, controller core, profile),
 :meth:`~ControllerNode.activate` (publishers, subscriptions, the watchdog timer),
@@ -56,7 +57,6 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
-from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterException)
@@ -73,7 +73,7 @@ from tvc_common.contract import CONTROLLER_STATE_TOPIC, PROFILE_TOPIC, SIGNAL_TO
 from tvc_common.errors import StartupError
 from tvc_common.ros_runtime import (StopFlag, contract_qos, declare_with_descriptor,
                                     given_parameters, make_executor, message_class, one_line,
-                                    spin_until_done, unknown_parameters)
+                                    spin_until_done, unknown_parameters, wall_timer)
 from tvc_controller.controller import Controller, ControllerInputs, ControllerOutput, Mode, \
     Setpoint
 from tvc_controller.parameters import (BOOLEAN_PARAMETERS, PARAMETER_CHOICES, PARAMETER_RANGES,
@@ -105,6 +105,8 @@ NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
 }
 HOLD = Setpoint(mode=Mode.POSITION, position=0.0)
 _CACHE = 16             # answered stamps kept for re-sending
+#: Fields the node itself uses beyond the core (the stamp grid): fixed once configured.
+_READ_ONLY_FIELDS = frozenset({"period"})
 #: sample key -> the topic it comes from (for the log)
 _SAMPLE_TOPICS = {"x1": RESOLVER, "I": MOTOR_CURRENT, "Ft": LOAD_CELL, "x2": STRING_POT}
 
@@ -114,6 +116,7 @@ def _descriptor(name: str) -> ParameterDescriptor:
         lo, hi, unit, desc = PARAMETER_RANGES[name]
         return ParameterDescriptor(
             name=name, description=f"{desc} [{unit}]", dynamic_typing=True,
+            read_only=name in _READ_ONLY_FIELDS,
             floating_point_range=[FloatingPointRange(from_value=float(lo), to_value=float(hi),
                                                      step=0.0)])
     if name in PARAMETER_CHOICES:
@@ -139,11 +142,6 @@ def _example_params_file() -> str:
         return config_file("tvc_plant_sim", "paper.yaml")
     except InvalidParameter:
         return "tvc_plant_sim's config/paper.yaml"
-
-
-def _steady() -> Clock:
-    # the node's own clock is the plant's sim time: its timers run on the wall clock
-    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 class ControllerNode(Node):
@@ -224,7 +222,7 @@ class ControllerNode(Node):
                                      contract_qos(TOPICS[PROFILE_TOPIC].qos)),
         ]
         # also what lets SIGINT/SIGTERM be seen while no sample arrives (StopFlag)
-        self._poll_timer = self.create_timer(POLL_PERIOD, self.poll, clock=_steady())
+        self._poll_timer = wall_timer(self, POLL_PERIOD, self.poll)
 
     def deactivate(self) -> None:
         """Stop answering (lifecycle: on_deactivate): the timer and the subscriptions go;

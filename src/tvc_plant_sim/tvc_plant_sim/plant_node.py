@@ -49,7 +49,6 @@ The sensor messages are published as serialized CDR (:mod:`tvc_common.cdr`: the 
 the typed messages, about 3x cheaper in Python); the voltage is decoded the same way.
 """
 
-
 from __future__ import annotations
 
 import json
@@ -61,7 +60,6 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterException)
@@ -80,7 +78,7 @@ from tvc_common.errors import InvalidParameter, StartupError
 from tvc_common.output import write_json
 from tvc_common.ros_runtime import (StopFlag, contract_qos, declare_with_descriptor,
                                     given_parameters, make_executor, message_class, one_line,
-                                    spin_until_done, unknown_parameters)
+                                    spin_until_done, unknown_parameters, wall_timer)
 from tvc_plant_sim.node_parameters import (NODE_PARAMETERS, PLANT_FIELDS, check_node_values,
                                            declarations, out_of_range, plant_value)
 from tvc_plant_sim.parameters import PlantParameters
@@ -97,10 +95,6 @@ CONTROLLER_OUTPUTS = tuple(s.topic for s in TOPICS.values()
                            if s.publisher == "tvc_controller" and s.qos == "lockstep")
 #: Wall s between two looks at the peers (start), the resend timeout and a stop request.
 POLL_PERIOD = 0.05
-
-
-def _steady() -> Clock:
-    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 class PlantNode(Node):
@@ -184,7 +178,7 @@ class PlantNode(Node):
                          contract_qos(TOPICS[RIG_CONFIG_TOPIC].qos)),
         ]
         self._t_activated = time.monotonic()
-        self._poll_timer = self.create_timer(POLL_PERIOD, self.poll, clock=_steady())
+        self._poll_timer = wall_timer(self, POLL_PERIOD, self.poll)
 
     def deactivate(self) -> None:
         """Stop stepping and reading (lifecycle: on_deactivate): the timers and the
@@ -465,7 +459,7 @@ class PlantNode(Node):
         self.get_logger().info("peers matched: starting at t=0")
         self._publish(self._m)
         if self.real_time:
-            self._tick_timer = self.create_timer(self.period, self._on_tick, clock=_steady())
+            self._tick_timer = wall_timer(self, self.period, self._on_tick)
 
     def _on_tick(self) -> None:
         """Real time: one step with the latest voltage, 0 V once it is too old."""
