@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Lockstep throughput: plant + controller processes vs a bare two-process rclpy ping-pong.
 
-Not a test. Run from the workspace root after ``colcon build``::
+Not a test. Run from the workspace root after ``colcon build`` (the nodes and the parameters
+file, ``config/paper.yaml`` of tvc_plant_sim, come from ``install/``)::
 
     .venv/bin/python bench/bench_lockstep.py [--duration 2.0] [--pings 5000] [--repeat 3]
                                              [--recorder]
@@ -31,7 +32,7 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for _pkg in ("tvc_plant_sim", "tvc_controller", "tvc_estimator"):
+for _pkg in ("tvc_common", "tvc_plant_sim", "tvc_controller", "tvc_estimator"):
     _p = os.path.join(ROOT, "src", _pkg)
     if _p not in sys.path:
         sys.path.insert(0, _p)
@@ -133,9 +134,10 @@ def pingpong(n: int, raw: bool, work: str) -> float:
 
 
 def lockstep(duration: float, recorder: bool, work: str, composed: bool = False) -> float:
+    from tvc_common.config import config_file
     from tvc_estimator.ros.runner import run_lockstep
 
-    params = os.path.join(ROOT, "src", "tvc_plant_sim", "config", "paper.yaml")
+    params = config_file("tvc_plant_sim", "paper.yaml")
     profile = {"kind": "sine", "mode": "position", "amplitude": 0.00254, "frequency": 5.0}
     bag = os.path.join(work, "bag") if recorder else None
     res = run_lockstep(params, duration, profile=profile, bag=bag, work_dir=work,
@@ -157,7 +159,8 @@ def main() -> int:
 
     import tempfile
 
-    from tvc_estimator.ros.runner import stale_install_files
+    from tvc_estimator.ros.runner import stale_install_files, workspace_env
+    os.environ.update(workspace_env())      # the built workspace, as the nodes see it
     stale = stale_install_files()
     if stale:
         print(f"warning: install/ is older than src/ ({len(stale)} files, e.g. {stale[0]}): "
