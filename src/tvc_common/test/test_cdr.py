@@ -130,3 +130,15 @@ def test_same_cdr_is_a_check_that_can_fail():
     assert not same_cdr(cdr.encode_vector3_stamped(3, 1.0 + 2**-40), msg)   # last bits
     assert not same_cdr(cdr.encode_vector3_stamped(4, 1.0), msg)            # stamp
     assert not same_cdr(cdr.encode_vector3_stamped(3, 1.0) + b"\x00" * 4, msg)  # length
+
+
+@pytest.mark.parametrize("kind", [bytes, bytearray, memoryview])
+def test_decoders_take_any_buffer(kind):
+    """What a raw subscription or a bag reader hands over: bytes, bytearray or memoryview."""
+    ns = 1_234_567_890_123
+    sec, nsec = divmod(ns, 1_000_000_000)
+    assert cdr.decode_joint_state(kind(cdr.encode_resolver(sec, nsec, 1.0, 2.0)),
+                                  "actuator") == (ns, 1.0, 2.0)
+    assert cdr.decode_first_vector(kind(cdr.encode_vector3_stamped(ns, 3.0, 4.0))) == \
+        (ns, 3.0, 4.0, 0.0)
+    assert cdr.stamp_ns(kind(cdr.encode_clock(ns))) == ns

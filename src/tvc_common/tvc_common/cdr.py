@@ -158,7 +158,7 @@ def stamp_ns(raw: Raw) -> int:
 
 def _header(raw: Raw) -> Tuple[str, int, int]:
     """(endianness prefix, stamp ns, body offset after the header)."""
-    e = _endian(raw)
+    e = "<" if raw[1] == 1 else ">"      # _endian, inlined: this runs for every sample
     sec, nsec, n = struct.unpack_from(e + "iII", raw, 4)
     return e, sec * NS_PER_S + nsec, 12 + n
 
@@ -177,7 +177,7 @@ def decode_joint_state(raw: Raw, joint: str) -> Tuple[int, float, float]:
     for _ in range(count):
         off += (-off) % 4
         (n,) = struct.unpack_from(e + "I", raw, 4 + off)
-        names.append(bytes(raw[4 + off + 4: 4 + off + 3 + n]).decode("utf-8", "replace"))
+        names.append(str(raw[4 + off + 4: 4 + off + 3 + n], "utf-8", "replace"))
         off += 4 + n
     if joint in names:
         idx = names.index(joint)
