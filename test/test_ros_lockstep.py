@@ -12,6 +12,7 @@ import json
 import time
 
 import numpy as np
+import pytest
 
 from tvc_controller.controller import Controller, ControllerInputs, Mode, Setpoint
 from tvc_controller.parameters import ControllerParameters
@@ -255,17 +256,42 @@ def _start_alone(ros_env, label, package, exe, params_file):
     return rc, ros_env.group.stderr(label), ros_env.group.stdout(label)
 
 
-def test_bad_params_file_exits_nonzero_with_one_line(ros_env):
+@pytest.mark.parametrize("section, name, value, needle", [
+    (PLANT_SECTION, "m1", -1.0, "m1"),
+    (PLANT_SECTION, "spring_rat", 1.0, "unknown parameter(s) spring_rat"),
+    (CONTROLLER_SECTION, "kp", 1.0, "unknown parameter(s) kp"),
+])
+def test_bad_params_file_exits_2_with_one_line(ros_env, section, name, value, needle):
     sections = load_params_file(str(PARAMS_FILE))
-    sections[PLANT_SECTION]["m1"] = -1.0
+    sections[section][name] = value
     bad = ros_env.tmp / "bad.yaml"
     write_params_file(str(bad), sections)
-    rc, err, out = _start_alone(ros_env, "plant", "tvc_plant_sim", "plant_node", bad)
+    label, package, exe = (("plant", "tvc_plant_sim", "plant_node") if section == PLANT_SECTION
+                           else ("controller", "tvc_controller", "controller_node"))
+    rc, err, out = _start_alone(ros_env, label, package, exe, bad)
     lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc != 0
+    assert rc == 2
     assert len(lines) == 1, err
-    assert "m1" in lines[0]
+    assert needle in lines[0]
     assert "Traceback" not in err + out
+
+
+def test_sigint_while_waiting_flushes_writes_stats_and_exits_0(ros_env):
+    """A plant whose controller never comes, stopped with SIGINT: exit 0, the statistics
+    written (not completed), no traceback."""
+    stats = ros_env.tmp / "stats.json"
+    ros_env.group.start("plant", "tvc_plant_sim", "plant_node",
+                        ["--params-file", str(PARAMS_FILE), "-p", f"stats_file:={stats}"])
+    deadline = time.monotonic() + 30
+    while "waiting for the controller" not in ros_env.group.stderr("plant"):
+        assert ros_env.group.running("plant") and time.monotonic() < deadline, \
+            ros_env.group.stderr("plant")
+        time.sleep(0.05)
+    assert ros_env.group.stop("plant", grace=10.0) == 0
+    err = ros_env.group.stderr("plant")
+    assert "all messages acknowledged" in err and "Traceback" not in err, err
+    written = json.loads(stats.read_text(encoding="utf-8"))
+    assert written["completed"] is False and written["samples"] == 0
 
 
 def test_missing_gains_exit_nonzero_with_one_line(ros_env):
