@@ -207,6 +207,7 @@ def test_paced_replay_and_duration_limit(ros_env, up_to_date):
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.ros
 def test_parameters_set_at_run_time_are_checked(ros_env):
     cases = [  # node, parameter, refused value and why, accepted value and where it shows
         (RecorderNode, "idle_timeout", 0.0, "idle_timeout > 0", 1.5, "idle_timeout"),
