@@ -233,6 +233,7 @@ def test_parameters_set_at_run_time_are_checked(ros_env):
                 node.destroy_node()
 
 
+@pytest.mark.ros
 def test_recorder_writes_under_bags_of_the_current_directory_by_default(ros_env, up_to_date):
     """No ``output``: the bag is ``bags/tvc_<wall time>`` under the recorder's current
     directory; stopped by SIGINT, it is closed (metadata written) and exits 0."""
