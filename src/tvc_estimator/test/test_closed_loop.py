@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from tvc_controller.parameters import ControllerParameters
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
 from tvc_estimator.model import linear_closed_loop as lcl
 from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.model.report import stepped_sine
+from tvc_plant_sim.linear_model import frequency_response, linear_plant
 from tvc_plant_sim.parameters import PlantParameters
-from tvc_controller.parameters import paper_controller_values
 
 P = PlantParameters()
 C = ControllerParameters.from_mapping(paper_controller_values())
@@ -17,8 +17,6 @@ C = ControllerParameters.from_mapping(paper_controller_values())
 
 def test_loop_transfer_matches_hand_product():
     """L = PID * (closed current loop) * plant, built from the laws' formulas by hand."""
-    from tvc_plant_sim.linear_model import frequency_response, linear_plant
-
     f = np.array([1.0, 4.0, 27.0])
     s = 2j * np.pi * f
     lp = linear_plant(P)
