@@ -21,9 +21,9 @@ import numpy as np
 
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
-from tvc_estimator.model.closed_loop import simulate
-from tvc_estimator.experiments.campaign import Run, analyse_friction, analyse_run
 from tvc_estimator.experiments import protocols
+from tvc_estimator.experiments.campaign import Run, analyse_friction, analyse_run
+from tvc_estimator.model.closed_loop import simulate
 from tvc_plant_sim.parameters import PlantParameters
 
 NOISY = protocols.LIVE_SENSORS      # the sensor imperfections (module docstring)

@@ -17,8 +17,12 @@ import pytest
 
 from tvc_common.errors import RunError
 from tvc_estimator.ros.domain import allocate_domain_id, isolated_env
-from tvc_estimator.ros.processes import (ProcessGroup, resolve_executable,
-                                         stale_install_files, workspace_env)
+from tvc_estimator.ros.processes import (
+    ProcessGroup,
+    resolve_executable,
+    stale_install_files,
+    workspace_env,
+)
 from tvc_estimator.ros.runner import NODES
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -36,7 +36,7 @@ import numpy as np
 
 from tvc_common import paper
 
-from .commands import Blow, Hold, LogChirp, SteppedSine, Step, Triangle
+from .commands import Blow, Hold, LogChirp, Step, SteppedSine, Triangle
 from .controller import ControllerBuild, Gains
 from .integrate import MIN_SUBSTEPS, simulate
 from .model import RigModel, RigParameters

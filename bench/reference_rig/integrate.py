@@ -23,8 +23,13 @@ from typing import Callable, Dict, List, Optional, Sequence
 import numpy as np
 
 from .commands import Blow, hammer_force
-from .controller import (AnalogCurrentLoop, ControllerBuild, DigitalCurrentLoop, Gains,
-                         PositionController)
+from .controller import (
+    AnalogCurrentLoop,
+    ControllerBuild,
+    DigitalCurrentLoop,
+    Gains,
+    PositionController,
+)
 from .model import RigModel
 
 MIN_SUBSTEPS = 10

@@ -58,8 +58,11 @@ from typing import Any, Dict, List, Optional, Tuple
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.duration import Duration
-from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                              ParameterException)
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterException,
+)
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -71,13 +74,32 @@ from tvc_common.cdr import decode_first_vector, decode_joint_state, encode_vecto
 from tvc_common.config import config_file
 from tvc_common.contract import CONTROLLER_STATE_TOPIC, PROFILE_TOPIC, SIGNAL_TOPICS, TOPICS
 from tvc_common.errors import StartupError
-from tvc_common.ros_runtime import (StopFlag, contract_qos, declare_with_descriptor,
-                                    given_parameters, make_executor, message_class, one_line,
-                                    spin_until_done, unknown_parameters, wall_timer)
-from tvc_controller.controller import Controller, ControllerInputs, ControllerOutput, Mode, \
-    Setpoint
-from tvc_controller.parameters import (BOOLEAN_PARAMETERS, PARAMETER_CHOICES, PARAMETER_RANGES,
-                                       ControllerParameters, InvalidParameter)
+from tvc_common.ros_runtime import (
+    StopFlag,
+    contract_qos,
+    declare_with_descriptor,
+    given_parameters,
+    make_executor,
+    message_class,
+    one_line,
+    spin_until_done,
+    unknown_parameters,
+    wall_timer,
+)
+from tvc_controller.controller import (
+    Controller,
+    ControllerInputs,
+    ControllerOutput,
+    Mode,
+    Setpoint,
+)
+from tvc_controller.parameters import (
+    BOOLEAN_PARAMETERS,
+    PARAMETER_CHOICES,
+    PARAMETER_RANGES,
+    ControllerParameters,
+    InvalidParameter,
+)
 from tvc_controller.profiles import InvalidProfile, Profile
 
 NODE_NAME = "tvc_controller"

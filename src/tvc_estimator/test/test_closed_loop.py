@@ -3,13 +3,12 @@
 import numpy as np
 import pytest
 
-from tvc_controller.parameters import ControllerParameters
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
 from tvc_estimator.model import linear_closed_loop as lcl
 from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.model.report import stepped_sine
 from tvc_plant_sim.parameters import PlantParameters
-from tvc_controller.parameters import paper_controller_values
 
 P = PlantParameters()
 C = ControllerParameters.from_mapping(paper_controller_values())

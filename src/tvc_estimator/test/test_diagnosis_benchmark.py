@@ -5,8 +5,8 @@ import os
 
 import pytest
 
-from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.apps.diagnose import main
+from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis.report import diagnose
 from tvc_estimator.diagnosis.select import STAT_MIN, STAT_PER_PARAM
 from tvc_plant_sim.parameters import plant_parameters_from_file

@@ -3,13 +3,13 @@ with the right parameter, and the fit recovers it (with an interval that holds i
 import pytest
 
 from tvc_controller.profiles import Profile
-from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.fit import fit
-from tvc_estimator.diagnosis.prepared import prepare
 from tvc_estimator.diagnosis.library import CANDIDATES, candidate, contract_parameters
+from tvc_estimator.diagnosis.prepared import prepare
 from tvc_estimator.diagnosis.select import compare, passes
+from tvc_estimator.model.closed_loop import simulate
 
 PLANT, CTRL = G.model_parameters()
 SUITE = {e.name: e for e in G.SUITE}

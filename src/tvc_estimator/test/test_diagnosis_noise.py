@@ -16,17 +16,21 @@ import pytest
 from scipy.signal import chirp, lfilter
 
 from tvc_controller.profiles import Profile
-from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis.context import resolver_step
 from tvc_estimator.diagnosis.fit_gate import GATE_GAIN, GATE_WORSEN, gate_passes
 from tvc_estimator.diagnosis.intervals import width_systematic
 from tvc_estimator.diagnosis.prepared import READ_OPTIONS, prepare
-from tvc_estimator.diagnosis.relations.pendulum import (PENDULUM_BAND, mode_force_filter,
-                                                        pendulum, pendulum_noise_variance)
+from tvc_estimator.diagnosis.relations.pendulum import (
+    PENDULUM_BAND,
+    mode_force_filter,
+    pendulum,
+    pendulum_noise_variance,
+)
 from tvc_estimator.diagnosis.relations.smoother import smoothed_pendulum_position
 from tvc_estimator.diagnosis.report import diagnose
 from tvc_estimator.diagnosis.signal_tools import frequency_response, lowpass
+from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.recording.bag import Recording
 from tvc_estimator.recording.reader import trace_from_recording
 

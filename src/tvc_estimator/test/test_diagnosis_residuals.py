@@ -11,8 +11,13 @@ from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.localise import REGIMES, classify_regime
 from tvc_estimator.diagnosis.prepared import READ_OPTIONS, prepare
-from tvc_estimator.diagnosis.resimulate import (block_masks, hammer_from_signal, nrmse,
-                                                recorded_inputs, resimulate)
+from tvc_estimator.diagnosis.resimulate import (
+    block_masks,
+    hammer_from_signal,
+    nrmse,
+    recorded_inputs,
+    resimulate,
+)
 from tvc_estimator.diagnosis.signal_tools import cross_correlation, whiteness
 from tvc_estimator.model.closed_loop import simulate
 from tvc_estimator.recording.reader import load_recording

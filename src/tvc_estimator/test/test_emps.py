@@ -17,16 +17,25 @@ import os
 import numpy as np
 import pytest
 
-from tvc_common.trace import Trace
+from tvc_common.trace import Trace, save_trace
+from tvc_estimator.apps.importing import emps_benchmark
+from tvc_estimator.model.rigid_axis import (
+    PUBLISHED_EMPS,
+    PUBLISHED_EMPS_REL_STD,
+    AxisError,
+    AxisExtension,
+    AxisRecording,
+    CascadedPPV,
+    IdimOptions,
+    RigidAxisParams,
+    compare_closed_loop,
+    idim_ls,
+    negative_control,
+    sensor_coverage,
+    simulate_closed_loop,
+)
 from tvc_estimator.recording.importer import EMPS_MAPPING, convert, import_file
 from tvc_estimator.recording.reader import load_recording
-from tvc_common.trace import save_trace
-from tvc_estimator.apps.importing import emps_benchmark
-from tvc_estimator.model.rigid_axis import (PUBLISHED_EMPS, PUBLISHED_EMPS_REL_STD, AxisError,
-                                            AxisExtension, AxisRecording, CascadedPPV,
-                                            IdimOptions, RigidAxisParams, compare_closed_loop,
-                                            idim_ls, negative_control, sensor_coverage,
-                                            simulate_closed_loop)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 EMPS = os.path.normpath(os.path.join(ROOT, "..", "shared", "data", "emps", "DATA_EMPS.mat"))

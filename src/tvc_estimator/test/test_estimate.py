@@ -2,17 +2,26 @@
 import numpy as np
 import pytest
 
-from tvc_controller.parameters import ControllerParameters
-from tvc_controller.profiles import Profile
-from tvc_estimator.model.closed_loop import simulate
 from tvc_common.trace import save_trace
-from tvc_estimator.experiments.campaign import (Run, estimate_campaign, estimate_parameters,
-                                                load_design_data, load_runs, updated_model)
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
+from tvc_estimator.experiments.campaign import (
+    Run,
+    estimate_campaign,
+    estimate_parameters,
+    load_design_data,
+    load_runs,
+    updated_model,
+)
+from tvc_estimator.experiments.protocols import (
+    decrement_protocol,
+    friction_protocols,
+    resonance_protocol,
+    spring_braced_protocol,
+)
 from tvc_estimator.experiments.result import ExperimentError
-from tvc_estimator.experiments.protocols import (decrement_protocol, friction_protocols,
-                                                 resonance_protocol, spring_braced_protocol)
+from tvc_estimator.model.closed_loop import simulate
 from tvc_plant_sim.parameters import PlantParameters
-from tvc_controller.parameters import paper_controller_values
 
 # every test here runs the estimation chain on seconds of simulated recordings
 pytestmark = pytest.mark.slow

@@ -8,9 +8,8 @@ the decrement (two-peak: sqrt(1/p1^2 + 1/p3^2); all peaks: weighted slope, infla
 neighbour correlation) and each estimate must land within 5 such sigmas.
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest

@@ -12,17 +12,20 @@ magnitude (in nepers) and phase (rad) std; 5 such sigmas plus 0.02 dB / 0.1 deg 
 left of each step's transient after settling.
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest
 from scipy import optimize, signal
 
-from tvc_estimator.experiments.frequency_response import (bandwidth_3db, compare_with_model,
-                                                          detect_segments, resonant_peak,
-                                                          stepped_sine_response)
+from tvc_estimator.experiments.frequency_response import (
+    bandwidth_3db,
+    compare_with_model,
+    detect_segments,
+    resonant_peak,
+    stepped_sine_response,
+)
 from tvc_estimator.experiments.result import ExperimentError, quantise, to_jsonable
 
 FS = 1000.0

@@ -13,10 +13,14 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from tvc_estimator.experiments.friction import (actuator_only_friction, fit_friction,
-                                                friction_from_triangles,
-                                                pendulum_damping_from_load_cell,
-                                                steady_segments, velocity_from_position)
+from tvc_estimator.experiments.friction import (
+    actuator_only_friction,
+    fit_friction,
+    friction_from_triangles,
+    pendulum_damping_from_load_cell,
+    steady_segments,
+    velocity_from_position,
+)
 from tvc_estimator.experiments.result import ExperimentError, quantise, to_jsonable
 
 KT_N = 0.080504 / 1.57480e-4          # k_t / N = 511.2 N/A (eq. 9)

@@ -11,9 +11,8 @@ var(omega) = var(decay rate) = 8 sigma^2 dt s^3 / A^2 (A initial amplitude, s de
 5 such sigmas, for the hit with the smallest A.
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest

@@ -12,9 +12,13 @@ import math
 import numpy as np
 import pytest
 
-from tvc_estimator.experiments.masses import (actuator_mass, gravity_spring,
-                                              masses_from_design_data, pendulum_mass,
-                                              screw_ratio)
+from tvc_estimator.experiments.masses import (
+    actuator_mass,
+    gravity_spring,
+    masses_from_design_data,
+    pendulum_mass,
+    screw_ratio,
+)
 from tvc_estimator.experiments.result import ExperimentError, to_jsonable
 
 LEAD = 5.08e-3

@@ -12,17 +12,19 @@ model-bias allowance (the local second-order fit to the third-order response is 
 loop's lag). k by eq. 16 scales as omega_n^2, so its relative tolerance is twice omega's.
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest
 from scipy import signal
 
-from tvc_estimator.experiments.resonance import (characteristic_coefficients,
-                                                 resonance_from_sweep, spring_rate_approx,
-                                                 spring_rate_quadratic)
+from tvc_estimator.experiments.resonance import (
+    characteristic_coefficients,
+    resonance_from_sweep,
+    spring_rate_approx,
+    spring_rate_quadratic,
+)
 from tvc_estimator.experiments.result import ExperimentError, to_jsonable
 
 M1, M2, B1, B2, K = 2416.75, 315.228, 25218.3, 10507.6, 8.40609e6

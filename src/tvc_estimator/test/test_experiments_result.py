@@ -8,8 +8,14 @@ import pytest
 from scipy import stats
 
 from tvc_estimator.experiments import ExperimentError, ExperimentResult, to_jsonable
-from tvc_estimator.experiments.result import (check_signals, linear_fit, make_estimate,
-                                              noise_std, quantise, schmitt_lobes)
+from tvc_estimator.experiments.result import (
+    check_signals,
+    linear_fit,
+    make_estimate,
+    noise_std,
+    quantise,
+    schmitt_lobes,
+)
 
 
 def test_estimate_ci_student_t_and_normal():

@@ -15,9 +15,8 @@ phase and the same quantised turning point at every reversal, so those errors ar
 a sample here: the step is ~3x the per-sample noise), ~v dt per reversal, averaged over n.
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest

@@ -10,9 +10,8 @@ estimates must land within 5 of those sigmas plus 0.1 % for the imperfectly corr
 errors-in-variables bias (itself ~0.1 %).
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest

@@ -17,11 +17,21 @@ from tvc_common.trace import Trace
 from tvc_estimator.apps.diagnose import main
 from tvc_estimator.apps.importing import emps_main
 from tvc_estimator.diagnosis.rigid.axis_diagnosis import diagnose_axis
-from tvc_estimator.diagnosis.rigid.model import (RigidModel, model_from_mapping, model_to_mapping,
-                                                 subsystem_coverage)
+from tvc_estimator.diagnosis.rigid.model import (
+    RigidModel,
+    model_from_mapping,
+    model_to_mapping,
+    subsystem_coverage,
+)
 from tvc_estimator.diagnosis.rigid.simulate import simulate_model
-from tvc_estimator.model.rigid_axis import (AxisRecording, CascadedPPV, IdimOptions,
-                                            RigidAxisParams, idim_ls, simulate_closed_loop)
+from tvc_estimator.model.rigid_axis import (
+    AxisRecording,
+    CascadedPPV,
+    IdimOptions,
+    RigidAxisParams,
+    idim_ls,
+    simulate_closed_loop,
+)
 from tvc_estimator.recording.importer import EMPS_MAPPING, convert, import_file
 
 

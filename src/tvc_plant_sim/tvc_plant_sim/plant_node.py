@@ -61,8 +61,11 @@ from typing import Any, Dict, List, Optional, Tuple
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.duration import Duration
-from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                              ParameterException)
+from rclpy.exceptions import (
+    InvalidParameterTypeException,
+    InvalidParameterValueException,
+    ParameterException,
+)
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -70,17 +73,43 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from tvc_common.cdr import (decode_first_vector, encode_clock, encode_resolver,
-                            encode_string_pot, encode_vector3_stamped, encode_wrench_force)
-from tvc_common.contract import (CLOCK_TOPIC, HAMMER_REQUEST_TOPIC, RIG_CONFIG_TOPIC,
-                                 SIGNAL_TOPICS, TOPICS)
+from tvc_common.cdr import (
+    decode_first_vector,
+    encode_clock,
+    encode_resolver,
+    encode_string_pot,
+    encode_vector3_stamped,
+    encode_wrench_force,
+)
+from tvc_common.contract import (
+    CLOCK_TOPIC,
+    HAMMER_REQUEST_TOPIC,
+    RIG_CONFIG_TOPIC,
+    SIGNAL_TOPICS,
+    TOPICS,
+)
 from tvc_common.errors import InvalidParameter, StartupError
 from tvc_common.output import write_json
-from tvc_common.ros_runtime import (StopFlag, contract_qos, declare_with_descriptor,
-                                    given_parameters, make_executor, message_class, one_line,
-                                    spin_until_done, unknown_parameters, wall_timer)
-from tvc_plant_sim.node_parameters import (NODE_PARAMETERS, PLANT_FIELDS, check_node_values,
-                                           declarations, out_of_range, plant_value)
+from tvc_common.ros_runtime import (
+    StopFlag,
+    contract_qos,
+    declare_with_descriptor,
+    given_parameters,
+    make_executor,
+    message_class,
+    one_line,
+    spin_until_done,
+    unknown_parameters,
+    wall_timer,
+)
+from tvc_plant_sim.node_parameters import (
+    NODE_PARAMETERS,
+    PLANT_FIELDS,
+    check_node_values,
+    declarations,
+    out_of_range,
+    plant_value,
+)
 from tvc_plant_sim.parameters import PlantParameters
 from tvc_plant_sim.simulator import Measurement, PlantSimulator
 

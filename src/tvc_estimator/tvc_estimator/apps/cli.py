@@ -17,10 +17,17 @@ from tvc_common.errors import InvalidParameter, fail
 from tvc_common.output import json_safe
 from tvc_controller.parameters import ControllerParameters
 from tvc_estimator.apps import demo
-from tvc_estimator.experiments.campaign import (Campaign, estimate_campaign, load_design_data,
-                                                load_runs)
-from tvc_estimator.experiments.campaign_report import (experiment_line, parameter_line,
-                                                       write_outputs)
+from tvc_estimator.experiments.campaign import (
+    Campaign,
+    estimate_campaign,
+    load_design_data,
+    load_runs,
+)
+from tvc_estimator.experiments.campaign_report import (
+    experiment_line,
+    parameter_line,
+    write_outputs,
+)
 from tvc_estimator.experiments.protocols import LIVE_SENSORS, all_protocols
 from tvc_estimator.experiments.result import ExperimentError
 from tvc_estimator.model.paper_params import load_models

@@ -24,9 +24,14 @@ from tvc_estimator.diagnosis.plots import plot
 from tvc_estimator.diagnosis.prepared import READ_OPTIONS
 from tvc_estimator.diagnosis.report import Diagnosis, diagnose, write_params
 from tvc_estimator.diagnosis.rigid.axis_diagnosis import RigidDiagnosis, diagnose_axis
-from tvc_estimator.diagnosis.rigid.model import (MODEL_SECTION, RigidModel, is_rigid_description,
-                                                 model_from_mapping, model_to_mapping,
-                                                 subsystem_coverage)
+from tvc_estimator.diagnosis.rigid.model import (
+    MODEL_SECTION,
+    RigidModel,
+    is_rigid_description,
+    model_from_mapping,
+    model_to_mapping,
+    subsystem_coverage,
+)
 from tvc_estimator.diagnosis.rigid.plots import plot_png
 from tvc_estimator.model.paper_params import load_models
 from tvc_estimator.model.rigid_axis import AxisRecording, IdimOptions, idim_ls

@@ -20,16 +20,26 @@ from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe
 from tvc_common.params_file import write_params_file
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.rigid.model import MODEL_SECTION, RigidModel, model_to_mapping
-from tvc_estimator.model.rigid_axis import (PARAM_UNITS, PUBLISHED_EMPS, PUBLISHED_EMPS_REL_ERROR,
-                                            PUBLISHED_EMPS_REL_STD, AxisError, AxisRecording,
-                                            IdimOptions, IdimResult, compare_closed_loop,
-                                            idim_ls, idim_regressors, negative_control,
-                                            sensor_coverage, velocity_estimate)
+from tvc_estimator.model.rigid_axis import (
+    PARAM_UNITS,
+    PUBLISHED_EMPS,
+    PUBLISHED_EMPS_REL_ERROR,
+    PUBLISHED_EMPS_REL_STD,
+    AxisError,
+    AxisRecording,
+    IdimOptions,
+    IdimResult,
+    compare_closed_loop,
+    idim_ls,
+    idim_regressors,
+    negative_control,
+    sensor_coverage,
+    velocity_estimate,
+)
 from tvc_estimator.recording.import_mapping import ImportFailed, load_mapping
 from tvc_estimator.recording.importer import import_files, trace_from_file
 from tvc_estimator.recording.reader import load_recording
 from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
-
 
 # ------------------------------------------------------------------------------------------
 # tvc-import

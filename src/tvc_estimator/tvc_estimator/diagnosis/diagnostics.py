@@ -16,8 +16,12 @@ from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.localise import REGIMES
 from tvc_estimator.diagnosis.prepared import Prepared
 from tvc_estimator.diagnosis.select import Selection
-from tvc_estimator.diagnosis.signal_tools import (cross_correlation, frequency_response, spectrum,
-                                                  whiteness)
+from tvc_estimator.diagnosis.signal_tools import (
+    cross_correlation,
+    frequency_response,
+    spectrum,
+    whiteness,
+)
 
 
 def standard_diagnostics(ctx: Context, plant, ctrl, plant_after, ctrl_after,

@@ -34,14 +34,16 @@ from scipy.signal import lfilter
 from scipy.stats import t as student
 
 from tvc_estimator.diagnosis.context import Context
-from tvc_estimator.diagnosis.fit_space import (active_params, apply_params, from_u, to_u,
-                                               u_scale)
+from tvc_estimator.diagnosis.fit_space import active_params, apply_params, from_u, to_u, u_scale
 from tvc_estimator.diagnosis.intervals import interval, width_systematic, with_systematic
 from tvc_estimator.diagnosis.library import Candidate, Param, contract_parameters
 from tvc_estimator.diagnosis.relations.electrics import electrics_prediction
 from tvc_estimator.diagnosis.relations.mechanics import mechanics_terms
-from tvc_estimator.diagnosis.relations.pendulum import (PENDULUM_BAND, pendulum_noise_variance,
-                                                        pendulum_terms)
+from tvc_estimator.diagnosis.relations.pendulum import (
+    PENDULUM_BAND,
+    pendulum_noise_variance,
+    pendulum_terms,
+)
 from tvc_estimator.diagnosis.relations.transmission import true_load_force
 from tvc_estimator.diagnosis.resimulate import rig_plant
 from tvc_estimator.diagnosis.signal_tools import integrated_time, lowpass, moving_average

@@ -12,7 +12,6 @@ import numpy as np
 
 from tvc_estimator.diagnosis.library import Param
 
-
 CHI2_95 = 3.841
 
 #: Systematic (type B) allowances of the backlash widths, combined in quadrature with the

@@ -38,8 +38,13 @@ from tvc_estimator.diagnosis.fit_gate import GATE_GAIN, GATE_WORSEN, fit_and_gat
 from tvc_estimator.diagnosis.library import CANDIDATES, Candidate
 from tvc_estimator.diagnosis.localise import Located, localise
 from tvc_estimator.diagnosis.prepared import prepare
-from tvc_estimator.diagnosis.select import (STAT_MIN, STAT_PER_PARAM, Selection, forward_select,
-                                            leftover_structure)
+from tvc_estimator.diagnosis.select import (
+    STAT_MIN,
+    STAT_PER_PARAM,
+    Selection,
+    forward_select,
+    leftover_structure,
+)
 
 
 @dataclass

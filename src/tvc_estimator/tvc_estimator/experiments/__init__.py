@@ -14,20 +14,38 @@ Each module turns recorded arrays (SI units, the project's fixed signal names) i
 - :mod:`.reversal` - lost motion (backlash width) at slow reversals
 """
 
-from .result import Estimate, ExperimentError, ExperimentResult, to_jsonable
-from .masses import (actuator_mass, gravity_spring, masses_from_design_data, pendulum_mass,
-                     screw_ratio)
-from .friction import (actuator_only_friction, fit_friction, friction_from_triangles,
-                       pendulum_damping_from_load_cell, steady_segments,
-                       velocity_from_position)
 from .decrement import log_decrement
-from .spring_braced import spring_rate_braced
-from .resonance import (characteristic_coefficients, resonance_from_sweep,
-                        spring_rate_approx, spring_rate_quadratic)
-from .frequency_response import (bandwidth_3db, compare_with_model, resonant_peak,
-                                 stepped_sine_response)
+from .frequency_response import (
+                     bandwidth_3db,
+                     compare_with_model,
+                     resonant_peak,
+                     stepped_sine_response,
+)
+from .friction import (
+                     actuator_only_friction,
+                     fit_friction,
+                     friction_from_triangles,
+                     pendulum_damping_from_load_cell,
+                     steady_segments,
+                     velocity_from_position,
+)
 from .hammer import frequency_vs_amplitude, ring_down
+from .masses import (
+                     actuator_mass,
+                     gravity_spring,
+                     masses_from_design_data,
+                     pendulum_mass,
+                     screw_ratio,
+)
+from .resonance import (
+                     characteristic_coefficients,
+                     resonance_from_sweep,
+                     spring_rate_approx,
+                     spring_rate_quadratic,
+)
+from .result import Estimate, ExperimentError, ExperimentResult, to_jsonable
 from .reversal import lost_motion
+from .spring_braced import spring_rate_braced
 
 __all__ = [
     "Estimate", "ExperimentError", "ExperimentResult", "to_jsonable",

@@ -29,10 +29,22 @@ import yaml
 from tvc_common.errors import RecordingError
 from tvc_common.trace import Trace
 from tvc_estimator import __version__
-from tvc_estimator.experiments import (decrement, frequency_response, friction, hammer,
-                                       masses, resonance, reversal, spring_braced)
-from tvc_estimator.experiments.result import (ExperimentError, ExperimentResult, make_estimate,
-                                              to_jsonable)
+from tvc_estimator.experiments import (
+    decrement,
+    frequency_response,
+    friction,
+    hammer,
+    masses,
+    resonance,
+    reversal,
+    spring_braced,
+)
+from tvc_estimator.experiments.result import (
+    ExperimentError,
+    ExperimentResult,
+    make_estimate,
+    to_jsonable,
+)
 from tvc_estimator.model import rigid_axis
 from tvc_estimator.recording.reader import load_recording
 from tvc_plant_sim.parameters import PlantParameters

@@ -23,10 +23,22 @@ from typing import Dict, List, Optional
 import numpy as np
 from scipy import optimize
 
-from .result import (Estimate, ExperimentError, ExperimentResult, check_nonnegative,
-                     check_positive, check_signals, jacobian_covariance, linear_fit,
-                     make_estimate, moving_average, noise_std, refine_extremum, sample_period,
-                     schmitt_lobes)
+from .result import (
+    Estimate,
+    ExperimentError,
+    ExperimentResult,
+    check_nonnegative,
+    check_positive,
+    check_signals,
+    jacobian_covariance,
+    linear_fit,
+    make_estimate,
+    moving_average,
+    noise_std,
+    refine_extremum,
+    sample_period,
+    schmitt_lobes,
+)
 
 __all__ = ["zeta_from_delta", "b2_from_delta", "log_decrement"]
 

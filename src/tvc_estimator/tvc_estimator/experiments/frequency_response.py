@@ -19,8 +19,14 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .result import (ExperimentError, ExperimentResult, check_signals, linear_fit,
-                     make_estimate, schmitt_lobes)
+from .result import (
+    ExperimentError,
+    ExperimentResult,
+    check_signals,
+    linear_fit,
+    make_estimate,
+    schmitt_lobes,
+)
 
 __all__ = ["Peak", "detect_segments", "stepped_sine_response", "bandwidth_3db",
            "resonant_peak", "compare_with_model"]

@@ -24,16 +24,24 @@ attached the load-cell force at constant velocity is the pendulum's friction, gi
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy import ndimage, signal, stats
 
-from .result import (Estimate, ExperimentError, ExperimentResult, check_positive,
-                     check_signals, linear_fit, make_estimate, moving_average, noise_std,
-                     sample_period)
+from .result import (
+    Estimate,
+    ExperimentError,
+    ExperimentResult,
+    check_positive,
+    check_signals,
+    linear_fit,
+    make_estimate,
+    moving_average,
+    noise_std,
+    sample_period,
+)
 
 __all__ = [
     "Segment",

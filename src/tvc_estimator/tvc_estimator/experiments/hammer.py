@@ -23,9 +23,20 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 from scipy import optimize, signal
 
-from .result import (Estimate, ExperimentError, ExperimentResult, check_positive,
-                     check_signals, jacobian_covariance, linear_fit, make_estimate, noise_std,
-                     refine_extremum, sample_period, schmitt_lobes)
+from .result import (
+    Estimate,
+    ExperimentError,
+    ExperimentResult,
+    check_positive,
+    check_signals,
+    jacobian_covariance,
+    linear_fit,
+    make_estimate,
+    noise_std,
+    refine_extremum,
+    sample_period,
+    schmitt_lobes,
+)
 
 __all__ = ["detect_impulses", "ring_down", "frequency_vs_amplitude"]
 

@@ -16,8 +16,8 @@ from __future__ import annotations
 import math
 from typing import Callable, Dict, Mapping
 
-from tvc_plant_sim import parameters as _eq
 from tvc_common.paper import STANDARD_GRAVITY
+from tvc_plant_sim import parameters as _eq
 
 from .result import Estimate, ExperimentError, ExperimentResult, make_estimate
 

@@ -29,8 +29,16 @@ from scipy import signal
 
 from tvc_plant_sim.linear_model import characteristic_polynomial
 
-from .result import (Estimate, ExperimentError, ExperimentResult, check_positive,
-                     check_signals, linear_fit, make_estimate, sample_period)
+from .result import (
+    Estimate,
+    ExperimentError,
+    ExperimentResult,
+    check_positive,
+    check_signals,
+    linear_fit,
+    make_estimate,
+    sample_period,
+)
 
 __all__ = [
     "characteristic_coefficients",

@@ -23,8 +23,18 @@ import math
 from typing import Dict, List, Optional
 
 import numpy as np
-from .result import (ExperimentError, ExperimentResult, check_positive, check_signals,
-                     make_estimate, moving_average, noise_std, sample_period, schmitt_lobes)
+
+from .result import (
+    ExperimentError,
+    ExperimentResult,
+    check_positive,
+    check_signals,
+    make_estimate,
+    moving_average,
+    noise_std,
+    sample_period,
+    schmitt_lobes,
+)
 
 __all__ = ["find_reversals", "lost_motion", "RESOLVER_STEP"]
 

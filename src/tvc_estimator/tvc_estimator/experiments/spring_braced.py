@@ -30,8 +30,16 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 from scipy import stats
 
-from .result import (Estimate, ExperimentError, ExperimentResult, check_positive,
-                     check_signals, linear_fit, make_estimate, noise_std)
+from .result import (
+    Estimate,
+    ExperimentError,
+    ExperimentResult,
+    check_positive,
+    check_signals,
+    linear_fit,
+    make_estimate,
+    noise_std,
+)
 
 __all__ = ["spring_rate_braced"]
 

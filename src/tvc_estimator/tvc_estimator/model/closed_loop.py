@@ -19,6 +19,7 @@ from tvc_controller.profiles import Profile
 from tvc_plant_sim.parameters import PlantParameters
 from tvc_plant_sim.simulator import PlantSimulator
 
+
 def inputs_from(m, feedback_needs_pendulum: bool = False) -> ControllerInputs:
     """The controller's view of one plant measurement."""
     return ControllerInputs(actuator_position=m.actuator_position, motor_current=m.motor_current,

@@ -12,8 +12,12 @@ import sys
 from typing import Any, Dict, Optional, Tuple
 
 from tvc_common.errors import InvalidParameter
-from tvc_common.params_file import (CONTROLLER_SECTION, PLANT_SECTION, load_params_file,
-                                    write_params_file)
+from tvc_common.params_file import (
+    CONTROLLER_SECTION,
+    PLANT_SECTION,
+    load_params_file,
+    write_params_file,
+)
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_plant_sim.parameters import PlantParameters
 

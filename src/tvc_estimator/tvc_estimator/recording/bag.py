@@ -28,14 +28,27 @@ from pathlib import Path
 from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Set, Tuple, Union
 
 import numpy as np
-from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness, QosReliability,
-                                QosTime)
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from tvc_common.cdr import NS_PER_S, stamp_ns
-from tvc_common.contract import (DEFAULT_MAPPING, DESCRIPTION_KEY, DESCRIPTION_TOPIC,
-                                 EVENT_TOPICS, QOS_PROFILES, RECORDER_KEY, TOPICS)
+from tvc_common.contract import (
+    DEFAULT_MAPPING,
+    DESCRIPTION_KEY,
+    DESCRIPTION_TOPIC,
+    EVENT_TOPICS,
+    QOS_PROFILES,
+    RECORDER_KEY,
+    TOPICS,
+)
 from tvc_common.errors import BagError, BagReadError, BagWriteError
 
 __all__ = ["Recording", "BagWriter", "write_bag", "read_bag", "recording_from_messages",

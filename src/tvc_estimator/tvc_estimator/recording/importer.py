@@ -51,8 +51,12 @@ from tvc_common.contract import SIGNAL_UNITS
 from tvc_common.errors import BagError
 from tvc_common.trace import Trace
 from tvc_estimator.recording.bag import write_bag
-from tvc_estimator.recording.import_mapping import (ImportFailed, ImportMapping, SignalSpec,
-                                                    load_mapping)
+from tvc_estimator.recording.import_mapping import (
+    ImportFailed,
+    ImportMapping,
+    SignalSpec,
+    load_mapping,
+)
 from tvc_estimator.recording.sources import SourceTable, read_source
 
 __all__ = ["ImportResult", "EMPS_MAPPING", "convert", "trace_from_file", "import_file",

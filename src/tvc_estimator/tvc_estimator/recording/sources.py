@@ -16,8 +16,12 @@ from typing import Any, Dict, List, Mapping, Tuple, Union
 import numpy as np
 import scipy.io
 
-from tvc_estimator.recording.import_mapping import (ImportFailed, ImportMapping, SignalSpec,
-                                                    load_mapping)
+from tvc_estimator.recording.import_mapping import (
+    ImportFailed,
+    ImportMapping,
+    SignalSpec,
+    load_mapping,
+)
 
 __all__ = ["CSV_EXTENSIONS", "MAT_EXTENSIONS", "SOURCE_EXTENSIONS", "SourceTable", "read_csv",
            "read_mat", "read_source", "format_of"]

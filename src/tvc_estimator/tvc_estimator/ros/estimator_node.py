@@ -59,10 +59,22 @@ from tvc_common.contract import DESCRIPTION_TOPIC, TOPICS, TopicSpec
 from tvc_common.errors import BagError, InvalidParameter, RecordingError
 from tvc_common.output import atomic_write_text, json_safe
 from tvc_common.params_file import PLANT_SECTION, load_params_file
-from tvc_common.ros_runtime import (StopFlag, contract_qos, make_executor, message_class,
-                                    one_line, spin_until_done)
-from tvc_estimator.experiments.campaign import (NEEDS, Run, UnusableRun, analyse_friction,
-                                                analyse_run, check_run)
+from tvc_common.ros_runtime import (
+    StopFlag,
+    contract_qos,
+    make_executor,
+    message_class,
+    one_line,
+    spin_until_done,
+)
+from tvc_estimator.experiments.campaign import (
+    NEEDS,
+    Run,
+    UnusableRun,
+    analyse_friction,
+    analyse_run,
+    check_run,
+)
 from tvc_estimator.experiments.result import ExperimentError, to_jsonable
 from tvc_estimator.recording.bag import recording_from_messages
 from tvc_estimator.recording.reader import trace_from_recording

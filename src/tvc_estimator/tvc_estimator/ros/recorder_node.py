@@ -55,8 +55,14 @@ from rclpy.task import Future
 from tvc_common.cdr import stamp_ns, string_json
 from tvc_common.contract import DESCRIPTION_TOPIC, TOPICS
 from tvc_common.errors import BagError
-from tvc_common.ros_runtime import (StopFlag, contract_qos, make_executor, message_class,
-                                    one_line, spin_until_done)
+from tvc_common.ros_runtime import (
+    StopFlag,
+    contract_qos,
+    make_executor,
+    message_class,
+    one_line,
+    spin_until_done,
+)
 from tvc_estimator.recording.bag import BAGS_DIR, BagWriter
 
 NODE_NAME = "tvc_recorder"

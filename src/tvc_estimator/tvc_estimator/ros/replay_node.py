@@ -58,8 +58,13 @@ from rosbags.rosbag2 import Reader
 
 from tvc_common.cdr import encode_clock, encode_string, string_json
 from tvc_common.contract import DESCRIPTION_KEY, DESCRIPTION_TOPIC, TOPICS
-from tvc_common.ros_runtime import contract_qos, make_executor, message_class, one_line, \
-    spin_until_done
+from tvc_common.ros_runtime import (
+    contract_qos,
+    make_executor,
+    message_class,
+    one_line,
+    spin_until_done,
+)
 from tvc_estimator.recording.bag import bag_custom_data
 
 NODE_NAME = "tvc_replay"

@@ -19,7 +19,6 @@ from tvc_estimator.diagnosis.prepared import Prepared, Relation
 from tvc_estimator.diagnosis.relations.transmission import true_load_force
 from tvc_estimator.diagnosis.signal_tools import lowpass, lowpass_sos
 
-
 #: The pendulum balance (second differences of x2) is compared below this frequency, where
 #: its discretisation is exact to better than 1 %.
 PENDULUM_BAND = 200.0

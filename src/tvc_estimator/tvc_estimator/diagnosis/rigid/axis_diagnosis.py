@@ -16,13 +16,29 @@ from tvc_estimator.diagnosis.localise import Located
 from tvc_estimator.diagnosis.resimulate import block_masks, nrmse
 from tvc_estimator.diagnosis.rigid.localise import MAX_LOCATED, localise
 from tvc_estimator.diagnosis.rigid.model import RigidModel, model_to_mapping
-from tvc_estimator.diagnosis.rigid.relation import (RELATION_BAND_HZ, SUBSYSTEM, Rows,
-                                                    Structure, band_noise, build_rows,
-                                                    fit_structure, fit_with_search, model_of,
-                                                    residual, structure_of, theta_of)
+from tvc_estimator.diagnosis.rigid.relation import (
+    RELATION_BAND_HZ,
+    SUBSYSTEM,
+    Rows,
+    Structure,
+    band_noise,
+    build_rows,
+    fit_structure,
+    fit_with_search,
+    model_of,
+    residual,
+    structure_of,
+    theta_of,
+)
 from tvc_estimator.diagnosis.rigid.simulate import closed_loop_nrmse, simulate_model
-from tvc_estimator.diagnosis.rigid.statistics import (SEED, bootstrap_ci, breakaway,
-                                                      held_out_compare, noise_sigma, run_tau)
+from tvc_estimator.diagnosis.rigid.statistics import (
+    SEED,
+    bootstrap_ci,
+    breakaway,
+    held_out_compare,
+    noise_sigma,
+    run_tau,
+)
 from tvc_estimator.diagnosis.signal_tools import cross_correlation, whiteness
 from tvc_estimator.model import rigid_axis as RA
 
