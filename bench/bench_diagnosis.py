@@ -17,9 +17,9 @@ apart (written to ``--labels``) and used only to score:
   the one-step NRMSE of each relation) and worsen none by > 2 %: checked on the contract's
   before/after of every case with effects (the independent check), and per effect on the
   tool's own marginal figures (``diagnostics.fit_gate``: all kept effects against all but
-  that one; a self-consistency check of the gate, true unless the gate is broken). Effects that pass
-  the statistical test but not that gate are reported apart (``below_fit_gate``), not as
-  effects; the floors below are detection floors of *kept* effects.
+  that one; a self-consistency check of the gate, true unless the gate is broken). Effects
+  that pass the statistical test but not that gate are reported apart (``below_fit_gate``),
+  not as effects; the floors below are detection floors of *kept* effects.
 
 Run (default plan: 6 nulls, 4 cases per effect, 8 pairs = 54 cases; measured 5 min on 2
 quiet cores, 10 min on a loaded machine)::
@@ -323,9 +323,10 @@ def print_table(res, rows, wall):
         spec = EFFECTS[n]
         pts = res["detection"][n]
         below = {r["case"]: set(r["below_gate"]) for r in res["nrmse"]}
-        mags = " ".join(f"{p['magnitude']:.3g}"
-                        f"{'' if p['detected'] else ('g' if n in below.get(p['case'], ()) else 'x')}"
-                        for p in pts)
+        mags = " ".join(
+            f"{p['magnitude']:.3g}"
+            f"{'' if p['detected'] else ('g' if n in below.get(p['case'], ()) else 'x')}"
+            for p in pts)
         flv = "-" if fl["floor"] is None else f"{fl['floor']:.3g}"
         print(f"  {n:22s} {spec.magnitude_name[:8]:8s} {fl['bound']:>2s}{flv:>8s}  "
               f"{sum(p['detected'] for p in pts)}/{len(pts)}  {mags}")
@@ -404,8 +405,9 @@ def _progress(k, n, row):
     lab = ",".join(f"{e['name']}={e['magnitude']:.3g}" for e in row["labels"]["effects"]) \
         or "null"
     found = ",".join(e["name"] for e in (row["contract"] or {}).get("effects", [])) or "-"
+    error = "  ERROR " + row["error"].splitlines()[0] if row["error"] else ""
     print(f"[{k + 1}/{n}] {row['case']} truth {lab:45s} found {found:40s} "
-          f"{row['t_diagnose']:.1f} s{'  ERROR ' + row['error'].splitlines()[0] if row['error'] else ''}",
+          f"{row['t_diagnose']:.1f} s{error}",
           file=sys.stderr, flush=True)
 
 

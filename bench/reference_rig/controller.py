@@ -114,7 +114,8 @@ class PositionController:
         self.dff = 0.0
 
     def _dff(self, force: float) -> float:
-        """Washout k_f s/(s + p_f) on the load-cell force, discretised by ``dff_discretisation``."""
+        """Washout k_f s/(s + p_f) on the load-cell force, discretised by
+        ``dff_discretisation``."""
         g, T = self.g, self.T
         if self.f_prev is None:
             self.f_prev = force

@@ -72,7 +72,8 @@ def test_dff_cuts_the_resonance_and_keeps_the_bandwidth():
 
 
 def test_lowpass_dff_is_refuted_by_the_model():
-    """The other DFF form feeds back static force: with the paper's gains the loop goes unstable."""
+    """The other DFF form feeds back static force: with the paper's gains the loop goes
+    unstable."""
     c = ControllerParameters.from_mapping({**paper_controller_values(), "dff_form": "lowpass"})
     assert np.max(lcl.closed_loop(P, c, dff=True).poles().real) > 0
 

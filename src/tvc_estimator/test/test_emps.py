@@ -37,7 +37,8 @@ from tvc_estimator.model.rigid_axis import (
 from tvc_estimator.recording.importer import EMPS_MAPPING, convert, import_file
 from tvc_estimator.recording.reader import load_recording
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+ROOT = os.path.dirname(
+    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 EMPS = os.path.normpath(os.path.join(ROOT, "..", "shared", "data", "emps", "DATA_EMPS.mat"))
 
 

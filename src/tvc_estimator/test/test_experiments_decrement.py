@@ -159,7 +159,8 @@ def test_all_peak_estimate_beats_two_peak_and_cis_cover():
         errf.append(res["delta_fit"].value - d)
         for k in cover:
             cover[k] += res["delta_" + k].contains(d)
-    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))
+    def rms(e):
+        return float(np.sqrt(np.mean(np.square(e))))
     assert rms(erra) < rms(err2) / 5 and rms(errf) < rms(err2) / 5
     assert all(v >= 16 for v in cover.values()), cover
 
@@ -170,7 +171,8 @@ def test_input_errors(bad):
     if bad == "length":
         x = x[:-3]
     elif bad == "nan":
-        x = x.copy(); x[100] = np.nan
+        x = x.copy()
+        x[100] = np.nan
     elif bad == "time":
         t = t[::-1].copy()
     elif bad == "short":

@@ -184,9 +184,11 @@ def test_input_errors(bad):
     if bad == "length":
         i = i[:-1]
     elif bad == "nan":
-        i = i.copy(); i[10] = np.nan
+        i = i.copy()
+        i[10] = np.nan
     elif bad == "time":
-        t = t.copy(); t[5] = t[4]
+        t = t.copy()
+        t[5] = t[4]
     elif bad == "short":
         t, x1, i = t[:5], x1[:5], i[:5]
     elif bad == "no_pairs":

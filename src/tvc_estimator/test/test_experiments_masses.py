@@ -66,7 +66,8 @@ def _mc_std(func, keys, n=20000, seed=41):
     draws = {}
     for k in keys:
         s = DESIGN.get(k + "_std", 0.0)
-        draws[k] = DESIGN[k] + s * rng.standard_normal(n) if s > 0 else np.full(n, float(DESIGN[k]))
+        draws[k] = (DESIGN[k] + s * rng.standard_normal(n) if s > 0
+                    else np.full(n, float(DESIGN[k])))
     out = func(**draws)
     return float(np.std(out))
 

@@ -145,7 +145,8 @@ def test_eq16_roots_always_real_for_nonnegative_damping():
 
 
 # ---------------------------------------------------------------------------- sweep
-@pytest.mark.parametrize("use_measured", [True, False], ids=["measured_current", "current_command"])
+@pytest.mark.parametrize("use_measured", [True, False],
+                         ids=["measured_current", "current_command"])
 def test_resonance_from_sweep(use_measured):
     rng = np.random.default_rng(31)
     t, ic, im, ft = sweep(rng)
@@ -202,9 +203,11 @@ def test_input_errors(bad):
     if bad == "length":
         ft = ft[:-1]
     elif bad == "nan":
-        ft = ft.copy(); ft[0] = np.nan
+        ft = ft.copy()
+        ft[0] = np.nan
     elif bad == "time":
-        t = t.copy(); t[10:20] = t[10]
+        t = t.copy()
+        t[10:20] = t[10]
     elif bad == "no_peak_inside":
         kw = {"f_range": (5.0, 20.0)}
     with pytest.raises(ExperimentError) as e:

@@ -53,9 +53,12 @@ def test_check_signals_errors(case):
     if case == "length":
         kw = {"x": x[:-1]}
     elif case == "nan":
-        x = x.copy(); x[3] = np.nan; kw = {"x": x}
+        x = x.copy()
+        x[3] = np.nan
+        kw = {"x": x}
     elif case == "dup_time":
-        t = t.copy(); t[50] = t[49]
+        t = t.copy()
+        t[50] = t[49]
     elif case == "short":
         t, kw = t[:5], {"x": x[:5]}
     elif case == "2d":

@@ -68,7 +68,8 @@ def tol(n, v=V):
     return Q / 2 + v / FS / 2 + 5 * (v / FS) / math.sqrt(n)
 
 
-@pytest.mark.parametrize("gap", [40e-6, 100e-6, 250e-6], ids=["gap_40um", "gap_100um", "gap_250um"])
+@pytest.mark.parametrize("gap", [40e-6, 100e-6, 250e-6],
+                         ids=["gap_40um", "gap_100um", "gap_250um"])
 def test_lost_motion_recovers_gap(gap):
     t, x1, F = triangle(np.random.default_rng(71), gap)
     res = lost_motion(t, x1, F)

@@ -133,9 +133,11 @@ def test_input_errors(bad):
     if bad == "length":
         x2 = x2[:-1]
     elif bad == "nan":
-        F = F.copy(); F[3] = np.inf
+        F = F.copy()
+        F[3] = np.inf
     elif bad == "time":
-        t = t.copy(); t[100] = t[99] - 1e-3
+        t = t.copy()
+        t[100] = t[99] - 1e-3
     elif bad == "no_load":
         F = np.random.default_rng(0).normal(0, SIG_F, t.size)
     elif bad == "no_motion":

@@ -1,4 +1,5 @@
-"""tvc_estimator.recording.importer and tvc-import: CSV and .mat recordings -> bags in the topic contract.
+"""tvc_estimator.recording.importer and tvc-import: CSV and .mat recordings -> bags in the
+topic contract.
 
 Every input file is written here, in tmp_path, by the test itself."""
 
@@ -18,7 +19,8 @@ from tvc_estimator.recording.import_mapping import ImportFailed, load_mapping
 from tvc_estimator.recording.importer import EMPS_MAPPING, convert, import_file, import_files
 from tvc_estimator.recording.reader import load_recording
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
+ROOT = os.path.dirname(
+    os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 N = 200
 FS = 500.0
 

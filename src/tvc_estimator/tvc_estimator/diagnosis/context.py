@@ -168,9 +168,9 @@ class Context:
         if subsystem in ("transmission", "pendulum"):
             return pr.Ft
         if subsystem == "motor_electrics":
-            return pr.I
+            return pr.current
         if subsystem == "actuator_mechanics":
-            return pr.plant.k_t / pr.plant.N * pr.I
+            return pr.plant.k_t / pr.plant.N * pr.current
         if subsystem == "controller":
             return pr.Ic
         return None

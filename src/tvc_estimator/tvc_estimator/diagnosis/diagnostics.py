@@ -187,5 +187,5 @@ def restoring_force_data(pr: Prepared, max_points: int = 2000) -> Dict[str, List
     p = pr.plant
     if pr.Ft is not None:
         out["velocity_m_per_s"] = pr.v1[::step].tolist()
-        out["drive_minus_load_N"] = (p.k_t / p.N * pr.I - pr.Ft)[::step].tolist()
+        out["drive_minus_load_N"] = (p.k_t / p.N * pr.current - pr.Ft)[::step].tolist()
     return out

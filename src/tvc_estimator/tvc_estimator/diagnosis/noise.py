@@ -63,7 +63,7 @@ def diff2_sigma(a: np.ndarray) -> float:
 
 def noise_levels(preps: Sequence[Prepared], plant) -> NoiseLevels:
     """Sensor noise from second differences of the raw signals (median over recordings)."""
-    cur = [diff2_sigma(pr.I) for pr in preps]
+    cur = [diff2_sigma(pr.current) for pr in preps]
     load = [diff2_sigma(pr.Ft) for pr in preps if pr.Ft is not None]
     pot = [diff4_sigma(pr.x2) for pr in preps if pr.x2 is not None]
     sI = float(np.median(cur)) if cur else 0.0

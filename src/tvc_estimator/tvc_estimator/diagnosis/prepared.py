@@ -42,7 +42,7 @@ class Prepared:
     t: np.ndarray
     x1: np.ndarray
     v1: np.ndarray
-    I: np.ndarray
+    current: np.ndarray              # the measured motor current I [A]
     V: Optional[np.ndarray]
     Ic: Optional[np.ndarray]
     x2: Optional[np.ndarray]
@@ -130,7 +130,7 @@ def prepare(trace: Trace, plant, name: str = "recording") -> Prepared:
     if fh is None:
         fh = np.zeros(len(t))
     return Prepared(name=name, trace=trace, T=T, t=t, x1=x1, v1=v1,
-                    I=np.asarray(sig["motor_current"], dtype=float),
+                    current=np.asarray(sig["motor_current"], dtype=float),
                     V=finite(sig.get("motor_voltage")), Ic=finite(sig.get("current_command")),
                     x2=finite(sig.get("pendulum_position")), Ft=finite(sig.get("load_force")),
                     Fh=fh, inputs=inputs, plant=p, velocity_measured=measured,

@@ -1,9 +1,9 @@
 """From recordings to the model's parameters: each experiment's analysis, then the chain.
 
 A *run* is one recording (a bag, or an in-process trace) whose description names the
-experiment (:mod:`tvc_estimator.experiments.protocols`). :func:`analyse_runs` applies the analysis of
-:mod:`tvc_estimator.experiments` to every run; :func:`estimate_parameters` chains the results
-the way the paper does:
+experiment (:mod:`tvc_estimator.experiments.protocols`). :func:`analyse_runs` applies the
+analysis of :mod:`tvc_estimator.experiments` to every run; :func:`estimate_parameters` chains
+the results the way the paper does:
 
 1. masses from design data (eq. 1, 2, 8), else the prior model's;
 2. the lumped friction b1 + b2 and the Coulomb force from the triangles (Fig. 6, 7);

@@ -250,7 +250,8 @@ def _response_figures(freqs: np.ndarray, mag: np.ndarray, rows: Dict[str, list],
     """The -3 dB bandwidth (with its std from the magnitude's), the resonant peak, and the
     quality flags of a measured response."""
     est = {}
-    flags: Dict = {"n_frequencies": int(freqs.size), "skipped": ",".join(f"{f:g}" for f in skipped)}
+    flags: Dict = {"n_frequencies": int(freqs.size),
+                   "skipped": ",".join(f"{f:g}" for f in skipped)}
     if freqs.size >= 2:
         bw = bandwidth_3db(freqs, mag)
         if bw is not None:
@@ -260,7 +261,8 @@ def _response_figures(freqs: np.ndarray, mag: np.ndarray, rows: Dict[str, list],
             slope = (mag[i] - mag[i - 1]) / (math.log(freqs[i]) - math.log(freqs[i - 1]))
             sd = math.hypot(rows["magnitude_db_std"][i], rows["magnitude_db_std"][i - 1])
             bw_std = bw * sd / abs(slope) if slope != 0 else float("nan")
-            est["bandwidth_3db"] = make_estimate("bandwidth_3db", bw, "Hz", bw_std, "interpolation")
+            est["bandwidth_3db"] = make_estimate("bandwidth_3db", bw, "Hz", bw_std,
+                                                 "interpolation")
         flags["bandwidth_found"] = bw is not None
     if freqs.size >= 3:
         pk = resonant_peak(freqs, mag)
@@ -370,7 +372,8 @@ def compare_with_model(measured: Union[ExperimentResult, Mapping],
     rows = measured.details if isinstance(measured, ExperimentResult) else measured
     try:
         f = np.asarray(rows["frequency_hz"], dtype=float)
-        G = np.asarray(rows["gain_re"], dtype=float) + 1j * np.asarray(rows["gain_im"], dtype=float)
+        G = (np.asarray(rows["gain_re"], dtype=float)
+             + 1j * np.asarray(rows["gain_im"], dtype=float))
     except KeyError as e:
         raise ExperimentError(f"measured response lacks {e.args[0]!r}; pass the result of "
                               "stepped_sine_response") from None

@@ -403,7 +403,8 @@ def fit_friction(speeds, friction_levels, k_t_over_N: float = 1.0, *,
     sp = np.asarray(speeds, dtype=float).ravel()
     lv = np.asarray(friction_levels, dtype=float).ravel()
     if sp.size != lv.size:
-        raise ExperimentError(f"{sp.size} speeds but {lv.size} friction levels; pass one per point")
+        raise ExperimentError(
+            f"{sp.size} speeds but {lv.size} friction levels; pass one per point")
     if not (np.all(np.isfinite(sp)) and np.all(np.isfinite(lv))):
         raise ExperimentError("speeds or friction levels contain NaN/inf; drop those points")
     if sp.size < 2:

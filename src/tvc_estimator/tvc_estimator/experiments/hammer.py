@@ -302,8 +302,9 @@ def ring_down(t, load_force, hammer_force, *, threshold: Optional[float] = None,
         if i1 - i0 < 50:
             rec.update({"ok": False, "reason": "too short before the next impulse"})
         else:
-            rec["baseline_N"] = float(np.mean(ft[max(0, h["start"] - int(0.05 / dt)):h["start"]])) \
-                if h["start"] > 0 else float("nan")
+            rec["baseline_N"] = (
+                float(np.mean(ft[max(0, h["start"] - int(0.05 / dt)):h["start"]]))
+                if h["start"] > 0 else float("nan"))
             rec.update(_analyse_one(t, ft, i0, i1, sig_f, frequency_guess_hz, min_peaks))
         if d1 is not None:
             rec["disturbance_impulse"] = h["impulse_area"] * d2 / d1
@@ -393,9 +394,9 @@ def frequency_vs_amplitude(ringdowns: Union[ExperimentResult, Sequence]) -> Expe
     fmax = float(fit.coef[0] + slope * lmax)
     fmin = float(fit.coef[0] + slope * lmin)
     cov = fit.cov
-    for name, l, val in (("frequency_at_max_amplitude", lmax, fmax),
-                         ("frequency_at_min_amplitude", lmin, fmin)):
-        g = np.array([1.0, l])
+    for name, log_a, val in (("frequency_at_max_amplitude", lmax, fmax),
+                             ("frequency_at_min_amplitude", lmin, fmin)):
+        g = np.array([1.0, log_a])
         est[name] = make_estimate(name, val, "Hz", math.sqrt(max(g @ cov @ g, 0.0)),
                                   "regression", fit.dof)
     drop = 100.0 * (1 - fmin / fmax) if fmax > 0 else float("nan")

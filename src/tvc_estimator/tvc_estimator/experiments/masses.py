@@ -103,7 +103,8 @@ def _propagate(func: Callable[..., float], values: Dict[str, float],
             continue
         x = values[n]
         h = 1e-6 * abs(x) if x != 0 else 1e-6 * s
-        hi = dict(values); lo = dict(values)
+        hi = dict(values)
+        lo = dict(values)
         hi[n] = x + h
         lo[n] = x - h if x - h > 0 or n in MAY_BE_ZERO else x
         denom = hi[n] - lo[n]

@@ -11,10 +11,10 @@ resonance at low amplitude, Figs. 8-10).
 :func:`lost_motion` finds each reversal of x1, fits a two-level step (dead band, then engaged)
 to the load force as a function of the travel since the reversal (least-squares change
 point; the engaged part may drift linearly), and reports the travel at the step: mean and
-Student-t CI over reversals, both directions separately in ``details``. It says so when no dead band is resolved (lost motion
-below the resolver's resolution). A force overshoot right after re-engagement (static
-friction of the load breaking away) is reported as the break-away force when it stands out
-of the noise.
+Student-t CI over reversals, both directions separately in ``details``. It says so when no
+dead band is resolved (lost motion below the resolver's resolution). A force overshoot right
+after re-engagement (static friction of the load breaking away) is reported as the
+break-away force when it stands out of the noise.
 """
 
 from __future__ import annotations
@@ -93,8 +93,12 @@ def _change_point(y: np.ndarray, min_tail: int):
     # suffix sums for the line fit over y[m:]
     def suffix(v):
         return np.concatenate([np.cumsum(v[::-1])[::-1], [0.0]])
-    S0 = suffix(np.ones(n)); Sk = suffix(k); Skk = suffix(k * k)
-    Sy = suffix(y); Sky = suffix(k * y); Syy = suffix(y * y)
+    S0 = suffix(np.ones(n))
+    Sk = suffix(k)
+    Skk = suffix(k * k)
+    Sy = suffix(y)
+    Sky = suffix(k * y)
+    Syy = suffix(y * y)
     P1 = np.concatenate([[0.0], np.cumsum(y)])
     P2 = np.concatenate([[0.0], np.cumsum(y * y)])
     m = np.arange(0, n - min_tail + 1)

@@ -209,7 +209,8 @@ def sampled_response(plant: PlantParameters, ctrl: ControllerParameters,
     pi_part = PID(ctrl.k_p, ctrl.k_i, 0.0, ctrl.period, ctrl.derivative_filter_hz, "error")
     C_fb = law(pid.transfer_function())
     C_ref = C_fb if ctrl.derivative_on == "error" else law(pi_part.transfer_function())
-    C_cur = law(PICurrent(ctrl.k_pi, ctrl.k_ii, ctrl.period, ctrl.voltage_limit).transfer_function())
+    C_cur = law(PICurrent(ctrl.k_pi, ctrl.k_ii, ctrl.period,
+                          ctrl.voltage_limit).transfer_function())
     G_f = law(DFFFilter(ctrl.k_f, ctrl.p_f, ctrl.period, ctrl.dff_form,
                         ctrl.dff_prewarp_hz).transfer_function()) if dff_on else 0.0
     P_fb, P_F, P_I = plant_frf(fb_name), plant_frf("load_force"), plant_frf("motor_current")

@@ -129,7 +129,8 @@ def design_evidence(plant: PlantParameters, ctrl: ControllerParameters,
                     H2 = cl.response(freqs, "pendulum_position")
                     key = "dff" if dff else "no_dff"
                     row[key] = {"stable": stable,
-                                "bandwidth_x2_hz": lcl.bandwidth_3db(freqs, H2) if stable else None,
+                                "bandwidth_x2_hz": (lcl.bandwidth_3db(freqs, H2)
+                                                    if stable else None),
                                 "resonance_x2_db": resonant_peak(freqs, H2)["magnitude_db"]
                                 if stable else None}
                 rows.append(row)

@@ -3,8 +3,8 @@
 A rosbag2 MCAP bag is only readable once its writer closed it: the ``.mcap`` file then ends
 with a summary section and a footer, and ``metadata.yaml`` is written beside it. A writer
 killed mid-run (SIGKILL, power loss) leaves the file without either, maybe with a truncated
-last record, and no ``metadata.yaml``: ``rosbags`` (hence :func:`~tvc_estimator.recording.bag.read_bag`)
-refuses it.
+last record, and no ``metadata.yaml``: ``rosbags`` (hence
+:func:`~tvc_estimator.recording.bag.read_bag`) refuses it.
 
 Recovery, without the ``mcap`` package (pure Python, ``rosbags`` for the output):
 
@@ -50,7 +50,8 @@ from tvc_estimator.recording.bag import INCOMPLETE_KEY, LAST_STAMP_KEY, REASON_K
 
 MAGIC = b"\x89MCAP0\r\n"
 
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+OP_HEADER, OP_FOOTER, OP_SCHEMA = 0x01, 0x02, 0x03
+OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x04, 0x05, 0x06
 OP_DATA_END = 0x0F
 OP_NAMES = {0x01: "Header", 0x02: "Footer", 0x03: "Schema", 0x04: "Channel", 0x05: "Message",
             0x06: "Chunk", 0x07: "MessageIndex", 0x08: "ChunkIndex", 0x09: "Attachment",

@@ -1,9 +1,10 @@
 """Experiments run live over ROS 2: plant, controller and recorder as separate processes.
 
-Each protocol (:mod:`tvc_estimator.experiments.protocols`) becomes one lockstep run and one bag: the rig
-configuration and the controller's parameters go into the run's parameters file, the profile
-into the controller (evaluated at every sample's stamp), the hammer blows into the plant's
-``hammer_schedule``, and the protocol's description into the bag (``/tvc/description``).
+Each protocol (:mod:`tvc_estimator.experiments.protocols`) becomes one lockstep run and one
+bag: the rig configuration and the controller's parameters go into the run's parameters file,
+the profile into the controller (evaluated at every sample's stamp), the hammer blows into the
+plant's ``hammer_schedule``, and the protocol's description into the bag
+(``/tvc/description``).
 The bag is then read back like any recording, so a live run and a replayed bag are analysed
 by exactly the same code.
 """

@@ -2,18 +2,18 @@
 boundary, so that a mismatch shows up in the subsystem that causes it and nowhere else (the
 closed loop spreads it everywhere).
 
-==================  =============================================================  ======
-subsystem           relation (SI, the simulator's own discretisation)             signal
-==================  =============================================================  ======
-motor_electrics     I measured vs. L I' = V - R I - k_b v1/N driven by the          motor_current
+==================  ==========================================================  =================
+subsystem           relation (SI, the simulator's own discretisation)           signal
+==================  ==========================================================  =================
+motor_electrics     I measured vs. L I' = V - R I - k_b v1/N driven by the      motor_current
                     recorded voltage command (voltage limit, actuation delay)
-actuator_mechanics  m1 v1' = k_t I/N - b1 v1 - F_t - friction, motor force vs.     motor_current
+actuator_mechanics  m1 v1' = k_t I/N - b1 v1 - F_t - friction, motor force vs.  motor_current
                     load-cell force (friction, gear backlash)
-transmission        F_t = k (x1 - x2) (+ play, k3, offset, load-cell delay)        load_force
-pendulum            m2 x2'' = F_t + F_h d2/d1 - b2 x2' - k2 x2 (- mode)            pendulum_position
-controller          recorded current command vs. the controller model re-run on    current_command
-                    the recorded sensors (current-command saturation)
-==================  =============================================================  ======
+transmission        F_t = k (x1 - x2) (+ play, k3, offset, load-cell delay)     load_force
+pendulum            m2 x2'' = F_t + F_h d2/d1 - b2 x2' - k2 x2 (- mode)         pendulum_position
+controller          recorded current command vs. the controller model re-run    current_command
+                    on the recorded sensors (current-command saturation)
+==================  ==========================================================  =================
 
 A relation's residual is white sensor noise when the model is right; its expected noise
 level is propagated from the sensor noise estimated from the data

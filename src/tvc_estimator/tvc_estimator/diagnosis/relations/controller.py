@@ -24,10 +24,10 @@ def controller_prediction(pr: Prepared, ctrl) -> Optional[np.ndarray]:
     Ft = pr.Ft if pr.Ft is not None else np.zeros(pr.n)
     x2 = pr.x2 if pr.x2 is not None else np.full(pr.n, np.nan)
     out = np.empty(pr.n)
-    x1, I, t = pr.x1, pr.I, pr.t
+    x1, current, t = pr.x1, pr.current, pr.t
     for k in range(pr.n):
-        o = c.step(ControllerInputs(float(x1[k]), float(I[k]), float(Ft[k]), float(x2[k])),
-                   prof.setpoint(float(t[k])))
+        sensors = ControllerInputs(float(x1[k]), float(current[k]), float(Ft[k]), float(x2[k]))
+        o = c.step(sensors, prof.setpoint(float(t[k])))
         out[k] = o.current_command
     return out
 

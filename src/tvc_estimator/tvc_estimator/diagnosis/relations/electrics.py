@@ -28,7 +28,7 @@ def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0) -> np.nda
     a = math.exp(-p.R * pr.T / p.L)
     vbar = 0.5 * (pr.v1[:-1] + pr.v1[1:])
     u = (1.0 - a) / p.R * (V[:-1] - p.k_b / p.N * vbar)
-    i0 = pr.I[0] - current_offset
+    i0 = pr.current[0] - current_offset
     # I[k+1] = a I[k] + u[k]
     y, _ = lfilter([1.0], [1.0, -a], u, zi=[a * i0])
     return np.r_[i0, y]
@@ -45,7 +45,7 @@ def electrics(pr: Prepared, p, current_offset: float = 0.0) -> Optional[Relation
         pred, _ = gear_motor_model(pr, p, p.gear_backlash, current_offset)
     else:
         pred = electrics_prediction(pr, p, current_offset)
-    r = pr.I - current_offset - pred
+    r = pr.current - current_offset - pred
     valid = np.ones(pr.n, dtype=bool)
     valid[:pr.skip] = False
     return Relation("motor_electrics", "motor_current", pr.t, r, valid, "A")

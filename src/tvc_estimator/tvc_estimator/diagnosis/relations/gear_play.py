@@ -79,16 +79,16 @@ def _gear_inputs(pr: Prepared, p, width: float) -> _GearInputs:
                        fc_base=-p.b1 * pr.v1[:-1] - m_m * a_s)
 
 
-def _pinned_stretch(gi: _GearInputs, v1: np.ndarray, k: int, I: float, phase: int,
+def _pinned_stretch(gi: _GearInputs, v1: np.ndarray, k: int, current: float, phase: int,
                     I_out: np.ndarray, vm_out: np.ndarray) -> Tuple[int, float, bool]:
     """Pinned contact on flank ``phase`` (+-1) from sample ``k``: the motor moves with the
     screw and the electrics are integrated in bulk (up to PINNED_CHUNK intervals) until the
     contact force reverses (beyond the hysteresis). Fills ``I_out``, ``vm_out``; returns
-    ``(k, I, still_pinned)`` at the last sample integrated."""
+    ``(k, current, still_pinned)`` at the last sample integrated."""
     n = len(v1)
     j1 = min(n - 1, k + PINNED_CHUNK)
-    seq, _ = lfilter([1.0], [1.0, -gi.a], gi.u_all[k:j1], zi=[gi.a * I])
-    Iseq = np.r_[I, seq]                 # I at k .. j1
+    seq, _ = lfilter([1.0], [1.0, -gi.a], gi.u_all[k:j1], zi=[gi.a * current])
+    Iseq = np.r_[current, seq]           # current at k .. j1
     Fc = gi.kf * Iseq[:-1] + gi.fc_base[k:j1]
     bad = np.flatnonzero(phase * Fc < -gi.hyst)
     if bad.size == 0:
@@ -99,9 +99,9 @@ def _pinned_stretch(gi: _GearInputs, v1: np.ndarray, k: int, I: float, phase: in
     if i > 0:
         I_out[k + 1:k + i + 1] = seq[:i]
         vm_out[k + 1:k + i + 1] = v1[k + 1:k + i + 1]
-        I = float(seq[i - 1])
+        current = float(seq[i - 1])
         k += i
-    return k, I, False
+    return k, current, False
 
 
 def gear_motor_model(pr: Prepared, p, width: float, current_offset: float = 0.0
@@ -135,18 +135,18 @@ def gear_motor_model(pr: Prepared, p, width: float, current_offset: float = 0.0
     V_l, vs_l, a_raw, Ft_l, dx_l = gi.V, gi.vs, gi.a_raw, gi.Ft, gi.dx
     I_out = np.empty(n)
     vm_out = np.empty(n)
-    I = float(pr.I[0]) - current_offset
+    current = float(pr.current[0]) - current_offset
     vm = vs_l[0]
     g = 0.0
     # phase: 0 free flight; +-1 pinned contact on that flank; +-2 impact on that flank (the
     # mesh force is then what the measured screw acceleration and load need)
     phase = 0
     impact_steps = 0
-    I_out[0], vm_out[0] = I, vm
+    I_out[0], vm_out[0] = current, vm
     k = 0
     while k < n - 1:
         if phase in (1, -1):
-            k, I, pinned = _pinned_stretch(gi, pr.v1, k, I, phase, I_out, vm_out)
+            k, current, pinned = _pinned_stretch(gi, pr.v1, k, current, phase, I_out, vm_out)
             if pinned:
                 continue
             phase = 0
@@ -158,13 +158,13 @@ def gear_motor_model(pr: Prepared, p, width: float, current_offset: float = 0.0
             mesh = m_s * a_raw[k] + Ft_l[k]
             if (phase > 0 and mesh < 0) or (phase < 0 and mesh > 0):
                 mesh = 0.0
-        am = (kf * I - b1 * vm - fr - mesh) / m_m
+        am = (kf * current - b1 * vm - fr - mesh) / m_m
         vm_mid = vm + 0.5 * am * T
-        I_new = a * I + c * (V_l[k] - kbN * vm_mid)
-        am = (kf * 0.5 * (I + I_new) - b1 * vm_mid - fr - mesh) / m_m
+        I_new = a * current + c * (V_l[k] - kbN * vm_mid)
+        am = (kf * 0.5 * (current + I_new) - b1 * vm_mid - fr - mesh) / m_m
         vm_new = vm + am * T
         g += 0.5 * (vm + vm_new) * T - dx_l[k]
-        I, vm = I_new, vm_new
+        current, vm = I_new, vm_new
         if phase == 0:
             if g >= h:
                 phase, impact_steps = 2, 0
@@ -181,7 +181,7 @@ def gear_motor_model(pr: Prepared, p, width: float, current_offset: float = 0.0
                 phase = int(wall)               # settled: pinned contact
                 g = wall * h
                 vm = vs_l[k + 1]
-        I_out[k + 1] = I
+        I_out[k + 1] = current
         vm_out[k + 1] = vm
         k += 1
     out = (I_out, vm_out)

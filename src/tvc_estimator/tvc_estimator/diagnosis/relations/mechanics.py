@@ -59,7 +59,7 @@ def mechanics_terms(pr: Prepared, p, current_offset: float = 0.0) -> Optional[Me
     if pr.Ft is None and pr.attached:
         return None
     kf = p.k_t / p.N
-    Fm = kf * (pr.I - current_offset)
+    Fm = kf * (pr.current - current_offset)
     Ft = true_load_force(pr, p) if pr.Ft is not None else np.zeros(pr.n)
     if not pr.attached:
         Ft = np.zeros(pr.n)
