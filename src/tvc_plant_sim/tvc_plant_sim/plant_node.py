@@ -578,6 +578,8 @@ class PlantNode(Node):
         return ok
 
     def write_stats(self) -> None:
+        """Write :meth:`stats` to the ``stats_file`` parameter's path, if set; an OSError is
+        logged."""
         path = str(self.get_parameter("stats_file").value or "")
         if not path:
             return

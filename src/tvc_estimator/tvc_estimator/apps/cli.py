@@ -45,6 +45,8 @@ class UsageError(ValueError):
 # ------------------------------------------------------------------------------------------
 
 def model_report_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-model-report``: the paper's model results (resonance, bandwidth, resonant peak,
+    margins); see ``tvc-model-report --help``."""
     parser = argparse.ArgumentParser(
         prog="tvc-model-report",
         description="Reproduce the paper's model results: resonance (eq. 15), closed-loop "
@@ -107,6 +109,8 @@ def _estimate_parser() -> argparse.ArgumentParser:
 
 
 def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-estimate``: the model's parameters from recorded experiments, the paper's way; see
+    ``tvc-estimate --help``."""
     args = _estimate_parser().parse_args(argv)
     try:
         prior, ctrl, _ = load_models(args.params)
@@ -175,6 +179,8 @@ def _live_runs(args, ctrl: ControllerParameters) -> List[str]:
 # ------------------------------------------------------------------------------------------
 
 def demo_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-demo``: the model report, then the closed-loop demonstration; see
+    ``tvc-demo --help``."""
     parser = argparse.ArgumentParser(
         prog="tvc-demo",
         description="The main job: model report, then a demonstration of the closed loop "

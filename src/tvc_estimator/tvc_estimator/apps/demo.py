@@ -43,6 +43,9 @@ NONLINEAR_EFFECTS = {"mount_backlash": 50e-6, "coulomb_friction": 300.0,
 
 @dataclass(frozen=True)
 class Scenario:
+    """One demonstration run: its name, plot title, the controller's profile (spec dict),
+    duration [s] and hammer blows."""
+
     name: str
     title: str
     profile: dict
@@ -64,6 +67,7 @@ SCENARIOS = (
 
 def run_in_process(plant: PlantParameters, ctrl: ControllerParameters,
                    scenario: Scenario) -> Trace:
+    """The closed loop of ``scenario`` simulated in process (no ROS) over its duration."""
     return simulate(plant, ctrl, Profile.from_spec(scenario.profile), scenario.duration,
                     hammer=scenario.hammer)
 

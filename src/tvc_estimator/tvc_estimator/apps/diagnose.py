@@ -343,6 +343,8 @@ def _stderr_log(line: str) -> None:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-diagnose``: locate and name the mismatch between a model and recordings; see
+    ``tvc-diagnose --help``."""
     args = _parser().parse_args(argv)
     log = None if args.quiet else _stderr_log
     # the rigid single-axis rig has its own diagnosis (tvc_estimator.diagnosis.rigid)

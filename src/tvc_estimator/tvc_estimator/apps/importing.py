@@ -46,6 +46,8 @@ from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
 # ------------------------------------------------------------------------------------------
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-import``: data-acquisition files (CSV, .mat) to bags in the topic contract; see
+    ``tvc-import --help``."""
     parser = argparse.ArgumentParser(
         prog="tvc-import",
         description="Turn data-acquisition files (CSV, MATLAB .mat v5/v7; v7.3 needs h5py) "
@@ -355,6 +357,8 @@ def _emps_parser() -> argparse.ArgumentParser:
 
 
 def emps_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-emps``: IDIM-LS of the EMPS benchmark (or any rigid single-axis recording); see
+    ``tvc-emps --help``."""
     args = _emps_parser().parse_args(argv)
     if args.draws < 0 or args.block_s <= 0:
         return fail("--draws must be >= 0 and --block-s > 0")

@@ -67,6 +67,8 @@ class FitResult:
     extra: Dict[str, Any] = field(default_factory=dict)
 
     def value(self, field_name: str) -> Optional[float]:
+        """The fitted fit-space value of the parameter on field ``field_name``; None if it was
+        not fitted."""
         for p, v in zip(self.params, self.x):
             if p.field == field_name:
                 return float(v)

@@ -49,6 +49,9 @@ POT_NOISE = 5e-6
 
 @dataclass(frozen=True)
 class Experiment:
+    """One experiment of the suite: its name, the controller's profile (spec dict), its
+    duration [s], hammer blows and rig overrides as ``(field, value)`` pairs."""
+
     name: str
     profile: Dict[str, Any]
     duration: float
@@ -56,6 +59,8 @@ class Experiment:
     rig: Tuple[Tuple[str, Any], ...] = ()
 
     def describe(self) -> Dict[str, Any]:
+        """The description the recording carries: experiment, rig overrides, profile, duration
+        [s] and hammer blows."""
         return {"experiment": self.name, "rig": dict(self.rig), "profile": dict(self.profile),
                 "duration": self.duration, "hammer": [b.__dict__ for b in self.hammer],
                 "source": "tvc_estimator.diagnosis.generator"}
@@ -179,6 +184,8 @@ EFFECTS: Dict[str, EffectSpec] = {e.name: e for e in (
 
 def draw_magnitude(spec: EffectSpec, rng: np.random.Generator,
                    quantile: Optional[float] = None) -> float:
+    """A magnitude of ``spec`` drawn log-uniformly between ``spec.low`` and ``spec.high`` (at
+    that ``quantile`` of the log range when given)."""
     u = float(rng.uniform()) if quantile is None else float(quantile)
     return float(math.exp(math.log(spec.low) + u * (math.log(spec.high) - math.log(spec.low))))
 
@@ -269,6 +276,8 @@ def benchmark_plan(n_cases: int, seed: int) -> List[Dict[str, Any]]:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``python -m tvc_estimator.diagnosis.generator``: write seeded benchmark cases and their
+    labels; see its ``--help``."""
     ap = argparse.ArgumentParser(prog="python -m tvc_estimator.diagnosis.generator",
                                  description="Write seeded benchmark cases (recordings as .npz) "
                                              "and their labels in a separate JSON file.")

@@ -52,6 +52,9 @@ class Param:
 
 @dataclass(frozen=True)
 class Candidate:
+    """One candidate effect: the contract's effect (name, variant, where), the relations,
+    signals and regimes where it shows, and its fit-space parameters."""
+
     name: str                               # contract effect name
     variant: str                            # e.g. "voltage", "actuation"; "" if one form
     where: str                              # contract `where`
@@ -67,10 +70,12 @@ class Candidate:
 
     @property
     def key(self) -> str:
+        """The candidate's key: ``name:variant``, or ``name`` for an effect of one form."""
         return f"{self.name}:{self.variant}" if self.variant else self.name
 
     @property
     def all_params(self) -> Tuple[Param, ...]:
+        """Every fit-space parameter: the effect's own, then the linked linear ones."""
         return self.params + self.linked
 
     def apply(self, plant, ctrl, values: Sequence[float], period: float):
@@ -89,6 +94,9 @@ class Candidate:
         return new_plant, new_ctrl
 
     def initial(self, plant, ctrl, period: float) -> List[float]:
+        """Start values in fit space: the model's current values (integer kinds in control
+        periods), or ``lo`` (log kinds: the geometric mean of the bounds) where a value is not
+        finite or out of bounds."""
         out = []
         for p in self.all_params:
             cur = getattr(plant if p.on == "plant" else ctrl, p.field)
@@ -220,6 +228,8 @@ CANDIDATES: Tuple[Candidate, ...] = (
 
 
 def candidate(key: str) -> Candidate:
+    """The candidate of ``key`` (``name:variant``, or the name of an effect of one form);
+    KeyError if there is none."""
     for c in CANDIDATES:
         if c.key == key or (c.name == key and not c.variant):
             return c

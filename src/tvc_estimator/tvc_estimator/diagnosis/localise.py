@@ -92,6 +92,8 @@ class Located:
     excess_ratio: float = 0.0
 
     def contract(self) -> Dict[str, Any]:
+        """This window as an entry of the contract's ``located`` list (times in s, band in Hz,
+        rounded)."""
         return {"bag": self.bag, "subsystem": self.subsystem, "signal": self.signal,
                 "t_start": round(self.t_start, 6), "t_end": round(self.t_end, 6),
                 "band_hz": None if self.band_hz is None else [round(float(b), 6)

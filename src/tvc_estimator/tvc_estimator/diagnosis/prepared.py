@@ -67,14 +67,18 @@ class Prepared:
 
     @property
     def x2_transmission(self) -> Optional[np.ndarray]:
+        """The pendulum position the transmission relation reads [m]: ``x2_smoothed`` if set,
+        else the string pot ``x2``."""
         return self.x2_smoothed if self.x2_smoothed is not None else self.x2
 
     @property
     def n(self) -> int:
+        """The number of samples."""
         return len(self.t)
 
     @property
     def attached(self) -> bool:
+        """Whether the pendulum loads the actuator: the pendulum rig, not detached."""
         return self.plant.attachment != "detached" and self.plant.rig == "pendulum"
 
 

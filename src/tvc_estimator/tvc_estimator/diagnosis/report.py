@@ -66,6 +66,8 @@ class Diagnosis:
     timings: Dict[str, float] = field(default_factory=dict)
 
     def contract(self, with_diagnostics: bool = True) -> Dict[str, Any]:
+        """The diagnosis contract: verdict, located windows, effects and fit, with the
+        diagnostics unless ``with_diagnostics`` is False."""
         out = {"verdict": self.verdict,
                "located": [w.contract() for w in self.located],
                "effects": self.effects,

@@ -51,13 +51,18 @@ class SampledSetpoints:
 
     @property
     def duration(self) -> float:
+        """The time of the last recorded setpoint [s]."""
         return self._t0 + self._T * (len(self._v) - 1)
 
     def value(self, t: float) -> float:
+        """The recorded setpoint nearest to time ``t`` [s], held beyond the ends (m or A, by
+        mode)."""
         k = int(round((t - self._t0) / self._T))
         return float(self._v[min(max(k, 0), len(self._v) - 1)])
 
     def setpoint(self, t: float):
+        """The controller's setpoint at time ``t`` [s]: the recorded value as a position or
+        current command."""
         v = self.value(t)
         if self.mode is Mode.CURRENT:
             return Setpoint(mode=self.mode, current=v, dff_enabled=self.dff)

@@ -83,6 +83,7 @@ class Trial:
     share: float = 0.0
 
     def summary(self) -> Dict[str, Any]:
+        """This trial as a JSON-able row of the selection's diagnostics (figures rounded)."""
         return {"candidate": self.candidate.key, "round": self.round,
                 "held_out_d_sse": round(self.d_sse, 3), "stat": round(self.stat, 3),
                 "gain": round(self.gain, 6), "tau": round(self.tau, 3),
@@ -105,6 +106,8 @@ class Selection:
 
     @property
     def verdict(self) -> str:
+        """``"mismatch"`` when an effect was kept or structure is left unexplained, else
+        ``"consistent"``."""
         return "mismatch" if (self.kept or self.unexplained) else "consistent"
 
 

@@ -70,18 +70,25 @@ class UnusableRun(ValueError):
 
 @dataclass
 class Run:
+    """One run: a recording (``source``, its path or name) and its trace, whose description
+    names the experiment."""
+
     source: str
     trace: Trace
 
     @property
     def description(self) -> Dict[str, Any]:
+        """The run's description (the experiment and its settings)."""
         return self.trace.description
 
     @property
     def experiment(self) -> str:
+        """The experiment the description names ("" if none)."""
         return str(self.description.get("experiment", ""))
 
     def signal(self, name: str) -> np.ndarray:
+        """The samples of signal ``name``; :class:`UnusableRun` if the recording lacks it or it
+        holds NaN or inf."""
         x = self.trace.signals.get(name)
         if x is None or not np.any(np.isfinite(x)):
             raise UnusableRun(f"{self.source}: experiment {self.experiment!r} needs signal "
@@ -213,12 +220,16 @@ def analyse_friction(runs: Sequence[Run], model: PlantParameters) -> Dict[str, E
 
 @dataclass
 class EstimationReport:
+    """What a campaign found: each experiment's results, the chained parameters, the steps of
+    the chain as taken (``chain``) and the errors of unusable runs."""
+
     results: Dict[str, List[ExperimentResult]] = field(default_factory=dict)
     parameters: Dict[str, Dict[str, Any]] = field(default_factory=dict)
     errors: List[str] = field(default_factory=list)
     chain: List[str] = field(default_factory=list)
 
     def to_json(self) -> Dict[str, Any]:
+        """The report as JSON-able data."""
         return {"parameters": self.parameters, "chain": self.chain, "errors": self.errors,
                 "experiments": {k: [to_jsonable(r) for r in v] for k, v in self.results.items()}}
 

@@ -68,6 +68,7 @@ class Segment:
 
     @property
     def duration(self) -> float:
+        """The stretch's length [s]."""
         return self.t_end - self.t_start
 
 

@@ -294,6 +294,7 @@ class LinearFit:
 
     @property
     def std(self) -> np.ndarray:
+        """The coefficients' standard deviations (square roots of the diagonal of ``cov``)."""
         return np.sqrt(np.diag(self.cov))
 
 

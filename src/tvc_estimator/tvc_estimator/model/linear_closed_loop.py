@@ -31,6 +31,9 @@ from tvc_plant_sim.simulator import zoh_discretise
 
 @dataclass(frozen=True)
 class ClosedLoop:
+    """The closed loop of Fig. 4 in state space, ``x' = A x + B u``, ``y = C x``: inputs
+    ``[x_c, F_d, w]``, outputs the plant's named signals (SI)."""
+
     A: np.ndarray
     B: np.ndarray          # inputs [x_c, F_d, w]: w adds to the fed-back position
     C: np.ndarray
@@ -45,6 +48,7 @@ class ClosedLoop:
         return H[:, i, input_index]
 
     def poles(self) -> np.ndarray:
+        """The closed loop's poles [rad/s] (the eigenvalues of ``A``)."""
         return np.linalg.eigvals(self.A)
 
 

@@ -61,9 +61,12 @@ class RigidAxisParams:
     offset: float = 0.0
 
     def force(self, dq: np.ndarray, ddq: np.ndarray) -> np.ndarray:
+        """The drive force ``tau`` [N] for velocity ``dq`` [m/s] and acceleration ``ddq``
+        [m/s^2]."""
         return self.M * ddq + self.Fv * dq + self.Fc * np.sign(dq) + self.offset
 
     def to_dict(self) -> Dict[str, float]:
+        """The parameters as a plain dict (SI)."""
         return {k: float(v) for k, v in asdict(self).items()}
 
 
@@ -107,6 +110,7 @@ class CascadedPPV:
         return np.clip(v, -self.v_max, self.v_max)
 
     def to_dict(self) -> Dict[str, float]:
+        """The controller as a plain dict, ``kind`` ``"cascaded_p_pv"``."""
         return {"kind": "cascaded_p_pv", **{k: float(v) for k, v in asdict(self).items()}}
 
     @classmethod
@@ -145,6 +149,7 @@ class AxisRecording:
 
     @property
     def dt(self) -> float:
+        """The mean sample period [s]."""
         return float((self.t[-1] - self.t[0]) / (len(self.t) - 1))
 
     @classmethod
@@ -276,6 +281,10 @@ def block_bootstrap(W: np.ndarray, y: np.ndarray, block: int, draws: int = 500,
 
 @dataclass
 class IdimResult:
+    """An IDIM-LS estimate (:func:`idim_ls`): the parameters' names and values (SI), their
+    regression covariance and block-bootstrap standard deviations, and the fit's residual
+    figures."""
+
     names: Tuple[str, ...]
     theta: np.ndarray              # estimates, in the order of names
     cov: np.ndarray                # regression covariance
@@ -289,18 +298,23 @@ class IdimResult:
 
     @property
     def std(self) -> np.ndarray:
+        """The regression standard deviations (square roots of the diagonal of ``cov``)."""
         return np.sqrt(np.diag(self.cov))
 
     @property
     def params(self) -> RigidAxisParams:
+        """The estimate as :class:`RigidAxisParams` (0 for terms not estimated)."""
         v = dict(zip(self.names, (float(x) for x in self.theta)))
         return RigidAxisParams(M=v["M"], Fv=v["Fv"], Fc=v.get("Fc", 0.0),
                                offset=v.get("offset", 0.0))
 
     def value(self, name: str) -> float:
+        """The estimate of parameter ``name`` (SI)."""
         return float(self.theta[self.names.index(name)])
 
     def to_dict(self) -> Dict[str, Any]:
+        """The result as JSON-able data: each estimate with its unit and both standard
+        deviations, the fit's figures and the options."""
         est = {}
         for i, n in enumerate(self.names):
             est[n] = {"value": float(self.theta[i]), "unit": PARAM_UNITS[n],
@@ -360,6 +374,10 @@ def negative_control(rec: AxisRecording, shift_s: Optional[float] = None,
 
 @dataclass
 class SimResult:
+    """A closed-loop simulation (:func:`simulate_closed_loop`) at the controller's samples: time
+    [s], measured and true motion, controller output, drive force, and the count of saturated
+    samples."""
+
     t: np.ndarray
     q: np.ndarray          # measured position (quantised if a quantum is given), m
     dq: np.ndarray         # true velocity at the samples, m/s

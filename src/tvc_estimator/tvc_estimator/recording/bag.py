@@ -138,6 +138,7 @@ class BagWriter:
 
     @property
     def is_open(self) -> bool:
+        """Whether the bag is still open for writing (not yet closed)."""
         return self._writer is not None
 
     def add_topic(self, topic: str, msgtype: str, qos: str = "lockstep") -> None:

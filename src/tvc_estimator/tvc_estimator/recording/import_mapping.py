@@ -31,6 +31,9 @@ class ImportFailed(ValueError):
 
 @dataclass(frozen=True)
 class SignalSpec:
+    """Where one signal is in a source file (variable or column name, or column index; the
+    column of a .mat matrix) and its conversion to SI, ``value * scale + offset``."""
+
     signal: str
     source: Union[str, int]          # variable/column name, or column index
     column: Optional[int] = None     # column of a .mat matrix
@@ -38,6 +41,8 @@ class SignalSpec:
     offset: float = 0.0
 
     def label(self) -> str:
+        """The source as messages name it: the quoted name or the column index, with the matrix
+        column."""
         s = repr(self.source) if isinstance(self.source, str) else f"column {self.source}"
         return s if self.column is None else f"{s} column {self.column}"
 

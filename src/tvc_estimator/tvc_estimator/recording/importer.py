@@ -269,6 +269,9 @@ def _sha16(path: str) -> str:
 
 @dataclass
 class ImportResult:
+    """The outcome of importing one source file: the bag written (or the error), its samples,
+    duration [s] and signals."""
+
     source: str
     bag: Optional[str] = None
     error: Optional[str] = None
@@ -278,6 +281,7 @@ class ImportResult:
 
     @property
     def ok(self) -> bool:
+        """Whether the import succeeded (no error)."""
         return self.error is None
 
 

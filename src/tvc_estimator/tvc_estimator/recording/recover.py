@@ -79,6 +79,8 @@ class _Corrupt(Exception):
 
 @dataclass
 class Schema:
+    """An MCAP Schema record (opcode 0x03): id, name, encoding and data."""
+
     id: int
     name: str
     encoding: str
@@ -87,6 +89,9 @@ class Schema:
 
 @dataclass
 class Channel:
+    """An MCAP Channel record (opcode 0x04): id, schema id, topic, message encoding and
+    metadata."""
+
     id: int
     schema_id: int
     topic: str
@@ -448,6 +453,10 @@ def _rename_storage(out: Path, name: str) -> None:
 
 @dataclass
 class Recovery:
+    """What :func:`recover` did: the recovered bag, where the original is kept, the messages
+    recovered (per topic too), the log time [ns] of the last one, and why the bag was
+    unreadable."""
+
     bag: Path
     broken: Path
     messages: int
@@ -537,6 +546,8 @@ exit status: 0 recovered (or nothing to do), 1 nothing recoverable, 2 bad input"
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-bag-recover``: make a bag whose writer was killed readable again; see
+    ``tvc-bag-recover --help``."""
     parser = argparse.ArgumentParser(
         prog="tvc-bag-recover",
         formatter_class=argparse.RawDescriptionHelpFormatter,

@@ -35,6 +35,8 @@ SOURCE_EXTENSIONS = MAT_EXTENSIONS + CSV_EXTENSIONS
 
 
 def format_of(path: str, mapping: ImportMapping) -> str:
+    """The source format of ``path``: the mapping's ``format``, else ``"csv"`` or ``"mat"`` by
+    extension; :class:`ImportFailed` for any other."""
     if mapping.format:
         return mapping.format
     ext = os.path.splitext(path)[1].lower()
@@ -58,12 +60,15 @@ class SourceTable:
         self.h5 = None
 
     def names(self) -> List[str]:
+        """The names a mapping may use: the CSV header (else the column indices) or the .mat
+        variables."""
         if self.kind == "csv":
             return self.header or [str(i) for i in range(max((len(r) for r in self.rows),
                                                              default=0))]
         return sorted(k for k in self.vars if not k.startswith("__"))
 
     def describe(self, spec: SignalSpec) -> str:
+        """How messages name ``spec``'s source in this file (column or variable)."""
         where = "column" if self.kind == "csv" else "variable"
         if isinstance(spec.source, int):
             return f"column {spec.source}"
@@ -109,6 +114,9 @@ class SourceTable:
 
     # ---------------------------------------------------------------- .mat
     def mat_variable(self, spec: SignalSpec, scalar: bool = False) -> np.ndarray:
+        """The .mat variable of ``spec`` (a dotted name reaches into structs) as a float vector
+        (its ``column`` of a matrix), or a scalar if ``scalar``; :class:`ImportFailed`
+        otherwise."""
         name = str(spec.source)
         obj: Any = self.vars
         for part in name.split("."):
@@ -154,6 +162,8 @@ class SourceTable:
         return f"sample {k}"
 
     def vector(self, spec: SignalSpec) -> Tuple[np.ndarray, int]:
+        """``(values, length)`` of ``spec``'s column or variable, as in the file (not yet scaled
+        to SI)."""
         if self.kind == "csv":
             return self.csv_column(spec)
         arr = self.mat_variable(spec)
@@ -161,6 +171,8 @@ class SourceTable:
 
 
 def read_csv(path: str, opts: Mapping[str, Any]) -> SourceTable:
+    """Read a CSV file into a :class:`SourceTable` with the mapping's CSV options
+    (``delimiter``, ``comment``, ``skip_rows``, ``header``)."""
     try:
         with open(path, "r", encoding="utf-8-sig", newline="") as fh:
             text = fh.read()
@@ -225,6 +237,7 @@ def _is_v73(path: str) -> bool:
 
 
 def read_mat(path: str) -> SourceTable:
+    """Read a MATLAB .mat file (v5/v7; v7.3 with the optional h5py) into a :class:`SourceTable`."""
     table = SourceTable(path, "mat")
     if not os.path.isfile(path):
         raise ImportFailed(f"{path}: no such file; check the path")

@@ -32,6 +32,8 @@ from tvc_plant_sim.plant_node import PlantNode
 
 
 def main(args: Optional[List[str]] = None) -> int:
+    """``python -m tvc_estimator.ros.composed``: the plant and controller nodes in one process;
+    see the module docstring."""
     try:
         rclpy.init(args=args if args is not None else sys.argv,
                    signal_handler_options=SignalHandlerOptions.NO)

@@ -40,6 +40,7 @@ class DomainLease:
         self.path = path
 
     def release(self) -> None:
+        """Give the domain ID back (unlock and close its lock file); a second call does nothing."""
         if self._fd is not None:
             try:
                 fcntl.flock(self._fd, fcntl.LOCK_UN)

@@ -195,6 +195,7 @@ def analyse(trace: Any, model: PlantParameters, source: str) -> Dict[str, Any]:
 
 
 def summary_line(results: Mapping[str, Any]) -> str:
+    """One line for the log: each experiment's estimates with their units, or why it is not ok."""
     parts = []
     for name, r in results.items():
         if not r.get("ok"):
@@ -208,6 +209,7 @@ def summary_line(results: Mapping[str, Any]) -> str:
 
 
 def write_result(path: str, obj: Mapping[str, Any]) -> None:
+    """Write ``obj`` to ``path`` as JSON, atomically (NaN and inf refused)."""
     atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
 
 

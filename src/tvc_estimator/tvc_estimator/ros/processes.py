@@ -241,6 +241,8 @@ class ProcessGroup:
 
     def start(self, label: str, package: str, executable: str,
               ros_args: Sequence[str] = ()) -> subprocess.Popen:
+        """Start ``package``'s ``executable`` as ``label``, with ``ros_args`` after
+        ``--ros-args``."""
         if label in self.procs and self.procs[label].popen.poll() is None:
             raise RunError(f"{label} is already running")
         exe = resolve_executable(package, executable, self.env)
@@ -263,27 +265,33 @@ class ProcessGroup:
         return popen
 
     def pid(self, label: str) -> int:
+        """The process ID of ``label``."""
         return self.procs[label].popen.pid
 
     def running(self, label: str) -> bool:
+        """Whether ``label`` was started and is still running."""
         return label in self.procs and self.procs[label].popen.poll() is None
 
     def returncode(self, label: str) -> Optional[int]:
+        """The exit code of ``label``; None while it runs."""
         return self.procs[label].popen.poll()
 
     def stderr(self, label: str) -> str:
+        """What ``label`` wrote to stderr so far ("" if unknown or unreadable)."""
         try:
             return self.procs[label].stderr.read_text(errors="replace")
         except (KeyError, OSError):
             return ""
 
     def stdout(self, label: str) -> str:
+        """What ``label`` wrote to stdout so far ("" if unknown or unreadable)."""
         try:
             return self.procs[label].stdout.read_text(errors="replace")
         except (KeyError, OSError):
             return ""
 
     def wait(self, label: str, timeout: float) -> int:
+        """The exit code of ``label`` once it exits; :class:`RunTimeout` after ``timeout`` s."""
         try:
             return self.procs[label].popen.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
@@ -313,6 +321,7 @@ class ProcessGroup:
         return proc.popen.poll()
 
     def kill_all(self) -> None:
+        """SIGKILL every process group of the run, then reap each (up to 5 s apiece)."""
         for proc in self.procs.values():
             self._signal(proc, signal.SIGKILL)
         for proc in self.procs.values():

@@ -258,6 +258,7 @@ class ReplayNode(Node):
             self._timer.cancel()
 
     def close(self) -> None:
+        """Close the bag reader (errors ignored); a second call does nothing."""
         if self.reader is not None:
             try:
                 self.reader.close()

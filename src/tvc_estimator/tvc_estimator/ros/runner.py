@@ -50,6 +50,7 @@ class RunResult:
 
     @property
     def steps_per_s(self) -> float:
+        """The plant's lockstep rate, steps per wall second (0 if unknown)."""
         return float(self.plant_stats.get("steps_per_s", 0.0))
 
 
@@ -135,6 +136,8 @@ class LockstepRun:
 
     # ------------------------------------------------------------------ control
     def start(self) -> "LockstepRun":
+        """Write the run's parameter overrides, then start the recorder (if a bag is wanted),
+        the controller and the plant (or both composed in one process); returns self."""
         overrides = self.work_dir / "run_params.yaml"
         plant = {"duration": self.duration, "stats_file": str(self.stats_file),
                  "wait_for_recorder": self.bag is not None, "real_time": self.real_time,
@@ -201,6 +204,7 @@ class LockstepRun:
                          wall_s=wall, domain_id=self.domain_id, work_dir=self.work_dir)
 
     def close(self) -> None:
+        """End the run's processes (if it owns the group) and release its domain ID."""
         if self._own_group:
             self.group.close()
         if self._lease is not None:

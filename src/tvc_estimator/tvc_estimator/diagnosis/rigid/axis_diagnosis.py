@@ -66,6 +66,7 @@ class Trial:
     note: str = ""
 
     def summary(self) -> Dict[str, Any]:
+        """This trial as a JSON-able row of the selection's diagnostics (figures rounded)."""
         return {"candidate": self.name, "round": self.round, "n_params": self.n_params,
                 "held_out_d_sse": round(self.d_sse, 3), "stat": round(self.stat, 3),
                 "threshold": S.STAT_PER_PARAM * self.n_params + S.STAT_MIN,

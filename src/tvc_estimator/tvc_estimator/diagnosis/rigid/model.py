@@ -35,14 +35,17 @@ class RigidModel:
 
     @property
     def asymmetric(self) -> bool:
+        """Whether the friction differs for ``dq < 0`` (``Fv_neg`` or ``Fc_neg`` set)."""
         return self.Fv_neg is not None or self.Fc_neg is not None
 
     @property
     def fv_neg(self) -> float:
+        """The viscous friction for ``dq < 0`` [N s/m]."""
         return self.Fv if self.Fv_neg is None else self.Fv_neg
 
     @property
     def fc_neg(self) -> float:
+        """The Coulomb friction for ``dq < 0`` [N]."""
         return self.Fc if self.Fc_neg is None else self.Fc_neg
 
     def standard(self) -> Optional[RA.RigidAxisParams]:

@@ -171,6 +171,8 @@ class Structure:
     vlim: Optional[float] = None     # V
 
     def names(self) -> Tuple[str, ...]:
+        """The linear parameters' names, in the order of the regressor columns
+        (:meth:`columns`)."""
         n = ["M"]
         n += ["Fv", "Fv_neg"] if self.asymmetric else ["Fv"]
         if self.coulomb:
