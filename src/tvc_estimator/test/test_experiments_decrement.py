@@ -8,9 +8,8 @@ the decrement (two-peak: sqrt(1/p1^2 + 1/p3^2); all peaks: weighted slope, infla
 neighbour correlation) and each estimate must land within 5 such sigmas.
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest
@@ -160,7 +159,8 @@ def test_all_peak_estimate_beats_two_peak_and_cis_cover():
         errf.append(res["delta_fit"].value - d)
         for k in cover:
             cover[k] += res["delta_" + k].contains(d)
-    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))
+    def rms(e):
+        return float(np.sqrt(np.mean(np.square(e))))
     assert rms(erra) < rms(err2) / 5 and rms(errf) < rms(err2) / 5
     assert all(v >= 16 for v in cover.values()), cover
 
@@ -171,7 +171,8 @@ def test_input_errors(bad):
     if bad == "length":
         x = x[:-3]
     elif bad == "nan":
-        x = x.copy(); x[100] = np.nan
+        x = x.copy()
+        x[100] = np.nan
     elif bad == "time":
         t = t[::-1].copy()
     elif bad == "short":

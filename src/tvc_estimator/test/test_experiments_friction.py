@@ -13,10 +13,14 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from tvc_estimator.experiments.friction import (actuator_only_friction, fit_friction,
-                                                friction_from_triangles,
-                                                pendulum_damping_from_load_cell,
-                                                steady_segments, velocity_from_position)
+from tvc_estimator.experiments.friction import (
+    actuator_only_friction,
+    fit_friction,
+    friction_from_triangles,
+    pendulum_damping_from_load_cell,
+    steady_segments,
+    velocity_from_position,
+)
 from tvc_estimator.experiments.result import ExperimentError, quantise, to_jsonable
 
 KT_N = 0.080504 / 1.57480e-4          # k_t / N = 511.2 N/A (eq. 9)
@@ -180,9 +184,11 @@ def test_input_errors(bad):
     if bad == "length":
         i = i[:-1]
     elif bad == "nan":
-        i = i.copy(); i[10] = np.nan
+        i = i.copy()
+        i[10] = np.nan
     elif bad == "time":
-        t = t.copy(); t[5] = t[4]
+        t = t.copy()
+        t[5] = t[4]
     elif bad == "short":
         t, x1, i = t[:5], x1[:5], i[:5]
     elif bad == "no_pairs":

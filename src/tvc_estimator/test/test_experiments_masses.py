@@ -12,9 +12,13 @@ import math
 import numpy as np
 import pytest
 
-from tvc_estimator.experiments.masses import (actuator_mass, gravity_spring,
-                                              masses_from_design_data, pendulum_mass,
-                                              screw_ratio)
+from tvc_estimator.experiments.masses import (
+    actuator_mass,
+    gravity_spring,
+    masses_from_design_data,
+    pendulum_mass,
+    screw_ratio,
+)
 from tvc_estimator.experiments.result import ExperimentError, to_jsonable
 
 LEAD = 5.08e-3
@@ -62,7 +66,8 @@ def _mc_std(func, keys, n=20000, seed=41):
     draws = {}
     for k in keys:
         s = DESIGN.get(k + "_std", 0.0)
-        draws[k] = DESIGN[k] + s * rng.standard_normal(n) if s > 0 else np.full(n, float(DESIGN[k]))
+        draws[k] = (DESIGN[k] + s * rng.standard_normal(n) if s > 0
+                    else np.full(n, float(DESIGN[k])))
     out = func(**draws)
     return float(np.std(out))
 

@@ -12,17 +12,19 @@ model-bias allowance (the local second-order fit to the third-order response is 
 loop's lag). k by eq. 16 scales as omega_n^2, so its relative tolerance is twice omega's.
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest
 from scipy import signal
 
-from tvc_estimator.experiments.resonance import (characteristic_coefficients,
-                                                 resonance_from_sweep, spring_rate_approx,
-                                                 spring_rate_quadratic)
+from tvc_estimator.experiments.resonance import (
+    characteristic_coefficients,
+    resonance_from_sweep,
+    spring_rate_approx,
+    spring_rate_quadratic,
+)
 from tvc_estimator.experiments.result import ExperimentError, to_jsonable
 
 M1, M2, B1, B2, K = 2416.75, 315.228, 25218.3, 10507.6, 8.40609e6
@@ -143,7 +145,8 @@ def test_eq16_roots_always_real_for_nonnegative_damping():
 
 
 # ---------------------------------------------------------------------------- sweep
-@pytest.mark.parametrize("use_measured", [True, False], ids=["measured_current", "current_command"])
+@pytest.mark.parametrize("use_measured", [True, False],
+                         ids=["measured_current", "current_command"])
 def test_resonance_from_sweep(use_measured):
     rng = np.random.default_rng(31)
     t, ic, im, ft = sweep(rng)
@@ -200,9 +203,11 @@ def test_input_errors(bad):
     if bad == "length":
         ft = ft[:-1]
     elif bad == "nan":
-        ft = ft.copy(); ft[0] = np.nan
+        ft = ft.copy()
+        ft[0] = np.nan
     elif bad == "time":
-        t = t.copy(); t[10:20] = t[10]
+        t = t.copy()
+        t[10:20] = t[10]
     elif bad == "no_peak_inside":
         kw = {"f_range": (5.0, 20.0)}
     with pytest.raises(ExperimentError) as e:

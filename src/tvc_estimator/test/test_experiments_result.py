@@ -8,8 +8,14 @@ import pytest
 from scipy import stats
 
 from tvc_estimator.experiments import ExperimentError, ExperimentResult, to_jsonable
-from tvc_estimator.experiments.result import (check_signals, linear_fit, make_estimate,
-                                              noise_std, quantise, schmitt_lobes)
+from tvc_estimator.experiments.result import (
+    check_signals,
+    linear_fit,
+    make_estimate,
+    noise_std,
+    quantise,
+    schmitt_lobes,
+)
 
 
 def test_estimate_ci_student_t_and_normal():
@@ -47,9 +53,12 @@ def test_check_signals_errors(case):
     if case == "length":
         kw = {"x": x[:-1]}
     elif case == "nan":
-        x = x.copy(); x[3] = np.nan; kw = {"x": x}
+        x = x.copy()
+        x[3] = np.nan
+        kw = {"x": x}
     elif case == "dup_time":
-        t = t.copy(); t[50] = t[49]
+        t = t.copy()
+        t[50] = t[49]
     elif case == "short":
         t, kw = t[:5], {"x": x[:5]}
     elif case == "2d":

@@ -15,9 +15,8 @@ phase and the same quantised turning point at every reversal, so those errors ar
 a sample here: the step is ~3x the per-sample noise), ~v dt per reversal, averaged over n.
 """
 
-import math
-
 import json
+import math
 
 import numpy as np
 import pytest
@@ -69,7 +68,8 @@ def tol(n, v=V):
     return Q / 2 + v / FS / 2 + 5 * (v / FS) / math.sqrt(n)
 
 
-@pytest.mark.parametrize("gap", [40e-6, 100e-6, 250e-6], ids=["gap_40um", "gap_100um", "gap_250um"])
+@pytest.mark.parametrize("gap", [40e-6, 100e-6, 250e-6],
+                         ids=["gap_40um", "gap_100um", "gap_250um"])
 def test_lost_motion_recovers_gap(gap):
     t, x1, F = triangle(np.random.default_rng(71), gap)
     res = lost_motion(t, x1, F)

@@ -20,22 +20,34 @@ from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe
 from tvc_common.params_file import write_params_file
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.rigid.model import MODEL_SECTION, RigidModel, model_to_mapping
-from tvc_estimator.model.rigid_axis import (PARAM_UNITS, PUBLISHED_EMPS, PUBLISHED_EMPS_REL_ERROR,
-                                            PUBLISHED_EMPS_REL_STD, AxisError, AxisRecording,
-                                            IdimOptions, IdimResult, compare_closed_loop,
-                                            idim_ls, idim_regressors, negative_control,
-                                            sensor_coverage, velocity_estimate)
+from tvc_estimator.model.rigid_axis import (
+    PARAM_UNITS,
+    PUBLISHED_EMPS,
+    PUBLISHED_EMPS_REL_ERROR,
+    PUBLISHED_EMPS_REL_STD,
+    AxisError,
+    AxisRecording,
+    IdimOptions,
+    IdimResult,
+    compare_closed_loop,
+    idim_ls,
+    idim_regressors,
+    negative_control,
+    sensor_coverage,
+    velocity_estimate,
+)
 from tvc_estimator.recording.import_mapping import ImportFailed, load_mapping
 from tvc_estimator.recording.importer import import_files, trace_from_file
 from tvc_estimator.recording.reader import load_recording
 from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
-
 
 # ------------------------------------------------------------------------------------------
 # tvc-import
 # ------------------------------------------------------------------------------------------
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-import``: data-acquisition files (CSV, .mat) to bags in the topic contract; see
+    ``tvc-import --help``."""
     parser = argparse.ArgumentParser(
         prog="tvc-import",
         description="Turn data-acquisition files (CSV, MATLAB .mat v5/v7; v7.3 needs h5py) "
@@ -345,6 +357,8 @@ def _emps_parser() -> argparse.ArgumentParser:
 
 
 def emps_main(argv: Optional[Sequence[str]] = None) -> int:
+    """``tvc-emps``: IDIM-LS of the EMPS benchmark (or any rigid single-axis recording); see
+    ``tvc-emps --help``."""
     args = _emps_parser().parse_args(argv)
     if args.draws < 0 or args.block_s <= 0:
         return fail("--draws must be >= 0 and --block-s > 0")

@@ -16,8 +16,12 @@ from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.localise import REGIMES
 from tvc_estimator.diagnosis.prepared import Prepared
 from tvc_estimator.diagnosis.select import Selection
-from tvc_estimator.diagnosis.signal_tools import (cross_correlation, frequency_response, spectrum,
-                                                  whiteness)
+from tvc_estimator.diagnosis.signal_tools import (
+    cross_correlation,
+    frequency_response,
+    spectrum,
+    whiteness,
+)
 
 
 def standard_diagnostics(ctx: Context, plant, ctrl, plant_after, ctrl_after,
@@ -183,5 +187,5 @@ def restoring_force_data(pr: Prepared, max_points: int = 2000) -> Dict[str, List
     p = pr.plant
     if pr.Ft is not None:
         out["velocity_m_per_s"] = pr.v1[::step].tolist()
-        out["drive_minus_load_N"] = (p.k_t / p.N * pr.I - pr.Ft)[::step].tolist()
+        out["drive_minus_load_N"] = (p.k_t / p.N * pr.current - pr.Ft)[::step].tolist()
     return out

@@ -34,14 +34,16 @@ from scipy.signal import lfilter
 from scipy.stats import t as student
 
 from tvc_estimator.diagnosis.context import Context
-from tvc_estimator.diagnosis.fit_space import (active_params, apply_params, from_u, to_u,
-                                               u_scale)
+from tvc_estimator.diagnosis.fit_space import active_params, apply_params, from_u, to_u, u_scale
 from tvc_estimator.diagnosis.intervals import interval, width_systematic, with_systematic
 from tvc_estimator.diagnosis.library import Candidate, Param, contract_parameters
 from tvc_estimator.diagnosis.relations.electrics import electrics_prediction
 from tvc_estimator.diagnosis.relations.mechanics import mechanics_terms
-from tvc_estimator.diagnosis.relations.pendulum import (PENDULUM_BAND, pendulum_noise_variance,
-                                                        pendulum_terms)
+from tvc_estimator.diagnosis.relations.pendulum import (
+    PENDULUM_BAND,
+    pendulum_noise_variance,
+    pendulum_terms,
+)
 from tvc_estimator.diagnosis.relations.transmission import true_load_force
 from tvc_estimator.diagnosis.resimulate import rig_plant
 from tvc_estimator.diagnosis.signal_tools import integrated_time, lowpass, moving_average
@@ -65,6 +67,8 @@ class FitResult:
     extra: Dict[str, Any] = field(default_factory=dict)
 
     def value(self, field_name: str) -> Optional[float]:
+        """The fitted fit-space value of the parameter on field ``field_name``; None if it was
+        not fitted."""
         for p, v in zip(self.params, self.x):
             if p.field == field_name:
                 return float(v)

@@ -1,9 +1,9 @@
 """From recordings to the model's parameters: each experiment's analysis, then the chain.
 
 A *run* is one recording (a bag, or an in-process trace) whose description names the
-experiment (:mod:`tvc_estimator.experiments.protocols`). :func:`analyse_runs` applies the analysis of
-:mod:`tvc_estimator.experiments` to every run; :func:`estimate_parameters` chains the results
-the way the paper does:
+experiment (:mod:`tvc_estimator.experiments.protocols`). :func:`analyse_runs` applies the
+analysis of :mod:`tvc_estimator.experiments` to every run; :func:`estimate_parameters` chains
+the results the way the paper does:
 
 1. masses from design data (eq. 1, 2, 8), else the prior model's;
 2. the lumped friction b1 + b2 and the Coulomb force from the triangles (Fig. 6, 7);
@@ -29,10 +29,22 @@ import yaml
 from tvc_common.errors import RecordingError
 from tvc_common.trace import Trace
 from tvc_estimator import __version__
-from tvc_estimator.experiments import (decrement, frequency_response, friction, hammer,
-                                       masses, resonance, reversal, spring_braced)
-from tvc_estimator.experiments.result import (ExperimentError, ExperimentResult, make_estimate,
-                                              to_jsonable)
+from tvc_estimator.experiments import (
+    decrement,
+    frequency_response,
+    friction,
+    hammer,
+    masses,
+    resonance,
+    reversal,
+    spring_braced,
+)
+from tvc_estimator.experiments.result import (
+    ExperimentError,
+    ExperimentResult,
+    make_estimate,
+    to_jsonable,
+)
 from tvc_estimator.model import rigid_axis
 from tvc_estimator.recording.reader import load_recording
 from tvc_plant_sim.parameters import PlantParameters
@@ -58,18 +70,25 @@ class UnusableRun(ValueError):
 
 @dataclass
 class Run:
+    """One run: a recording (``source``, its path or name) and its trace, whose description
+    names the experiment."""
+
     source: str
     trace: Trace
 
     @property
     def description(self) -> Dict[str, Any]:
+        """The run's description (the experiment and its settings)."""
         return self.trace.description
 
     @property
     def experiment(self) -> str:
+        """The experiment the description names ("" if none)."""
         return str(self.description.get("experiment", ""))
 
     def signal(self, name: str) -> np.ndarray:
+        """The samples of signal ``name``; :class:`UnusableRun` if the recording lacks it or it
+        holds NaN or inf."""
         x = self.trace.signals.get(name)
         if x is None or not np.any(np.isfinite(x)):
             raise UnusableRun(f"{self.source}: experiment {self.experiment!r} needs signal "
@@ -201,12 +220,16 @@ def analyse_friction(runs: Sequence[Run], model: PlantParameters) -> Dict[str, E
 
 @dataclass
 class EstimationReport:
+    """What a campaign found: each experiment's results, the chained parameters, the steps of
+    the chain as taken (``chain``) and the errors of unusable runs."""
+
     results: Dict[str, List[ExperimentResult]] = field(default_factory=dict)
     parameters: Dict[str, Dict[str, Any]] = field(default_factory=dict)
     errors: List[str] = field(default_factory=list)
     chain: List[str] = field(default_factory=list)
 
     def to_json(self) -> Dict[str, Any]:
+        """The report as JSON-able data."""
         return {"parameters": self.parameters, "chain": self.chain, "errors": self.errors,
                 "experiments": {k: [to_jsonable(r) for r in v] for k, v in self.results.items()}}
 

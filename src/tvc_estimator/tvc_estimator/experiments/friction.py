@@ -24,16 +24,24 @@ attached the load-cell force at constant velocity is the pendulum's friction, gi
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy import ndimage, signal, stats
 
-from .result import (Estimate, ExperimentError, ExperimentResult, check_positive,
-                     check_signals, linear_fit, make_estimate, moving_average, noise_std,
-                     sample_period)
+from .result import (
+    Estimate,
+    ExperimentError,
+    ExperimentResult,
+    check_positive,
+    check_signals,
+    linear_fit,
+    make_estimate,
+    moving_average,
+    noise_std,
+    sample_period,
+)
 
 __all__ = [
     "Segment",
@@ -60,6 +68,7 @@ class Segment:
 
     @property
     def duration(self) -> float:
+        """The stretch's length [s]."""
         return self.t_end - self.t_start
 
 
@@ -395,7 +404,8 @@ def fit_friction(speeds, friction_levels, k_t_over_N: float = 1.0, *,
     sp = np.asarray(speeds, dtype=float).ravel()
     lv = np.asarray(friction_levels, dtype=float).ravel()
     if sp.size != lv.size:
-        raise ExperimentError(f"{sp.size} speeds but {lv.size} friction levels; pass one per point")
+        raise ExperimentError(
+            f"{sp.size} speeds but {lv.size} friction levels; pass one per point")
     if not (np.all(np.isfinite(sp)) and np.all(np.isfinite(lv))):
         raise ExperimentError("speeds or friction levels contain NaN/inf; drop those points")
     if sp.size < 2:

@@ -58,8 +58,13 @@ from rosbags.rosbag2 import Reader
 
 from tvc_common.cdr import encode_clock, encode_string, string_json
 from tvc_common.contract import DESCRIPTION_KEY, DESCRIPTION_TOPIC, TOPICS
-from tvc_common.ros_runtime import contract_qos, make_executor, message_class, one_line, \
-    spin_until_done
+from tvc_common.ros_runtime import (
+    contract_qos,
+    make_executor,
+    message_class,
+    one_line,
+    spin_until_done,
+)
 from tvc_estimator.recording.bag import bag_custom_data
 
 NODE_NAME = "tvc_replay"
@@ -253,6 +258,7 @@ class ReplayNode(Node):
             self._timer.cancel()
 
     def close(self) -> None:
+        """Close the bag reader (errors ignored); a second call does nothing."""
         if self.reader is not None:
             try:
                 self.reader.close()
