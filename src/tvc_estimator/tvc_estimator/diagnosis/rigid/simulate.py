@@ -4,7 +4,7 @@ controller, and its NRMSE per signal on the held-out blocks.
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional
+from typing import Dict, Optional
 
 import numpy as np
 
@@ -26,63 +26,11 @@ def simulate_model(m: RigidModel, ctrl: RA.CascadedPPV, q_ref: np.ndarray, q0: f
     std = m.standard()
     if std is not None:
         return RA.simulate_closed_loop(std, ctrl, q_ref, q0, v0, substeps, quantum)
-    q_ref = np.asarray(q_ref, float)
-    n = q_ref.size
-    M, off = float(m.M), float(m.offset)
-    fvp, fvn, fcp, fcn = float(m.Fv), float(m.fv_neg), float(m.Fc), float(m.fc_neg)
-    fs = float(m.static) if m.static is not None else None
-    kp, kv, g, dt = ctrl.kp, ctrl.kv, ctrl.gain, ctrl.dt
-    vmax = ctrl.v_max if m.voltage_limit is None else min(ctrl.v_max, float(m.voltage_limit))
-    nd = int(round(m.delay_s / dt))
-    h = dt / substeps
-    qv = quantum if quantum and quantum > 0 else None
-
-    def meas(x: float) -> float:
-        return round(x / qv) * qv if qv else x
-
-    out_q, out_v, out_u = np.empty(n), np.empty(n), np.empty(n)
-    x, v = float(q0), float(v0)
-    m_prev = meas(x - v * dt)
-    qf_prev = 0.5 * (m_prev + meas(x - 2 * v * dt))
-    sat = 0
-    hist: List[float] = []
-    for k in range(n):
-        mm = meas(x)
-        qf = 0.5 * (mm + m_prev)
-        dq = (qf - qf_prev) / dt
-        u = kp * kv * (q_ref[k] - mm) - kv * dq
-        if u > ctrl.v_max:
-            u, sat = ctrl.v_max, sat + 1
-        elif u < -ctrl.v_max:
-            u, sat = -ctrl.v_max, sat + 1
-        out_q[k], out_v[k], out_u[k] = mm, v, u
-        m_prev, qf_prev = mm, qf
-        ua = min(max(u, -vmax), vmax)
-        if nd:
-            # the drive applies the output of nd periods ago (before the record: the first)
-            hist.append(ua)
-            ua = hist[k - nd] if k >= nd else hist[0]
-        F = g * ua - off
-        for _ in range(substeps):
-            if v == 0.0:
-                hold = (fcp if F > 0 else fcn) if fs is None else fs
-                if abs(F) <= hold:
-                    continue
-                fc = fcp if F > 0 else -fcn
-                a = (F - fc) / M
-            else:
-                fc = fcp if v > 0 else -fcn
-                a = (F - (fvp if v > 0 else fvn) * v - fc) / M
-            vn = v + a * h
-            if v != 0.0 and (fcp or fcn) and vn * v < 0.0:
-                frac = v / (v - vn)
-                x += 0.5 * v * h * frac
-                v = 0.0
-                continue
-            x += 0.5 * (v + vn) * h
-            v = vn
-    return RA.SimResult(t=np.arange(n) * dt, q=out_q, dq=out_v, u=out_u, force=g * out_u,
-                        saturated=sat)
+    params = RA.RigidAxisParams(M=m.M, Fv=m.Fv, Fc=m.Fc, offset=m.offset)
+    extension = RA.AxisExtension(Fv_neg=m.fv_neg, Fc_neg=m.fc_neg, static=m.static,
+                                 delay_s=m.delay_s, voltage_limit=m.voltage_limit)
+    return RA.simulate_closed_loop(params, ctrl, q_ref, q0, v0, substeps, quantum,
+                                   extension=extension)
 
 
 def closed_loop_nrmse(rec: RA.AxisRecording, sim: RA.SimResult, mask: np.ndarray,
