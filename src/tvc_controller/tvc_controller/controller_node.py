@@ -70,6 +70,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from std_msgs.msg import String
 
+from tvc_common import errors
 from tvc_common.cdr import decode_first_vector, decode_joint_state, encode_vector3_stamped
 from tvc_common.config import config_file
 from tvc_common.contract import CONTROLLER_STATE_TOPIC, PROFILE_TOPIC, SIGNAL_TOPICS, TOPICS
@@ -162,7 +163,7 @@ def _declarations() -> List[Tuple[str, Any, ParameterDescriptor]]:
 def _example_params_file() -> str:
     try:
         return config_file("tvc_plant_sim", "paper.yaml")
-    except InvalidParameter:
+    except errors.InvalidParameter:     # the shared base: tvc_plant_sim need not be installed
         return "tvc_plant_sim's config/paper.yaml"
 
 
