@@ -1,4 +1,6 @@
 """The estimation chain on in-process recordings with the issue's sensor imperfections."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -92,6 +94,25 @@ def test_underdamped_swing_gives_b2_from_the_decrement():
     rep = estimate_parameters(record(truth, [decrement_protocol()], seed=5), PlantParameters())
     assert rep.parameters["b2"]["value"] == pytest.approx(300.0, rel=0.05)
     assert rep.parameters["b2"]["source"].startswith("log decrement")
+
+
+def test_detached_swing_damping_is_not_chained_into_b1():
+    """The free swing runs detached: its b2 is the pendulum's own (here 300 N s/m, no clevis),
+    far below the attached 10.5 kN s/m the friction runs see. b1 must come from the attached
+    (load-cell) b2; chaining the swing's would put b1 about 40 % high."""
+    truth = PlantParameters(**NOISY)
+    swing = decrement_protocol()
+    swing = dataclasses.replace(swing, rig={**swing.rig, "b2": 300.0})
+    rep = estimate_parameters(record(truth, friction_protocols() + [swing], seed=3),
+                              PlantParameters())
+    est = rep.parameters
+    assert est["b2_decrement"]["value"] == pytest.approx(300.0, rel=0.05)
+    assert est["b2"]["value"] == pytest.approx(truth.b2, rel=0.01)
+    assert est["b2"]["source"].startswith("load cell")
+    assert est["b1"]["value"] == pytest.approx(truth.b1, rel=0.01)
+    assert est["b1"]["ci95"][0] <= truth.b1 <= est["b1"]["ci95"][1]
+    assert any("beyond both 95 % intervals" in line and "detached" in line
+               for line in rep.chain), rep.chain
 
 
 def test_a_bad_run_is_reported_and_the_others_go_on():

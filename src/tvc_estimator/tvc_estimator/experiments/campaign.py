@@ -7,9 +7,11 @@ the results the way the paper does:
 
 1. masses from design data (eq. 1, 2, 8), else the prior model's;
 2. the lumped friction b1 + b2 and the Coulomb force from the triangles (Fig. 6, 7);
-3. its split: b2 from the free swing's decrement (eq. 13, 14), or, where the swing is
-   overdamped (the paper's own values: zeta = 5), from the load cell during the constant-velocity
-   runs (the paper's second alternative); b1 = (b1 + b2) - b2;
+3. its split, b1 = (b1 + b2) - b2, with the b2 of the friction runs' configuration: the load
+   cell's during those constant-velocity runs (attached; the paper's second alternative). The
+   free swing's decrement (eq. 13, 14) measures the detached pendulum, without the clevis:
+   it is compared with the attached b2 and used only where no load cell measured (it is
+   also the only one where the swing is overdamped: the paper's own values give zeta = 5);
 4. the spring rate: braced test when present, else the resonance via eq. 16 (eq. 20 beside);
 5. the checks: lost motion at slow reversals, hammer ring-down against amplitude, the
    closed-loop frequency response against the updated model (Fig. 8, 11).
@@ -324,18 +326,36 @@ class _Chain:
             self.keep("b2_load_cell", b2_lc, "load cell during constant velocity")
 
     def friction_split(self) -> None:
-        """3. b2 from the decrement, else from the load cell; b1 = (b1 + b2) - b2."""
+        """3. b2, and b1 = (b1 + b2) - b2 with the b2 of the friction runs' configuration.
+
+        The friction triangles run attached, so the split needs the attached b2: the load
+        cell's, measured during those very runs. The free swing runs detached (eq. 13, 14):
+        its b2 is the pendulum's own damping, without the clevis and the actuator's mount, and
+        may be far below the attached value; it is kept as ``b2_decrement``, compared with the
+        load cell's, and used for the split only when no attached b2 exists (said in the
+        chain, since it then may not be the attached damping).
+        """
         params = self.params
-        dec = next((r for r in self.rep.results.get("decrement", []) if r.ok), None)
-        b2 = _pick(dec, "b2")
-        if b2 is not None:
-            self.keep("b2", b2, "log decrement, all peaks (eq. 13, 14)")
-            self.rep.chain.append("b2 from the free swing's decrement")
-        elif "b2_load_cell" in params:
+        b2_dec, attachment = self._decrement_b2()
+        if b2_dec is not None:
+            self.keep("b2_decrement", b2_dec, f"log decrement, all peaks (eq. 13, 14), "
+                                              f"{attachment}")
+        if "b2_load_cell" in params:
             params["b2"] = dict(params["b2_load_cell"])
-            why = next((r.message for r in self.rep.results.get("decrement", [])),
-                       "no free swing")
-            self.rep.chain.append(f"b2 from the load cell (decrement unusable: {why})")
+            if b2_dec is None:
+                why = next((r.message for r in self.rep.results.get("decrement", [])),
+                           "no free swing")
+                self.rep.chain.append(f"b2 from the load cell (decrement unusable: {why})")
+            else:
+                self.rep.chain.append("b2 from the load cell (attached, as the friction "
+                                      "runs); " + _compare(params["b2_load_cell"],
+                                                           params["b2_decrement"], attachment))
+        elif b2_dec is not None:
+            params["b2"] = dict(params["b2_decrement"])
+            self.rep.chain.append("b2 from the free swing's decrement" + (
+                "" if attachment == "attached" else
+                f" ({attachment}: no load-cell b2 measured attached, so b1 = (b1 + b2) - b2 "
+                "assumes the detached damping equals the attached one)"))
         if "b1_plus_b2" in params and "b2" in params:
             tot, b2v = params["b1_plus_b2"], params["b2"]
             std = math.hypot(tot["std"], b2v["std"])
@@ -343,6 +363,18 @@ class _Chain:
             params["b1"] = {"value": val, "unit": "N s/m", "std": std,
                             "ci95": [val - 1.96 * std, val + 1.96 * std],
                             "source": "b1 = (b1 + b2) - b2"}
+
+    def _decrement_b2(self) -> Tuple[Optional[Any], str]:
+        """The first usable decrement's b2 and the configuration its run was recorded in."""
+        runs = self.usable.get("decrement", [])
+        for run, res in zip(runs, self.rep.results.get("decrement", [])):
+            b2 = _pick(res, "b2") if res.ok else None
+            if b2 is not None:
+                rig = run.description.get("rig") or {}
+                attachment = str(rig.get("attachment", "attached")) \
+                    if isinstance(rig, dict) else "attached"
+                return b2, attachment
+        return None, ""
 
     def spring_rate(self) -> None:
         """4. the spring rate braced, else from the resonance by eq. 16 (eq. 20 beside)."""
@@ -369,6 +401,18 @@ class _Chain:
             self.rep.results.setdefault("rigid_axis", []).append(res)
             for key, e in res.estimates.items():
                 self.keep(key, e, "rigid axis, IDIM-LS")
+
+
+def _compare(attached: Dict[str, Any], other: Dict[str, Any], attachment: str) -> str:
+    """One line comparing the attached b2 with the free swing's (the same parameter in two
+    configurations): within their 95 % intervals, or how far apart."""
+    a, b = attached["value"], other["value"]
+    overlap = attached["ci95"][0] <= other["ci95"][1] and other["ci95"][0] <= attached["ci95"][1]
+    if overlap:
+        return f"the {attachment} free swing's b2 ({b:.6g} N s/m) agrees within the intervals"
+    return (f"the {attachment} free swing's b2 is {b:.6g} N s/m, {b / a:.3g}x the attached "
+            f"{a:.6g} N s/m, beyond both 95 % intervals: the attached damping includes what "
+            "the free swing leaves out (clevis, mount); b1 uses the attached one")
 
 
 def _safe(run: Run, model: PlantParameters, est: Mapping[str, float]) -> ExperimentResult:
