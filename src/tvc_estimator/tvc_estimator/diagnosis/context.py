@@ -24,6 +24,10 @@ from tvc_estimator.diagnosis.relations.pendulum import pendulum, pendulum_noise_
 from tvc_estimator.diagnosis.relations.transmission import transmission
 from tvc_estimator.diagnosis.resimulate import block_masks, rig_plant
 
+#: The controller relation's noise on recordings at the control period: an exact relation,
+#: so 1 mA is a real difference.
+CONTROLLER_EXACT_NOISE = 1e-3
+
 
 class Context:
     """Recordings prepared for the relations, the held-in / held-out split and noise levels.
@@ -46,16 +50,43 @@ class Context:
         self._ctrl_cache: Dict[Tuple[int, Tuple], np.ndarray] = {}
         self._offset_cache: Dict[Tuple, float] = {}
         self._noise_cache: Dict[Tuple, float] = {}
+        for pr in self.preps:
+            pr.at_control_rate = abs(pr.T - ctrl.period) <= 1e-6 * ctrl.period
+            pr.control_period = float(ctrl.period)
         self.available = self._available()
         self.resolver_step = resolver_step(self.preps)
         self.noise, self.pot_fusion = estimate_noise(self.preps, self.plant, self.period)
         self.sigma = {k: math.sqrt(max(v, 1e-30)) for k, v in self.noise.variance.items()}
-        self.sigma["controller"] = 1e-3     # an exact relation: 1 mA is a real difference
+        #: the controller relation is exact (the same law on the same samples) only on
+        #: recordings logged at the control period
+        self.controller_exact = all(pr.at_control_rate for pr in self.preps)
+        self.sigma["controller"] = (CONTROLLER_EXACT_NOISE if self.controller_exact
+                                    else self._controller_noise(ctrl))
         for pr in self.preps:
             pr.mech_noise = self.sigma.get("actuator_mechanics", 0.0)
             # the contact force is computed from the model current (noise-free); a small
             # hysteresis keeps it from chattering on the screw acceleration's quantisation
             pr.gap_hysteresis = 5.0
+
+    def _controller_noise(self, ctrl) -> float:
+        """The controller relation's noise rms [A] on recordings logged at another rate than
+        the control period. The re-run sees the sensors interpolated between logged
+        samples, where the real controller saw samples with their own noise: re-running it
+        with white noise of each sensor's rms (resolver resolution, current and load-cell
+        noise from the data) added at those instants only, and comparing with the plain
+        re-run, gives what a correct controller model leaves in the relation."""
+        q = self.resolver_step / math.sqrt(12.0)
+        between = (q, self.noise.current, self.noise.load, self.noise.pendulum_position)
+        num, cnt = 0.0, 0
+        for i, pr in enumerate(self.preps):
+            if pr.Ic is None:
+                continue
+            base = self.controller_prediction(i, ctrl)
+            noisy = controller_prediction(pr, ctrl, between, seed=i)
+            d = (noisy - base)[pr.skip:]
+            num += float(d @ d)
+            cnt += d.size
+        return max(math.sqrt(num / cnt) if cnt else 0.0, CONTROLLER_EXACT_NOISE)
 
     # ---------------------------------------------------------------- split
     def masks(self, i: int, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:

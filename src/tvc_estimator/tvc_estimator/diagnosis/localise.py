@@ -243,7 +243,7 @@ def localise(ctx: Context, plant, ctrl) -> Tuple[List[Located], List[Dict[str, A
                     summ.windows = sc.windows
                     break
             z = summ.excess_ratio * math.sqrt(summ.n / (2.0 * tau)) if summ.n else 0.0
-            if s == "controller":
+            if s == "controller" and ctx.controller_exact:
                 big = float(np.max(np.abs(rel.r[rel.valid]))) if rel.valid.any() else 0.0
                 z = math.inf if big > 1e-3 else 0.0
             summaries.append({"bag": pr.name, "subsystem": s, "samples": summ.n,

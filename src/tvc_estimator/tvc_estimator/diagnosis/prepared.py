@@ -64,6 +64,13 @@ class Prepared:
     #: contact-force hysteresis [N] of the gear-backlash motor model (set by the fitting
     #: context; :func:`~tvc_estimator.diagnosis.relations.gear_play.gear_motor_model`)
     gap_hysteresis: float = 0.0
+    #: whether the recording is logged at the model's control period (set by the fitting
+    #: context): its voltage is then held over each sample, and the controller re-run sees
+    #: exactly the controller's inputs. Logged at another rate, inputs between samples are
+    #: interpolated (first-order hold) and the controller relation is no longer exact.
+    at_control_rate: bool = True
+    #: the model's control period [s] (set by the fitting context; None: the sample period)
+    control_period: Optional[float] = None
 
     @property
     def x2_transmission(self) -> Optional[np.ndarray]:

@@ -128,19 +128,29 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
                      gated.ctrl_after, diagnostics, gated.sims, timings)
 
 
+#: The slowest logging the diagnosis reads [Hz]: its relations resolve the pendulum's
+#: loaded resonance (~27 Hz) and the ring-down with ~7 samples per period at the mode's
+#: upper search bound, the motor electrics' L/R (0.8 ms) with a sample per time constant.
+MIN_SAMPLE_RATE = 400.0
+
+
 def _context(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float,
              holdout: str) -> Context:
-    """The recordings prepared (one sample period, the model's control period) and their
-    fitting context."""
+    """The recordings prepared (one sample period, any multiple or fraction of the model's
+    control period) and their fitting context."""
     if not recordings:
         raise UnusableInput("no recordings given")
     preps = [prepare(tr, plant, name) for name, tr in recordings]
     periods = {round(pr.T, 12) for pr in preps}
     if len(periods) > 1:
-        raise UnusableInput(f"recordings have different sample periods: {sorted(periods)}")
-    if abs(preps[0].T - ctrl.period) > 1e-3 * ctrl.period:
-        raise UnusableInput(f"recordings are sampled at {preps[0].T:g} s but the model's "
-                            f"control period is {ctrl.period:g} s")
+        raise UnusableInput(f"recordings have different sample periods: {sorted(periods)} s; "
+                            "diagnose each logging rate apart, or read them onto one grid "
+                            "(load_recording(..., period=...))")
+    rate = 1.0 / preps[0].T
+    if rate < MIN_SAMPLE_RATE:
+        raise UnusableInput(f"recordings are sampled at {rate:g} Hz; the diagnosis needs "
+                            f"{MIN_SAMPLE_RATE:g} Hz or more (the pendulum's resonance and "
+                            "the motor electrics are not observable below): log at 1 kHz")
     return Context(preps, plant, ctrl, block=block, holdout=holdout)
 
 

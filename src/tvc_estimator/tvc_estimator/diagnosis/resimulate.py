@@ -55,10 +55,19 @@ class SampledSetpoints:
         return self._t0 + self._T * (len(self._v) - 1)
 
     def value(self, t: float) -> float:
-        """The recorded setpoint nearest to time ``t`` [s], held beyond the ends (m or A, by
-        mode)."""
-        k = int(round((t - self._t0) / self._T))
-        return float(self._v[min(max(k, 0), len(self._v) - 1)])
+        """The recorded setpoint at time ``t`` [s], interpolated linearly between recorded
+        samples (a loop faster than the logger saw the command between them; at a sample
+        time it is that sample), held beyond the ends (m or A, by mode)."""
+        u = (t - self._t0) / self._T
+        k = int(math.floor(u + 1e-9))
+        if k < 0:
+            return float(self._v[0])
+        if k >= len(self._v) - 1:
+            return float(self._v[-1])
+        a = u - k
+        if a < 1e-9:
+            return float(self._v[k])
+        return float((1.0 - a) * self._v[k] + a * self._v[k + 1])
 
     def setpoint(self, t: float):
         """The controller's setpoint at time ``t`` [s]: the recorded value as a position or
@@ -79,6 +88,9 @@ class RecordedInputs:
     duration: float
     rig: Dict[str, Any]
     source: str          # "profile" or "sampled"
+    #: where the pendulum was let go from [m] (a release: the description's
+    #: ``initial_pendulum_position``), 0 at rest
+    initial_pendulum_position: float = 0.0
 
 
 def hammer_from_signal(t: np.ndarray, fh: np.ndarray) -> List[HammerBlow]:
@@ -130,7 +142,9 @@ def recorded_inputs(trace: Trace) -> RecordedInputs:
         if values is None:
             raise UnusableInput("recording has no profile and no recorded "
                                 f"{'position' if mode == 'position' else 'current'}_command")
-        profile = SampledSetpoints(t, values, mode)
+        dff = desc.get("dff")
+        profile = SampledSetpoints(t, values, mode,
+                                   dff=dff if isinstance(dff, bool) else None)
     hammer = []
     for b in desc.get("hammer") or []:
         try:
@@ -141,7 +155,13 @@ def recorded_inputs(trace: Trace) -> RecordedInputs:
             break
     if not hammer and "hammer_force" in trace.signals and not desc.get("hammer"):
         hammer = hammer_from_signal(t, np.asarray(trace.signals["hammer_force"]))
-    return RecordedInputs(profile, hammer, duration, rig, source)
+    try:
+        x2_0 = float(desc.get("initial_pendulum_position") or 0.0)
+    except (TypeError, ValueError):
+        raise UnusableInput("recording's initial_pendulum_position is not a number") from None
+    if not math.isfinite(x2_0):
+        raise UnusableInput("recording's initial_pendulum_position is not finite")
+    return RecordedInputs(profile, hammer, duration, rig, source, x2_0)
 
 
 def rig_plant(plant, rig: Mapping[str, Any]):
@@ -166,13 +186,31 @@ def simulation_plant(plant, rig: Mapping[str, Any], current_offset: Optional[flo
 
 def resimulate(plant, ctrl, trace: Trace, current_offset: Optional[float] = None,
                inputs: Optional[RecordedInputs] = None) -> Trace:
-    """The model's closed loop under the recording's inputs, on the recording's time grid."""
+    """The model's closed loop under the recording's inputs, simulated at the model's own
+    control period and sampled where the recording's samples are (:func:`at_samples`)."""
     inputs = inputs or recorded_inputs(trace)
     p = simulation_plant(plant, inputs.rig, current_offset)
+    t_rec = np.asarray(trace.t, dtype=float)
     T = ctrl.period
-    n_rec = len(trace.t)
-    sim = simulate(p, ctrl, inputs.profile, (n_rec - 1) * T, hammer=inputs.hammer)
-    return sim
+    duration = float(t_rec[-1]) if len(t_rec) else 0.0
+    sim = simulate(p, ctrl, inputs.profile, T * math.ceil(duration / T - 1e-9),
+                   hammer=inputs.hammer,
+                   initial_pendulum_position=inputs.initial_pendulum_position)
+    return at_samples(sim, t_rec)
+
+
+def at_samples(sim: Trace, t: np.ndarray) -> Trace:
+    """A trace simulated at the control period, at the sample times ``t`` [s]: each
+    sample is the last control instant at or before it, what a logger that reads the
+    latest published value records (the trace itself when ``t`` is its own grid)."""
+    ts = np.asarray(sim.t, dtype=float)
+    t = np.asarray(t, dtype=float)
+    if len(ts) == len(t) and np.allclose(ts, t, rtol=0.0, atol=1e-9):
+        return sim
+    T = float(ts[1] - ts[0]) if len(ts) > 1 else 1.0
+    k = np.clip(np.floor((t - ts[0]) / T + 1e-6).astype(int), 0, len(ts) - 1)
+    signals = {name: np.asarray(v)[k] for name, v in sim.signals.items()}
+    return Trace(t=t.copy(), signals=signals, description=dict(sim.description or {}))
 
 
 # ------------------------------------------------------------------------------------------

@@ -243,7 +243,7 @@ def leftover_structure(ctx: Context, plant, ctrl, subsystems: Optional[Sequence[
     out = []
     subs = subsystems or ctx.available
     for s, rows in ctx.relations(plant, ctrl, subs).items():
-        if s == "controller":
+        if s == "controller" and ctx.controller_exact:
             for i, rel in rows:
                 _, m_out = ctx.masks(i, rel.t)
                 sel = rel.valid & m_out

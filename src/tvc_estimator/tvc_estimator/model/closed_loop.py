@@ -27,9 +27,23 @@ def inputs_from(m, feedback_needs_pendulum: bool = False) -> ControllerInputs:
                             pendulum_position=m.pendulum_position)
 
 
+def released_state(sim: PlantSimulator, x2: float) -> np.ndarray:
+    """The plant state at rest with the pendulum at ``x2`` [m]: only the pendulum's bodies
+    move when detached; attached, every body does (the spring unloaded)."""
+    st = sim.structure
+    x = np.zeros(st.n_states)
+    moved = range(st.n_bodies)
+    if sim.params.attachment == "detached" and st.pendulum_body is not None:
+        moved = range(st.pendulum_body, st.n_bodies)     # the pendulum, then its mode body
+    for b in moved:
+        x[st.pos(b)] = x2
+    return x
+
+
 def simulate(plant: PlantParameters, controller: ControllerParameters,
              profile: Optional[Profile], duration: float,
-             hammer: Sequence[HammerBlow] = (), truth: bool = False) -> Trace:
+             hammer: Sequence[HammerBlow] = (), truth: bool = False,
+             initial_pendulum_position: float = 0.0) -> Trace:
     """Run plant + controller for ``duration`` s of sim time and return the sampled trace.
 
     Parameters
@@ -39,9 +53,14 @@ def simulate(plant: PlantParameters, controller: ControllerParameters,
     duration : sim seconds; the trace has ``round(duration / period) + 1`` samples.
     hammer : blows scheduled in sim time.
     truth : also record the true (noise-free) states as ``true_*`` signals.
+    initial_pendulum_position : the pendulum's position at t = 0 [m], at rest (a release:
+        the free swing of a detached pendulum let go from an offset); an attached rig
+        starts there as a whole, its spring unloaded.
     """
     period = controller.period
     sim = PlantSimulator(plant, period)
+    if initial_pendulum_position:
+        sim.reset(released_state(sim, float(initial_pendulum_position)))
     ctrl = Controller(controller)
     for blow in hammer:
         sim.strike(blow.peak, blow.duration, t0=blow.t)

@@ -78,9 +78,11 @@ def trace_from_recording(rec: Recording, scales: Mapping[str, float] = (),
         ``"sensor"``: the stamps of the first sensor present (the resolver's, normally), the
         other signals interpolated onto them, ``t`` from 0 (the estimator's view).
         ``"grid"``: a uniform grid in whole nanoseconds at ``period`` (default: the resolver's
-        median period) from sim time 0, each signal placed at the sample its stamp names
-        (the controller re-run on it sees exactly the stamps the nodes saw: the diagnosis's
-        view).
+        median period) from sim time 0 (or from the first resolver stamp, for a logger whose
+        clock starts elsewhere), each signal placed at the sample its stamp names (the
+        controller re-run on it sees exactly the stamps the nodes saw: the diagnosis's
+        view); a signal logged at another rate or with jittered stamps is interpolated
+        onto the grid, never across a gap (:func:`_signal_on_grid`).
     gaps : {"nan", "hold"}
         What a sample missing on the grid becomes: NaN, or the last sample before it (short
         gaps, a dropped message). Only ``time_base="grid"`` has missing samples to fill.
@@ -122,28 +124,37 @@ def trace_from_recording(rec: Recording, scales: Mapping[str, float] = (),
     return Trace(t=t - t[0], signals=signals, description=desc)
 
 
+#: A stamp interval longer than this many times the signal's own median interval is a gap
+#: (a dropped message, a logger stall): nothing is interpolated across it.
+GAP_FACTOR = 1.5
+
+
 def _on_grid(rec: Recording, period: Optional[float], gaps: str, scales: Dict[str, float],
              description: Optional[Mapping[str, Any]]) -> Trace:
     if "actuator_position" not in rec.signals:
         raise RecordingError(f"{rec.path}: no actuator_position (resolver) samples")
+    stamps_x = rec.stamps_ns.get("actuator_position")
     t_x, _ = rec.signals["actuator_position"]
+    if t_x.size < 2:
+        raise RecordingError(f"{rec.path}: fewer than two resolver samples")
     if period is None:
-        dt = np.diff(t_x)
-        if dt.size == 0:
-            raise RecordingError(f"{rec.path}: fewer than two resolver samples")
-        period = float(np.median(dt))
+        period = _logging_period(t_x)
+    if not (period > 0):
+        raise RecordingError(f"{rec.path}: resolver stamps do not increase")
     # the grid in whole nanoseconds, as the nodes stamp and read time: a period taken from
     # float stamps drifts by ~1e-14 s per sample, enough to put a step of the profile on
-    # the wrong sample when the controller is re-run
+    # the wrong sample when the controller is re-run. It starts at the first resolver stamp
+    # (sim time 0 for the suite's own bags; a foreign logger's clock starts anywhere).
     period_ns = int(round(period * 1e9))
-    n = int(round((t_x[-1]) / period)) + 1
+    t0_ns = int(stamps_x[0]) if stamps_x is not None else int(round(t_x[0] * 1e9))
+    if t0_ns % period_ns == 0 and t0_ns <= 10 * period_ns:
+        t0_ns = 0       # on the grid from sim time 0: profile times stay where they were
+    n = int(round((t_x[-1] - t0_ns * 1e-9) / period)) + 1
+    grid_ns = np.arange(n, dtype=np.int64) * period_ns
     signals = {}
     for name in rec.signals:
-        try:
-            values = rec.on_grid(name, period, n)
-        except (KeyError, ValueError, TypeError):
-            continue
-        if values.dtype.kind != "f" or np.isnan(values).all():
+        values = _signal_on_grid(rec, name, t0_ns, period_ns, grid_ns)
+        if values is None:
             continue
         if gaps == "hold":
             good = ~np.isnan(values)
@@ -154,7 +165,67 @@ def _on_grid(rec: Recording, period: Optional[float], gaps: str, scales: Dict[st
         signals[name] = values * scales.get(name, 1.0)
     desc = dict(description or {})
     desc.update(rec.description or {})
-    return Trace(t=(np.arange(n) * period_ns) * 1e-9, signals=signals, description=desc)
+    if "dff" not in desc and "dff_enabled" in rec.signals:
+        # the DFF state the controller reported (/tvc/controller_state), for a re-run of a
+        # recording without a profile: the last state before the run's end
+        states = rec.signals["dff_enabled"][1]
+        if len(states):
+            desc["dff"] = bool(states[-1])
+    if t0_ns:
+        desc.setdefault("time_origin_s", t0_ns * 1e-9)
+    return Trace(t=grid_ns * 1e-9, signals=signals, description=desc)
+
+
+def _logging_period(t: np.ndarray) -> float:
+    """The resolver's logging period [s]: the median interval, or, where stamps jitter
+    about it, the span over the whole number of nominal intervals it holds (robust to a
+    dropped message; a median of jittered intervals is off by up to the jitter, which
+    drifts the grid by that much per sample)."""
+    dt = np.diff(t)
+    med = float(np.median(dt))
+    if med <= 0 or np.max(np.abs(dt - med)) <= 1e-6 * med:
+        return med
+    span = float(t[-1] - t[0])
+    return span / max(1, round(span / med))
+
+
+def _signal_on_grid(rec: Recording, name: str, t0_ns: int, period_ns: int,
+                    grid_ns: np.ndarray) -> Optional[np.ndarray]:
+    """One signal on the grid: each stamp that falls on a grid point is placed there
+    exactly (the suite's own bags, and any logger in step with the grid); otherwise - another
+    logging rate, a per-topic rate, jittered stamps - the grid point is interpolated
+    linearly between the two stamps around it, unless they are further apart than
+    ``GAP_FACTOR`` times the signal's own median interval (a gap: NaN). None for a signal
+    that is not numeric or has no sample."""
+    t, values = rec.signals[name]
+    values = np.asarray(values)
+    if values.dtype.kind != "f" or values.size == 0:
+        return None
+    stamps = rec.stamps_ns.get(name)
+    if stamps is None:
+        stamps = np.rint(np.asarray(t) * 1e9).astype(np.int64)
+    rel = np.asarray(stamps, dtype=np.int64) - t0_ns
+    n = grid_ns.size
+    out = np.full(n, np.nan)
+    k = rel // period_ns
+    if np.all(rel % period_ns == 0):
+        sel = (k >= 0) & (k < n)
+        out[k[sel]] = values[sel]
+    elif rel.size >= 2:
+        ok = np.isfinite(values)
+        rel, values = rel[ok], values[ok]
+        if rel.size < 2:
+            return None
+        step = np.diff(rel)
+        gap = GAP_FACTOR * max(float(np.median(step)), 1.0)
+        out = np.interp(grid_ns, rel, values, left=np.nan, right=np.nan)
+        j = np.clip(np.searchsorted(rel, grid_ns, side="right"), 1, rel.size - 1)
+        spanned = (rel[j] - rel[j - 1]).astype(float)
+        on_stamp = rel[j - 1] == grid_ns
+        out[(spanned > gap) & ~on_stamp] = np.nan
+    if np.isnan(out).all():
+        return None
+    return out
 
 
 def load_recording(path: str, mapping_file: Optional[str] = None, *, time_base: str = "sensor",

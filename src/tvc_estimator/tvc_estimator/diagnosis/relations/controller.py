@@ -7,7 +7,7 @@ the same inputs), so any difference is real (a current-command clamp, say). Resi
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -15,20 +15,47 @@ from tvc_controller.controller import Controller, ControllerInputs
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
 
 
-def controller_prediction(pr: Prepared, ctrl) -> Optional[np.ndarray]:
-    """The controller model re-run on the recorded sensors and setpoints: current command."""
+def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
+                          seed: int = 0) -> Optional[np.ndarray]:
+    """The controller model re-run on the recorded sensors and setpoints: current command.
+
+    On a recording logged at the control period the re-run sees exactly the samples the
+    controller saw. Logged at another rate, the controller runs at its own period on the
+    sensors interpolated between logged samples, and its command is read where the
+    recording has its samples (the last control instant at or before each).
+
+    ``between`` = (actuator position, motor current, load force, pendulum position) noise
+    rms adds seeded white noise at the control instants between logged samples only: what
+    the real controller saw there and the log did not (the relation's expected noise,
+    :meth:`~tvc_estimator.diagnosis.context.Context.controller_noise`)."""
     if pr.Ic is None:
         return None
-    c = Controller(ctrl)
-    prof = pr.inputs.profile
     Ft = pr.Ft if pr.Ft is not None else np.zeros(pr.n)
     x2 = pr.x2 if pr.x2 is not None else np.full(pr.n, np.nan)
-    out = np.empty(pr.n)
-    x1, current, t = pr.x1, pr.current, pr.t
-    for k in range(pr.n):
+    T = float(ctrl.period)
+    if abs(pr.T - T) <= 1e-6 * T:
+        return _rerun(ctrl, pr.inputs.profile, pr.t, pr.x1, pr.current, Ft, x2)
+    tc = np.arange(int(np.floor(pr.t[-1] / T + 1e-6)) + 1) * T
+    on = [np.interp(tc, pr.t, a) for a in (pr.x1, pr.current, Ft, x2)]
+    k = np.clip(np.floor(pr.t / T + 1e-6).astype(int), 0, len(tc) - 1)
+    if between is not None:
+        rng = np.random.default_rng(seed)
+        # between samples the controller saw its own noise sample, the interpolation a
+        # weighted mean of two others: their difference has (1 + (1-w)^2 + w^2) sigma^2
+        w = np.interp(tc, pr.t, np.arange(pr.n, dtype=float)) % 1.0
+        gain = np.sqrt(1.0 + (1.0 - w) ** 2 + w ** 2)
+        gain[k] = 0.0
+        on = [a + gain * s * rng.standard_normal(len(tc)) for a, s in zip(on, between)]
+    out = _rerun(ctrl, pr.inputs.profile, tc, *on)
+    return out[k]
+
+
+def _rerun(ctrl, prof, t, x1, current, Ft, x2) -> np.ndarray:
+    c = Controller(ctrl)
+    out = np.empty(len(t))
+    for k in range(len(t)):
         sensors = ControllerInputs(float(x1[k]), float(current[k]), float(Ft[k]), float(x2[k]))
-        o = c.step(sensors, prof.setpoint(float(t[k])))
-        out[k] = o.current_command
+        out[k] = c.step(sensors, prof.setpoint(float(t[k]))).current_command
     return out
 
 

@@ -1,7 +1,9 @@
 """The motor electrics relation: the motor current against the recorded voltage command.
 
 ``L I' = V - R I - k_b v1 / N`` (the simulator's own discretisation: exact for a first-order
-response with the voltage held over a period), the voltage clipped at the amplifier's limit
+response with the voltage held over a period; on a recording logged at another rate than
+the control period, simulated at the control period on the commands reconstructed between
+samples), the voltage clipped at the amplifier's limit
 and delayed by the actuation delay. With gear play the motor's velocity is not the screw's:
 the back emf then comes from the gear-backlash motor model
 (:func:`~tvc_estimator.diagnosis.relations.gear_play.gear_motor_model`). Residual in A.
@@ -13,6 +15,7 @@ import math
 from typing import Optional
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from scipy.signal import lfilter
 
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
@@ -22,7 +25,16 @@ from tvc_estimator.diagnosis.signal_tools import shift_back
 
 def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0) -> np.ndarray:
     """Motor current predicted from the recorded voltage command: clip at the amplifier's
-    limit, delay by the actuation delay, first-order electrics with back emf of v1."""
+    limit, delay by the actuation delay, first-order electrics with back emf of v1.
+
+    Logged at the control period, the voltage is held over each sample (the drive's own
+    zero-order hold, exact). Logged at another rate, the drive's commands between samples
+    are not in the recording: they are reconstructed on the control grid by a cubic
+    spline through the logged ones (a command is a smooth signal sampled, far below the
+    logging's Nyquist frequency for everything the current loop passes), the current is
+    simulated at the control period and read where the samples are."""
+    if not pr.at_control_rate and pr.control_period:
+        return _at_control_rate(pr, p, current_offset, float(pr.control_period))
     V = np.clip(pr.V, -p.voltage_limit, p.voltage_limit)
     V = shift_back(V, int(round(p.actuation_delay / pr.T)))
     a = math.exp(-p.R * pr.T / p.L)
@@ -32,6 +44,21 @@ def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0) -> np.nda
     # I[k+1] = a I[k] + u[k]
     y, _ = lfilter([1.0], [1.0, -a], u, zi=[a * i0])
     return np.r_[i0, y]
+
+
+def _at_control_rate(pr: Prepared, p, current_offset: float, Tc: float) -> np.ndarray:
+    t = pr.t - pr.t[0]
+    tc = np.arange(int(np.floor(t[-1] / Tc + 1e-6)) + 1) * Tc
+    V = CubicSpline(t, pr.V)(tc)
+    V = np.clip(V, -p.voltage_limit, p.voltage_limit)
+    V = shift_back(V, int(round(p.actuation_delay / Tc)))
+    v1 = CubicSpline(t, pr.v1)(tc)
+    a = math.exp(-p.R * Tc / p.L)
+    u = (1.0 - a) / p.R * (V[:-1] - p.k_b / p.N * 0.5 * (v1[:-1] + v1[1:]))
+    i0 = pr.current[0] - current_offset
+    y, _ = lfilter([1.0], [1.0, -a], u, zi=[a * i0])
+    k = np.clip(np.floor(t / Tc + 1e-6).astype(int), 0, len(tc) - 1)
+    return np.r_[i0, y][k]
 
 
 def electrics(pr: Prepared, p, current_offset: float = 0.0) -> Optional[Relation]:

@@ -77,6 +77,24 @@ def mode_force_filter(f_net: np.ndarray, T: float, f_hz: float, zeta: float, rat
     return lfilter(num, den, f_net)
 
 
+#: A hammer blow shorter than this many samples is not resolved by the recording: the
+#: balance's kernel assumes forces smooth between samples.
+BLOW_SAMPLES_MIN = 8
+#: What the low-pass spreads an unresolved blow's residual over, each side [s].
+BLOW_MARGIN = 0.006
+
+
+def unresolved_blows(pr: Prepared, t: np.ndarray) -> np.ndarray:
+    """Samples of ``t`` around hammer blows too short for the recording's sample period to
+    resolve (a 2-5 ms half sine logged at 1 kHz): the impulse is not observable there, the
+    ring-down after it is."""
+    out = np.zeros(len(t), dtype=bool)
+    for b in pr.inputs.hammer:
+        if b.duration < BLOW_SAMPLES_MIN * pr.T:
+            out |= (t >= b.t - BLOW_MARGIN) & (t <= b.t + b.duration + BLOW_MARGIN)
+    return out
+
+
 def pendulum(pr: Prepared, p) -> Optional[Relation]:
     """The pendulum relation: the balance's residual (with the model's mode on the force
     side), low-passed to PENDULUM_BAND (None without a pendulum position)."""
@@ -93,6 +111,7 @@ def pendulum(pr: Prepared, p) -> Optional[Relation]:
     valid[:pr.skip] = False
     if pr.skip:
         valid[-pr.skip:] = False
+    valid &= ~unresolved_blows(pr, t)
     r = lowpass(r, pr.T, PENDULUM_BAND)
     return Relation("pendulum", "pendulum_position", t, r, valid, "N")
 

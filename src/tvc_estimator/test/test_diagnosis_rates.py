@@ -1,0 +1,90 @@
+"""The diagnosis on recordings logged at another rate than the model's control period
+(issue 11, item 1): the model is simulated at its own period and compared where the samples
+are; relations whose inputs change between samples reconstruct them; what cannot be
+observed is refused in one line.
+
+These recordings come from the suite's own plant (decimated), so they are a regression
+check of the mechanics, not a proof: the proof runs on the independent reference rig.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tvc_common.errors import UnusableInput
+from tvc_common.trace import Trace
+from tvc_estimator.diagnosis import generator as G
+from tvc_estimator.diagnosis.prepared import prepare
+from tvc_estimator.diagnosis.relations.controller import controller_prediction
+from tvc_estimator.diagnosis.report import _context, diagnose
+from tvc_estimator.diagnosis.resimulate import resimulate
+
+LOG_EVERY = 4        # 1 kHz logging of the 4 kHz loop
+
+
+def _decimate(tr: Trace, m: int) -> Trace:
+    return Trace(t=tr.t[::m].copy(), signals={k: np.asarray(v)[::m].copy()
+                                              for k, v in tr.signals.items()},
+                 description=dict(tr.description))
+
+
+@pytest.fixture(scope="module")
+def null_logged_slow():
+    plant, ctrl = G.model_parameters()
+    traces, _ = G.make_case(7, [], [], suite=G.CI_SUITE)
+    return plant, ctrl, traces, [(n, _decimate(tr, LOG_EVERY)) for n, tr in traces]
+
+
+def test_resimulation_runs_at_the_control_period_and_is_read_at_the_samples(
+        null_logged_slow):
+    plant, ctrl, full, slow = null_logged_slow
+    name, tr = full[0]
+    fast = resimulate(plant, ctrl, tr)
+    logged = resimulate(plant, ctrl, dict(slow)[name])
+    assert len(logged.t) == len(dict(slow)[name].t)
+    for sig in ("actuator_position", "motor_current", "motor_voltage"):
+        # the same closed loop, read every fourth control instant
+        np.testing.assert_allclose(logged.signals[sig],
+                                   np.asarray(fast.signals[sig])[::LOG_EVERY][:len(logged.t)],
+                                   rtol=0, atol=1e-12)
+
+
+def test_the_controller_rerun_at_its_own_period_tracks_the_logged_command(null_logged_slow):
+    plant, ctrl, _, slow = null_logged_slow
+    ctx = _context(slow, plant, ctrl, 0.3, "blocks")
+    assert not ctx.controller_exact
+    for i, pr in enumerate(ctx.preps):
+        pred = controller_prediction(pr, ctrl)
+        r = (pr.Ic - pred)[pr.skip:]
+        # the re-run on interpolated sensors is not exact, but within a few of its predicted
+        # noise (the controller saw its own noise between the logged samples)
+        assert math.sqrt(np.mean(r ** 2)) < 1.6 * ctx.sigma["controller"], pr.name
+    # and the predicted noise is not an arbitrary floor: within a factor of the measured
+    rms = [math.sqrt(np.mean(((pr.Ic - controller_prediction(pr, ctrl))[pr.skip:]) ** 2))
+           for pr in ctx.preps]
+    assert 0.6 < ctx.sigma["controller"] / float(np.median(rms)) < 1.6
+
+
+def test_relations_on_slow_logging_stay_near_their_noise(null_logged_slow):
+    plant, ctrl, _, slow = null_logged_slow
+    ctx = _context(slow, plant, ctrl, 0.3, "blocks")
+    for s in ("motor_electrics", "pendulum"):
+        for i, rel in ctx.relations(plant, ctrl, [s])[s]:
+            r = rel.r[rel.valid]
+            ratio = math.sqrt(np.mean(r ** 2)) / ctx.sigma[s]
+            # step transients at 1 kHz leave the electrics at ~2x; a zero-order hold of the
+            # logged voltage left 5x on the sweep, point-sampled hammer blows 2x on the hammer
+            assert ratio < 2.5, (s, ctx.preps[i].name, ratio)
+
+
+def test_a_recording_too_slow_to_observe_the_pendulum_is_refused_in_one_line(
+        null_logged_slow):
+    plant, ctrl, full, _ = null_logged_slow
+    slow = [(n, _decimate(tr, 16)) for n, tr in full]      # 250 Hz
+    with pytest.raises(UnusableInput) as err:
+        diagnose(slow, plant, ctrl, log=None)
+    msg = str(err.value)
+    assert "250 Hz" in msg and "log at 1 kHz" in msg and "\n" not in msg
