@@ -9,6 +9,10 @@ Signal flow in position mode (all SI, REP 103; ``F_t`` positive in compression):
       = I_c (current_command)
     PI(I_c - I) -> clip(+/-voltage_limit) = V (voltage)
 
+With the current loop in the drive (``current_loop: analog``, or digital at its own
+``current_loop_rate``) the last line is not run here: the output carries ``drive=True`` and
+``I_c`` for the plant's drive, whose law :meth:`Controller.make_drive` gives.
+
 In current mode ``I_c = clip(setpoint.current)`` and only the PI loop runs (the PID, DFF and
 rate limiter are held at reset). In off mode the voltage is 0 and every law is reset.
 
@@ -58,7 +62,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import List, Optional
 
-from .laws import PID, DFFFilter, NonFiniteInput, PICurrent, RateLimiter, clip
+from .laws import PID, AnalogPICurrent, DFFFilter, NonFiniteInput, PICurrent, RateLimiter, clip
 from .parameters import ControllerParameters
 
 __all__ = ["Mode", "ControllerInputs", "Setpoint", "ControllerOutput", "Controller"]
@@ -142,6 +146,11 @@ class ControllerOutput:
         The mode the controller is in after the step.
     fault : str
         ``""`` or a short reason (see the module docstring).
+    drive : bool
+        True when the current loop is in the drive
+        (:attr:`~tvc_controller.parameters.ControllerParameters.current_loop_in_drive`) and
+        the drive is to regulate ``current_command``: ``voltage`` is then NaN (the drive
+        makes it). False in OFF and on faults: the drive is disabled, 0 V.
     """
 
     voltage: float
@@ -150,6 +159,7 @@ class ControllerOutput:
     dff_term: float
     mode: Mode
     fault: str = ""
+    drive: bool = False
 
 
 def _finite_or_none(value: object) -> Optional[float]:
@@ -172,9 +182,14 @@ class Controller:
     def __init__(self, params: ControllerParameters):
         self._p = params.validate()
         p = self._p
-        self._pid = PID(p.k_p, p.k_i, p.k_d, p.period, p.derivative_filter_hz, p.derivative_on)
-        self._pi = PICurrent(p.k_pi, p.k_ii, p.period, p.voltage_limit)
-        self._dff = DFFFilter(p.k_f, p.p_f, p.period, p.dff_form, p.dff_prewarp_hz)
+        self._pid = PID(p.k_p, p.k_i, p.k_d, p.period, p.derivative_filter_hz, p.derivative_on,
+                        integrator=p.integrator,
+                        derivative_discretisation=p.derivative_discretisation)
+        self._pi = PICurrent(p.k_pi, p.k_ii, p.period, p.voltage_limit,
+                             integrator=p.integrator, integrator_rail=p.integrator_rail)
+        self._in_drive = p.current_loop_in_drive
+        self._dff = DFFFilter(p.k_f, p.p_f, p.period, p.dff_form, p.dff_prewarp_hz,
+                              discretisation=p.dff_discretisation)
         self._rate = RateLimiter(p.rate_limit, p.period)
         self.reset()
 
@@ -211,6 +226,26 @@ class Controller:
     def current_loop(self) -> PICurrent:
         """The current law (read its state; do not step it)."""
         return self._pi
+
+    def make_drive(self):
+        """A fresh current-loop law for the plant's drive, or None if this controller runs
+        the loop itself.
+
+        Returns
+        -------
+        AnalogPICurrent or PICurrent or None
+            Analog: the continuous PI (:class:`~tvc_controller.laws.AnalogPICurrent`);
+            digital at its own rate: :class:`~tvc_controller.laws.PICurrent` at that period.
+            The plant steps it (:meth:`tvc_plant_sim.simulator.PlantSimulator.step_drive`).
+        """
+        p = self._p
+        if not self._in_drive:
+            return None
+        if p.current_loop == "analog":
+            return AnalogPICurrent(p.k_pi, p.k_ii, p.voltage_limit, p.integrator_rail,
+                                   p.current_loop_rate)
+        return PICurrent(p.k_pi, p.k_ii, p.current_loop_period, p.voltage_limit,
+                         integrator=p.integrator, integrator_rail=p.integrator_rail)
 
     @property
     def dff(self) -> DFFFilter:
@@ -278,7 +313,8 @@ class Controller:
             return self._off_output("; ".join(faults))
 
         # Sensors this mode needs; nothing is stepped if one is bad.
-        needed = [("motor_current", inputs.motor_current)]
+        # a drive regulating the current senses it itself
+        needed = [] if self._in_drive else [("motor_current", inputs.motor_current)]
         hold = _finite_or_none(getattr(setpoint, "hold_gain", 0.0)) or 0.0
         if mode is Mode.CURRENT and hold > 0.0:
             needed.append(("actuator_position", inputs.actuator_position))
@@ -330,6 +366,10 @@ class Controller:
                     i_c = clip(i_c + hold * (x_c - float(inputs.actuator_position)),
                                -p.current_limit, p.current_limit)
                 dff = 0.0
+            if self._in_drive:
+                self._last_current_command = i_c
+                return ControllerOutput(math.nan, i_c, x_c, dff, mode, "; ".join(faults),
+                                        drive=True)
             v = self._pi.step(i_c, float(inputs.motor_current))
         except (NonFiniteInput, OverflowError) as exc:
             # Finite but absurd inputs overflowed inside a law: drop to OFF (all laws reset);

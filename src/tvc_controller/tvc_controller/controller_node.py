@@ -316,9 +316,16 @@ class ControllerNode(Node):
                 "--params-file <file with a tvc_controller section>, e.g. "
                 f"{_example_params_file()}")
         try:
-            return ControllerParameters.from_mapping(mapping)
+            params = ControllerParameters.from_mapping(mapping)
         except InvalidParameter as exc:
             raise StartupError(str(exc)) from None
+        if params.current_loop_in_drive:
+            raise StartupError(
+                f"current_loop={params.current_loop}, current_loop_rate="
+                f"{params.current_loop_rate:g}: a current loop in the drive runs in-process only "
+                "(tvc_estimator's closed loop); the ROS lockstep carries a voltage, so use "
+                "current_loop: digital at the control rate here")
+        return params
 
     def _on_set_parameters(self, params: List[Parameter]) -> SetParametersResult:
         changes = {p.name: p.value for p in params if p.name in _FIELDS}

@@ -3,9 +3,17 @@
 The paper's linear model (Fig. 4) has three compensators: a proportional-integral-derivative
 (PID) position controller and a dynamic-force-feedback (DFF) compensator, both implemented
 digitally in the computer, and a proportional-integral (PI) motor-current controller that the
-paper puts in the analog transimpedance amplifier. Here all three run digitally, in lockstep,
-at one control period ``T`` (default 2.5e-4 s, 4 kHz). Fig. 5 adds controller-output
+paper puts in the analog transimpedance amplifier. By default all three run digitally, in
+lockstep, at one control period ``T`` (default 2.5e-4 s, 4 kHz). Fig. 5 adds controller-output
 saturation, which is why every law that integrates has anti-windup.
+
+Real rigs are built differently, so the build is a set of options (the parameters file's
+``tvc_controller`` section, :mod:`tvc_controller.parameters`): the integrators, the derivative
+filter and the DFF filter by Tustin, backward or forward Euler (:data:`DISCRETISATIONS`,
+:func:`first_order_section`), the derivative unfiltered, and the current loop either digital
+in the controller, digital in the drive at its own rate (:class:`PICurrent` stepped by the
+plant) or analog (:class:`AnalogPICurrent`, integrated exactly by the plant between samples).
+The defaults below are today's build; every number quoted here is for them.
 
 Each law is a small class with ``reset()``, ``step()`` and, for the linear ones,
 ``transfer_function()`` (discrete numerator and denominator in ascending powers of
@@ -13,8 +21,8 @@ Each law is a small class with ``reset()``, ``step()`` and, for the linear ones,
 with its continuous design transfer function. Nothing here reads a clock, draws a random
 number or imports ROS; the caller owns time.
 
-Discretisation choices
-----------------------
+Discretisation choices (defaults)
+---------------------------------
 * Integrators (PID and PI): trapezoid (Tustin), ``I_k = I_{k-1} + k T (e_k + e_{k-1}) / 2``.
   Its phase is exactly -90 deg at every frequency below Nyquist; its magnitude error is
   ``(wT/2) cot(wT/2) - 1``, -0.8 % at 200 Hz for ``T`` = 250 us.
@@ -54,8 +62,10 @@ import numpy as np
 __all__ = [
     "NonFiniteInput",
     "clip",
+    "first_order_section",
     "PID",
     "PICurrent",
+    "AnalogPICurrent",
     "DFFFilter",
     "RateLimiter",
     "current_loop_phase_margin",
@@ -64,6 +74,13 @@ __all__ = [
 
 DERIVATIVE_CHOICES = ("measurement", "error")
 DFF_FORMS = ("highpass", "lowpass")
+#: How a continuous law's ``s`` becomes discrete: ``"tustin"`` ``s = (2/T)(1 - z^-1)/(1 + z^-1)``
+#: (the default everywhere: today's numbers), ``"backward_euler"`` ``s = (1 - z^-1)/T``,
+#: ``"forward_euler"`` ``s = (1 - z^-1)/(T z^-1)``.
+DISCRETISATIONS = ("tustin", "backward_euler", "forward_euler")
+#: Where the PI current loop runs: ``"digital"`` in the controller (or, with its own rate, in
+#: the drive), ``"analog"`` continuously in the drive (the paper's transimpedance amplifier).
+CURRENT_LOOPS = ("digital", "analog")
 
 
 class NonFiniteInput(ValueError):
@@ -148,6 +165,50 @@ def _non_negative(name: str, value: float) -> float:
     return v
 
 
+def _choice(name: str, value: str, choices: Tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} = {value!r} not one of {choices}")
+    return value
+
+
+def _s_substitution(method: str, period: float, prewarp_hz: float = 0.0
+                    ) -> Tuple[float, float, float]:
+    """``(c, alpha, beta)`` with ``s -> c (1 - z^-1) / (alpha + beta z^-1)`` for ``method``."""
+    if method == "backward_euler":
+        return 1.0 / period, 1.0, 0.0
+    if method == "forward_euler":
+        return 1.0 / period, 0.0, 1.0
+    if prewarp_hz > 0.0:
+        w0 = 2.0 * math.pi * prewarp_hz
+        return w0 / math.tan(0.5 * w0 * period), 1.0, 1.0
+    return 2.0 / period, 1.0, 1.0
+
+
+def first_order_section(b1: float, b0: float, a0: float, method: str, period: float,
+                        prewarp_hz: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
+    """Discretise ``(b1 s + b0) / (s + a0)`` by ``method`` (one of :data:`DISCRETISATIONS`).
+
+    With ``s -> c (1 - q) / (alpha + beta q)``, ``q = z^-1``, the section is
+    ``[(b1 c + b0 alpha) + (b0 beta - b1 c) q] / [(c + a0 alpha) + (a0 beta - c) q]``,
+    returned normalised (``den[0] = 1``), ascending powers of ``z^-1``. Tustin may be
+    prewarped at ``prewarp_hz``. The discrete pole is ``(c - a0 beta) / (c + a0 alpha)``:
+    positive for backward Euler always, for Tustin iff ``a0 T < 2``, for forward Euler iff
+    ``a0 T < 1``.
+    """
+    c, alpha, beta = _s_substitution(_choice("method", method, DISCRETISATIONS), period,
+                                     prewarp_hz)
+    d0 = c + a0 * alpha
+    num = np.array([b1 * c + b0 * alpha, b0 * beta - b1 * c]) / d0
+    den = np.array([1.0, (a0 * beta - c) / d0])
+    return num, den
+
+
+def _integrator_coefficients(method: str, gain: float, period: float) -> Tuple[float, float]:
+    """``(a, b)`` of the integral increment ``a e_k + b e_{k-1}`` of ``gain / s``."""
+    c, alpha, beta = _s_substitution(_choice("integrator", method, DISCRETISATIONS), period)
+    return gain * alpha / c, gain * beta / c
+
+
 def discrete_frequency_response(num: Sequence[float], den: Sequence[float],
                                 freqs_hz: Sequence[float], period: float) -> np.ndarray:
     """Evaluate ``num(z^-1) / den(z^-1)`` at ``z = exp(j 2 pi f T)``.
@@ -186,11 +247,13 @@ class PID:
 
         C(s) = k_p + k_i / s + k_d s / (1 + s / w_d),   w_d = 2 pi derivative_filter_hz
 
-    Discretisation: the integral by the trapezoid rule, the filtered derivative by Tustin
-    (see the module docstring). With ``derivative_on="measurement"`` the derivative acts on
-    ``-y`` instead of ``e``: a step of the reference then produces no derivative kick, while
-    the response to the measurement (the feedback path that sets the closed loop) is the
-    same. ``derivative_on="error"`` is the textbook form.
+    Discretisation (defaults): the integral by the trapezoid rule, the filtered derivative by
+    Tustin (see the module docstring); ``integrator``, ``derivative_discretisation`` and
+    ``derivative_filter_hz = 0`` (no filter) describe other builds.
+    With ``derivative_on="measurement"`` the derivative acts on ``-y`` instead of ``e``: a
+    step of the reference then produces no derivative kick, while the response to the
+    measurement (the feedback path that sets the closed loop) is the same.
+    ``derivative_on="error"`` is the textbook form.
 
     Anti-windup: conditional integration against an externally supplied clamp. ``step`` takes
     the output bounds ``u_min``/``u_max`` that the rest of the controller will enforce (the
@@ -212,34 +275,62 @@ class PID:
         Derivative gain, A s/m.
     period : float
         Sample period ``T``, s.
-    derivative_filter_hz : float, optional
-        Corner of the derivative's first-order filter, Hz (default 1000). Must satisfy
-        ``2 pi f T < 2`` so that the discrete pole is positive.
+    derivative_filter_hz : float or None, optional
+        Corner of the derivative's first-order filter, Hz (default 1000). ``0`` or ``None``:
+        no filter, the derivative is the backward difference ``k_d (x_k - x_{k-1}) / T``
+        (the only causal, stable discretisation of a bare ``k_d s``). The filter's discrete
+        pole must be positive: ``2 pi f T < 2`` for Tustin, ``< 1`` for forward Euler, any
+        ``f`` for backward Euler.
     derivative_on : {"measurement", "error"}, optional
     anti_windup : bool, optional
+    integrator : {"tustin", "backward_euler", "forward_euler"}, optional
+        Discretisation of ``k_i / s``: increment ``k_i T (e_k + e_{k-1}) / 2`` (default),
+        ``k_i T e_k`` or ``k_i T e_{k-1}``.
+    derivative_discretisation : {"tustin", "backward_euler", "forward_euler"}, optional
+        Discretisation of the filtered derivative ``k_d w_d s / (s + w_d)`` (default Tustin,
+        without prewarping); see :func:`first_order_section`.
     """
 
     def __init__(self, k_p: float, k_i: float, k_d: float, period: float,
-                 derivative_filter_hz: float = 1000.0, derivative_on: str = "measurement",
-                 anti_windup: bool = True):
+                 derivative_filter_hz: float | None = 1000.0,
+                 derivative_on: str = "measurement", anti_windup: bool = True,
+                 integrator: str = "tustin", derivative_discretisation: str = "tustin"):
         self.k_p = _non_negative("k_p", k_p)
         self.k_i = _non_negative("k_i", k_i)
         self.k_d = _non_negative("k_d", k_d)
         self.period = _positive("period", period)
-        self.derivative_filter_hz = _positive("derivative_filter_hz", derivative_filter_hz)
+        self.derivative_filter_hz = 0.0 if derivative_filter_hz is None else \
+            _non_negative("derivative_filter_hz", derivative_filter_hz)
         if derivative_on not in DERIVATIVE_CHOICES:
             raise ValueError(f"derivative_on = {derivative_on!r} not one of {DERIVATIVE_CHOICES}")
         self.derivative_on = derivative_on
         self.anti_windup = bool(anti_windup)
+        self.integrator = _choice("integrator", integrator, DISCRETISATIONS)
+        self.derivative_discretisation = _choice(
+            "derivative_discretisation", derivative_discretisation, DISCRETISATIONS)
         w_d = 2.0 * math.pi * self.derivative_filter_hz
-        c = 2.0 / self.period
-        if w_d >= c:
-            raise ValueError(f"derivative_filter_hz = {derivative_filter_hz!r} too high for "
-                             f"period {period!r}: need 2 pi f T < 2")
         # D(z) = g (1 - z^-1) / (1 - a z^-1)
-        self._d_gain = self.k_d * w_d * c / (c + w_d)
-        self._d_pole = (c - w_d) / (c + w_d)
+        if w_d == 0.0:
+            self._d_gain = self.k_d / self.period
+            self._d_pole = 0.0
+        elif self.derivative_discretisation == "tustin":
+            c = 2.0 / self.period
+            if w_d >= c:
+                raise ValueError(f"derivative_filter_hz = {derivative_filter_hz!r} too high "
+                                 f"for period {period!r}: need 2 pi f T < 2")
+            self._d_gain = self.k_d * w_d * c / (c + w_d)
+            self._d_pole = (c - w_d) / (c + w_d)
+        else:
+            if self.derivative_discretisation == "forward_euler" and w_d * self.period >= 1.0:
+                raise ValueError(f"derivative_filter_hz = {derivative_filter_hz!r} too high "
+                                 f"for period {period!r} (forward Euler): need 2 pi f T < 1")
+            num, den = first_order_section(self.k_d * w_d, 0.0, w_d,
+                                           self.derivative_discretisation, self.period)
+            self._d_gain = float(num[0])
+            self._d_pole = float(-den[1])
         self._half_ki_t = 0.5 * self.k_i * self.period
+        self._ki_now, self._ki_prev = _integrator_coefficients(self.integrator, self.k_i,
+                                                               self.period)
         self.reset()
 
     def reset(self, measurement: float = 0.0, reference: float | None = None,
@@ -305,7 +396,10 @@ class PID:
         x = e if self.derivative_on == "error" else -y
         d = self._d_pole * self._d + self._d_gain * (x - self._x_prev)
         p = self.k_p * e
-        inc = self._half_ki_t * (e + self._e_prev)
+        if self.integrator == "tustin":
+            inc = self._half_ki_t * (e + self._e_prev)
+        else:
+            inc = self._ki_now * e + self._ki_prev * self._e_prev
         integral = self._integral + inc
         if self.anti_windup:
             u_try = p + integral + d
@@ -332,7 +426,10 @@ class PID:
         a = self._d_pole
         den = np.convolve([1.0, -1.0], [1.0, -a])
         num = self.k_p * den
-        num = _polyadd(num, self._half_ki_t * np.convolve([1.0, 1.0], [1.0, -a]))
+        if self.integrator == "tustin":
+            num = _polyadd(num, self._half_ki_t * np.convolve([1.0, 1.0], [1.0, -a]))
+        else:
+            num = _polyadd(num, np.convolve([self._ki_now, self._ki_prev], [1.0, -a]))
         num = _polyadd(num, self._d_gain * np.convolve([1.0, -1.0], [1.0, -1.0]))
         return num, den
 
@@ -363,16 +460,34 @@ class PICurrent:
     voltage_limit : float
         Output clamp, V (> 0).
     anti_windup : bool, optional
+    integrator : {"tustin", "backward_euler", "forward_euler"}, optional
+        Discretisation of ``k_ii / s`` (as :class:`PID`'s).
+    integrator_rail : float, optional
+        Clamp of the integral state, V; ``0`` (default): ``voltage_limit``.
+
+    Attributes
+    ----------
+    continuous : bool
+        False: a plant running this law in the drive calls :meth:`step` once per ``period``
+        (see :meth:`tvc_plant_sim.simulator.PlantSimulator.step_drive`).
     """
 
+    continuous = False
+
     def __init__(self, k_pi: float, k_ii: float, period: float, voltage_limit: float,
-                 anti_windup: bool = True):
+                 anti_windup: bool = True, integrator: str = "tustin",
+                 integrator_rail: float = 0.0):
         self.k_pi = _non_negative("k_pi", k_pi)
         self.k_ii = _non_negative("k_ii", k_ii)
         self.period = _positive("period", period)
         self.voltage_limit = _positive("voltage_limit", voltage_limit)
         self.anti_windup = bool(anti_windup)
+        self.integrator = _choice("integrator", integrator, DISCRETISATIONS)
+        rail = _non_negative("integrator_rail", integrator_rail)
+        self.integrator_rail = rail if rail > 0.0 else self.voltage_limit
         self._half_ki_t = 0.5 * self.k_ii * self.period
+        self._ki_now, self._ki_prev = _integrator_coefficients(self.integrator, self.k_ii,
+                                                               self.period)
         self.reset()
 
     def reset(self, integral: float = 0.0) -> None:
@@ -410,7 +525,10 @@ class PICurrent:
         lim = self.voltage_limit
         e = r - y
         p = self.k_pi * e
-        inc = self._half_ki_t * (e + self._e_prev)
+        if self.integrator == "tustin":
+            inc = self._half_ki_t * (e + self._e_prev)
+        else:
+            inc = self._ki_now * e + self._ki_prev * self._e_prev
         integral = self._integral + inc
         if self.anti_windup:
             u_try = p + integral
@@ -418,7 +536,8 @@ class PICurrent:
                 integral = max(self._integral, lim - p)
             elif u_try < -lim and inc < 0.0:
                 integral = min(self._integral, -lim - p)
-            integral = clip(integral, -lim, lim)
+            rail = self.integrator_rail
+            integral = clip(integral, -rail, rail)
         u = p + integral
         out = clip(u, -lim, lim)
         self._saturated = out != u
@@ -429,14 +548,116 @@ class PICurrent:
 
     def transfer_function(self) -> Tuple[np.ndarray, np.ndarray]:
         """Discrete linear law from current error to voltage, ascending powers of z^-1."""
-        h = self._half_ki_t
-        num = np.array([self.k_pi + h, -self.k_pi + h])
+        if self.integrator == "tustin":
+            h = self._half_ki_t
+            num = np.array([self.k_pi + h, -self.k_pi + h])
+        else:
+            num = np.array([self.k_pi + self._ki_now, -self.k_pi + self._ki_prev])
         den = np.array([1.0, -1.0])
         return num, den
 
     def frequency_response(self, freqs_hz: Sequence[float]) -> np.ndarray:
         """Complex response of :meth:`transfer_function` at ``freqs_hz``."""
         return discrete_frequency_response(*self.transfer_function(), freqs_hz, self.period)
+
+
+class AnalogPICurrent:
+    """The continuous PI current loop of an analog drive (the paper's transimpedance
+    amplifier, Fig. 4), to be integrated by the plant between control samples::
+
+        V = clip(k_pi (I_c - I) + x_i, +/-voltage_limit),   dx_i/dt = k_ii (I_c - I)
+
+    ``x_i`` (V) is held within ``+/-integrator_rail`` (an op-amp integrator saturates at its
+    rail) and stops integrating while the output is clamped and the error pushes it further
+    (conditional integration, as :class:`PICurrent`). ``I`` is the drive's own current sense
+    (the true current): a logged channel's offset is not in this loop.
+
+    The law is linear between the clamps, so the plant integrates it exactly: it closes the
+    loop around its state space with :meth:`closed_loop_matrices` (the current command held
+    over a sub-step, the integrator appended to the state) and discretises the result by its
+    zero-order hold. While clamped the voltage is constant and the open-loop discretisation is
+    exact; only the instants of entering and leaving the clamp are resolved to a sub-step,
+    whose rate is at least ``rate_hz`` (0: the plant's own sub-steps).
+
+    Parameters
+    ----------
+    k_pi : float
+        Proportional gain, V/A.
+    k_ii : float
+        Integral gain, V/(A s).
+    voltage_limit : float
+        Output clamp, V (> 0).
+    integrator_rail : float, optional
+        Integrator clamp, V; 0 (default): ``voltage_limit``.
+    rate_hz : float, optional
+        Lowest sub-step rate at which the plant integrates the loop, Hz (0: no minimum).
+    """
+
+    continuous = True
+
+    def __init__(self, k_pi: float, k_ii: float, voltage_limit: float,
+                 integrator_rail: float = 0.0, rate_hz: float = 0.0):
+        self.k_pi = _non_negative("k_pi", k_pi)
+        self.k_ii = _non_negative("k_ii", k_ii)
+        self.voltage_limit = _positive("voltage_limit", voltage_limit)
+        rail = _non_negative("integrator_rail", integrator_rail)
+        self.integrator_rail = rail if rail > 0.0 else self.voltage_limit
+        self.rate_hz = _non_negative("rate_hz", rate_hz)
+        self.reset()
+
+    def reset(self, integral: float = 0.0) -> None:
+        """Set the integrator state ``x_i`` (V)."""
+        self.integral = _finite("integral", integral)
+
+    def unclamped_voltage(self, reference: float, current: float) -> float:
+        """``k_pi (I_c - I) + x_i``, V, before the output clamp."""
+        return self.k_pi * (reference - current) + self.integral
+
+    def voltage(self, reference: float, current: float) -> float:
+        """The drive's output voltage for command ``reference`` and current ``current``, V."""
+        lim = self.voltage_limit
+        return clip(self.unclamped_voltage(reference, current), -lim, lim)
+
+    def substeps(self, period: float) -> int:
+        """Fewest sub-steps per control period ``period`` the plant must take (>= 1)."""
+        return max(1, math.ceil(self.rate_hz * period - 1e-9)) if self.rate_hz else 1
+
+    def integrate_clamped(self, reference: float, current: float, h: float) -> None:
+        """Advance ``x_i`` over ``h`` s while the output is clamped: frozen if the error
+        pushes further into the clamp, else integrated (explicitly), then held to the rail."""
+        e = reference - current
+        u = self.unclamped_voltage(reference, current)
+        lim = self.voltage_limit
+        if not ((u > lim and e > 0.0) or (u < -lim and e < 0.0)):
+            rail = self.integrator_rail
+            self.integral = clip(self.integral + self.k_ii * e * h, -rail, rail)
+
+    def set_integral(self, value: float) -> None:
+        """Store ``x_i`` after an exact (unclamped) sub-step, held to the rail."""
+        rail = self.integrator_rail
+        self.integral = clip(value, -rail, rail)
+
+    def closed_loop_matrices(self, A: np.ndarray, B: np.ndarray, current_index: int
+                             ) -> Tuple[np.ndarray, np.ndarray]:
+        """The plant ``x' = A x + B u`` (``u[0]`` the voltage) with this loop closed around it.
+
+        Returns ``(A_c, B_c)`` on the state ``[x, x_i]`` and the input ``u`` with ``u[0]``
+        now the current command ``I_c``::
+
+            V = k_pi (I_c - I) + x_i,   x_i' = k_ii (I_c - I)
+        """
+        n, m = B.shape
+        b_v = B[:, 0]
+        A_c = np.zeros((n + 1, n + 1))
+        A_c[:n, :n] = A
+        A_c[:n, current_index] -= self.k_pi * b_v
+        A_c[:n, n] = b_v
+        A_c[n, current_index] = -self.k_ii
+        B_c = np.zeros((n + 1, m))
+        B_c[:n, :] = B
+        B_c[:n, 0] = self.k_pi * b_v
+        B_c[n, 0] = self.k_ii
+        return A_c, B_c
 
 
 class DFFFilter:
@@ -484,11 +705,15 @@ class DFFFilter:
         Sample period, s.
     form : {"highpass", "lowpass"}, optional
     prewarp_hz : float, optional
-        Frequency of exact match, Hz, ``0 <= prewarp_hz < 1 / (2 T)``.
+        Frequency of exact match, Hz, ``0 <= prewarp_hz < 1 / (2 T)`` (Tustin only).
+    discretisation : {"tustin", "backward_euler", "forward_euler"}, optional
+        ``"tustin"`` (default, prewarped as above); the Euler forms substitute
+        ``s = (1 - z^-1)/T`` or ``(1 - z^-1)/(T z^-1)`` (:func:`first_order_section`), e.g.
+        backward Euler ``y_k = (y_{k-1} + k_f (F_k - F_{k-1})) / (1 + p_f T)``.
     """
 
     def __init__(self, k_f: float, p_f: float, period: float, form: str = "highpass",
-                 prewarp_hz: float = 27.0):
+                 prewarp_hz: float = 27.0, discretisation: str = "tustin"):
         self.k_f = _non_negative("k_f", k_f)
         self.p_f = _positive("p_f", p_f)
         self.period = _positive("period", period)
@@ -499,20 +724,27 @@ class DFFFilter:
         if self.prewarp_hz >= 0.5 / self.period:
             raise ValueError(f"prewarp_hz = {prewarp_hz!r} must be below Nyquist "
                              f"{0.5 / self.period:g} Hz")
+        self.discretisation = _choice("discretisation", discretisation, DISCRETISATIONS)
+        p = self.p_f
+        self.dc_gain = 0.0 if form == "highpass" else self.k_f
+        if self.discretisation != "tustin":
+            b1, b0 = (self.k_f, 0.0) if form == "highpass" else (0.0, self.k_f * p)
+            num, den = first_order_section(b1, b0, p, self.discretisation, self.period)
+            self._b = (float(num[0]), float(num[1]))
+            self._a1 = float(den[1])
+            self.reset()
+            return
         if self.prewarp_hz > 0.0:
             w0 = 2.0 * math.pi * self.prewarp_hz
             c = w0 / math.tan(0.5 * w0 * self.period)
         else:
             c = 2.0 / self.period
-        p = self.p_f
         if form == "highpass":
             b0 = self.k_f * c / (c + p)
             self._b = (b0, -b0)
-            self.dc_gain = 0.0
         else:
             b0 = self.k_f * p / (c + p)
             self._b = (b0, b0)
-            self.dc_gain = self.k_f
         self._a1 = (p - c) / (c + p)
         self.reset()
 

@@ -34,9 +34,44 @@ L = 3.1e-4 H), describe the current loop's design plant. They are used only by
 at run time. ``dff_prewarp_hz`` is the frequency at which the discrete DFF filter matches
 the continuous one exactly (the resonance, 27 Hz).
 
+How the controller is built (the rig's build sheet)
+---------------------------------------------------
+Rigs differ in how the same gains are implemented; these fields say how (defaults: this
+controller as it has always been, so every number above holds):
+
+=============================  ==============================================================
+``integrator``                 PID and digital PI integrators: ``tustin`` (default),
+                               ``backward_euler``, ``forward_euler``
+``derivative_filter_hz``       derivative filter corner; ``0`` (or null): no filter, backward
+                               difference
+``derivative_discretisation``  the filtered derivative: ``tustin`` (default) or the Eulers
+``dff_discretisation``         the DFF filter: ``tustin`` prewarped (default) or the Eulers;
+                               ``dff_enabled`` and ``dff_form`` as before
+``current_loop``               ``digital`` (default) or ``analog``: continuous PI in the drive,
+                               integrated exactly by the plant (:class:`~tvc_controller.laws.
+                               AnalogPICurrent`)
+``current_loop_rate``          digital: the loop's own rate, a whole multiple of the control
+                               rate (0: the control rate); above it the drive runs the loop.
+                               Analog: the lowest sub-step rate the plant integrates it at.
+``integrator_rail``            clamp of the PI integrator state, V (0: ``voltage_limit``)
+=============================  ==============================================================
+
+A foreign rig's sheet, e.g. the reference rig's (5 kHz loop, analog current loop, backward
+Euler integrators and DFF, derivative on the error filtered at 1000 Hz, 200 V integrator
+rail) is ``period: 2.0e-4, current_loop: analog, current_loop_rate: 20000, integrator:
+backward_euler, derivative_discretisation: backward_euler, dff_discretisation:
+backward_euler, integrator_rail: 200``.
+
+When :attr:`ControllerParameters.current_loop_in_drive`, :class:`tvc_controller.controller.
+Controller` outputs the current command for the drive (``ControllerOutput.drive``) and
+:meth:`~tvc_controller.controller.Controller.make_drive` gives the drive's law, which the
+in-process closed loop hands to the plant; the ROS controller node refuses such a build (the
+lockstep topics carry a voltage).
+
 Sampling-period checks in :meth:`ControllerParameters.validate`
 ---------------------------------------------------------------
-* ``omega_c * period < 0.5``, ``omega_c = k_pi / L`` (the current-loop crossover, 942.6 rad/s
+* digital current loop: ``omega_c * period < 0.5`` (its own period if it has a rate),
+  ``omega_c = k_pi / L`` (the current-loop crossover, 942.6 rad/s
   = 150 Hz). The zero-order hold of a lockstep digital loop adds a lag of ``omega_c T / 2``
   at crossover; the bound keeps it under 0.25 rad = 14.3 deg, so the digital current loop
   keeps a phase margin above ~75 deg against the analog design's 90 deg. The default period
@@ -47,7 +82,8 @@ Sampling-period checks in :meth:`ControllerParameters.validate`
   9 %, and the discrete pole stays positive (no alternating-sign ringing). Default: 0.41.
 * ``2 pi derivative_filter_hz * period < 2``: the Tustin pole of the derivative filter,
   ``(2/T - w_d) / (2/T + w_d)``, stays positive (otherwise the current command rings at
-  Nyquist). Default: 1.57.
+  Nyquist). Default: 1.57. Forward Euler needs ``< 1``, backward Euler nothing, and
+  ``derivative_filter_hz = 0`` (no filter) no bound.
 * ``dff_prewarp_hz < 1 / (2 period)`` (Nyquist) and ``watchdog_timeout >= period``.
 """
 
@@ -61,7 +97,13 @@ from typing import Any, Dict, Mapping, Tuple
 from tvc_common import paper
 from tvc_common.errors import InvalidParameter as _CommonInvalid
 
-from .laws import DERIVATIVE_CHOICES, DFF_FORMS, current_loop_phase_margin
+from .laws import (
+    CURRENT_LOOPS,
+    DERIVATIVE_CHOICES,
+    DFF_FORMS,
+    DISCRETISATIONS,
+    current_loop_phase_margin,
+)
 
 __all__ = [
     "InvalidParameter",
@@ -85,7 +127,8 @@ PARAMETER_RANGES: Dict[str, Tuple[float, float, str, str]] = {
     "k_f": (0.0, 100.0, "A/N", "dynamic-force-feedback gain"),
     "p_f": (1.0e-3, 1.0e5, "1/s", "dynamic-force-feedback break point"),
     "period": (1.0e-6, 1.0e-2, "s", "control period of both loops"),
-    "derivative_filter_hz": (1.0, 1.0e5, "Hz", "corner of the PID derivative filter"),
+    "derivative_filter_hz": (0.0, 1.0e5, "Hz",
+                             "corner of the PID derivative filter (0: none, backward difference)"),
     "current_limit": (1.0e-3, 1.0e3, "A", "current-command clamp"),
     "voltage_limit": (1.0e-3, 1.0e3, "V", "motor-voltage clamp"),
     "stroke_limit": (1.0e-4, 1.0, "m", "position-command clamp (+/-)"),
@@ -94,6 +137,9 @@ PARAMETER_RANGES: Dict[str, Tuple[float, float, str, str]] = {
     "dff_prewarp_hz": (0.0, 1.0e4, "Hz", "frequency of exact DFF discretisation (0: Tustin)"),
     "motor_resistance": (1.0e-4, 100.0, "ohm", "current-loop design plant resistance R"),
     "motor_inductance": (1.0e-7, 1.0, "H", "current-loop design plant inductance L"),
+    "current_loop_rate": (0.0, 1.0e7, "Hz", "digital current loop's own rate (0: the control "
+                          "rate); analog: lowest rate the plant integrates it at (0: any)"),
+    "integrator_rail": (0.0, 1.0e4, "V", "clamp of the PI current integrator (0: voltage_limit)"),
 }
 
 #: String options: name -> (allowed values, description).
@@ -102,6 +148,12 @@ PARAMETER_CHOICES: Dict[str, Tuple[Tuple[str, ...], str]] = {
     "position_feedback": (POSITION_FEEDBACK_CHOICES,
                           "PID feedback: actuator (resolver x1) or pendulum (string pot x2)"),
     "derivative_on": (DERIVATIVE_CHOICES, "PID derivative on the measurement or the error"),
+    "integrator": (DISCRETISATIONS, "discretisation of the PID and digital PI integrators"),
+    "derivative_discretisation": (DISCRETISATIONS, "discretisation of the filtered derivative"),
+    "dff_discretisation": (DISCRETISATIONS, "discretisation of the DFF filter (tustin: "
+                           "prewarped at dff_prewarp_hz)"),
+    "current_loop": (CURRENT_LOOPS, "PI current loop digital (controller, or drive at "
+                     "current_loop_rate) or analog (continuous, in the drive)"),
 }
 
 #: Boolean options: name -> description.
@@ -155,6 +207,26 @@ class ControllerParameters:
     dff_prewarp_hz: float = 27.0
     motor_resistance: float = 0.38
     motor_inductance: float = 3.1e-4
+    # how the rig's controller is built (defaults: this controller as it always was)
+    integrator: str = "tustin"
+    derivative_discretisation: str = "tustin"
+    dff_discretisation: str = "tustin"
+    current_loop: str = "digital"
+    current_loop_rate: float = 0.0
+    integrator_rail: float = 0.0
+
+    @property
+    def current_loop_in_drive(self) -> bool:
+        """Whether the plant's drive runs the current loop (analog, or digital at its own
+        rate): the controller then hands the drive the current command, not a voltage."""
+        return self.current_loop == "analog" or (
+            self.current_loop_rate > 0.0 and abs(self.current_loop_rate * self.period - 1.0)
+            > 1e-9)
+
+    @property
+    def current_loop_period(self) -> float:
+        """Period of the digital current loop, s (the control period unless it has its own)."""
+        return 1.0 / self.current_loop_rate if self.current_loop_rate > 0.0 else self.period
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> "ControllerParameters":
@@ -184,20 +256,34 @@ class ControllerParameters:
                 raise InvalidParameter(name, f"{name} = {v!r} is not a bool ({desc})")
         T = float(self.period)
         w_c = self.k_pi / self.motor_inductance
-        if not w_c * T < 0.5:
-            raise InvalidParameter("period", f"period = {T!r} s too long for the current loop: "
+        if self.current_loop == "digital" and self.current_loop_rate > 0.0:
+            ratio = self.current_loop_rate * T
+            if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
+                raise InvalidParameter("current_loop_rate",
+                                       f"current_loop_rate = {self.current_loop_rate!r} Hz must "
+                                       f"be a whole multiple of the control rate {1.0 / T:.6g} "
+                                       f"Hz (or 0: the control rate)")
+        T_c = self.current_loop_period
+        if self.current_loop == "digital" and not w_c * T_c < 0.5:
+            what = "period" if T_c == T else "current_loop_rate"
+            raise InvalidParameter(what, f"current-loop period {T_c!r} s too long: "
                                    f"need omega_c*period < 0.5 with omega_c = k_pi/L = "
-                                   f"{w_c:.4g} rad/s, got {w_c * T:.3g}")
+                                   f"{w_c:.4g} rad/s, got {w_c * T_c:.3g}")
         if not self.p_f * T < 1.0:
             raise InvalidParameter("period", f"period = {T!r} s too long for the DFF filter: "
                                    f"need p_f*period < 1 with p_f = {self.p_f:g} 1/s, "
                                    f"got {self.p_f * T:.3g}")
         w_d = 2.0 * math.pi * self.derivative_filter_hz
-        if not w_d * T < 2.0:
+        # the filter's discrete pole must be positive (no ringing at Nyquist): Tustin needs
+        # w_d T < 2, forward Euler w_d T < 1, backward Euler nothing; 0 is no filter
+        bound = {"tustin": 2.0, "forward_euler": 1.0}.get(self.derivative_discretisation)
+        if bound is not None and not w_d * T < bound:
             raise InvalidParameter("derivative_filter_hz",
                                    f"derivative_filter_hz = {self.derivative_filter_hz!r} Hz too "
-                                   f"high for period {T!r} s: need 2*pi*f*period < 2, i.e. "
-                                   f"f < {1.0 / (math.pi * T):.4g} Hz")
+                                   f"high for period {T!r} s ({self.derivative_discretisation}): "
+                                   f"need 2*pi*f*period < {bound:g}, i.e. "
+                                   f"f < {bound / (2.0 * math.pi * T):.4g} Hz (or 0: no filter)")
+
         if not self.dff_prewarp_hz < 0.5 / T:
             raise InvalidParameter("dff_prewarp_hz",
                                    f"dff_prewarp_hz = {self.dff_prewarp_hz!r} Hz must be below "
@@ -229,6 +315,8 @@ class ControllerParameters:
                 raise InvalidParameter(name, f"missing required parameter {name!r}")
         kwargs: Dict[str, Any] = {}
         for key, v in d.items():
+            if key == "derivative_filter_hz" and v is None:
+                v = 0.0     # null in a parameters file: no derivative filter
             if key in PARAMETER_RANGES:
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     lo, hi, unit, desc = PARAMETER_RANGES[key]
@@ -249,7 +337,7 @@ class ControllerParameters:
     def phase_margin(self) -> Dict[str, float]:
         """:func:`tvc_controller.laws.current_loop_phase_margin` for these parameters."""
         return current_loop_phase_margin(self.k_pi, self.k_ii, self.motor_resistance,
-                                         self.motor_inductance, self.period)
+                                         self.motor_inductance, self.current_loop_period)
 
 
 def paper_controller_values() -> Dict[str, float]:
