@@ -265,8 +265,9 @@ class ControllerParameters:
                                        f"Hz (or 0: the control rate)")
         T_c = self.current_loop_period
         if self.current_loop == "digital" and not w_c * T_c < 0.5:
-            what = "period" if T_c == T else "current_loop_rate"
-            raise InvalidParameter(what, f"current-loop period {T_c!r} s too long: "
+            what = (f"period = {T!r} s too long" if T_c == T else
+                    f"current_loop_rate = {self.current_loop_rate!r} Hz too low")
+            raise InvalidParameter(what.split()[0], f"{what} for the current loop: "
                                    f"need omega_c*period < 0.5 with omega_c = k_pi/L = "
                                    f"{w_c:.4g} rad/s, got {w_c * T_c:.3g}")
         if not self.p_f * T < 1.0:

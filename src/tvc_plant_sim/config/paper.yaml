@@ -24,6 +24,8 @@ tvc_plant_sim:
     k_b: 0.0807
     N: 0.00015748
     brace_stiffness: 500000000.0
+    brace_damping: 0.0
+    b2_detached: 0.0
     gear_backlash: 0.0
     gear_motor_fraction: 0.87
     gear_mesh_stiffness: 2000000000.0
@@ -34,7 +36,6 @@ tvc_plant_sim:
     friction_asymmetry: 0.0
     coulomb_asymmetry: 0.0
     nonlinear_stiffness: 0.0
-    force_offset: 0.0
     voltage_limit: null
     actuation_delay: 0.0
     mode_frequency: 0.0
@@ -44,12 +45,26 @@ tvc_plant_sim:
     hard_stop_stiffness: 1000000000.0
     hard_stop_damping: 200000.0
     seed: 0
-    current_noise: 0.0
-    current_offset: 0.0
-    load_noise: 0.0
-    position_noise: 0.0
     resolver_bits: 0
     screw_lead: 0.00508
+    resolver_noise: 0.0
+    resolver_offset: 0.0
+    current_noise: 0.0
+    current_offset: 0.0
+    current_resolution: 0.0
+    current_offset_in_loop: true
+    load_noise: 0.0
+    force_offset: 0.0
+    load_resolution: 0.0
+    position_noise: 0.0
+    position_offset: 0.0
+    position_resolution: 0.0
+    voltage_noise: 0.0
+    voltage_offset: 0.0
+    voltage_resolution: 0.0
+    hammer_noise: 0.0
+    hammer_offset: 0.0
+    hammer_resolution: 0.0
     sensor_delay: 0.0
     substeps: 0
 tvc_controller:
@@ -66,3 +81,9 @@ tvc_controller:
     voltage_limit: 150.0
     stroke_limit: 0.05
     rate_limit: 0.25
+    integrator: tustin
+    derivative_discretisation: tustin
+    dff_discretisation: tustin
+    current_loop: digital
+    current_loop_rate: 0.0
+    integrator_rail: 0.0

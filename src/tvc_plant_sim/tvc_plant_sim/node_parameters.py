@@ -43,6 +43,8 @@ PLANT_RANGES: Dict[str, Tuple[float, float, str, str]] = {
     "k_b": (0.0, INF, "V s/rad", "motor back-emf constant"),
     "N": (0.0, INF, "m/rad", "screw ratio, nut travel per motor radian, eq. (2)"),
     "brace_stiffness": (0.0, INF, "N/m", "wooden brace stiffness (attachment=braced)"),
+    "brace_damping": (0.0, INF, "N s/m", "brace damping to ground (attachment=braced)"),
+    "b2_detached": (0.0, INF, "N s/m", "pendulum damping when detached (0: = b2)"),
     "gear_backlash": (0.0, INF, "m", "gear play as nut travel (0: off)"),
     "gear_motor_fraction": (0.0, 1.0, "1", "share of m1 on the motor side of the gears"),
     "gear_mesh_stiffness": (0.0, INF, "N/m", "gear-mesh contact stiffness at the nut"),
@@ -66,6 +68,18 @@ PLANT_RANGES: Dict[str, Tuple[float, float, str, str]] = {
     "load_noise": (0.0, INF, "N", "load-cell noise, rms"),
     "position_noise": (0.0, INF, "m", "string potentiometer noise, rms"),
     "screw_lead": (0.0, INF, "m", "screw lead per revolution (resolver quantisation)"),
+    "resolver_noise": (0.0, INF, "m", "resolver noise, rms"),
+    "resolver_offset": (-INF, INF, "m", "resolver offset"),
+    "current_resolution": (0.0, INF, "A", "current sensor quantisation step (0: ideal)"),
+    "load_resolution": (0.0, INF, "N", "load-cell quantisation step (0: ideal)"),
+    "position_offset": (-INF, INF, "m", "string potentiometer offset"),
+    "position_resolution": (0.0, INF, "m", "string potentiometer quantisation step (0: ideal)"),
+    "voltage_noise": (0.0, INF, "V", "logged motor-voltage noise, rms (in-process runs)"),
+    "voltage_offset": (-INF, INF, "V", "logged motor-voltage offset (in-process runs)"),
+    "voltage_resolution": (0.0, INF, "V", "logged motor-voltage quantisation step (0: ideal)"),
+    "hammer_noise": (0.0, INF, "N", "hammer force transducer noise, rms"),
+    "hammer_offset": (-INF, INF, "N", "hammer force transducer offset"),
+    "hammer_resolution": (0.0, INF, "N", "hammer force quantisation step (0: ideal)"),
     "sensor_delay": (0.0, INF, "s", "transport delay on the load cell"),
 }
 PLANT_INT_RANGES: Dict[str, Tuple[int, int, str]] = {
@@ -77,6 +91,8 @@ PLANT_OTHER_DOCS: Dict[str, str] = {
     "rig": "rig structure: " + " | ".join(RIGS),
     "attachment": "actuator-pendulum attachment: " + " | ".join(ATTACHMENTS),
     "gravity_spring": "add the pendulum's gravity spring k2, eq. (12)",
+    "current_offset_in_loop": "the controller sees the current offset too (false: the logged "
+                              "channel only; in-process runs)",
 }
 
 #: The node's own parameters: name -> (default, description, read_only).

@@ -20,6 +20,16 @@ from tvc_common.params_file import PLANT_SECTION, load_params_file
 RIGS = ("pendulum", "rigid")
 #: How the actuator meets the pendulum: experiments need all three.
 ATTACHMENTS = ("attached", "detached", "braced")
+#: Each sensor's datasheet fields (channel -> noise rms, offset, resolution), all in the
+#: channel's SI unit; the resolver's resolution is ``screw_lead / 2**resolver_bits``.
+SENSOR_FIELDS = {
+    "resolver": ("resolver_noise", "resolver_offset", "resolver_bits"),
+    "current": ("current_noise", "current_offset", "current_resolution"),
+    "load_cell": ("load_noise", "force_offset", "load_resolution"),
+    "string_pot": ("position_noise", "position_offset", "position_resolution"),
+    "voltage": ("voltage_noise", "voltage_offset", "voltage_resolution"),
+    "hammer": ("hammer_noise", "hammer_offset", "hammer_resolution"),
+}
 
 
 
@@ -93,8 +103,11 @@ class PlantParameters:
     k_t: float = paper.si("k_t")
     k_b: float = paper.si("k_b")
     N: float = paper.si("N")
-    # brace (attachment="braced"): stiffness of the wooden brace holding the pendulum
+    # configuration-dependent values (attachment): the brace holding the pendulum (braced),
+    # and the pendulum's own damping when the actuator is detached (no clevis, no mount)
     brace_stiffness: float = 5.0e8
+    brace_damping: float = 0.0           # brace's damping to ground when braced [N s/m]
+    b2_detached: float = 0.0             # pendulum damping, detached [N s/m]; 0: = b2
     # --- nonlinear effects, off by default ---
     gear_backlash: float = 0.0           # total play between motor and screw, as nut travel [m]
     gear_motor_fraction: float = 0.87    # share of m1 on the motor side of the gears, eq. (1)
@@ -106,7 +119,6 @@ class PlantParameters:
     friction_asymmetry: float = 0.0      # viscous b1 is b1 (1 +/- a) for +/- velocity
     coulomb_asymmetry: float = 0.0       # Coulomb/static friction is F (1 +/- a) for +/- motion
     nonlinear_stiffness: float = 0.0     # cubic spring term k3 (x1 - x2)^3 [N/m^3]
-    force_offset: float = 0.0            # load-cell force offset [N]
     voltage_limit: float = math.inf      # amplifier output limit [V]
     actuation_delay: float = 0.0         # transport delay on the applied voltage [s]
     mode_frequency: float = 0.0          # unmodelled structural mode of the pendulum [Hz]; 0 off
@@ -115,14 +127,30 @@ class PlantParameters:
     hard_stop: float = paper.chosen("hard_stop")   # end of stroke [m]; inf disables
     hard_stop_stiffness: float = 1.0e9
     hard_stop_damping: float = 2.0e5
-    # --- sensors ---
+    # --- sensors: each channel's datasheet (see SENSOR_FIELDS); published value =
+    # quantise(true + offset + noise), a resolution of 0 = ideal ---
     seed: int = 0
-    current_noise: float = 0.0           # rms [A]
-    current_offset: float = 0.0          # dc offset [A]
-    load_noise: float = 0.0              # rms [N]
-    position_noise: float = 0.0          # string potentiometer rms [m]
     resolver_bits: int = 0               # bits per screw revolution; 0 = ideal
     screw_lead: float = 5.08e-3          # [m per screw revolution], for the resolver
+    resolver_noise: float = 0.0          # rms [m]
+    resolver_offset: float = 0.0         # [m]
+    current_noise: float = 0.0           # rms [A]
+    current_offset: float = 0.0          # dc offset [A]
+    current_resolution: float = 0.0      # quantisation step [A]
+    current_offset_in_loop: bool = True  # the controller sees the offset too (False: the
+    #                                      logged channel only, as on hardware)
+    load_noise: float = 0.0              # rms [N]
+    force_offset: float = 0.0            # load-cell offset [N]
+    load_resolution: float = 0.0         # [N]
+    position_noise: float = 0.0          # string potentiometer rms [m]
+    position_offset: float = 0.0         # [m]
+    position_resolution: float = 0.0     # [m]
+    voltage_noise: float = 0.0           # logged motor voltage, rms [V]
+    voltage_offset: float = 0.0          # [V]
+    voltage_resolution: float = 0.0      # [V]
+    hammer_noise: float = 0.0            # hammer's force transducer, rms [N]
+    hammer_offset: float = 0.0           # [N]
+    hammer_resolution: float = 0.0       # [N]
     sensor_delay: float = 0.0            # transport delay on the load cell [s]
     # --- integration ---
     substeps: int = 0                    # 0: chosen from the stiffest active element
@@ -137,6 +165,14 @@ class PlantParameters:
         if self.gravity_spring_rate > 0:
             return self.gravity_spring_rate
         return gravity_spring(self.m_p, self.d_cg, self.d1)
+
+    @property
+    def pendulum_damping(self) -> float:
+        """The pendulum's viscous damping in this configuration [N s/m]: ``b2_detached`` when
+        detached (if given), else ``b2`` (which, attached or braced, includes the clevis)."""
+        if self.attachment == "detached" and self.b2_detached > 0:
+            return self.b2_detached
+        return self.b2
 
     @property
     def force_constant(self) -> float:
@@ -168,7 +204,9 @@ class PlantParameters:
                   "static_friction", "stick_velocity", "gravity_spring_rate",
                   "nonlinear_stiffness", "actuation_delay", "mode_frequency", "mode_damping",
                   "current_noise", "load_noise", "position_noise", "sensor_delay",
-                  "hard_stop_damping")
+                  "hard_stop_damping", "brace_damping", "b2_detached", "resolver_noise",
+                  "current_resolution", "load_resolution", "position_resolution",
+                  "voltage_noise", "voltage_resolution", "hammer_noise", "hammer_resolution")
         for name in positive + nonneg:
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or math.isnan(value):
@@ -195,6 +233,15 @@ class PlantParameters:
             raise InvalidParameter(f"voltage_limit={self.voltage_limit!r}: must be > 0")
         if not self.hard_stop > 0:
             raise InvalidParameter(f"hard_stop={self.hard_stop!r}: must be > 0 (inf disables)")
+        for name in ("resolver_offset", "current_offset", "force_offset", "position_offset",
+                     "voltage_offset", "hammer_offset"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value):
+                raise InvalidParameter(f"{name}={value!r}: must be a finite number (SI units)")
+        if not isinstance(self.current_offset_in_loop, bool):
+            raise InvalidParameter(
+                f"current_offset_in_loop={self.current_offset_in_loop!r}: must be true or false")
         if not 0 <= int(self.resolver_bits) <= 32:
             raise InvalidParameter(f"resolver_bits={self.resolver_bits!r}: must be 0..32")
         if self.substeps < 0:

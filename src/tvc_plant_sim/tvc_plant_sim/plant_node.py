@@ -152,6 +152,11 @@ class PlantNode(Node):
             self._declare_parameters()
             self._declared = True
         self.plant_params = self._read_plant_parameters()
+        if not self.plant_params.current_offset_in_loop and self.plant_params.current_offset:
+            # the controller and the recorder read the same /tvc/motor_current here
+            raise StartupError("current_offset_in_loop=false: the node publishes one current "
+                               "channel, read by the controller too; set it true (or run "
+                               "in-process)")
         self.period = float(self.get_parameter("period").value)
         self.period_ns = int(round(self.period * 1e9))
         if not (self.period > 0 and math.isfinite(self.period)) or \

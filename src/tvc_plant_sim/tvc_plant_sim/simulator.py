@@ -7,6 +7,15 @@ its exact zero-order-hold discretisation ``x+ = Ad x + Bd u``. With every nonlin
 one sub-step is exact for piecewise-constant voltage; the sub-step count grows only while an
 element needs its stiffness resolved (``omega h <= 0.2``), e.g. a gear in its backlash gap or
 the nut at its end stop. Deterministic: sensor noise is drawn from one seeded generator.
+
+With the current loop in the drive (an analog PI, or a digital one at its own rate) the
+controller hands over a current command instead of a voltage and :meth:`PlantSimulator.
+step_drive` integrates the drive's law with the plant; the law itself is the controller's
+(:mod:`tvc_controller.laws`), passed in, so the plant does not import the controller.
+
+Sensors: every channel is ``quantise(true + offset + noise)`` with its datasheet fields
+(:data:`tvc_plant_sim.parameters.SENSOR_FIELDS`); the logged voltage channel, which the
+controller publishes, is :meth:`PlantSimulator.measured_voltage` of the voltage in-process.
 """
 
 from __future__ import annotations
@@ -44,7 +53,15 @@ class Measurement:
     motor_current: float         # I [A]
     load_force: float            # Ft, positive in compression [N]
     hammer_force: float          # Fh at arm d2 [N]
-    motor_voltage: float         # V applied over the step that ended at t [V]
+    motor_voltage: float         # V applied over the step that ended at t (its mean) [V]
+    loop_current: float = math.nan   # the current the controller sees [A]: motor_current,
+    #                                  without the offset unless current_offset_in_loop
+
+
+def quantise(value: float, step: float) -> float:
+    """``value`` rounded to the nearest multiple of ``step`` (a sensor's resolution); ``step``
+    0 leaves it alone."""
+    return step * math.floor(value / step + 0.5) if step > 0 else value
 
 
 def zoh_discretise(A: np.ndarray, B: np.ndarray, h: float) -> Tuple[np.ndarray, np.ndarray]:
@@ -173,6 +190,100 @@ class PlantSimulator:
         self.last = self._measure(self.t)
         return self.last
 
+    def step_drive(self, current_command: float, drive) -> Measurement:
+        """Advance one period with the current loop in the drive, regulating
+        ``current_command`` [A]; return the sensors at the end of the period.
+
+        ``drive`` is the drive's current-loop law (the controller's, e.g.
+        :class:`tvc_controller.laws.AnalogPICurrent` or a :class:`~tvc_controller.laws.PICurrent`
+        at its own period; the plant does not import the controller, it only needs):
+
+        * ``continuous`` True (analog): ``unclamped_voltage(I_c, I)``, ``voltage_limit``,
+          ``integral``, ``set_integral(v)``, ``integrate_clamped(I_c, I, h)``,
+          ``closed_loop_matrices(A, B, current_index)``, ``substeps(period)``. Between the
+          clamps the loop is closed around the linear part and the sub-step is its exact
+          zero-order hold with ``I_c`` held; clamped, the voltage is constant and the open-loop
+          hold is exact; the switch between the two is resolved to a sub-step.
+        * ``continuous`` False (digital at its own rate): ``period`` (a whole fraction of the
+          control period) and ``step(I_c, I) -> V``, called at its instants, ``V`` held.
+
+        The drive senses the true current (a logged channel's offset and noise are not in
+        its loop). ``actuation_delay`` delays the current command. ``motor_voltage`` of the
+        result is the mean applied voltage over the period's sub-steps.
+        """
+        ic = float(current_command) if math.isfinite(current_command) else 0.0
+        if self._v_queue:
+            self._v_queue.append(ic)
+            ic = self._v_queue.popleft()
+        p = self.params
+        s = self.structure
+        continuous = bool(drive.continuous)
+        n = self._substeps()
+        if continuous:
+            n = max(n, int(drive.substeps(self.period)))
+            per_update = 0
+        else:
+            div = self.period / float(drive.period)
+            if div < 1.0 - 1e-9 or abs(div - round(div)) > 1e-6:
+                raise ValueError(f"drive period {drive.period!r} s: must divide the control "
+                                 f"period {self.period!r} s a whole number of times")
+            div = int(round(div))
+            n = div * math.ceil(n / div)
+            per_update = n // div
+        Ad, Bd = self._discretisation(n)
+        if continuous:
+            key = ("analog", n, drive.k_pi, drive.k_ii)
+            if key not in self._disc:
+                A_c, B_c = drive.closed_loop_matrices(self._A, self._B, s.current_index)
+                self._disc[key] = zoh_discretise(A_c, B_c, self.period / n)
+            Ac_d, Bc_d = self._disc[key]
+        h = self.period / n
+        ci = s.current_index
+        u = np.zeros(s.n_inputs)
+        x = self.x
+        v_sum = 0.0
+        v_held = 0.0
+        plant_lim = p.voltage_limit
+        for k in range(n):
+            t_mid = self.t + (k + 0.5) * h
+            u[1] = hammer_force_at_actuator(self.hammer_force(t_mid), p.d1, p.d2) \
+                if s.pendulum_body is not None else 0.0
+            linear = False
+            if continuous:
+                lim = min(plant_lim, drive.voltage_limit)
+                v_un = drive.unclamped_voltage(ic, x[ci])
+                linear = abs(v_un) <= lim
+                u[0] = v_un if linear else math.copysign(lim, v_un)
+            else:
+                if k % per_update == 0:
+                    v_held = max(-plant_lim, min(plant_lim, drive.step(ic, x[ci])))
+                u[0] = v_held
+            f = u[2:]
+            f[:] = 0.0
+            for el in self.elements:
+                el.forces(x, f, self._net_force_fn(x, u))
+            if linear:
+                u_c = u.copy()
+                u_c[0] = ic
+                z = Ac_d @ np.append(x, drive.integral) + Bc_d @ u_c
+                x_new = z[:-1]
+                drive.set_integral(float(z[-1]))
+            else:
+                x_new = Ad @ x + Bd @ u
+                if continuous:
+                    drive.integrate_clamped(ic, x[ci], h)
+            for el in self.elements:
+                el.after_substep(x, x_new)
+            x = x_new
+            v_sum += u[0]
+        self.x = x
+        self._voltage = v_sum / n
+        self.step_index += 1
+        self.t = self.step_index * self.period
+        self._hammers = [hp for hp in self._hammers if hp.t0 + hp.duration > self.t]
+        self.last = self._measure(self.t)
+        return self.last
+
     # ------------------------------------------------------------------ truth
     def true_load_force(self, x: Optional[np.ndarray] = None) -> float:
         """Force through the spring path (load cell, before sensor effects)."""
@@ -239,22 +350,38 @@ class PlantSimulator:
                     f"substeps={self._fixed_substeps}: sub-step {h:.3g} s cannot resolve an "
                     f"element at {omega:.3g} rad/s (needs omega*h <= 1); raise substeps or use 0")
 
+    def measured_voltage(self, voltage: float) -> float:
+        """``voltage`` as the logged voltage channel reports it (``voltage_noise``,
+        ``voltage_offset``, ``voltage_resolution``; unchanged when they are 0)."""
+        p = self.params
+        v = float(voltage) + p.voltage_offset
+        if p.voltage_noise:
+            v += p.voltage_noise * self.rng.standard_normal()
+        return quantise(v, p.voltage_resolution)
+
     def _measure(self, t: float) -> Measurement:
+        # Each channel: quantise(true + offset + noise) with its datasheet (SENSOR_FIELDS).
+        # The noise draws keep their historical order (current, string pot, load cell), the
+        # newer channels after them, so a file without the new fields gives the same samples.
         p = self.params
         s = self.structure
         x = self.x
         rng = self.rng
-        x1 = x[2 * s.screw_body]
-        if p.resolver_bits:
-            q = p.screw_lead / (1 << int(p.resolver_bits))
-            x1 = q * math.floor(x1 / q + 0.5)
-        current = x[s.current_index] + p.current_offset
+        x1 = x[2 * s.screw_body] + p.resolver_offset
+        current_true = x[s.current_index]
+        current = current_true + p.current_offset
+        noise_i = 0.0
         if p.current_noise:
-            current += p.current_noise * rng.standard_normal()
+            noise_i = p.current_noise * rng.standard_normal()
+            current += noise_i
+        loop_current = current if p.current_offset_in_loop else current_true + noise_i
+        current = quantise(current, p.current_resolution)
+        loop_current = quantise(loop_current, p.current_resolution)
         if s.pendulum_body is not None:
-            x2 = x[2 * s.pendulum_body]
+            x2 = x[2 * s.pendulum_body] + p.position_offset
             if p.position_noise:
                 x2 += p.position_noise * rng.standard_normal()
+            x2 = quantise(x2, p.position_resolution)
         else:
             x2 = math.nan
         force = self.true_load_force(x)
@@ -262,11 +389,21 @@ class PlantSimulator:
             force += p.force_offset
             if p.load_noise:
                 force += p.load_noise * rng.standard_normal()
+            force = quantise(force, p.load_resolution)
         if self._n_sensor_delay:
             self._force_queue.append(force)
             force = self._force_queue.popleft() if len(self._force_queue) > self._n_sensor_delay \
                 else 0.0
+        if p.resolver_noise:
+            x1 += p.resolver_noise * rng.standard_normal()
+        if p.resolver_bits:
+            x1 = quantise(x1, p.screw_lead / (1 << int(p.resolver_bits)))
+        hammer = self.hammer_force(t) + p.hammer_offset
+        if p.hammer_noise:
+            hammer += p.hammer_noise * rng.standard_normal()
+        hammer = quantise(hammer, p.hammer_resolution)
         return Measurement(t=t, step=self.step_index, actuator_position=x1,
                            actuator_velocity=x[2 * s.screw_body + 1], pendulum_position=x2,
                            motor_current=current, load_force=force,
-                           hammer_force=self.hammer_force(t), motor_voltage=self._voltage)
+                           hammer_force=hammer, motor_voltage=self._voltage,
+                           loop_current=loop_current)

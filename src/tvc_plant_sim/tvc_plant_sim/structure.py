@@ -15,8 +15,10 @@ Which bodies exist depends on the rig:
 paper rig, attached       actuator m1 --k, c-- pendulum m2 (--k2-- ground when on)
 gear backlash on          motor m1 f --k_g-- screw m1 (1-f) --k-- pendulum m2
 structural mode on        pendulum m2 (1-r) --k_m-- modal mass m2 r
-detached                  no connection actuator-pendulum (free swing, eq. 11)
-braced                    pendulum also tied to ground by the brace
+detached                  no connection actuator-pendulum (free swing, eq. 11); the
+                          pendulum's damping is ``b2_detached`` if given, else ``b2``
+braced                    pendulum also tied to ground by the brace (``brace_stiffness``,
+                          ``brace_damping``)
 rigid rig                 one body m1 + load_mass, no spring, no pendulum, no load cell
 ========================  ============================================================
 """
@@ -156,8 +158,10 @@ def build_structure(p: PlantParameters) -> Structure:
         motor_body = screw_body = 0
 
     pend_mass = p.m2 * (1 - p.mode_mass_ratio) if p.mode_frequency > 0 else p.m2
-    pend_ground_k = p.k2 + (p.brace_stiffness if p.attachment == "braced" else 0.0)
-    bodies.append(Body("pendulum", pend_mass, damping=p.b2, stiffness=pend_ground_k))
+    braced = p.attachment == "braced"
+    pend_ground_k = p.k2 + (p.brace_stiffness if braced else 0.0)
+    pend_ground_c = p.pendulum_damping + (p.brace_damping if braced else 0.0)
+    bodies.append(Body("pendulum", pend_mass, damping=pend_ground_c, stiffness=pend_ground_k))
     pendulum = len(bodies) - 1
     spring = None
     if p.attachment != "detached":

@@ -2,7 +2,11 @@
 
 This is the fast path the estimator and the diagnosis fit with. It uses exactly the ``step()``
 functions the nodes use, in the same order the lockstep protocol imposes: at sample ``k`` the
-controller sees the sensors at ``t_k`` and its voltage is applied over ``[t_k, t_k+1)``.
+controller sees the sensors at ``t_k`` and its voltage is applied over ``[t_k, t_k+1)``. With
+the current loop in the drive (``current_loop: analog``, or digital at its own rate) the
+controller's current command is held over ``[t_k, t_k+1)`` instead and the plant integrates
+the drive's loop (:meth:`tvc_plant_sim.simulator.PlantSimulator.step_drive`); the logged
+voltage is then the drive's mean over the period.
 """
 
 from __future__ import annotations
@@ -21,8 +25,10 @@ from tvc_plant_sim.simulator import PlantSimulator
 
 
 def inputs_from(m, feedback_needs_pendulum: bool = False) -> ControllerInputs:
-    """The controller's view of one plant measurement."""
-    return ControllerInputs(actuator_position=m.actuator_position, motor_current=m.motor_current,
+    """The controller's view of one plant measurement (its current is ``loop_current``: the
+    logged channel's offset only if ``current_offset_in_loop``)."""
+    current = m.loop_current if math.isfinite(m.loop_current) else m.motor_current
+    return ControllerInputs(actuator_position=m.actuator_position, motor_current=current,
                             load_force=0.0 if math.isnan(m.load_force) else m.load_force,
                             pendulum_position=m.pendulum_position)
 
@@ -43,6 +49,7 @@ def simulate(plant: PlantParameters, controller: ControllerParameters,
     period = controller.period
     sim = PlantSimulator(plant, period)
     ctrl = Controller(controller)
+    drive = ctrl.make_drive()     # the current loop in the drive, integrated by the plant
     for blow in hammer:
         sim.strike(blow.peak, blow.duration, t0=blow.t)
     n = int(round(duration / period)) + 1
@@ -65,12 +72,23 @@ def simulate(plant: PlantParameters, controller: ControllerParameters,
         out["position_command"][k] = c.position_command
         out["current_command"][k] = c.current_command
         out["dff_term"][k] = c.dff_term
-        out["motor_voltage"][k] = c.voltage
+        if drive is None:
+            out["motor_voltage"][k] = sim.measured_voltage(c.voltage)
         if truth:
             for name, value in sim.true_signals().items():
                 extra[f"true_{name}"][k] = value
         if k + 1 < n:
-            m = sim.step(c.voltage)
+            if drive is None:
+                m = sim.step(c.voltage)
+            elif c.drive:
+                m = sim.step_drive(c.current_command, drive)
+            else:                       # off or a fault: the drive is disabled, 0 V
+                drive.reset()
+                m = sim.step(0.0)
+        if drive is not None:
+            # the drive's voltage over [t_k, t_k+1), as logged; the last sample repeats it
+            v = m.motor_voltage if k + 1 < n else out["motor_voltage"][k - 1] if k else 0.0
+            out["motor_voltage"][k] = sim.measured_voltage(v) if k + 1 < n else v
     out.update(extra)
     desc = {"plant": plant.to_mapping(), "controller": controller.to_mapping(),
             "profile": profile.spec if profile is not None else None,

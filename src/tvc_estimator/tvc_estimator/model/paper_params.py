@@ -27,10 +27,19 @@ PAPER_PARAMS_HEADER = (
     "null = infinity (no limit). Sections are ROS 2 node names: use with --params-file.")
 
 
+#: The controller's build fields (how the rig implements the gains): written to the shipped
+#: file with their defaults, so it shows where a foreign rig's build sheet goes.
+CONTROLLER_BUILD_FIELDS = ("integrator", "derivative_discretisation", "dff_discretisation",
+                           "current_loop", "current_loop_rate", "integrator_rail")
+
+
 def paper_params_sections() -> Dict[str, Dict[str, Any]]:
-    """The paper's rig as parameters-file sections (plant and controller)."""
-    return {PLANT_SECTION: PlantParameters().to_mapping(),
-            CONTROLLER_SECTION: paper_controller_values()}
+    """The paper's rig as parameters-file sections (plant and controller, with the
+    controller's build at its defaults)."""
+    values = paper_controller_values()
+    build = ControllerParameters.from_mapping(values).to_mapping()
+    values.update({name: build[name] for name in CONTROLLER_BUILD_FIELDS})
+    return {PLANT_SECTION: PlantParameters().to_mapping(), CONTROLLER_SECTION: values}
 
 
 def load_models(path: Optional[str], require_plant: bool = False
