@@ -32,6 +32,7 @@ from tvc_estimator.experiments.protocols import LIVE_SENSORS, all_protocols
 from tvc_estimator.experiments.result import ExperimentError
 from tvc_estimator.model.paper_params import load_models
 from tvc_estimator.model.report import model_report, summarise_report, write_report
+from tvc_estimator.recording.configuration import configuration_line
 from tvc_estimator.ros.live import run_protocols, terminal_progress
 from tvc_plant_sim.parameters import PlantParameters
 
@@ -141,6 +142,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     for line in campaign.report.errors:
         print(f"error: {line}", file=sys.stderr)
     written = write_outputs(campaign, args.out, ctrl)
+    print("\n".join(f"{r.source}: {configuration_line(r.description)}" for r in runs))
     print("\n".join(campaign_lines(campaign)))
     print("wrote " + ", ".join(written))
     return 1 if unreadable or campaign.report.errors else 0
