@@ -32,6 +32,8 @@ def test_in_process_and_imported_descriptions():
     c = recording_configuration({"rig": "rigid"})
     assert c.rig == "rigid" and "attach" not in c.line()
     assert recording_configuration(None).stated == ()
+    # bench.reference_rig's descriptions state the DFF at the top level
+    assert recording_configuration({"dff": True, "rig": {"attachment": "attached"}}).dff
 
 
 def test_an_unknown_configuration_is_one_line():

@@ -6,9 +6,10 @@ for it: the structure (``pendulum`` or ``rigid``), how the actuator met the pend
 in the recording's description (``/tvc/description``, or the ``.npz``'s): the experiment's
 plant overrides ``rig`` (a mapping, or the word ``"rigid"`` for an imported rigid-axis
 recording), an in-process run's full ``plant`` and ``controller`` sections, and the
-profile's ``dff`` switch. :func:`recording_configuration` reads them, in that order of
-precedence (the run's own overrides first), and says in one line which configuration it
-used and where each part came from, so that a tool never silently assumes one.
+profile's ``dff`` switch (or the description's own ``dff``, as the reference rig writes
+it). :func:`recording_configuration` reads them, in that order of precedence (the run's own
+overrides first), and says in one line which configuration it used and whether the
+recording stated each part, so that a tool never silently assumes one.
 """
 
 from __future__ import annotations
@@ -101,6 +102,9 @@ def recording_configuration(description: Optional[Mapping[str, Any]]) -> Recordi
     dff = False
     if isinstance(profile.get("dff"), bool):
         dff = profile["dff"]
+        stated.append("dff")
+    elif isinstance(desc.get("dff"), bool):        # a foreign rig's description
+        dff = desc["dff"]
         stated.append("dff")
     elif isinstance(controller.get("dff_enabled"), bool):
         dff = controller["dff_enabled"]
