@@ -2,7 +2,10 @@
 
 The same file feeds ``ros2 run ... --ros-args --params-file``, the in-process simulation, the
 diagnosis, and is what ``tvc-estimate`` writes. Section :data:`PLANT_SECTION` holds the plant's
-parameters (read by ``tvc_plant_sim``), :data:`CONTROLLER_SECTION` the controller's.
+parameters (read by ``tvc_plant_sim``), :data:`CONTROLLER_SECTION` the controller's,
+:data:`RIGID_AXIS_SECTION` the rigid single-axis model (``M, Fv, Fc, offset`` ...; read by the
+estimator's rigid-axis diagnosis and validation, written by ``tvc-estimate`` for a rigid-axis
+campaign, by ``tvc-emps`` and by ``tvc-diagnose``).
 """
 
 from __future__ import annotations
@@ -14,10 +17,12 @@ import yaml
 from tvc_common.errors import InvalidParameter
 from tvc_common.output import atomic_write_text
 
-__all__ = ["PLANT_SECTION", "CONTROLLER_SECTION", "load_params_file", "write_params_file"]
+__all__ = ["PLANT_SECTION", "CONTROLLER_SECTION", "RIGID_AXIS_SECTION", "load_params_file",
+           "write_params_file"]
 
 PLANT_SECTION = "tvc_plant_sim"
 CONTROLLER_SECTION = "tvc_controller"
+RIGID_AXIS_SECTION = "tvc_rigid_axis"
 
 
 def load_params_file(path: str) -> Dict[str, Dict[str, Any]]:

@@ -400,7 +400,7 @@ class _Chain:
             res = _safe(run, self.model, self.values())
             self.rep.results.setdefault("rigid_axis", []).append(res)
             for key, e in res.estimates.items():
-                self.keep(key, e, "rigid axis, IDIM-LS")
+                self.keep(key, e, RIGID_AXIS_SOURCE)
 
 
 def _compare(attached: Dict[str, Any], other: Dict[str, Any], attachment: str) -> str:
@@ -433,6 +433,25 @@ def updated_model(model: PlantParameters, rep: EstimationReport) -> PlantParamet
         # the rigid rig: m1 is the whole moving mass (eq. 1 plus the load)
         changes.update(rig="rigid", load_mass=0.0)
     return model.with_(**changes)
+
+
+#: The rigid-axis estimates (:func:`analyse_rigid_axis`) -> the rigid-axis model's names.
+RIGID_AXIS_NAMES = {"m1": "M", "b1": "Fv", "coulomb_friction": "Fc", "force_offset": "offset"}
+RIGID_AXIS_SOURCE = "rigid axis, IDIM-LS"
+
+
+def rigid_axis_model(rep: EstimationReport) -> Optional[rigid_axis.RigidAxisParams]:
+    """The rigid-axis model ``tau = M ddq + Fv dq + Fc sign(dq) + offset`` of a campaign's
+    IDIM-LS estimates (all four, the force offset too), or None without a usable rigid-axis
+    run. The plant section cannot hold it: the plant sim has no drive-force offset, so
+    :func:`updated_model` alone would drop it."""
+    got = {field: rep.parameters[name]["value"] for name, field in RIGID_AXIS_NAMES.items()
+           if rep.parameters.get(name, {}).get("source") == RIGID_AXIS_SOURCE}
+    if "M" not in got or "Fv" not in got:
+        return None
+    return rigid_axis.RigidAxisParams(M=float(got["M"]), Fv=float(got["Fv"]),
+                                      Fc=float(got.get("Fc", 0.0)),
+                                      offset=float(got.get("offset", 0.0)))
 
 
 def provenance(sources: Sequence[str], params_text: str) -> Dict[str, Any]:
@@ -479,12 +498,15 @@ def load_design_data(path: str) -> Dict[str, Any]:
 @dataclass
 class Campaign:
     """An estimation from recordings: the chained report, the prior model and the model with
-    every estimate in it (what the plant sim loads), and where it all came from."""
+    every estimate in it (what the plant sim loads), where it all came from, and for a
+    rigid-axis campaign the rigid-axis model with every IDIM-LS estimate, offset included
+    (:func:`rigid_axis_model`)."""
 
     report: EstimationReport
     prior: PlantParameters
     updated: PlantParameters
     provenance: Dict[str, Any]
+    rigid: Optional[rigid_axis.RigidAxisParams] = None
 
 
 def estimate_campaign(runs: Sequence[Run], prior: PlantParameters,
@@ -495,4 +517,4 @@ def estimate_campaign(runs: Sequence[Run], prior: PlantParameters,
     design data; unusable runs are in ``report.errors``."""
     rep = estimate_parameters(runs, prior, design)
     return Campaign(rep, prior, updated_model(prior, rep),
-                    provenance([r.source for r in runs], params_text))
+                    provenance([r.source for r in runs], params_text), rigid_axis_model(rep))

@@ -13,7 +13,12 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from tvc_common.output import atomic_write_bytes, write_json
-from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
+from tvc_common.params_file import (
+    CONTROLLER_SECTION,
+    PLANT_SECTION,
+    RIGID_AXIS_SECTION,
+    write_params_file,
+)
 from tvc_estimator.experiments.campaign import Campaign, EstimationReport
 from tvc_estimator.experiments.result import ExperimentResult
 from tvc_estimator.model.linear_closed_loop import sampled_response
@@ -148,8 +153,10 @@ def _plot_hammer(plt, rows: List[Dict[str, Any]], out: str) -> str:
 
 
 def write_outputs(campaign: Campaign, out: str, ctrl) -> List[str]:
-    """params.yaml (loads straight into the plant sim, with ``ctrl``'s section), summary.json,
-    plots. Returns the paths written."""
+    """params.yaml (loads straight into the plant sim, with ``ctrl``'s section; for a
+    rigid-axis campaign also the ``tvc_rigid_axis`` section with every IDIM-LS estimate, the
+    force offset too, which tvc-diagnose and tvc-validate read), summary.json, plots.
+    Returns the paths written."""
     rep, prior, updated, prov = (campaign.report, campaign.prior, campaign.updated,
                                  campaign.provenance)
     os.makedirs(out, exist_ok=True)
@@ -157,8 +164,10 @@ def write_outputs(campaign: Campaign, out: str, ctrl) -> List[str]:
     header = ("Estimated by tvc-estimate " + prov.get("project_version", "") + " on "
               + prov.get("created", "") + "\nsources: "
               + ", ".join(prov.get("sources", [])))
-    write_params_file(params_path, {PLANT_SECTION: updated.to_mapping(),
-                                    CONTROLLER_SECTION: dict(ctrl.to_mapping())}, header=header)
+    sections = {PLANT_SECTION: updated.to_mapping(), CONTROLLER_SECTION: dict(ctrl.to_mapping())}
+    if campaign.rigid is not None:
+        sections[RIGID_AXIS_SECTION] = campaign.rigid.to_dict()
+    write_params_file(params_path, sections, header=header)
     summary = {"schema_version": SCHEMA_VERSION, "provenance": prov, **rep.to_json(),
                "model_before": {k: getattr(prior, k) for k in
                                 ("m1", "m2", "b1", "b2", "spring_rate")},

@@ -10,10 +10,11 @@ import math
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
+from tvc_common.params_file import RIGID_AXIS_SECTION
 from tvc_estimator.model import rigid_axis as RA
 
 #: Section of the model file (ROS 2 parameters YAML) holding the rigid-axis model.
-MODEL_SECTION = "tvc_rigid_axis"
+MODEL_SECTION = RIGID_AXIS_SECTION
 
 
 @dataclass(frozen=True)
