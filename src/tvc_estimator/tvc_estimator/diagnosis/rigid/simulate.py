@@ -4,7 +4,7 @@ controller, and its NRMSE per signal on the held-out blocks.
 
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 
@@ -33,17 +33,25 @@ def simulate_model(m: RigidModel, ctrl: RA.CascadedPPV, q_ref: np.ndarray, q0: f
                                    extension=extension)
 
 
-def closed_loop_nrmse(rec: RA.AxisRecording, sim: RA.SimResult, mask: np.ndarray,
-                      options: RA.IdimOptions) -> Dict[str, float]:
-    """NRMSE per signal on ``mask`` (full-rate samples): position, tracking error
-    ``q_ref - q`` (normalised by its own spread), velocity (measured and simulated both the
-    filtered derivative of the position), controller output and drive force."""
+def closed_loop_signals(rec: RA.AxisRecording, sim: RA.SimResult, options: RA.IdimOptions
+                        ) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
+    """Measured and simulated twin per signal (full-rate samples): position, tracking error
+    ``q_ref - q``, velocity (measured and simulated both the filtered derivative of the
+    position: the rig has no velocity sensor), controller output (when recorded) and drive
+    force."""
     _, dq_m, _ = RA.velocity_estimate(rec.q, rec.dt, options.cutoff_hz, options.order)
     _, dq_s, _ = RA.velocity_estimate(sim.q, rec.dt, options.cutoff_hz, options.order)
-    out = {"actuator_position": nrmse(rec.q, sim.q, mask),
-           "tracking_error": nrmse(rec.q_ref - rec.q, rec.q_ref - sim.q, mask),
-           "actuator_velocity": nrmse(dq_m, dq_s, mask)}
+    out = {"actuator_position": (rec.q, sim.q),
+           "tracking_error": (rec.q_ref - rec.q, rec.q_ref - sim.q),
+           "actuator_velocity": (dq_m, dq_s)}
     if rec.u is not None:
-        out["motor_voltage"] = nrmse(rec.u, sim.u, mask)
-    out["drive_force"] = nrmse(rec.force, sim.force, mask)
+        out["motor_voltage"] = (rec.u, sim.u)
+    out["drive_force"] = (rec.force, sim.force)
     return out
+
+
+def closed_loop_nrmse(rec: RA.AxisRecording, sim: RA.SimResult, mask: np.ndarray,
+                      options: RA.IdimOptions) -> Dict[str, float]:
+    """NRMSE per signal of :func:`closed_loop_signals` on ``mask`` (full-rate samples; the
+    tracking error normalised by its own spread)."""
+    return {k: nrmse(m, s, mask) for k, (m, s) in closed_loop_signals(rec, sim, options).items()}
