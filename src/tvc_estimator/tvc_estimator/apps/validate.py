@@ -98,7 +98,9 @@ def read_recording(path: str, mapping: Optional[str]) -> Trace:
 def _fmt(x: float, percent: bool = False) -> str:
     if x is None or x != x:
         return "-"
-    return f"{x:.3g} %" if percent else f"{x:.4g}"
+    if percent:
+        return f"{x:.2f} %" if abs(x) >= 0.1 else f"{x:.3g} %"
+    return f"{x:.4g}"
 
 
 def fit_lines(fit: RecordingFit, baseline: Optional[RecordingFit] = None,
