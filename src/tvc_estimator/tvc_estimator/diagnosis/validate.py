@@ -38,8 +38,14 @@ import numpy as np
 
 from tvc_common.errors import UnusableInput
 from tvc_common.trace import Trace
+from tvc_controller.controller import Mode
 from tvc_estimator.diagnosis.prepared import SKIP
-from tvc_estimator.diagnosis.resimulate import OUTPUT_SIGNALS, nrmse, resimulate
+from tvc_estimator.diagnosis.resimulate import (
+    OUTPUT_SIGNALS,
+    nrmse,
+    recorded_inputs,
+    resimulate,
+)
 from tvc_estimator.diagnosis.rigid.model import MODEL_SECTION, RigidModel, is_rigid_description
 from tvc_estimator.diagnosis.rigid.relation import decimate_column
 from tvc_estimator.diagnosis.rigid.simulate import closed_loop_signals, simulate_model
@@ -147,8 +153,9 @@ def _fits(pairs: Dict[str, Tuple[np.ndarray, np.ndarray]], mask: np.ndarray
 
 def validate_pendulum(model: ValidationModel, trace: Trace, name: str) -> RecordingFit:
     """The pendulum rig's closed loop (``model.plant``, ``model.ctrl``) re-simulated under the
-    recording's inputs, every measured output signal against its simulated twin after the
-    first ``SKIP`` s. The trace must be on the control-period grid (the diagnosis's
+    recording's inputs, every measured output signal (not the current command of a
+    current-mode run: it is the input) against its simulated twin after the first ``SKIP``
+    s. The trace must be on the control-period grid (the diagnosis's
     ``READ_OPTIONS``). Raises :class:`UnusableInput` (one line)."""
     if model.plant is None:
         raise UnusableInput(f"{name}: a pendulum-rig recording, but {model.source} has no "
@@ -160,12 +167,16 @@ def validate_pendulum(model: ValidationModel, trace: Trace, name: str) -> Record
     if abs(T - model.ctrl.period) > 1e-3 * model.ctrl.period:
         raise UnusableInput(f"{name}: sampled at {T:g} s but the model's control period is "
                             f"{model.ctrl.period:g} s; record at the control rate")
-    measured = {k: np.asarray(trace.signals[k], dtype=float) for k in OUTPUT_SIGNALS
+    inputs = recorded_inputs(trace)
+    # in current mode the current command is the recording's input, reproduced by any model
+    outputs = [k for k in OUTPUT_SIGNALS
+               if not (k == "current_command" and inputs.profile.mode is Mode.CURRENT)]
+    measured = {k: np.asarray(trace.signals[k], dtype=float) for k in outputs
                 if k in trace.signals and np.isfinite(trace.signals[k]).any()}
     if not measured:
-        raise UnusableInput(f"{name}: none of the output signals ({', '.join(OUTPUT_SIGNALS)}) "
+        raise UnusableInput(f"{name}: none of the output signals ({', '.join(outputs)}) "
                             "is recorded")
-    sim = resimulate(model.plant, model.ctrl, trace)
+    sim = resimulate(model.plant, model.ctrl, trace, inputs=inputs)
     simulated = {k: np.asarray(sim.signals[k], dtype=float) for k in measured
                  if k in sim.signals}
     mask = t >= t[0] + SKIP
