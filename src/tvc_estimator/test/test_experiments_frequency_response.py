@@ -168,8 +168,8 @@ def test_short_segment_skipped_and_errors():
     segs2 = list(segs) + [(3.0, 0.0, 0.5)]
     res = stepped_sine_response(t, xc, x1, segments=segs2, settle_time=SETTLE)
     assert "3" in res.flags["skipped"]
-    with pytest.raises(ExperimentError):
-        stepped_sine_response(t, xc, x1)                      # no frequencies, no segments
+    with pytest.raises(ExperimentError):                      # nothing to find the steps in
+        stepped_sine_response(t, np.full_like(xc, 1e-3), x1)
     with pytest.raises(ExperimentError):
         stepped_sine_response(t, xc, x1[:-1], segments=segs)
     with pytest.raises(ExperimentError):

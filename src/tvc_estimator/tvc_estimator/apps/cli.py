@@ -13,7 +13,7 @@ import os
 import sys
 from typing import List, Optional, Sequence
 
-from tvc_common.errors import InvalidParameter, fail
+from tvc_common.errors import InvalidParameter, RecordingError, fail
 from tvc_common.output import json_safe
 from tvc_controller.parameters import ControllerParameters
 from tvc_estimator.apps import demo
@@ -21,6 +21,7 @@ from tvc_estimator.experiments.campaign import (
     Campaign,
     estimate_campaign,
     load_design_data,
+    load_names,
     load_runs,
 )
 from tvc_estimator.experiments.campaign_report import (
@@ -82,12 +83,18 @@ def _estimate_parser() -> argparse.ArgumentParser:
                     "traces), the paper's way: masses from design data, friction from the "
                     "triangle runs, its split from the decrement or the load cell, the spring "
                     "rate braced or from the resonance (eq. 16, with eq. 20 beside). Writes "
-                    "params.yaml (loads into the plant sim), summary.json and plots. One line "
-                    "per unusable input on stderr; the others are still used.",
+                    "params.yaml (loads into the plant sim), summary.json and plots. Each "
+                    "recording says which experiment and configuration it was taken as and "
+                    "why: named in its description, mapped by the mapping file's "
+                    "experiments: section (another rig's names), or recognised from what it "
+                    "holds (command shape, loop mode, rig configuration). One line per "
+                    "unusable input on stderr; the others are still used.",
         epilog="examples: tvc-estimate bags/est/*/ --design src/tvc_plant_sim/config/"
                "rig_design.yaml --out out/estimate\n"
                "          tvc-estimate --live --rig my_rig.yaml --out out/live   "
-               "(runs every experiment over ROS first, one bag each in OUT/bags)",
+               "(runs every experiment over ROS first, one bag each in OUT/bags)\n"
+               "          tvc-estimate out/refrig/*/ --mapping src/tvc_estimator/config/"
+               "reference_rig_mapping.yaml --out out/refrig_est   (another rig's names)",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("recordings", nargs="*", help="bag directories, .mcap or .npz files")
     parser.add_argument("--live", action="store_true",
@@ -104,7 +111,9 @@ def _estimate_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default="out/estimate", help="output directory")
     parser.add_argument("--params", help="prior model (parameters YAML); default: the paper's")
     parser.add_argument("--design", help="design-data YAML for eq. 1, 2, 8 (masses)")
-    parser.add_argument("--mapping", help="mapping YAML for recordings with other topics")
+    parser.add_argument("--mapping", help="mapping YAML for recordings of another rig: its "
+                                          "topics (signals:) and experiment names "
+                                          "(experiments:, e.g. braced: spring_braced)")
     return parser
 
 
@@ -115,7 +124,8 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         prior, ctrl, _ = load_models(args.params)
         design = load_design_data(args.design) if args.design else None
-    except (InvalidParameter, ExperimentError) as exc:
+        names = load_names(args.mapping)
+    except (InvalidParameter, ExperimentError, RecordingError) as exc:
         return fail(str(exc))
     if not args.recordings and not args.live:
         return fail("give recordings (bags, .npz) or --live; see --help")
@@ -135,7 +145,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         with open(args.params, encoding="utf-8") as fh:
             params_text = fh.read()
     try:
-        campaign = estimate_campaign(runs, prior, design, params_text)
+        campaign = estimate_campaign(runs, prior, design, params_text, names)
     except ExperimentError as exc:
         return fail(f"{args.design or 'design data'}: {exc}")
     for line in campaign.report.errors:
@@ -147,11 +157,14 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def campaign_lines(campaign: Campaign) -> List[str]:
-    """What tvc-estimate prints: every estimate, then every experiment's result."""
+    """What tvc-estimate prints: what each run was taken as, every estimate, then every
+    experiment's result."""
     rep = campaign.report
-    lines = ["estimates:"]
+    lines = ["runs:"] + [f"  {line}" for line in rep.runs] + ["estimates:"]
     lines += [f"  {parameter_line(name, p)}" for name, p in rep.parameters.items()] or [
         "  (none)"]
+    lines.append("chain:")
+    lines += [f"  {line}" for line in rep.chain] or ["  (none)"]
     lines.append("experiments:")
     lines += [f"  {experiment_line(name, r)}" for name, results in rep.results.items()
               for r in results]

@@ -1,7 +1,10 @@
 """From recordings to the model's parameters: each experiment's analysis, then the chain.
 
-A *run* is one recording (a bag, or an in-process trace) whose description names the
-experiment (:mod:`tvc_estimator.experiments.protocols`). :func:`analyse_runs` applies the
+A *run* is one recording (a bag, or an in-process trace). Its description names the
+experiment (:mod:`tvc_estimator.experiments.protocols`), or another rig's name for it maps to
+one (the mapping file's ``experiments:`` section), or it is recognised from what it holds
+(:mod:`tvc_estimator.experiments.recognise`); each run says which, in one line
+(``EstimationReport.runs``). :func:`analyse_runs` applies the
 analysis of :mod:`tvc_estimator.experiments` to every run; :func:`estimate_parameters` chains
 the results the way the paper does:
 
@@ -13,6 +16,7 @@ the results the way the paper does:
    it is compared with the attached b2 and used only where no load cell measured (it is
    also the only one where the swing is overdamped: the paper's own values give zeta = 5);
 4. the spring rate: braced test when present, else the resonance via eq. 16 (eq. 20 beside);
+   the two are compared like the two b2 (one chain line when they disagree);
 5. the checks: lost motion at slow reversals, hammer ring-down against amplitude, the
    closed-loop frequency response against the updated model (Fig. 8, 11).
 """
@@ -37,6 +41,7 @@ from tvc_estimator.experiments import (
     friction,
     hammer,
     masses,
+    recognise,
     resonance,
     reversal,
     spring_braced,
@@ -48,7 +53,7 @@ from tvc_estimator.experiments.result import (
     to_jsonable,
 )
 from tvc_estimator.model import rigid_axis
-from tvc_estimator.recording.reader import load_recording
+from tvc_estimator.recording.reader import load_experiment_names, load_recording
 from tvc_plant_sim.parameters import PlantParameters
 
 #: Which signals each experiment's analysis needs (an imported recording may lack some).
@@ -72,11 +77,12 @@ class UnusableRun(ValueError):
 
 @dataclass
 class Run:
-    """One run: a recording (``source``, its path or name) and its trace, whose description
-    names the experiment."""
+    """One run: a recording (``source``, its path or name), its trace, and what it was taken
+    as (``taken_as``, set by :func:`check_run`)."""
 
     source: str
     trace: Trace
+    taken_as: Optional[recognise.Recognition] = None
 
     @property
     def description(self) -> Dict[str, Any]:
@@ -85,8 +91,27 @@ class Run:
 
     @property
     def experiment(self) -> str:
-        """The experiment the description names ("" if none)."""
+        """The suite's experiment the run was taken as, else the one its description names
+        ("" if none)."""
+        if self.taken_as is not None:
+            return self.taken_as.experiment
         return str(self.description.get("experiment", ""))
+
+    @property
+    def configuration(self) -> str:
+        """The rig configuration it was taken in (attached, detached, braced)."""
+        if self.taken_as is not None:
+            return self.taken_as.configuration
+        rig = self.description.get("rig")
+        return str(rig.get("attachment", "attached")) if isinstance(rig, dict) else "attached"
+
+    def profile(self, key: str, default: Any = None) -> Any:
+        """A setting of the command: the description's profile (given by hand) first, then
+        what recognition measured of the command."""
+        prof = self.description.get("profile")
+        if isinstance(prof, dict) and key in prof:
+            return prof[key]
+        return (self.taken_as.profile if self.taken_as else {}).get(key, default)
 
     def signal(self, name: str) -> np.ndarray:
         """The samples of signal ``name``; :class:`UnusableRun` if the recording lacks it or it
@@ -100,11 +125,28 @@ class Run:
         return x
 
 
-def check_run(run: Run) -> None:
-    """Raise :class:`UnusableRun` unless the run names an experiment and has its signals."""
-    if run.experiment not in NEEDS:
-        raise UnusableRun(f"{run.source}: description names no known experiment "
-                          f"(got {run.experiment!r}; expected one of {', '.join(NEEDS)})")
+def load_names(path: Optional[str]) -> List[Tuple[str, str, Optional[str]]]:
+    """The mapping file's ``experiments:`` section, checked (another rig's names -> the
+    suite's; :mod:`~tvc_estimator.experiments.recognise`). Raises :class:`RecordingError`
+    (one line naming the file) for a bad entry."""
+    try:
+        return recognise.parse_names(load_experiment_names(path), NEEDS, path or "")
+    except ValueError as exc:
+        raise RecordingError(str(exc)) from None
+
+
+def check_run(run: Run, names: Sequence[Tuple[str, str, Optional[str]]] = ()) -> None:
+    """Take the run as one of the suite's experiments (``run.taken_as``: named, mapped by
+    ``names`` (:func:`load_names`) or recognised), and raise :class:`UnusableRun` unless it
+    is one and has its signals. A run mapped to ``skip`` passes unchecked."""
+    if run.taken_as is None:
+        try:
+            run.taken_as = recognise.recognise(run.source, run.description, run.trace.t,
+                                               run.trace.signals, NEEDS, names)
+        except recognise.Unrecognised as exc:
+            raise UnusableRun(str(exc)) from None
+    if run.experiment == recognise.SKIP:
+        return
     if len(run.trace.t) < 50:
         raise UnusableRun(f"{run.source}: only {len(run.trace.t)} samples; too short to analyse")
     for name in NEEDS[run.experiment]:
@@ -123,8 +165,7 @@ def analyse_run(run: Run, model: PlantParameters,
     e = run.experiment
     if e == "decrement":
         # a hammer-excited swing is free only once the last blow is over
-        blows = run.description.get("hammer") or []
-        t_free = max((float(b["t"]) + float(b["duration"]) for b in blows), default=None)
+        t_free = _free_from(run)
         return decrement.log_decrement(t, run.signal("pendulum_position"),
                                        est.get("m2", model.m2), _k2(model), t_start=t_free)
     if e == "spring_braced":
@@ -139,20 +180,21 @@ def analyse_run(run: Run, model: PlantParameters,
         # low (k by eq. 16 2.7 % low), with the measured current +0.2 %.
         # search the peak where the sweep is well inside its band: the chirp's ends carry
         # the start-up and stop transients, and the weak position hold acts at its low end
-        prof = run.description.get("profile") or {}
         f_range = None
-        if prof.get("kind") == "chirp":
-            f_range = (2.0 * float(prof["f0"]), 0.9 * float(prof["f1"]))
+        if run.profile("kind") == "chirp":
+            f_range = (2.0 * float(run.profile("f0")), 0.9 * float(run.profile("f1")))
         return resonance.resonance_from_sweep(
             t, run.signal("motor_current"), run.signal("load_force"),
             m1=est.get("m1", model.m1), m2=est.get("m2", model.m2), b1=b1, b2=b2,
             f_range=f_range)
     if e == "verification":
-        prof = run.description.get("profile") or {}
+        # frequencies given by hand win; else the steps found in the command (recognition
+        # found them already when it recognised the run; the analysis finds them otherwise)
+        freqs = run.profile("frequencies")
         return frequency_response.stepped_sine_response(
             t, run.signal("position_command"), run.signal("pendulum_position"),
-            frequencies_hz=prof.get("frequencies"),
-            settle_time=float(prof.get("min_settle", 0.0)))
+            frequencies_hz=freqs, segments=None if freqs else run.profile("segments"),
+            settle_time=float(run.profile("min_settle", 0.0)))
     if e == "hammer":
         return hammer.frequency_vs_amplitude(hammer.ring_down(
             t, run.signal("load_force"), run.signal("hammer_force"), d1=model.d1, d2=model.d2))
@@ -162,6 +204,20 @@ def analyse_run(run: Run, model: PlantParameters,
     if e == "rigid_axis":
         return analyse_rigid_axis(run, model)
     raise UnusableRun(f"{run.source}: no single-run analysis for {e!r}")
+
+
+def _free_from(run: Run) -> Optional[float]:
+    """When the last hammer blow is over: the description's blows, else those the recording
+    shows (the hammer force), else None (a release: free from the start)."""
+    blows = run.description.get("hammer") or []
+    try:
+        t_free = max((float(b["t"]) + float(b["duration"]) for b in blows), default=None)
+    except (KeyError, TypeError, ValueError):
+        t_free = None
+    if t_free is None:
+        seen = recognise.hammer_blows(run.trace.t, run.trace.signals.get("hammer_force"))
+        t_free = seen[-1] + 0.02 if seen else None     # 20 ms: the blow and its edges
+    return t_free
 
 
 def analyse_rigid_axis(run: Run, model: PlantParameters) -> ExperimentResult:
@@ -229,10 +285,12 @@ class EstimationReport:
     parameters: Dict[str, Dict[str, Any]] = field(default_factory=dict)
     errors: List[str] = field(default_factory=list)
     chain: List[str] = field(default_factory=list)
+    runs: List[str] = field(default_factory=list)
 
     def to_json(self) -> Dict[str, Any]:
         """The report as JSON-able data."""
         return {"parameters": self.parameters, "chain": self.chain, "errors": self.errors,
+                "runs": self.runs,
                 "experiments": {k: [to_jsonable(r) for r in v] for k, v in self.results.items()}}
 
 
@@ -243,20 +301,25 @@ def _pick(result: Optional[ExperimentResult], name: str) -> Optional[Any]:
 
 
 def estimate_parameters(runs: Sequence[Run], model: PlantParameters,
-                        design: Optional[Mapping[str, Any]] = None) -> EstimationReport:
+                        design: Optional[Mapping[str, Any]] = None,
+                        names: Sequence[Tuple[str, str, Optional[str]]] = ()
+                        ) -> EstimationReport:
     """Analyse every run and chain the results into parameters (see the module docstring).
 
-    A run that cannot be used is reported in ``errors`` (one line each) and skipped; the
-    others go on.
+    ``names`` maps another rig's experiment names to the suite's (:func:`load_names`). Each
+    run's line in ``runs`` says what it was taken as and why. A run that cannot be used is
+    reported in ``errors`` (one line each) and skipped; the others go on.
     """
     chain = _Chain(model)
     for run in runs:
         try:
-            check_run(run)
+            check_run(run, names)
         except (UnusableRun, ExperimentError) as exc:
             chain.rep.errors.append(str(exc))
             continue
-        chain.usable.setdefault(run.experiment, []).append(run)
+        chain.rep.runs.append(run.taken_as.line(recognise.recording_name(run.source)))
+        if run.experiment != recognise.SKIP:
+            chain.usable.setdefault(run.experiment, []).append(run)
     if design:
         chain.masses(design)
     chain.friction()
@@ -370,10 +433,7 @@ class _Chain:
         for run, res in zip(runs, self.rep.results.get("decrement", [])):
             b2 = _pick(res, "b2") if res.ok else None
             if b2 is not None:
-                rig = run.description.get("rig") or {}
-                attachment = str(rig.get("attachment", "attached")) \
-                    if isinstance(rig, dict) else "attached"
-                return b2, attachment
+                return b2, run.configuration
         return None, ""
 
     def spring_rate(self) -> None:
@@ -393,6 +453,13 @@ class _Chain:
             k_20 = _pick(res, "k_eq20")
             if k_20 is not None:
                 self.keep("spring_rate_eq20", k_20, "resonance, eq. 20")
+        if k_b is not None and "spring_rate_eq16" in self.params:
+            self.rep.chain.append(
+                "spring rate from the braced pendulum; " + _compare_spring_rate(
+                    self.params["spring_rate"], self.params["spring_rate_eq16"]))
+        elif "spring_rate_eq16" in self.params:
+            self.rep.chain.append("spring rate from the resonance, eq. 16 (no usable braced "
+                                  "run)")
 
     def rigid_axis(self) -> None:
         """The rigid single-axis rig: every parameter from IDIM-LS."""
@@ -407,12 +474,28 @@ def _compare(attached: Dict[str, Any], other: Dict[str, Any], attachment: str) -
     """One line comparing the attached b2 with the free swing's (the same parameter in two
     configurations): within their 95 % intervals, or how far apart."""
     a, b = attached["value"], other["value"]
-    overlap = attached["ci95"][0] <= other["ci95"][1] and other["ci95"][0] <= attached["ci95"][1]
-    if overlap:
+    if _overlap(attached, other):
         return f"the {attachment} free swing's b2 ({b:.6g} N s/m) agrees within the intervals"
     return (f"the {attachment} free swing's b2 is {b:.6g} N s/m, {b / a:.3g}x the attached "
             f"{a:.6g} N s/m, beyond both 95 % intervals: the attached damping includes what "
             "the free swing leaves out (clevis, mount); b1 uses the attached one")
+
+
+def _overlap(a: Dict[str, Any], b: Dict[str, Any]) -> bool:
+    return a["ci95"][0] <= b["ci95"][1] and b["ci95"][0] <= a["ci95"][1]
+
+
+def _compare_spring_rate(braced: Dict[str, Any], eq16: Dict[str, Any]) -> str:
+    """One line comparing the braced spring rate with the resonance's (eq. 16): the same
+    parameter from two configurations, braced (static) and attached (dynamic, through the
+    masses and dampings of the chain)."""
+    a, b = braced["value"], eq16["value"]
+    if _overlap(braced, eq16):
+        return f"the resonance's eq. 16 ({b:.6g} N/m) agrees within the intervals"
+    return (f"the resonance's eq. 16 gives {b:.6g} N/m, {b / a:.3g}x the braced {a:.6g} N/m, "
+            "beyond both 95 % intervals: eq. 16 takes the masses and dampings of the chain "
+            "with it (the braced test measures the spring alone); the spring rate is the "
+            "braced one")
 
 
 def _safe(run: Run, model: PlantParameters, est: Mapping[str, float]) -> ExperimentResult:
@@ -450,7 +533,9 @@ def provenance(sources: Sequence[str], params_text: str) -> Dict[str, Any]:
 def load_runs(paths: Sequence[str], mapping_file: Optional[str] = None
               ) -> Tuple[List[Run], List[str]]:
     """Read each recording (:func:`~tvc_estimator.recording.reader.load_recording`): the runs,
-    and one line per recording that cannot be read (the others are still used)."""
+    and one line per recording that cannot be read (the others are still used). The mapping
+    file's experiment names are :func:`load_names`' (pass them to
+    :func:`estimate_parameters`)."""
     runs: List[Run] = []
     errors: List[str] = []
     for path in paths:
@@ -489,10 +574,12 @@ class Campaign:
 
 def estimate_campaign(runs: Sequence[Run], prior: PlantParameters,
                       design: Optional[Mapping[str, Any]] = None,
-                      params_text: str = "") -> Campaign:
+                      params_text: str = "",
+                      names: Sequence[Tuple[str, str, Optional[str]]] = ()) -> Campaign:
     """:func:`estimate_parameters`, the updated model and the provenance (``params_text``:
-    the prior's parameters file, hashed). Raises :class:`ExperimentError` for unusable
-    design data; unusable runs are in ``report.errors``."""
-    rep = estimate_parameters(runs, prior, design)
+    the prior's parameters file, hashed; ``names``: :func:`load_names`). Raises
+    :class:`ExperimentError` for unusable design data; unusable runs are in
+    ``report.errors``."""
+    rep = estimate_parameters(runs, prior, design, names)
     return Campaign(rep, prior, updated_model(prior, rep),
                     provenance([r.source for r in runs], params_text))

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from .result import (
     ExperimentError,
@@ -28,7 +29,7 @@ from .result import (
     schmitt_lobes,
 )
 
-__all__ = ["Peak", "detect_segments", "stepped_sine_response", "bandwidth_3db",
+__all__ = ["Peak", "detect_segments", "find_segments", "stepped_sine_response", "bandwidth_3db",
            "resonant_peak", "compare_with_model"]
 
 DB = 20.0 / math.log(10.0)     # dB per neper
@@ -108,6 +109,119 @@ def detect_segments(t, command, frequencies_hz: Sequence[float], rel_tol: float 
     return segs
 
 
+def command_cycles(t: np.ndarray, command: np.ndarray, hysteresis: float = 0.01
+                   ) -> np.ndarray:
+    """The start of each cycle of a (median-removed) command [s]: its upward zero crossings,
+    confirmed by a hysteresis of ``hysteresis`` times its 99th-percentile amplitude.
+
+    A sine that starts from a hold starts its first cycle where it leaves the hold, and one
+    that ends in a hold ends its last cycle where it comes back: both count as upward
+    crossings, or a stepped sine's first and last steps would each lose a cycle. (Within the
+    hysteresis band a hold stays put, a crossing sweeps through it.) The hysteresis is small
+    because a command is clean; it must stay below the smallest step's amplitude (the
+    stepped sines cut it to 7 % of the largest near the resonance).
+    """
+    t = np.asarray(t, dtype=float)
+    c = np.asarray(command, dtype=float) - float(np.median(command))
+    amp = float(np.percentile(np.abs(c), 99))
+    if amp <= 0:
+        return np.zeros(0)
+    h = hysteresis * amp
+    state = np.where(c > h, 1, np.where(c < -h, -1, 0))
+    starts = np.flatnonzero(np.r_[True, state[1:] != state[:-1]])
+    ends = np.r_[starts[1:], c.size]
+    # a hold stays put in the band; a crossing sweeps through it (three samples of a sweep
+    # span more than half of it)
+    hold = [state[a] == 0 and b - a >= 3 and np.ptp(c[a:b]) < 0.5 * h
+            for a, b in zip(starts, ends)]
+    out = []
+    for r, (a, b) in enumerate(zip(starts, ends)):
+        if state[a] == 1:
+            j = int(a)
+            while j > 0 and c[j - 1] > 0:
+                j -= 1
+            if j == 0:
+                continue
+            held = r > 0 and hold[r - 1]
+            # out of a hold, the line through the first two rising samples: the hold's
+            # last sample is not on the sine
+            out.append(_crossing(t, c, j, j + 1, (j - 1, j)) if held and j + 1 < c.size
+                       else _crossing(t, c, j - 1, j, (j - 1, j)))
+        elif hold[r] and r > 0 and state[starts[r - 1]] == -1:
+            # a hold after a negative lobe: the last cycle ends where the lobe comes back
+            j = int(a) - 1
+            while j + 1 < c.size and c[j + 1] < 0:
+                j += 1
+            if j + 1 < c.size and j > 0:
+                out.append(_crossing(t, c, j - 1, j, (j, j + 1)))
+    return np.unique(np.asarray(out, dtype=float))
+
+
+def _crossing(t: np.ndarray, c: np.ndarray, i: int, j: int, within: Tuple[int, int]) -> float:
+    """Where the line through samples ``i`` and ``j`` of ``c`` reaches zero, kept between
+    the times of samples ``within``."""
+    c0, c1 = c[i], c[j]
+    tz = t[i] - c0 * (t[j] - t[i]) / (c1 - c0) if c1 != c0 else t[i]
+    return float(min(max(tz, t[within[0]]), t[within[1]]))
+
+
+def find_segments(t, command, rel_tol: float = 0.005, min_cycles: int = 4
+                  ) -> List[Tuple[float, float, float]]:
+    """The steps of a stepped-sine command and each one's frequency, from the command alone.
+
+    Consecutive cycles (between upward zero crossings, :func:`command_cycles`) whose periods
+    agree within ``rel_tol`` of their running median form one step; a step of fewer than
+    ``min_cycles`` cycles is dropped (a cycle straddling two frequencies has a period of
+    neither, so it falls out on its own). Each step's frequency is first the mean over its
+    whole cycles, then refined by least squares: the frequency whose sine, cosine and offset
+    fit the command best over the step (within ``rel_tol``).
+
+    Returns
+    -------
+    list of (f_hz, t_start, t_end)
+        In time order: the frequency and the first and last upward crossing of each step, the
+        form :func:`stepped_sine_response` takes as ``segments``. Empty when no step holds
+        ``min_cycles`` cycles of one frequency (not a stepped sine).
+    """
+    t, s = check_signals(t, min_samples=20, command=command)
+    c = s["command"]
+    tc = command_cycles(t, c)
+    if tc.size < min_cycles + 1:
+        return []
+    per = np.diff(tc)
+    segs = []
+    i = 0
+    while i < per.size:
+        j = i + 1
+        while j < per.size and abs(per[j] / np.median(per[i:j]) - 1.0) <= rel_tol:
+            j += 1
+        if j - i >= min_cycles:
+            t0, t1 = float(tc[i]), float(tc[j])
+            segs.append((_refine_frequency(t, c, t0, t1, (j - i) / (t1 - t0), rel_tol),
+                         t0, t1))
+        i = j
+    return segs
+
+
+def _refine_frequency(t: np.ndarray, c: np.ndarray, t0: float, t1: float, f0: float,
+                      rel_tol: float) -> float:
+    """The frequency in ``f0 (1 +- rel_tol)`` whose sine fits ``c`` on [t0, t1] best."""
+    m = (t >= t0) & (t <= t1)
+    tt, cc = t[m] - t0, c[m]
+
+    def residual(f: float) -> float:
+        w = 2.0 * np.pi * f
+        a = np.column_stack([np.ones_like(tt), np.cos(w * tt), np.sin(w * tt)])
+        coef, *_ = np.linalg.lstsq(a, cc, rcond=None)
+        return float(np.sum((cc - a @ coef) ** 2))
+
+    if tt.size < 8:
+        return float(f0)
+    res = minimize_scalar(residual, bounds=(f0 * (1 - rel_tol), f0 * (1 + rel_tol)),
+                          method="bounded", options={"xatol": f0 * 1e-7})
+    return float(res.x) if res.success and res.fun <= residual(f0) else float(f0)
+
+
 def _fit_harmonics(tt: np.ndarray, x: np.ndarray, f: float, n_harm: int):
     """LS fit of offset + harmonics 1..n_harm; returns phasors, their variances, residual."""
     w = 2 * np.pi * f
@@ -139,7 +253,8 @@ def stepped_sine_response(t, command, output, frequencies_hz: Optional[Sequence[
     frequencies_hz : sequence of float, optional
         Test frequencies; their segments are found with :func:`detect_segments`.
     segments : sequence of (f_hz, t_start, t_end), optional
-        The protocol's own schedule (takes precedence over ``frequencies_hz``).
+        The protocol's own schedule (takes precedence over ``frequencies_hz``). With neither,
+        the steps and their frequencies are found from the command (:func:`find_segments`).
     settle_cycles, settle_time : float
         Discarded at the start of each segment: ``max(settle_cycles / f, settle_time)`` [s].
     n_harmonics : int
@@ -157,12 +272,15 @@ def stepped_sine_response(t, command, output, frequencies_hz: Optional[Sequence[
     """
     t, s = check_signals(t, min_samples=20, command=command, output=output)
     u, y = s["command"], s["output"]
-    if segments is None:
-        if frequencies_hz is None:
-            raise ExperimentError("pass frequencies_hz or segments [(f, t_start, t_end), ...]")
+    if segments is None and frequencies_hz is not None:
         segments = detect_segments(t, u, frequencies_hz)
         if not segments:
             raise ExperimentError("no stepped-sine segment matched frequencies_hz; check the list")
+    elif segments is None:
+        segments = find_segments(t, u)
+        if not segments:
+            raise ExperimentError("no step of one frequency (4 cycles or more) found in the "
+                                  "command; is it a stepped sine? (or pass frequencies_hz)")
     if n_harmonics < 1:
         raise ExperimentError("n_harmonics must be >= 1")
     dt = float(np.median(np.diff(t)))

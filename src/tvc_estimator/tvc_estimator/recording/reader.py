@@ -11,12 +11,16 @@ are the default::
       actuator_position: {topic: /rig/encoder, field: position[0], scale: 0.001}   # mm -> m
       load_force:        {topic: /rig/loadcell, field: wrench.force.z, scale: -1.0}
     description: {experiment: friction}      # used when the bag carries no description
+    experiments:                             # another rig's experiment names -> the suite's
+      braced: spring_braced                  # (glob patterns on the description's name or
+      triangle_*: friction                   # the recording's; first match wins; see
+      step: skip                             # tvc_estimator.experiments.recognise)
 """
 
 from __future__ import annotations
 
 import os
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 import yaml
@@ -32,11 +36,7 @@ TIME_BASES = ("sensor", "grid")
 GAP_POLICIES = ("nan", "hold")
 
 
-def load_mapping(path: Optional[str]) -> Tuple[Optional[Dict[str, Tuple[str, str]]],
-                                                Dict[str, float], Dict[str, Any]]:
-    """Read a mapping file: (bag_io mapping, scales, default description)."""
-    if path is None:
-        return None, {}, {}
+def _read_mapping_file(path: str) -> Dict[str, Any]:
     try:
         with open(path, encoding="utf-8") as fh:
             raw = yaml.safe_load(fh) or {}
@@ -44,6 +44,31 @@ def load_mapping(path: Optional[str]) -> Tuple[Optional[Dict[str, Tuple[str, str
         raise RecordingError(f"{path}: cannot read mapping file ({exc.strerror})") from None
     except yaml.YAMLError:
         raise RecordingError(f"{path}: mapping file is not valid YAML") from None
+    if not isinstance(raw, dict):
+        raise RecordingError(f"{path}: mapping file must be a mapping (signals:, "
+                             "description:, experiments:)")
+    return raw
+
+
+def load_experiment_names(path: Optional[str]) -> List[Tuple[str, Any]]:
+    """The mapping file's ``experiments:`` section, in file order: (name pattern, what it
+    maps to) pairs, unchecked (the experiments layer knows the experiments' names)."""
+    if path is None:
+        return []
+    section = _read_mapping_file(path).get("experiments") or {}
+    if not isinstance(section, dict):
+        raise RecordingError(f"{path}: 'experiments' must map names to experiments "
+                             "(e.g. braced: spring_braced)")
+    return [(str(k), v) for k, v in section.items()]
+
+
+def load_mapping(path: Optional[str]) -> Tuple[Optional[Dict[str, Tuple[str, str]]],
+                                                Dict[str, float], Dict[str, Any]]:
+    """Read a mapping file: (bag_io mapping, scales, default description). Its
+    ``experiments:`` section is :func:`load_experiment_names`'."""
+    if path is None:
+        return None, {}, {}
+    raw = _read_mapping_file(path)
     mapping = dict(DEFAULT_MAPPING)
     scales: Dict[str, float] = {}
     for name, spec in (raw.get("signals") or {}).items():
