@@ -115,6 +115,26 @@ def test_detached_swing_damping_is_not_chained_into_b1():
                for line in rep.chain), rep.chain
 
 
+def test_braced_and_resonance_spring_rates_compared_in_one_chain_line(paper_rig_report):
+    """The same parameter from two configurations, as the two b2: braced (static) and the
+    resonance's eq. 16 (attached). On one rig they agree; a resonance run on a rig 15 % softer
+    disagrees beyond both intervals, said in one chain line, and the braced value is kept."""
+    _, rep = paper_rig_report
+    line = next(c for c in rep.chain if c.startswith("spring rate"))
+    assert "agrees within the intervals" in line
+    truth = PlantParameters(**NOISY)
+    soft = dataclasses.replace(resonance_protocol(),
+                               rig={"spring_rate": 0.85 * truth.spring_rate})
+    rep = estimate_parameters(record(truth, [spring_braced_protocol(), soft], seed=7),
+                              PlantParameters())
+    assert rep.parameters["spring_rate"]["value"] == pytest.approx(truth.spring_rate, rel=0.01)
+    assert rep.parameters["spring_rate_eq16"]["value"] == pytest.approx(
+        0.85 * truth.spring_rate, rel=0.03)
+    line = [c for c in rep.chain if c.startswith("spring rate")]
+    assert len(line) == 1 and "beyond both 95 % intervals" in line[0], rep.chain
+    assert "the spring rate is the braced one" in line[0]
+
+
 def test_a_bad_run_is_reported_and_the_others_go_on():
     truth = PlantParameters(**NOISY)
     runs = record(truth, [spring_braced_protocol()])

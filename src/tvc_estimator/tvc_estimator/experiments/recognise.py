@@ -266,8 +266,9 @@ def _released(t: np.ndarray, x2: Optional[np.ndarray], x1: Optional[np.ndarray]
     x2 = _finite(x2, t.size)
     if x2 is None or t.size < 50:
         return None
-    n = max(5, t.size // 20)
-    offset = float(np.median(x2[:5]) - np.mean(x2[-n:]))
+    # the rest position: the median of the second half (a decaying swing spends as long
+    # above its rest as below)
+    offset = float(np.median(x2[:5]) - np.median(x2[t.size // 2:]))
     if abs(offset) <= 20.0 * max(_noise(x2), 1e-300):
         return None
     x1 = _finite(x1, t.size)
