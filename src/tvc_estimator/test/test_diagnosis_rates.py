@@ -17,7 +17,6 @@ import pytest
 from tvc_common.errors import UnusableInput
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis import generator as G
-from tvc_estimator.diagnosis.prepared import prepare
 from tvc_estimator.diagnosis.relations.controller import controller_prediction
 from tvc_estimator.diagnosis.report import _context, diagnose
 from tvc_estimator.diagnosis.resimulate import resimulate

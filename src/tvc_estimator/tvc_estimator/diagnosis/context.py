@@ -254,7 +254,8 @@ class Context:
             p = rig_plant(plant, pr.inputs.rig)
             if not p.mode_frequency > 0:
                 continue
-            key = (p.mode_frequency, p.mode_damping, p.mode_mass_ratio, p.m2, p.b2, p.k2,
+            key = (p.mode_frequency, p.mode_damping, p.mode_mass_ratio, p.m2, p.b2, p.b2_detached,
+                   p.brace_damping, p.k2,
                    p.attachment, p.brace_stiffness, pr.T)
             if key not in self._noise_cache:
                 sF, sx = self.noise.load, self.noise.pendulum_position

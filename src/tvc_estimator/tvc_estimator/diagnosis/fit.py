@@ -453,7 +453,7 @@ def _mode_grid(ctx, plant, ctrl, cands, params, x, subs, T, extra):
     v0: Dict[Any, float] = {}
 
     def noise_added(p, f, z, ratio):
-        key = (p.m2, p.b2, p.k2, p.attachment, p.brace_stiffness)
+        key = (p.m2, p.b2, p.b2_detached, p.brace_damping, p.k2, p.attachment, p.brace_stiffness)
         if key not in v0:
             v0[key] = pendulum_noise_variance(p, T, sF, sx, (0.0, 0.0, 0.0))
         return pendulum_noise_variance(p, T, sF, sx, (f, z, ratio)) - v0[key]

@@ -24,6 +24,12 @@ from tvc_estimator.diagnosis.signal_tools import lowpass, lowpass_sos
 PENDULUM_BAND = 200.0
 
 
+def ground_damping(p) -> float:
+    """The pendulum's damping to ground in the model's configuration [N s/m]: ``b2`` (or
+    ``b2_detached`` when detached), plus the brace's damping when braced."""
+    return p.pendulum_damping + (p.brace_damping if p.attachment == "braced" else 0.0)
+
+
 def pendulum_terms(pr: Prepared, p) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray,
                                                       np.ndarray, np.ndarray]]:
     """(t, r0, a2, x2, f_net) of the pendulum balance at samples 1..n-2: ``r0 = f_net -
@@ -40,7 +46,7 @@ def pendulum_terms(pr: Prepared, p) -> Optional[Tuple[np.ndarray, np.ndarray, np
     Fd = pr.Fh * p.d2 / p.d1
     Ft = true_load_force(pr, p) if (pr.Ft is not None and pr.attached) else np.zeros(pr.n)
     k_ground = p.k2 + (p.brace_stiffness if p.attachment == "braced" else 0.0)
-    rhs = K(Ft + Fd) - p.b2 * v2 - k_ground * K(x2)
+    rhs = K(Ft + Fd) - ground_damping(p) * v2 - k_ground * K(x2)
     r0 = rhs - p.m2 * a2
     return pr.t[1:-1], r0, a2, x2[1:-1], rhs
 
@@ -151,7 +157,7 @@ def pendulum_noise_variance(p, T: float, load_sigma: float, pot_sigma: float,
         H = 1.0
     k_ground = p.k2 + (p.brace_stiffness if p.attachment == "braced" else 0.0)
     load = np.abs(H * g["kn"]) ** 2
-    pot = np.abs(H * (p.b2 * g["d1"] + k_ground * g["kn"]) + p.m2 * g["d2"]) ** 2
+    pot = np.abs(H * (ground_damping(p) * g["d1"] + k_ground * g["kn"]) + p.m2 * g["d2"]) ** 2
     l2 = g["l2"]
     # the mean over the full grid (the band the low-pass removes contributes nothing)
     return float(np.sum(l2 * (load_sigma ** 2 * load + pot_sigma ** 2 * pot)) / g["n"])

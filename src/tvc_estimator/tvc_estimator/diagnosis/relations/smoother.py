@@ -11,6 +11,7 @@ import numpy as np
 from scipy.linalg import expm, solve_discrete_are, solve_discrete_lyapunov
 
 from tvc_estimator.diagnosis.prepared import Prepared
+from tvc_estimator.diagnosis.relations.pendulum import ground_damping
 
 #: The string pot is fused with the pendulum's dynamics only where its noise, seen through
 #: the spring, is a material part of the transmission relation's noise (k sigma_pot against
@@ -58,7 +59,7 @@ def _steady_state_gains(p, T: float, pot_sigma: float, force_sigma: float):
     as the mean of its two end samples), the filter's steady-state gain K, the smoother's
     gain J and its steady-state covariance P_s."""
     k_ground = p.k2 + (p.brace_stiffness if p.attachment == "braced" else 0.0)
-    Ac = np.array([[0.0, 1.0], [-k_ground / p.m2, -p.b2 / p.m2]])
+    Ac = np.array([[0.0, 1.0], [-k_ground / p.m2, -ground_damping(p) / p.m2]])
     Bc = np.array([[0.0], [1.0 / p.m2]])
     M = np.zeros((3, 3))
     M[:2, :2], M[:2, 2:] = Ac * T, Bc * T
