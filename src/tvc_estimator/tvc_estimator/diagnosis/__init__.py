@@ -28,6 +28,8 @@ fit_space                       fit-space parameters and the model at given valu
 intervals                       ci95 from covariance or profile, widths' systematic part
 fit                             the joint fit of candidates on held-in blocks (FitResult),
                                 break-away friction, contract parameters with ci95
+linear_update                   b1, k, b2 (attached, detached) re-estimated first where
+                                they shifted (fit.updated_parameters)
 select                          the held-out test, greedy forward selection, leftover
 diagnostics                     the standard diagnostics (whiteness, cross-correlation,
                                 spectra, ring-down, frequency responses, restoring force)

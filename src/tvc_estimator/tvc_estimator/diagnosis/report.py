@@ -1,7 +1,8 @@
 """The diagnosis end to end, and what it hands back: the contract JSON and the updated
 parameters file (the figures: :mod:`.plots`).
 
-:func:`diagnose` runs: prepare the recordings -> localise the baseline model's residuals
+:func:`diagnose` runs: prepare the recordings -> re-estimate the linear parameters that
+shifted (:mod:`.linear_update`) -> localise the baseline model's residuals
 (subsystem relations, windows, regimes, bands) -> greedy forward selection of effects on
 held-in blocks, judged on held-out blocks -> leftover structure (``unexplained``) ->
 closed-loop re-simulation of every recording with the model before and after, NRMSE per
@@ -14,7 +15,9 @@ Contract (``Diagnosis.contract()``)::
                   "score"}],
      "effects": [{"name", "where", "parameters": {NAME: {"value", "unit", "ci95"}},
                   "evidence"}],
-     "fit": {"before": {SIGNAL: nrmse}, "after": {SIGNAL: nrmse}, "held_out": true}}
+     "fit": {"before": {SIGNAL: nrmse}, "after": {SIGNAL: nrmse}, "held_out": true,
+             "updated_parameters": {FIELD: {"from", "to", "estimate", "unit", "ci95",
+                                            "shifted"}}}}
 
 plus ``diagnostics`` (whiteness, cross-correlation with the inputs, residual spectra peaks,
 ring-down frequency against amplitude, the selection's trials, the fit gate:
@@ -34,8 +37,15 @@ from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.diagnostics import standard_diagnostics
 from tvc_estimator.diagnosis.fit import contract_with_ci
-from tvc_estimator.diagnosis.fit_gate import GATE_GAIN, GATE_WORSEN, fit_and_gate
+from tvc_estimator.diagnosis.fit_gate import (
+    GATE_GAIN,
+    GATE_WORSEN,
+    closed_loop,
+    fit_and_gate,
+    signal_nrmse,
+)
 from tvc_estimator.diagnosis.library import CANDIDATES, Candidate
+from tvc_estimator.diagnosis.linear_update import update_linear
 from tvc_estimator.diagnosis.localise import Located, localise
 from tvc_estimator.diagnosis.prepared import prepare
 from tvc_estimator.diagnosis.select import (
@@ -92,16 +102,27 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     say(f"{len(ctx.preps)} recordings, relations: {', '.join(ctx.available)}; noise: current "
         f"{ctx.noise.current:.3g} A, load {ctx.noise.load:.3g} N")
 
+    # small shifts of the linear parameters first: re-estimated, not reported as physics
     t1 = time.perf_counter()
-    located, summaries = localise(ctx, plant, ctrl)
+    lin = update_linear(ctx, plant, ctrl)
+    start = lin.plant
+    timings["linear_update"] = time.perf_counter() - t1
+    if lin.shifted:
+        say("linear parameters re-estimated: " + ", ".join(
+            f"{k} {v['from']:.5g} -> {v['to']:.5g} {v['unit']}"
+            for k, v in lin.shifted.items()))
+
+    t1 = time.perf_counter()
+    located, summaries = localise(ctx, start, ctrl)
     timings["localise"] = time.perf_counter() - t1
     say(f"located {len(located)} windows")
 
     t1 = time.perf_counter()
-    sel = forward_select(ctx, plant, ctrl, candidates, max_effects, log=say)
+    sel = forward_select(ctx, start, ctrl, candidates, max_effects, log=say,
+                         linked_from=plant if lin.shifted else None)
     timings["select"] = time.perf_counter() - t1
 
-    plant_after, ctrl_after, shifted = _revert_unshifted(sel, plant, ctrl)
+    plant_after, ctrl_after, shifted = _revert_unshifted(sel, start, ctrl)
     effects: List[Dict[str, Any]] = [
         {"name": cand.name, "where": cand.where,
          "parameters": contract_with_ci(sel.final_fit, cand),
@@ -109,9 +130,16 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     effects += _unexplained(ctx, sel, plant_after, ctrl_after, summaries)
 
     # closed loop before / after, NRMSE per signal on the held-out blocks; the fit gate
+    # judges each effect against the model with the linear update (the update is not the
+    # effect's); "before" is the model as given
     t1 = time.perf_counter()
-    gated = fit_and_gate(ctx, sel, plant, ctrl, plant_after, ctrl_after, effects, shifted,
+    gated = fit_and_gate(ctx, sel, start, ctrl, plant_after, ctrl_after, effects, shifted,
                          simulate_fit)
+    gated.fit["updated_parameters"] = lin.parameters
+    if lin.shifted and simulate_fit:
+        gated.fit["linear_update"] = dict(gated.fit["before"])
+        gated.sims["before"] = closed_loop(ctx, plant, ctrl)
+        gated.fit["before"] = signal_nrmse(ctx, gated.sims["before"])
     verdict = "mismatch" if effects else "consistent"
     if verdict == "consistent":
         located = []

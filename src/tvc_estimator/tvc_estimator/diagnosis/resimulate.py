@@ -33,6 +33,28 @@ BLOCK = 0.5           # s, held-out block length (contiguous)
 # ------------------------------------------------------------------------------------------
 
 
+#: A change between two recorded setpoints this many times larger than both its neighbours'
+#: (and than the command's resolution) is a step, not a sampled smooth command.
+JUMP_RATIO = 8.0
+
+
+def command_jumps(v: np.ndarray) -> np.ndarray:
+    """Indices ``k`` where a recorded command steps between samples ``k-1`` and ``k``:
+    the change is ``JUMP_RATIO`` times its neighbours' (a smooth command sampled changes
+    little from one interval to the next; a step does all its change in one)."""
+    v = np.asarray(v, dtype=float)
+    if v.size < 3:
+        return np.zeros(0, dtype=int)
+    d = np.abs(np.diff(v))
+    nb = np.maximum(np.r_[0.0, d[:-1]], np.r_[d[1:], 0.0])
+    floor = 1e-9 * max(float(np.max(np.abs(v))), 1e-30)
+    moving = d[d > floor]
+    if moving.size >= 10:
+        # a quantised slow command moves one resolution step between still samples
+        floor = max(floor, JUMP_RATIO * float(np.min(moving)))
+    return np.flatnonzero((d > JUMP_RATIO * nb) & (d > floor)) + 1
+
+
 class SampledSetpoints:
     """A profile made of recorded setpoints (``position_command`` or ``current_command``
     samples), for recordings that carry no profile description. Duck-types
@@ -48,6 +70,10 @@ class SampledSetpoints:
         self.dff = dff
         self.hold_gain = 0.0
         self.spec = {"kind": "sampled", "mode": mode, "samples": int(len(values))}
+        #: sample indices k where the command jumps between samples k-1 and k (a step):
+        #: held, not interpolated, there
+        self.jumps = command_jumps(self._v)
+        self._jump_set = frozenset(int(k) for k in self.jumps)
 
     @property
     def duration(self) -> float:
@@ -65,7 +91,7 @@ class SampledSetpoints:
         if k >= len(self._v) - 1:
             return float(self._v[-1])
         a = u - k
-        if a < 1e-9:
+        if a < 1e-9 or (k + 1) in self._jump_set:
             return float(self._v[k])
         return float((1.0 - a) * self._v[k] + a * self._v[k + 1])
 

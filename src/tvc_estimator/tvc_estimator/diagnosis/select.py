@@ -169,8 +169,14 @@ def _rank(t: Trial) -> float:
 
 def forward_select(ctx: Context, plant, ctrl, candidates: Sequence[Candidate] = CANDIDATES,
                    max_effects: int = MAX_EFFECTS,
-                   log: Optional[Callable[[str], None]] = None) -> Selection:
-    """Greedy forward selection with joint re-fit (see the module docstring)."""
+                   log: Optional[Callable[[str], None]] = None,
+                   linked_from=None) -> Selection:
+    """Greedy forward selection with joint re-fit (see the module docstring).
+
+    ``linked_from``: the model whose values a candidate's linked linear parameters start
+    from (the model as given, when ``plant`` has its linear parameters re-estimated: an
+    effect's signature soaked up by a linear parameter is re-fitted jointly from there, so
+    the grid over the effect's own parameter is not searched around the soaked-up value)."""
     say = log or (lambda s: None)
     cur_plant, cur_ctrl = plant, ctrl
     kept: List[Candidate] = []
@@ -200,8 +206,10 @@ def forward_select(ctx: Context, plant, ctrl, candidates: Sequence[Candidate] = 
                 if excess[key] < EXCESS_Z_MIN:
                     # nothing left above the noise in the relations it would change
                     continue
+            start = ({p.field: getattr(linked_from, p.field) for p in cand.linked
+                      if p.on == "plant"} if linked_from is not None else None)
             try:
-                fr = fit(ctx, cur_plant, cur_ctrl, [cand])
+                fr = fit(ctx, cur_plant, cur_ctrl, [cand], start=start)
             except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
                 round_trials.append(Trial(cand, None, 0.0, -math.inf, 0.0, 1.0, 0, False, rnd,
                                           f"fit failed: {exc}"))

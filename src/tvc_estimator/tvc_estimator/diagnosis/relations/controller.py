@@ -59,6 +59,26 @@ def _rerun(ctrl, prof, t, x1, current, Ft, x2) -> np.ndarray:
     return out
 
 
+#: After a recorded command steps between two samples logged slower than the control
+#: period, the controller's response depends on the control instant of the step, which the
+#: log does not show: this long is not compared [s] (the derivative filter and the current
+#: loop settle well within it).
+STEP_MARGIN = 0.005
+
+
+def unobserved_steps(pr: Prepared) -> np.ndarray:
+    """Samples just after a command step whose instant the log cannot resolve (logged at
+    another rate than the control period; a profile from the description knows it)."""
+    out = np.zeros(pr.n, dtype=bool)
+    jumps = getattr(pr.inputs.profile, "jumps", None)
+    if pr.at_control_rate or jumps is None:
+        return out
+    for k in jumps:
+        t0 = pr.t[max(int(k) - 1, 0)]
+        out |= (pr.t >= t0) & (pr.t <= t0 + STEP_MARGIN)
+    return out
+
+
 def controller_relation(pr: Prepared, ctrl, pred: Optional[np.ndarray] = None
                         ) -> Optional[Relation]:
     """The controller relation: recorded current command less the controller model's
@@ -70,4 +90,5 @@ def controller_relation(pr: Prepared, ctrl, pred: Optional[np.ndarray] = None
     r = pr.Ic - pred
     valid = np.ones(pr.n, dtype=bool)
     valid[:pr.skip] = False
+    valid &= ~unobserved_steps(pr)
     return Relation("controller", "current_command", pr.t, r, valid, "A")
