@@ -15,11 +15,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_estimator.diagnosis.noise import estimate_noise
-from tvc_estimator.diagnosis.prepared import SUBSYSTEMS, Prepared, Relation
+from tvc_estimator.diagnosis.noise import diff2_sigma, diff4_sigma, estimate_noise
+from tvc_estimator.diagnosis.prepared import SUBSYSTEMS, Prepared, Relation, smooth_velocity
 from tvc_estimator.diagnosis.relations.controller import controller_prediction, controller_relation
-from tvc_estimator.diagnosis.relations.electrics import electrics
-from tvc_estimator.diagnosis.relations.mechanics import mechanics
+from tvc_estimator.diagnosis.relations.electrics import electrics, electrics_prediction
+from tvc_estimator.diagnosis.relations.mechanics import derived_velocity_noise_variance, mechanics
 from tvc_estimator.diagnosis.relations.pendulum import pendulum, pendulum_noise_variance
 from tvc_estimator.diagnosis.relations.transmission import transmission
 from tvc_estimator.diagnosis.resimulate import block_masks, rig_plant
@@ -55,38 +55,71 @@ class Context:
             pr.control_period = float(ctrl.period)
         self.available = self._available()
         self.resolver_step = resolver_step(self.preps)
+        # the resolver's noise: its quantisation, or what the data show beyond it (a
+        # resolver's own noise of a fraction of a count; fourth differences, blind to motion)
+        self.position_noise = max(self.resolver_step / math.sqrt(12.0),
+                                  float(np.median([diff4_sigma(pr.x1) for pr in self.preps])))
+        #: per recording, which velocity the relations read, in one line
+        self.velocity_notes = choose_velocity(self.preps, self.position_noise)
         self.noise, self.pot_fusion = estimate_noise(self.preps, self.plant, self.period)
         self.sigma = {k: math.sqrt(max(v, 1e-30)) for k, v in self.noise.variance.items()}
         #: the controller relation is exact (the same law on the same samples) only on
         #: recordings logged at the control period
         self.controller_exact = all(pr.at_control_rate for pr in self.preps)
-        self.sigma["controller"] = (CONTROLLER_EXACT_NOISE if self.controller_exact
-                                    else self._controller_noise(ctrl))
-        for pr in self.preps:
-            pr.mech_noise = self.sigma.get("actuator_mechanics", 0.0)
+        self.sigma["controller"] = CONTROLLER_EXACT_NOISE
+        #: (recording, relation) -> noise rms where it depends on the recording
+        self.sigma_recording: Dict[Tuple[int, str], float] = {}
+        self.inter_sample_noise(ctrl)
+        if not self.controller_exact:
+            rec = [v for (i, s), v in self.sigma_recording.items() if s == "controller"]
+            if rec:
+                self.sigma["controller"] = float(np.sqrt(np.mean(np.square(rec))))
+        for i, pr in enumerate(self.preps):
+            if not pr.velocity_measured:
+                # a velocity derived from the position carries the resolver's noise into the
+                # force balance through m1 v' and b1 v
+                p = rig_plant(self.plant, pr.inputs.rig)
+                self.sigma_recording[(i, "actuator_mechanics")] = math.sqrt(
+                    self.sigma["actuator_mechanics"] ** 2
+                    + derived_velocity_noise_variance(pr, p, self.position_noise))
+            pr.mech_noise = self.sigma_at(i, "actuator_mechanics")
             # the contact force is computed from the model current (noise-free); a small
             # hysteresis keeps it from chattering on the screw acceleration's quantisation
             pr.gap_hysteresis = 5.0
 
-    def _controller_noise(self, ctrl) -> float:
-        """The controller relation's noise rms [A] on recordings logged at another rate than
-        the control period. The re-run sees the sensors interpolated between logged
-        samples, where the real controller saw samples with their own noise: re-running it
-        with white noise of each sensor's rms (resolver resolution, current and load-cell
-        noise from the data) added at those instants only, and comparing with the plain
-        re-run, gives what a correct controller model leaves in the relation."""
-        q = self.resolver_step / math.sqrt(12.0)
-        between = (q, self.noise.current, self.noise.load, self.noise.pendulum_position)
-        num, cnt = 0.0, 0
+    def inter_sample_noise(self, ctrl) -> None:
+        """Per recording, what a correct model leaves in the relations whose inputs change
+        between samples logged slower than the control period (``sigma_recording``):
+
+        * controller: the re-run sees the sensors interpolated between logged samples,
+          where the real controller saw samples with their own noise: re-running it with
+          white noise of each sensor's rms (resolver resolution, current and load-cell
+          noise from the data) added at those instants only, against the plain re-run;
+        * motor electrics: the drive applied commands between the logged ones, with the
+          noise the logged voltage shows sample to sample: the current predicted with such
+          noise added between samples, against the plain prediction, on top of the
+          current sensor's own noise.
+
+        Nothing is set on recordings at the control period (both relations are then exact
+        up to the sensor noise)."""
+        between = (self.position_noise, self.noise.current, self.noise.load,
+                   self.noise.pendulum_position)
         for i, pr in enumerate(self.preps):
-            if pr.Ic is None:
+            if pr.at_control_rate:
                 continue
-            base = self.controller_prediction(i, ctrl)
-            noisy = controller_prediction(pr, ctrl, between, seed=i)
-            d = (noisy - base)[pr.skip:]
-            num += float(d @ d)
-            cnt += d.size
-        return max(math.sqrt(num / cnt) if cnt else 0.0, CONTROLLER_EXACT_NOISE)
+            if pr.Ic is not None:
+                base = self.controller_prediction(i, ctrl)
+                noisy = controller_prediction(pr, ctrl, between, seed=i)
+                d = (noisy - base)[pr.skip:]
+                self.sigma_recording[(i, "controller")] = max(
+                    math.sqrt(float(d @ d) / max(d.size, 1)), CONTROLLER_EXACT_NOISE)
+            if pr.V is not None:
+                p = rig_plant(self.plant, pr.inputs.rig)
+                sv = diff2_sigma(pr.V)
+                d = (electrics_prediction(pr, p, 0.0, sv, seed=i)
+                     - electrics_prediction(pr, p, 0.0))[pr.skip:]
+                self.sigma_recording[(i, "motor_electrics")] = math.sqrt(
+                    self.sigma["motor_electrics"] ** 2 + float(d @ d) / max(d.size, 1))
 
     # ---------------------------------------------------------------- split
     def masks(self, i: int, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -177,13 +210,19 @@ class Context:
             out[s] = rows
         return out
 
+    def sigma_at(self, i: int, subsystem: str) -> float:
+        """The noise rms of ``subsystem``'s relation on recording ``i``: the recording's own
+        where a relation's noise depends on what it ran (``sigma_recording``), else the
+        relation's over all recordings."""
+        return self.sigma_recording.get((i, subsystem), self.sigma.get(subsystem, 1.0))
+
     def vector(self, plant, ctrl, subsystems: Sequence[str], part: str = "in"
                ) -> np.ndarray:
         """Noise-normalised residuals of ``subsystems`` over the held-in or held-out part."""
         chunks = []
         for s, rows in self.relations(plant, ctrl, subsystems).items():
-            sig = self.sigma.get(s, 1.0)
             for i, rel in rows:
+                sig = self.sigma_at(i, s)
                 m_in, m_out = self.masks(i, rel.t)
                 sel = rel.valid & (m_in if part == "in" else m_out if part == "out"
                                    else np.ones_like(m_in))
@@ -276,12 +315,45 @@ class Context:
         """Like :meth:`vector`, per (subsystem, recording)."""
         out = []
         for s, rows in self.relations(plant, ctrl, subsystems).items():
-            sig = self.sigma.get(s, 1.0)
             for i, rel in rows:
+                sig = self.sigma_at(i, s)
                 m_in, m_out = self.masks(i, rel.t)
                 sel = rel.valid & (m_in if part == "in" else m_out)
                 out.append((s, i, rel.r[sel] / sig))
         return out
+
+
+#: A recorded velocity departing from the position's derivative by more than this many
+#: times the derivative's own noise is not the actuator's velocity as the force balance
+#: needs it (a filtered or lagging sensor): the relations read the derivative instead.
+VELOCITY_DEPARTURE = 3.0
+
+
+def choose_velocity(preps: Sequence[Prepared], position_noise: float) -> List[str]:
+    """Per recording, the velocity the relations read: the recorded one, unless it departs
+    from the derivative of the recorded position by more than ``VELOCITY_DEPARTURE`` times
+    that derivative's own noise (then ``Prepared.v1`` is replaced by the derivative);
+    one line each saying which and why."""
+    notes = []
+    for pr in preps:
+        if not pr.velocity_measured:
+            notes.append(f"{pr.name}: velocity from the actuator position (none recorded)")
+            continue
+        derived = smooth_velocity(pr.x1, pr.T)
+        w = np.random.default_rng(2).standard_normal(4001) * max(position_noise, 1e-30)
+        own = float(np.std(smooth_velocity(w, pr.T)[50:-50]))
+        e = (pr.v1 - derived)[pr.skip:len(pr.v1) - pr.skip]
+        dep = float(np.sqrt(np.mean(e * e))) if e.size else 0.0
+        if dep > VELOCITY_DEPARTURE * max(own, 1e-12):
+            pr.v1 = derived
+            pr.velocity_measured = False
+            notes.append(f"{pr.name}: velocity from the actuator position; the recorded "
+                         f"velocity departs from its derivative by {dep:.3g} m/s rms "
+                         f"({dep / max(own, 1e-12):.0f}x the derivative's noise: a filtered "
+                         "or lagging sensor)")
+        else:
+            notes.append(f"{pr.name}: recorded velocity")
+    return notes
 
 
 def resolver_step(preps: Sequence[Prepared]) -> float:

@@ -49,8 +49,8 @@ def standard_diagnostics(ctx: Context, plant, ctrl, plant_after, ctrl_after,
     }
     after = []
     for s, rows in ctx.relations(plant_after, ctrl_after, ctx.available).items():
-        var = ctx.sigma[s] ** 2
         for i, rel in rows:
+            var = ctx.sigma_at(i, s) ** 2
             r = rel.r[rel.valid]
             after.append({"bag": ctx.preps[i].name, "subsystem": s,
                           "rms": float(np.sqrt(np.mean(r * r))) if r.size else None,

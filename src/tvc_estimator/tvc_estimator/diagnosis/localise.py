@@ -227,10 +227,10 @@ def localise(ctx: Context, plant, ctrl) -> Tuple[List[Located], List[Dict[str, A
     located: List[Located] = []
     summaries: List[Dict[str, Any]] = []
     for s, rows in ctx.relations(plant, ctrl, ctx.available).items():
-        var = ctx.sigma[s] ** 2
         tau = _noise_tau(s, ctx.period)
         for i, rel in rows:
             pr = ctx.preps[i]
+            var = ctx.sigma_at(i, s) ** 2
             # multi-scale: 0.1 s windows; if none stands out alone, 0.5 s; then the whole
             # recording (an effect spread thinly everywhere, e.g. an offset)
             summ = None

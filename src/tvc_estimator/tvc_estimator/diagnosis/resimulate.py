@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 
 from tvc_common.errors import UnusableInput
 from tvc_common.trace import HammerBlow, Trace
@@ -55,6 +56,45 @@ def command_jumps(v: np.ndarray) -> np.ndarray:
     return np.flatnonzero((d > JUMP_RATIO * nb) & (d > floor)) + 1
 
 
+def command_kinks(v: np.ndarray) -> np.ndarray:
+    """Indices ``k`` where a recorded command turns a corner (a triangle's reversal): its
+    second difference ``JUMP_RATIO`` times its neighbours' (a sampled smooth command's
+    curvature changes little from one sample to the next)."""
+    v = np.asarray(v, dtype=float)
+    if v.size < 5:
+        return np.zeros(0, dtype=int)
+    d2 = np.abs(np.diff(v, 2))
+    nb = np.maximum(np.r_[0.0, d2[:-1]], np.r_[d2[1:], 0.0])
+    floor = 1e-9 * max(float(np.max(np.abs(np.diff(v)))), 1e-30)
+    return np.flatnonzero((d2 > JUMP_RATIO * nb) & (d2 > floor)) + 1
+
+
+def _piecewise_cubic(v: np.ndarray, jumps: np.ndarray) -> np.ndarray:
+    """Per interval k -> k+1 of unit length, the cubic ``((c0 a + c1) a + c2) a + c3``: a
+    (not-a-knot) spline through each run of samples between steps and corners
+    (:func:`command_kinks`: a spline through a triangle's corner would ring), a hold across
+    each step, linear on runs too short for a spline."""
+    n = len(v)
+    coef = np.zeros((4, max(n - 1, 0)))
+    if n < 2:
+        return coef
+    coef[3] = v[:-1]
+    pieces = []                        # (first, last) sample of each smooth run
+    start = 0
+    for j in sorted({int(k) for k in jumps} | {n}):
+        kinks = [int(k) for k in command_kinks(v[start:j])]
+        bounds = [start] + [start + k for k in kinks] + [j - 1]
+        pieces += [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        start = j
+    for a, b in pieces:
+        seg = v[a:b + 1]
+        if len(seg) >= 4:
+            coef[:, a:b] = CubicSpline(np.arange(len(seg), dtype=float), seg).c
+        else:
+            coef[2, a:b] = np.diff(seg)
+    return coef      # intervals across a step keep c0..c2 = 0: held
+
+
 class SampledSetpoints:
     """A profile made of recorded setpoints (``position_command`` or ``current_command``
     samples), for recordings that carry no profile description. Duck-types
@@ -73,7 +113,7 @@ class SampledSetpoints:
         #: sample indices k where the command jumps between samples k-1 and k (a step):
         #: held, not interpolated, there
         self.jumps = command_jumps(self._v)
-        self._jump_set = frozenset(int(k) for k in self.jumps)
+        self._coef = _piecewise_cubic(self._v, self.jumps)
 
     @property
     def duration(self) -> float:
@@ -81,9 +121,11 @@ class SampledSetpoints:
         return self._t0 + self._T * (len(self._v) - 1)
 
     def value(self, t: float) -> float:
-        """The recorded setpoint at time ``t`` [s], interpolated linearly between recorded
-        samples (a loop faster than the logger saw the command between them; at a sample
-        time it is that sample), held beyond the ends (m or A, by mode)."""
+        """The recorded setpoint at time ``t`` [s]: between recorded samples a cubic spline
+        through them (a loop faster than the logger saw the command between them; a linear
+        one would give the derivative on the error a staircase), held across a step
+        (:func:`command_jumps`); at a sample time it is that sample; held beyond the ends
+        (m or A, by mode)."""
         u = (t - self._t0) / self._T
         k = int(math.floor(u + 1e-9))
         if k < 0:
@@ -91,9 +133,10 @@ class SampledSetpoints:
         if k >= len(self._v) - 1:
             return float(self._v[-1])
         a = u - k
-        if a < 1e-9 or (k + 1) in self._jump_set:
+        if a < 1e-9:
             return float(self._v[k])
-        return float((1.0 - a) * self._v[k] + a * self._v[k + 1])
+        c = self._coef[:, k]
+        return float(((c[0] * a + c[1]) * a + c[2]) * a + c[3])
 
     def setpoint(self, t: float):
         """The controller's setpoint at time ``t`` [s]: the recorded value as a position or

@@ -261,8 +261,8 @@ def leftover_structure(ctx: Context, plant, ctrl, subsystems: Optional[Sequence[
                                 "excess": big, "detail": f"current command differs by up to "
                                                          f"{big:.3g} A"})
             continue
-        sig2 = ctx.sigma[s] ** 2
         for i, rel in rows:
+            sig2 = ctx.sigma_at(i, s) ** 2
             _, m_out = ctx.masks(i, rel.t)
             sel = rel.valid & m_out
             n = int(sel.sum())

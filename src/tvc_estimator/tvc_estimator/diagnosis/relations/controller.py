@@ -13,6 +13,7 @@ import numpy as np
 
 from tvc_controller.controller import Controller, ControllerInputs
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
+from tvc_estimator.diagnosis.relations.electrics import between_noise_gain
 
 
 def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
@@ -40,11 +41,7 @@ def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]]
     k = np.clip(np.floor(pr.t / T + 1e-6).astype(int), 0, len(tc) - 1)
     if between is not None:
         rng = np.random.default_rng(seed)
-        # between samples the controller saw its own noise sample, the interpolation a
-        # weighted mean of two others: their difference has (1 + (1-w)^2 + w^2) sigma^2
-        w = np.interp(tc, pr.t, np.arange(pr.n, dtype=float)) % 1.0
-        gain = np.sqrt(1.0 + (1.0 - w) ** 2 + w ** 2)
-        gain[k] = 0.0
+        gain = between_noise_gain(pr.t, tc, k)
         on = [a + gain * s * rng.standard_normal(len(tc)) for a, s in zip(on, between)]
     out = _rerun(ctrl, pr.inputs.profile, tc, *on)
     return out[k]

@@ -23,7 +23,8 @@ from tvc_estimator.diagnosis.relations.gear_play import gear_motor_model
 from tvc_estimator.diagnosis.signal_tools import shift_back
 
 
-def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0) -> np.ndarray:
+def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0,
+                         between: float = 0.0, seed: int = 0) -> np.ndarray:
     """Motor current predicted from the recorded voltage command: clip at the amplifier's
     limit, delay by the actuation delay, first-order electrics with back emf of v1.
 
@@ -32,9 +33,13 @@ def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0) -> np.nda
     are not in the recording: they are reconstructed on the control grid by a cubic
     spline through the logged ones (a command is a smooth signal sampled, far below the
     logging's Nyquist frequency for everything the current loop passes), the current is
-    simulated at the control period and read where the samples are."""
+    simulated at the control period and read where the samples are. ``between`` [V rms]
+    adds seeded white noise to the reconstructed commands between logged samples only:
+    what the drive applied there and the log did not show (the relation's expected noise,
+    :meth:`~tvc_estimator.diagnosis.context.Context.inter_sample_noise`)."""
     if not pr.at_control_rate and pr.control_period:
-        return _at_control_rate(pr, p, current_offset, float(pr.control_period))
+        return _at_control_rate(pr, p, current_offset, float(pr.control_period), between,
+                                seed)
     V = np.clip(pr.V, -p.voltage_limit, p.voltage_limit)
     V = shift_back(V, int(round(p.actuation_delay / pr.T)))
     a = math.exp(-p.R * pr.T / p.L)
@@ -46,10 +51,15 @@ def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0) -> np.nda
     return np.r_[i0, y]
 
 
-def _at_control_rate(pr: Prepared, p, current_offset: float, Tc: float) -> np.ndarray:
+def _at_control_rate(pr: Prepared, p, current_offset: float, Tc: float, between: float,
+                     seed: int) -> np.ndarray:
     t = pr.t - pr.t[0]
     tc = np.arange(int(np.floor(t[-1] / Tc + 1e-6)) + 1) * Tc
+    k = np.clip(np.floor(t / Tc + 1e-6).astype(int), 0, len(tc) - 1)
     V = CubicSpline(t, pr.V)(tc)
+    if between > 0:
+        V = V + between * between_noise_gain(t, tc, k) * \
+            np.random.default_rng(seed).standard_normal(len(tc))
     V = np.clip(V, -p.voltage_limit, p.voltage_limit)
     V = shift_back(V, int(round(p.actuation_delay / Tc)))
     v1 = CubicSpline(t, pr.v1)(tc)
@@ -57,8 +67,18 @@ def _at_control_rate(pr: Prepared, p, current_offset: float, Tc: float) -> np.nd
     u = (1.0 - a) / p.R * (V[:-1] - p.k_b / p.N * 0.5 * (v1[:-1] + v1[1:]))
     i0 = pr.current[0] - current_offset
     y, _ = lfilter([1.0], [1.0, -a], u, zi=[a * i0])
-    k = np.clip(np.floor(t / Tc + 1e-6).astype(int), 0, len(tc) - 1)
     return np.r_[i0, y][k]
+
+
+def between_noise_gain(t: np.ndarray, tc: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """At the control instants ``tc`` between logged samples ``t`` (``k``: the control
+    instant of each sample), the rms of a white noise sample less its interpolation from
+    the two logged ones around it, per unit noise: ``sqrt(1 + (1-w)^2 + w^2)``; 0 at the
+    logged instants (the log holds them)."""
+    w = np.interp(tc, t, np.arange(len(t), dtype=float)) % 1.0
+    gain = np.sqrt(1.0 + (1.0 - w) ** 2 + w ** 2)
+    gain[k] = 0.0
+    return gain
 
 
 def electrics(pr: Prepared, p, current_offset: float = 0.0) -> Optional[Relation]:

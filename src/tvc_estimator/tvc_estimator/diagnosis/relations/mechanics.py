@@ -18,7 +18,7 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from tvc_estimator.diagnosis.prepared import Prepared, Relation
+from tvc_estimator.diagnosis.prepared import Prepared, Relation, smooth_velocity
 from tvc_estimator.diagnosis.relations.gear_play import gear_motor_model
 from tvc_estimator.diagnosis.relations.transmission import true_load_force
 from tvc_estimator.diagnosis.signal_tools import long_runs, lowpass
@@ -133,6 +133,25 @@ def lowpass_noise_factor(T: float, w0: float = 0.5) -> float:
         m = (1.0 - w0) * w[:-1] + w0 * w[1:]
         _LP_FACTOR[key] = float(np.var(lowpass(m, T, MECHANICS_BAND)[1000:-1000]))
     return _LP_FACTOR[key]
+
+
+_VEL_FACTOR: Dict[Tuple, float] = {}
+
+
+def derived_velocity_noise_variance(pr: Prepared, p, sigma_x: float) -> float:
+    """Expected variance [N^2] the relation gets from a velocity derived from a position
+    with white noise ``sigma_x`` [m] (Savitzky-Golay, :func:`smooth_velocity`): through
+    the inertia ``m1 v'`` and the viscous ``b1 v`` terms and the low-pass (seeded Monte
+    Carlo, cached)."""
+    if not sigma_x > 0:
+        return 0.0
+    key = (round(pr.T, 12), float(p.m1), float(p.b1))
+    if key not in _VEL_FACTOR:
+        w = np.random.default_rng(1).standard_normal(40001)
+        v = smooth_velocity(w, pr.T)
+        r = -p.b1 * 0.5 * (v[:-1] + v[1:]) - p.m1 * np.diff(v) / pr.T
+        _VEL_FACTOR[key] = float(np.var(lowpass(r, pr.T, MECHANICS_BAND)[1000:-1000]))
+    return _VEL_FACTOR[key] * sigma_x ** 2
 
 
 def stand_in_noise(pr: Prepared, n: int) -> np.ndarray:
