@@ -17,6 +17,7 @@ import numpy as np
 from tvc_common.output import write_json
 from tvc_estimator.recording.bag import write_bag
 
+from .asbuilt import MODEL_FILE, write_model_file
 from .campaign import EFFECTS, SUITE_NAMES, campaign_plan, make_campaign, rig_sheet
 from .controller import ControllerBuild, Gains
 from .integrate import MIN_SUBSTEPS
@@ -33,7 +34,8 @@ examples:
 
 Writes OUT/<recording>/ (one rosbag2 bag per recording, the topic contract of docs/topics.md),
 OUT/rig.json (the rig's build sheet: controller implementation, sensor datasheets, nominal
-values) and LABELS/labels.json (the truth: drawn parameters, hidden effect and magnitude,
+values), OUT/rig.yaml (the as-built model file transcribed from it, for tvc-diagnose --params)
+and LABELS/labels.json (the truth: drawn parameters, hidden effect and magnitude,
 sensor offsets). LABELS defaults to OUT_labels beside OUT; tools under test never read it.
 Effects: """ + ", ".join(EFFECTS) + ". Experiments (this rig's names -> the suite's): " + \
     ", ".join(f"{k} -> {v}" for k, v in SUITE_NAMES.items()) + "."
@@ -146,7 +148,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if os.path.exists(path):
             shutil.rmtree(path)
         write_bag(path, samples, desc)
-    write_json(os.path.join(out, "rig.json"), rig_sheet(build, spec, Gains()))
+    sheet = rig_sheet(build, spec, Gains())
+    write_json(os.path.join(out, "rig.json"), sheet)
+    write_model_file(os.path.join(out, MODEL_FILE), sheet)
     os.makedirs(labels_dir, exist_ok=True)
     labels_path = os.path.join(labels_dir, "labels.json")
     labels = dict(result.labels, out=out)

@@ -327,12 +327,19 @@ def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[f
 
 def rig_sheet(build: ControllerBuild, spec: SensorSpec, gains: Gains) -> Dict[str, Any]:
     """What the rig's owner hands over with the data (public): build, datasheets, nominal
-    design values. Not the campaign's drawn parameters or hidden effect."""
+    design values, the limits not built (``None``). Not the campaign's drawn parameters or
+    hidden effect. :mod:`.asbuilt` transcribes it into the suite's model file."""
     nominal = RigParameters()
+    # the filtered derivative is backward Euler whatever the integrator (controller.py)
+    built = dict(build.to_dict(), derivative_discretisation="backward_euler")
     return {"rig": "bench.reference_rig (independent simulator of the paper's rig)",
-            "controller": {"build": build.to_dict(), "gains": asdict(gains)},
+            "controller": {"build": built, "gains": asdict(gains)},
             "sensors": spec.to_dict(),
             "nominal": {k: v for k, v in nominal.to_dict().items()
-                        if k in ("m1", "m2", "b1", "b2", "b2_pivot", "k", "d1", "d2", "m_p",
-                                 "d_cg", "R", "L", "k_t", "k_b", "N")},
+                        if k in ("m1", "m2", "b1", "b2", "b2_pivot", "k", "spring_damping",
+                                 "d1", "d2", "m_p", "d_cg", "brace_stiffness", "brace_damping",
+                                 "R", "L", "k_t", "k_b", "N")},
+            "limits": {"motor_voltage_V": None, "controller_voltage_V": None,
+                       "command_rate_m_per_s": None, "command_stroke_m": None,
+                       "hard_stop_m": None},
             "topics": "docs/topics.md (the suite's topic contract)"}

@@ -12,10 +12,13 @@ import pytest
 from scipy.interpolate import CubicSpline
 from scipy.optimize import curve_fit
 
+from tvc_common.params_file import load_params_file
+from tvc_estimator.model.paper_params import load_models
 from tvc_estimator.recording.bag import read_bag, write_bag
 from tvc_estimator.recording.reader import load_recording
 
 from .__main__ import main as rig_main
+from .asbuilt import CHANNEL_FIELDS, MODEL_FILE, NOMINAL_FIELDS, SUITE_NO_LIMIT
 from .campaign import RecordingPlan, make_campaign, run_recording
 from .commands import Blow, LogChirp, Step
 from .controller import ControllerBuild, Gains
@@ -319,9 +322,14 @@ def test_campaign_labels_hold_the_truth_descriptions_do_not():
 
 
 def test_package_does_not_import_the_suites_model():
-    """Independence: no tvc_plant_sim, tvc_controller, or estimator model/diagnosis code."""
-    allowed = ("tvc_common", "tvc_estimator.recording.bag", "tvc_estimator.recording.reader")
+    """Independence: no tvc_plant_sim, tvc_controller, or estimator model/diagnosis code.
+
+    The test file alone also imports the suite's model-file loader: to read the rig's model
+    file the way tvc-diagnose does (the simulator never calls it)."""
     for fname in os.listdir(HERE):
+        allowed = ("tvc_common", "tvc_estimator.recording.bag", "tvc_estimator.recording.reader")
+        if fname == "test_reference_rig.py":
+            allowed += ("tvc_estimator.model.paper_params",)
         if not fname.endswith(".py"):
             continue
         tree = ast.parse(open(os.path.join(HERE, fname), encoding="utf-8").read())
@@ -343,7 +351,7 @@ def test_command_line_writes_bags_and_keeps_the_labels_apart(tmp_path, capsys):
     out = tmp_path / "camp"
     assert rig_main(["--out", str(out), "--seed", "3", "--effect", "force_offset",
                      "--magnitude", "50", "--only", "step", "--quiet"]) == 0
-    assert sorted(os.listdir(out)) == ["rig.json", "step"]
+    assert sorted(os.listdir(out)) == ["rig.json", MODEL_FILE, "step"]
     labels = json.loads((tmp_path / "camp_labels" / "labels.json").read_text())
     assert labels["effects"][0]["name"] == "force_offset"
     assert abs(labels["effects"][0]["parameters"]["offset_N"]) == 50.0
@@ -353,3 +361,59 @@ def test_command_line_writes_bags_and_keeps_the_labels_apart(tmp_path, capsys):
     assert rig_main(["--out", str(tmp_path / "x"), "--seed", "1", "--null",
                      "--labels", str(tmp_path / "x" / "lab")]) == 2
     assert "must not be inside" in capsys.readouterr().err
+
+
+def test_model_file_is_the_build_sheet_and_nothing_of_the_labels(tmp_path):
+    """rig.yaml loads through the suite's loader (tvc-diagnose's), matches rig.json field by
+    field, and is the same for another seed and another hidden effect (nothing drawn in it)."""
+    outs = []
+    for seed, extra in ((5, ["--effect", "unmodeled_mode", "--magnitude", "0.1"]),
+                        (6, ["--effect", "coulomb_friction", "--magnitude", "300"]),
+                        (7, ["--null"])):
+        out = tmp_path / f"camp{seed}"
+        assert rig_main(["--out", str(out), "--seed", str(seed), "--only", "step", "--quiet",
+                         *extra]) == 0
+        outs.append(out)
+    texts = [(o / MODEL_FILE).read_text() for o in outs]
+    assert texts[0] == texts[1] == texts[2]
+    sheet = json.loads((outs[0] / "rig.json").read_text())
+    plant, ctrl, _ = load_models(str(outs[0] / MODEL_FILE), require_plant=True)
+    nominal = sheet["nominal"]
+    for name, field in NOMINAL_FIELDS.items():
+        assert getattr(plant, field) == nominal[name], (name, field)
+    # eq. 12 from the same geometry on both sides: the suite's k2 is the rig's own
+    assert plant.gravity_spring and plant.k2 == pytest.approx(RigParameters().k2, rel=1e-12)
+    assert math.isinf(plant.voltage_limit) and math.isinf(plant.hard_stop)
+    sens = sheet["sensors"]
+    spec = SensorSpec()
+    assert plant.resolver_bits == sens["resolver_bits"] and plant.screw_lead == sens["screw_lead"]
+    assert plant.screw_lead / 2 ** plant.resolver_bits == spec.resolver_lsb
+    assert plant.resolver_noise == pytest.approx(sens["resolver_noise_lsb"] * spec.resolver_lsb)
+    for channel, (noise, resolution) in CHANNEL_FIELDS.items():
+        assert getattr(plant, noise) == sens[channel]["noise"]
+        assert getattr(plant, resolution) == sens[channel]["lsb"]
+    assert not plant.current_offset_in_loop and plant.current_offset == 0.0
+    build, gains = sheet["controller"]["build"], sheet["controller"]["gains"]
+    for name, value in gains.items():
+        assert getattr(ctrl, name) == value, name
+    assert ctrl.period == pytest.approx(1.0 / build["loop_rate"], rel=1e-15)
+    for name in ("current_loop", "current_loop_rate", "integrator", "derivative_on",
+                 "derivative_discretisation", "dff_discretisation", "current_limit",
+                 "integrator_rail"):
+        assert getattr(ctrl, name) == build[name], name
+    assert ctrl.derivative_filter_hz == build["derivative_filter"]
+    assert ctrl.current_loop_in_drive          # analog: the drive runs it, as on the rig
+    assert all(v is None for v in sheet["limits"].values())
+    for name, value in SUITE_NO_LIMIT.items():
+        assert getattr(ctrl, name) == value
+    # the labels' drawn values differ from nominal and are none of the file's values
+    values = {v for section in load_params_file(str(outs[0] / MODEL_FILE)).values()
+              for v in section.values() if isinstance(v, float)}
+    for out in outs:
+        lab = json.loads((tmp_path / f"{out.name}_labels" / "labels.json").read_text())
+        for name in ("b1", "b2", "b2_pivot", "k"):
+            drawn = lab["parameters"][name]
+            assert drawn != lab["nominal"][name] and drawn not in values
+        assert lab["sensors"]["truth"]["current_log_offset"] not in values
+        for eff in lab["effects"]:
+            assert not set(eff["parameters"].values()) & values
