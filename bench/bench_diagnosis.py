@@ -93,7 +93,6 @@ def plan(seed: int, per_effect: int, nulls: int, pairs: int, quick: bool):
 def run_case(item):
     """Generate one case, diagnose it blind, return the contract and the labels apart."""
     from tvc_estimator.diagnosis import generator as G
-    from tvc_estimator.diagnosis.report import diagnose
 
     suite = G.CI_SUITE if item.get("short") else G.SUITE
     mags = [G.draw_magnitude(G.EFFECTS[n], None, q) for n, q in zip(item["effects"],
@@ -105,9 +104,20 @@ def run_case(item):
                                  sensors=sensors)
     t_gen = time.perf_counter() - t0
     plant, ctrl = G.model_parameters()
+    out = diagnose_blind(traces, plant, ctrl)
+    return {"case": item["case"], "seed": item["seed"], "labels": labels, "t_generate": t_gen,
+            **out}
+
+
+def diagnose_blind(traces, plant, ctrl, **kwargs):
+    """Run ``diagnose`` on the recordings alone: the contract (None when it crashed), the
+    fit gate's per-effect figures, the effects below the gate, the selection's trials, the
+    error (a crash is reported as a miss, not a stop) and the wall time ``t_diagnose``."""
+    from tvc_estimator.diagnosis.report import diagnose
+
     t0 = time.perf_counter()
     try:
-        diag = diagnose(traces, plant, ctrl)
+        diag = diagnose(traces, plant, ctrl, **kwargs)
         contract = diag.contract(with_diagnostics=False)
         gate = diag.diagnostics.get("fit_gate", {}).get("effects", {})
         below = [e["name"] for e in diag.diagnostics.get("below_fit_gate", [])]
@@ -119,9 +129,7 @@ def run_case(item):
         contract, trials, err = None, [], f"{type(exc).__name__}: {exc}\n" \
                                            f"{traceback.format_exc(limit=4)}"
         gate, below = {}, []
-    t_diag = time.perf_counter() - t0
-    return {"case": item["case"], "seed": item["seed"], "contract": contract,
-            "labels": labels, "error": err, "t_generate": t_gen, "t_diagnose": t_diag,
+    return {"contract": contract, "error": err, "t_diagnose": time.perf_counter() - t0,
             "trials": trials, "gate": gate, "below_gate": below}
 
 
@@ -133,10 +141,19 @@ def _rel_err(found, truth):
     return abs(found - truth) / abs(truth)
 
 
-def score(rows):
-    from tvc_estimator.diagnosis.generator import EFFECTS
+def score(rows, names=None):
+    """Score diagnosed cases against their labels (see the module docstring).
 
-    names = sorted(EFFECTS)
+    ``rows``: per case ``case``, ``labels`` (``effects``: name, magnitude, parameters),
+    ``contract`` (None: crashed), optionally ``gate`` and ``below_gate``. ``names``: the
+    effects a case can hide (default: the generator's library; the reference rig passes
+    its own).
+    """
+    if names is None:
+        from tvc_estimator.diagnosis.generator import EFFECTS
+
+        names = EFFECTS
+    names = sorted(names)
     confusion = {n: {} for n in names + ["none"]}
     tp = fp = fn = 0
     null_false, null_cases, unexplained = 0, 0, 0
@@ -293,8 +310,11 @@ def score(rows):
     }
 
 
-def print_table(res, rows, wall):
-    from tvc_estimator.diagnosis.generator import EFFECTS
+def print_table(res, rows, wall, effects=None):
+    """Print the scores; ``effects``: name -> spec with ``magnitude_name`` (default: the
+    generator's library)."""
+    if effects is None:
+        from tvc_estimator.diagnosis.generator import EFFECTS as effects
 
     o, a = res["overall"], res["at_3x_floor"]
     f = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
@@ -320,7 +340,7 @@ def print_table(res, rows, wall):
     print(f"  {'effect':22s} {'unit':8s} {'floor':>10s}  detected/tested   magnitudes "
           f"(x = missed, g = significant but below the fit gate)")
     for n, fl in res["floors"].items():
-        spec = EFFECTS[n]
+        spec = effects[n]
         pts = res["detection"][n]
         below = {r["case"]: set(r["below_gate"]) for r in res["nrmse"]}
         mags = " ".join(
