@@ -44,6 +44,7 @@ A cheaper one on three recordings::
         --effects coulomb_friction,force_offset --recordings braced,ring_down,step \\
         --json out/bench_ref.json
 
+``--rescore OUT.json`` scores the stored cases again (no diagnosis).
 ``--quick``: 1 null and 2 effect cases on braced, ring_down and step (unless --recordings).
 ``--recordings shows``: each effect case on the experiments it shows in (:data:`SHOWS_IN`),
 nulls on all of those of the plan's effects.
@@ -54,6 +55,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import multiprocessing as mp
 import os
 import resource
 import shutil
@@ -295,11 +297,15 @@ def markdown(res, rows, settings) -> str:
                      f"{_f(c['peak_mb'], '{:.0f}')} |")
     lines += ["", f"Cost target (issue 10): a whole campaign in < {TARGET_SECONDS:g} s and "
                   f"< {TARGET_MB:g} MB on 2 cores.", "",
-              "| effect | floor | detected / tested | magnitudes (x: missed) |",
-              "| --- | --- | --- | --- |"]
+              "| effect | floor | detected / tested | magnitudes (x: missed, g: significant "
+              "but below the fit gate) |", "| --- | --- | --- | --- |"]
+    below = {r["case"]: set(r["below_gate"]) for r in res["nrmse"]}
     for name, fl in res["floors"].items():
         pts = res["detection"][name]
-        mags = " ".join(f"{p['magnitude']:.3g}{'' if p['detected'] else 'x'}" for p in pts)
+        mags = " ".join(
+            f"{p['magnitude']:.3g}"
+            f"{'' if p['detected'] else ('g' if name in below.get(p['case'], ()) else 'x')}"
+            for p in pts)
         lines.append(f"| {name} ({EFFECTS[name].magnitude_name}) | {fl['bound']} "
                      f"{_f(fl['floor'], '{:.3g}')} | {sum(p['detected'] for p in pts)}/"
                      f"{len(pts)} | {mags} |")
@@ -342,6 +348,8 @@ def _parse(argv):
                     "--json, .md)")
     ap.add_argument("--keep", default=None, metavar="DIR",
                     help="keep each case's campaign and labels under DIR")
+    ap.add_argument("--rescore", default=None, metavar="JSON",
+                    help="score the cases stored in an earlier --json again (no diagnosis)")
     args = ap.parse_args(argv)
     args.effects = [e for e in (args.effects or ",".join(sorted(EFFECTS))).split(",") if e]
     bad = [e for e in args.effects if e not in EFFECTS]
@@ -353,6 +361,10 @@ def _parse(argv):
 
 def main(argv=None) -> int:
     args = _parse(argv)
+    if args.rescore:
+        with open(args.rescore, encoding="utf-8") as fh:
+            stored = json.load(fh)
+        return _report(stored["cases"], stored["wall_s"], stored["settings"], args)
     items = plan(args.seed, args.per_effect, args.nulls, args.effects, args.quick,
                  args.recordings)
     keep = os.path.abspath(args.keep) if args.keep else None
@@ -362,18 +374,19 @@ def main(argv=None) -> int:
         it["keep"] = keep
     t0 = time.perf_counter()
     rows = []
-    import multiprocessing as mp
-
     # a fresh process per case: the peak memory is that case's, as one tvc-diagnose run's
     with mp.get_context("spawn").Pool(max(1, args.jobs), maxtasksperchild=1) as pool:
         for k, row in enumerate(pool.imap_unordered(run_case, items)):
             rows.append(row)
             _progress(k, len(items), row)
     rows.sort(key=lambda r: r["case"])
-    wall = time.perf_counter() - t0
+    return _report(rows, time.perf_counter() - t0, dict(vars(args)), args)
+
+
+def _report(rows, wall, settings, args) -> int:
+    """Score, print, and write the JSON (``--json``) and the markdown tables."""
     res = reference_score(rows)
     print_table(res, rows, wall, effects=EFFECTS)
-    settings = {k: v for k, v in vars(args).items()}
     md = markdown(res, rows, settings)
     print("\n" + md)
     if args.json:
