@@ -57,8 +57,7 @@ class Context:
         self.resolver_step = resolver_step(self.preps)
         # the resolver's noise: its quantisation, or what the data show beyond it (a
         # resolver's own noise of a fraction of a count; fourth differences, blind to motion)
-        self.position_noise = max(self.resolver_step / math.sqrt(12.0),
-                                  float(np.median([diff4_sigma(pr.x1) for pr in self.preps])))
+        self.position_noise = position_noise(plant, self.preps, self.resolver_step)
         #: per recording, which velocity the relations read, in one line
         self.velocity_notes = choose_velocity(self.preps, self.position_noise)
         self.noise, self.pot_fusion = estimate_noise(self.preps, self.plant, self.period)
@@ -75,6 +74,13 @@ class Context:
             if rec:
                 self.sigma["controller"] = float(np.sqrt(np.mean(np.square(rec))))
         for i, pr in enumerate(self.preps):
+            if pr.x2 is not None:
+                # the pendulum's balance in this recording's configuration: no load cell
+                # term when detached, the brace's stiffness on the pot's noise when braced
+                p = rig_plant(self.plant, pr.inputs.rig)
+                self.sigma_recording[(i, "pendulum")] = math.sqrt(max(pendulum_noise_variance(
+                    p, pr.T, self.noise.load if pr.attached else 0.0,
+                    self.noise.pendulum_position, (0.0, 0.0, 0.0)), 1e-6))
             if not pr.velocity_measured:
                 # a velocity derived from the position carries the resolver's noise into the
                 # force balance through m1 v' and b1 v
@@ -321,6 +327,18 @@ class Context:
                 sel = rel.valid & (m_in if part == "in" else m_out)
                 out.append((s, i, rel.r[sel] / sig))
         return out
+
+
+def position_noise(plant, preps: Sequence[Prepared], step: float) -> float:
+    """The actuator position's noise rms [m]: from the model file's resolver datasheet
+    (quantisation ``screw_lead / 2^resolver_bits`` and ``resolver_noise``) where it gives
+    one, else from the data - the recorded resolution ``step`` or, beyond it, fourth
+    differences (blind to motion; they overstate a quantised signal's noise somewhat)."""
+    q = plant.screw_lead / (1 << int(plant.resolver_bits)) if plant.resolver_bits else 0.0
+    sheet = math.sqrt(q * q / 12.0 + float(getattr(plant, "resolver_noise", 0.0)) ** 2)
+    if sheet > 0:
+        return sheet
+    return max(step / math.sqrt(12.0), float(np.median([diff4_sigma(pr.x1) for pr in preps])))
 
 
 #: A recorded velocity departing from the position's derivative by more than this many

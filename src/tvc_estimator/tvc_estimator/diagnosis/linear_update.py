@@ -28,7 +28,8 @@ LINEAR_PARAMETERS = (
     (Param("b1", "N s/m", 0.0, 1e7), "actuator_mechanics"),
     (Param("spring_rate", "N/m", 1e5, 1e9), "transmission"),
     (Param("b2", "N s/m", 0.0, 1e7), "pendulum"),
-    (Param("b2_detached", "N s/m", 0.0, 1e7), "pendulum"),
+    # log-scaled and above 0: 0 means "= b2" in the plant, a jump the fit must not cross
+    (Param("b2_detached", "N s/m", 1e-2, 1e7, "log"), "pendulum"),
 )
 
 
@@ -85,6 +86,11 @@ def update_linear(ctx: Context, plant, ctrl) -> LinearUpdate:
             before = float(plant.b2)
         value = float(fr.x[j])
         ci = fr.ci[j]
+        # an estimate on a fit-space bound has no interval worth the name: the data do not
+        # inform the parameter (a damping buried in the pot's noise), it is not a shift
+        at_bound = min(abs(value - p.lo), abs(value - p.hi)) <= 1e-6 * max(abs(value), 1e-12)
+        if at_bound or (ci is not None and not ci[1] > ci[0]):
+            ci = None
         shifted = ci is not None and not (ci[0] <= before <= ci[1])
         if shifted:
             changes[p.field] = value
