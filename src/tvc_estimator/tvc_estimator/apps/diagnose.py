@@ -106,7 +106,8 @@ class PendulumDiagnosis:
 def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
                       block: float = 0.3, holdout: str = "blocks", max_effects: int = 3,
                       simulate_fit: bool = True, log: Log = None,
-                      preloaded: Optional[Dict[str, Trace]] = None) -> PendulumDiagnosis:
+                      preloaded: Optional[Dict[str, Trace]] = None,
+                      jobs: int = 1) -> PendulumDiagnosis:
     """Read the recordings (``preloaded``: path -> trace already read), load the model
     (``params``: a parameters YAML with a plant section; None: the paper's) and diagnose.
 
@@ -123,7 +124,7 @@ def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
         recs.append((_unique_name(base, base[:-4] if base.endswith(".npz") else base, names),
                      tr))
     diag = diagnose(recs, plant, ctrl, block=block, holdout=holdout, max_effects=max_effects,
-                    simulate_fit=simulate_fit, log=log)
+                    simulate_fit=simulate_fit, log=log, jobs=jobs)
     return PendulumDiagnosis(diag, recs, ctrl_values, params or "the paper's model")
 
 
@@ -330,6 +331,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="skip the closed-loop re-simulation (no NRMSE, no plots, and no "
                          "fit gate: every significant effect is kept)")
     ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                    help="worker processes for the closed-loop re-simulations (default: the "
+                         "machine's cores; the result does not depend on it)")
     ap.add_argument("--viscous-only", action="store_true",
                     help="rigid axis: start from M, Fv fitted by IDIM-LS to the recording "
                          "(viscous friction only) instead of --params")
@@ -357,7 +361,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         result = diagnose_pendulum(args.recordings, args.params, block=block,
                                    holdout=args.holdout, max_effects=args.max_effects,
-                                   simulate_fit=not args.no_sim, log=log, preloaded=preloaded)
+                                   simulate_fit=not args.no_sim, log=log, preloaded=preloaded,
+                                   jobs=max(1, args.jobs))
     except (UnusableInput, InvalidParameter) as exc:
         return fail(str(exc))
     try:

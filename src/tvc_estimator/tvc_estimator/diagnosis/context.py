@@ -38,11 +38,15 @@ class Context:
     plant, ctrl : the model being diagnosed (its linear part is the starting point).
     block : held-out block length [s]; blocks alternate held-in / held-out per recording.
     holdout : ``"blocks"`` (default) or ``"recordings"`` (every second recording held out).
+    jobs : worker processes for the closed-loop re-simulations (1: this process).
     """
 
     def __init__(self, preps: Sequence[Prepared], plant, ctrl, block: float = 0.3,
-                 holdout: str = "blocks"):
+                 holdout: str = "blocks", jobs: int = 1):
         self.preps = list(preps)
+        #: worker processes for the closed-loop re-simulations
+        #: (:func:`~tvc_estimator.diagnosis.fit_gate.closed_loop`)
+        self.jobs = max(1, int(jobs))
         self.plant, self.ctrl = plant, ctrl
         self.block = block
         self.holdout = holdout

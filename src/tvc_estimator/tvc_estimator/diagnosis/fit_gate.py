@@ -10,7 +10,9 @@ rigid axis's diagnosis applies the same gain to its force balance.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from multiprocessing import get_context
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
@@ -92,11 +94,29 @@ def signal_nrmse(ctx: Context, sims: Dict[str, Trace]) -> Dict[str, float]:
     return out
 
 
+#: Below this many control steps in all, the re-simulations run in this process (a worker
+#: pool's start costs more than it saves).
+PARALLEL_MIN_STEPS = 50_000
+
+
+def _resimulate(args) -> Trace:
+    return resimulate(*args)
+
+
 def closed_loop(ctx: Context, plant, ctrl) -> Dict[str, Trace]:
     """Every recording re-simulated by ``plant``/``ctrl`` under its recorded inputs (the
-    current-sensor offset estimated for that model)."""
+    current-sensor offset estimated for that model); in ``ctx.jobs`` worker processes, one
+    recording each, when there is enough to do (the same seeded, deterministic runs)."""
     off = ctx.current_offset(plant)
-    return {pr.name: resimulate(plant, ctrl, pr.trace, off, pr.inputs) for pr in ctx.preps}
+    work = [(plant, ctrl, pr.trace, off, pr.inputs) for pr in ctx.preps]
+    steps = sum(float(pr.t[-1]) / ctrl.period for pr in ctx.preps)
+    jobs = min(int(ctx.jobs), len(work))
+    if jobs > 1 and steps >= PARALLEL_MIN_STEPS:
+        with ProcessPoolExecutor(jobs, mp_context=get_context("fork")) as ex:
+            sims = list(ex.map(_resimulate, work))
+    else:
+        sims = [_resimulate(w) for w in work]
+    return {pr.name: sim for pr, sim in zip(ctx.preps, sims)}
 
 
 @dataclass

@@ -90,14 +90,15 @@ class Diagnosis:
 def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float = 0.3,
              holdout: str = "blocks", max_effects: int = 3,
              candidates: Sequence[Candidate] = CANDIDATES, simulate_fit: bool = True,
-             log: Optional[Callable[[str], None]] = None) -> Diagnosis:
+             log: Optional[Callable[[str], None]] = None, jobs: int = 1) -> Diagnosis:
     """Compare ``recordings`` with the model (``plant``, ``ctrl``); see the module docstring.
+    ``jobs``: worker processes for the closed-loop re-simulations (the result is the same).
 
     Raises :class:`tvc_common.errors.UnusableInput` for recordings that cannot be used.
     """
     say = log or (lambda s: None)
     t0 = time.perf_counter()
-    ctx = _context(recordings, plant, ctrl, block, holdout)
+    ctx = _context(recordings, plant, ctrl, block, holdout, jobs)
     timings = {"prepare": time.perf_counter() - t0}
     say(f"{len(ctx.preps)} recordings, relations: {', '.join(ctx.available)}; noise: current "
         f"{ctx.noise.current:.3g} A, load {ctx.noise.load:.3g} N")
@@ -163,7 +164,7 @@ MIN_SAMPLE_RATE = 400.0
 
 
 def _context(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float,
-             holdout: str) -> Context:
+             holdout: str, jobs: int = 1) -> Context:
     """The recordings prepared (one sample period, any multiple or fraction of the model's
     control period) and their fitting context."""
     if not recordings:
@@ -179,7 +180,7 @@ def _context(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float,
         raise UnusableInput(f"recordings are sampled at {rate:g} Hz; the diagnosis needs "
                             f"{MIN_SAMPLE_RATE:g} Hz or more (the pendulum's resonance and "
                             "the motor electrics are not observable below): log at 1 kHz")
-    return Context(preps, plant, ctrl, block=block, holdout=holdout)
+    return Context(preps, plant, ctrl, block=block, holdout=holdout, jobs=jobs)
 
 
 def _unexplained(ctx: Context, sel: Selection, plant_after, ctrl_after,
