@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from tvc_common.errors import UnusableInput
-from tvc_common.trace import HammerBlow, save_trace
+from tvc_common.trace import HammerBlow, Trace, save_trace
 from tvc_controller.profiles import Profile
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis.context import Context
@@ -158,3 +158,27 @@ def test_whiteness_and_cross_correlation():
     # negative control: a residual that does not contain the input does not correlate
     xc0 = cross_correlation(w, u, 2.5e-4)
     assert xc0["max_abs"] < 3.0 * xc0["bound_95"], xc0
+
+
+def test_the_hammer_channels_noise_is_not_a_blow():
+    rng = np.random.default_rng(4)
+    t = np.arange(3000) * 1e-3
+    fh = 3.0 * rng.standard_normal(t.size)                 # the channel's own noise, N
+    assert hammer_from_signal(t, fh) == []
+    for t0, peak in ((0.5, 300.0), (1.7, 2000.0)):          # two 5 ms half sines
+        on = (t >= t0) & (t < t0 + 5e-3)
+        fh[on] += peak * np.sin(np.pi * (t[on] - t0) / 5e-3)
+    blows = hammer_from_signal(t, fh)
+    assert len(blows) == 2
+    assert [round(b.t, 2) for b in blows] == [0.5, 1.7]
+    assert blows[1].peak == pytest.approx(2000.0, rel=0.05)
+
+
+def test_a_description_that_lists_no_blows_is_believed():
+    t = np.arange(1000) * 1e-3
+    sig = {"actuator_position": np.zeros(1000), "position_command": np.zeros(1000),
+           "hammer_force": np.r_[np.zeros(500), 500.0 * np.ones(3), np.zeros(497)]}
+    listed = recorded_inputs(Trace(t=t, signals=sig, description={"hammer": []}))
+    assert listed.hammer == []
+    unlisted = recorded_inputs(Trace(t=t, signals=sig, description={}))
+    assert len(unlisted.hammer) == 1

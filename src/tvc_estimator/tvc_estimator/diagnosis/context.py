@@ -20,7 +20,11 @@ from tvc_estimator.diagnosis.prepared import SUBSYSTEMS, Prepared, Relation, smo
 from tvc_estimator.diagnosis.relations.controller import controller_prediction, controller_relation
 from tvc_estimator.diagnosis.relations.electrics import electrics, electrics_prediction
 from tvc_estimator.diagnosis.relations.mechanics import derived_velocity_noise_variance, mechanics
-from tvc_estimator.diagnosis.relations.pendulum import pendulum, pendulum_noise_variance
+from tvc_estimator.diagnosis.relations.pendulum import (
+    pendulum,
+    pendulum_noise_variance,
+    unresolved_blows,
+)
 from tvc_estimator.diagnosis.relations.transmission import transmission
 from tvc_estimator.diagnosis.resimulate import block_masks, rig_plant
 
@@ -296,24 +300,26 @@ class Context:
         if "pendulum" not in subsystems or "pendulum" not in self.available:
             return 0.0
         total = 0.0
-        sig2 = self.sigma["pendulum"] ** 2
         for i, pr in enumerate(self.preps):
             if pr.x2 is None:
                 continue
             p = rig_plant(plant, pr.inputs.rig)
             if not p.mode_frequency > 0:
                 continue
+            sig2 = self.sigma_at(i, "pendulum") ** 2
             key = (p.mode_frequency, p.mode_damping, p.mode_mass_ratio, p.m2, p.b2, p.b2_detached,
                    p.brace_damping, p.k2,
                    p.attachment, p.brace_stiffness, pr.T)
             if key not in self._noise_cache:
-                sF, sx = self.noise.load, self.noise.pendulum_position
+                sF = self.noise.load if pr.attached else 0.0
+                sx = self.noise.pendulum_position
                 v1 = pendulum_noise_variance(p, pr.T, sF, sx)
                 v0 = pendulum_noise_variance(p, pr.T, sF, sx, (0.0, 0.0, 0.0))
                 self._noise_cache[key] = v1 - v0
             t = pr.t[1:-1]
             m_in, m_out = self.masks(i, t)
             sel = (m_in if part == "in" else m_out).copy()
+            sel &= ~unresolved_blows(pr, t)
             sel[:pr.skip] = False
             if pr.skip:
                 sel[-pr.skip:] = False

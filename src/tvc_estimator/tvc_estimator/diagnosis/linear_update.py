@@ -4,7 +4,8 @@ A model whose viscous damping or spring rate is a few percent off leaves structu
 relations that read them (b1: the actuator's force balance; k: the transmission; b2: the
 pendulum's balance), and a candidate effect with a linked linear parameter would soak it up
 and be reported as missing physics. So the diagnosis first fits the linear parameters the
-recordings inform (b1, k, b2 attached, b2 detached when a detached run is there) jointly on
+recordings inform (b1, k, b2 attached, b2 detached when a detached run is there, the
+brace's stiffness when a braced one is) jointly on
 the held-in blocks of their relations (:func:`tvc_estimator.diagnosis.fit.fit`, the same
 fit and intervals as the candidates'), takes each value whose 95 % interval excludes the
 model's, and looks for effects from that model. What changed is reported as
@@ -30,6 +31,8 @@ LINEAR_PARAMETERS = (
     (Param("b2", "N s/m", 0.0, 1e7), "pendulum"),
     # log-scaled and above 0: 0 means "= b2" in the plant, a jump the fit must not cross
     (Param("b2_detached", "N s/m", 1e-2, 1e7, "log"), "pendulum"),
+    # how the brace holds the pendulum: a wooden brace's stiffness is known to tens of %
+    (Param("brace_stiffness", "N/m", 1e5, 1e11, "log"), "pendulum"),
 )
 
 
@@ -54,6 +57,8 @@ def informed_parameters(ctx: Context) -> List[Param]:
     attached = any(pr.attached and pr.x2 is not None for pr in ctx.preps)
     detached = any(pr.plant.attachment == "detached" and pr.x2 is not None
                    for pr in ctx.preps)
+    braced = any(pr.plant.attachment == "braced" and pr.x2 is not None and pr.Ft is not None
+                 for pr in ctx.preps)
     out = []
     for p, relation in LINEAR_PARAMETERS:
         if relation not in ctx.available:
@@ -61,6 +66,8 @@ def informed_parameters(ctx: Context) -> List[Param]:
         if p.field == "b2" and not attached:
             continue
         if p.field == "b2_detached" and not detached:
+            continue
+        if p.field == "brace_stiffness" and not braced:
             continue
         out.append(p)
     return out

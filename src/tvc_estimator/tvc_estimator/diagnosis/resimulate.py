@@ -162,9 +162,19 @@ class RecordedInputs:
     initial_pendulum_position: float = 0.0
 
 
+#: A blow stands this many times the hammer channel's noise above it.
+BLOW_NOISE_FACTOR = 10.0
+
+
 def hammer_from_signal(t: np.ndarray, fh: np.ndarray) -> List[HammerBlow]:
-    """Blows reconstructed from a recorded hammer force (half sines)."""
-    on = fh > max(1e-9, 1e-3 * float(np.max(np.abs(fh))) if fh.size else 0.0)
+    """Blows reconstructed from a recorded hammer force (half sines): where the force
+    stands ``BLOW_NOISE_FACTOR`` times the channel's noise (robust spread of its samples,
+    mostly at rest) above zero - the channel's noise alone is not a blow."""
+    fh = np.nan_to_num(np.asarray(fh, dtype=float))
+    if not fh.size:
+        return []
+    noise = 1.4826 * float(np.median(np.abs(fh - np.median(fh))))
+    on = fh > max(1e-9, 1e-3 * float(np.max(np.abs(fh))), BLOW_NOISE_FACTOR * noise)
     blows = []
     if not on.any():
         return blows
@@ -222,7 +232,8 @@ def recorded_inputs(trace: Trace) -> RecordedInputs:
         except (KeyError, TypeError, ValueError):
             hammer = []
             break
-    if not hammer and "hammer_force" in trace.signals and not desc.get("hammer"):
+    # a description that lists the blows (even none) is the record; else the channel's
+    if "hammer" not in desc and "hammer_force" in trace.signals:
         hammer = hammer_from_signal(t, np.asarray(trace.signals["hammer_force"]))
     try:
         x2_0 = float(desc.get("initial_pendulum_position") or 0.0)
