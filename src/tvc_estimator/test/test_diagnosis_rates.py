@@ -16,8 +16,8 @@ import pytest
 
 from tvc_common.errors import UnusableInput
 from tvc_common.trace import Trace
-from tvc_estimator.diagnosis import fit_gate
 from tvc_estimator.diagnosis import generator as G
+from tvc_estimator.diagnosis import model_floor
 from tvc_estimator.diagnosis.relations.controller import controller_prediction
 from tvc_estimator.diagnosis.report import _context, diagnose
 from tvc_estimator.diagnosis.resimulate import resimulate
@@ -93,10 +93,10 @@ def test_a_recording_too_slow_to_observe_the_pendulum_is_refused_in_one_line(
 def test_closed_loop_in_worker_processes_is_the_same_run(null_logged_slow, monkeypatch):
     plant, ctrl, _, slow = null_logged_slow
     ctx = _context(slow[:2], plant, ctrl, 0.3, "blocks", jobs=2)
-    monkeypatch.setattr(fit_gate, "PARALLEL_MIN_STEPS", 0)
-    parallel = fit_gate.closed_loop(ctx, plant, ctrl)
+    monkeypatch.setattr(model_floor, "PARALLEL_MIN_STEPS", 0)
+    parallel = model_floor.closed_loop(ctx, plant, ctrl)
     ctx.jobs = 1
-    serial = fit_gate.closed_loop(ctx, plant, ctrl)
+    serial = model_floor.closed_loop(ctx, plant, ctrl)
     assert list(parallel) == list(serial)
     for name in serial:
         for sig, v in serial[name].signals.items():

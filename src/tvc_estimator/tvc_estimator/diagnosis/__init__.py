@@ -22,6 +22,8 @@ relations/                      the subsystem relations, one module each (its ow
 noise                           sensor noise from the data, each relation's expected noise
 context                         Context: prepared recordings, held-in / held-out split,
                                 noise levels, every relation under a model, normalised
+model_floor                     the closed loop under every recording's inputs; each
+                                relation's floor on the model's own noise-free response
 localise                        regimes, windows, bands, located windows of every relation
 library                         the candidate effects (contract names, parameters, bounds)
 fit_space                       fit-space parameters and the model at given values

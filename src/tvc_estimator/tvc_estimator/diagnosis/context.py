@@ -180,6 +180,11 @@ class Context:
         self._offset_cache[key] = off
         return off
 
+    def forget(self, i: int) -> None:
+        """Drop what is cached for recording ``i`` (its controller re-runs)."""
+        for key in [k for k in self._ctrl_cache if k[0] == i]:
+            del self._ctrl_cache[key]
+
     def controller_prediction(self, i: int, ctrl) -> Optional[np.ndarray]:
         """The controller re-run on recording ``i`` (cached per controller parameters)."""
         key = (i, tuple(sorted(ctrl.to_mapping().items())))

@@ -10,9 +10,7 @@ rigid axis's diagnosis applies the same gain to its force balance.
 from __future__ import annotations
 
 import math
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
@@ -20,7 +18,8 @@ import numpy as np
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.library import Candidate
-from tvc_estimator.diagnosis.resimulate import OUTPUT_SIGNALS, pooled_nrmse, resimulate
+from tvc_estimator.diagnosis.model_floor import closed_loop
+from tvc_estimator.diagnosis.resimulate import OUTPUT_SIGNALS, pooled_nrmse
 from tvc_estimator.diagnosis.select import Selection
 
 #: The fit gate (issue: every kept effect reduces the held-out NRMSE by >= 10 % and worsens
@@ -94,31 +93,6 @@ def signal_nrmse(ctx: Context, sims: Dict[str, Trace]) -> Dict[str, float]:
     return out
 
 
-#: Below this many control steps in all, the re-simulations run in this process (a worker
-#: pool's start costs more than it saves).
-PARALLEL_MIN_STEPS = 50_000
-
-
-def _resimulate(args) -> Trace:
-    return resimulate(*args)
-
-
-def closed_loop(ctx: Context, plant, ctrl) -> Dict[str, Trace]:
-    """Every recording re-simulated by ``plant``/``ctrl`` under its recorded inputs (the
-    current-sensor offset estimated for that model); in ``ctx.jobs`` worker processes, one
-    recording each, when there is enough to do (the same seeded, deterministic runs)."""
-    off = ctx.current_offset(plant)
-    work = [(plant, ctrl, pr.trace, off, pr.inputs) for pr in ctx.preps]
-    steps = sum(float(pr.t[-1]) / ctrl.period for pr in ctx.preps)
-    jobs = min(int(ctx.jobs), len(work))
-    if jobs > 1 and steps >= PARALLEL_MIN_STEPS:
-        with ProcessPoolExecutor(jobs, mp_context=get_context("fork")) as ex:
-            sims = list(ex.map(_resimulate, work))
-    else:
-        sims = [_resimulate(w) for w in work]
-    return {pr.name: sim for pr, sim in zip(ctx.preps, sims)}
-
-
 @dataclass
 class GatedFit:
     """The closed-loop fit before/after and the gate's outcome (:func:`fit_and_gate`)."""
@@ -132,14 +106,15 @@ class GatedFit:
 
 
 def fit_and_gate(ctx: Context, sel: Selection, plant, ctrl, plant_after, ctrl_after,
-                 effects: List[Dict[str, Any]], shifted: Dict[str, Any], simulate_fit: bool
-                 ) -> GatedFit:
+                 effects: List[Dict[str, Any]], shifted: Dict[str, Any], simulate_fit: bool,
+                 before: Optional[Dict[str, Trace]] = None) -> GatedFit:
     """The closed loop before / after, NRMSE per signal on the held-out blocks, and the fit
     gate: every kept effect is judged marginally (:func:`_gate_each`); those below it are
     demoted (:func:`_demote`: out of ``effects`` - changed in place, as is ``shifted`` - and
     of the model) and the model after is re-simulated. Without ``simulate_fit`` nothing is
     re-simulated and every effect stays. The relations' one-step NRMSE before / after go
-    beside the closed loop's (``fit["relations"]``)."""
+    beside the closed loop's (``fit["relations"]``). ``before``: the closed loop of
+    ``plant``/``ctrl`` if already run."""
     sims: Dict[str, Dict[str, Trace]] = {"before": {}, "after": {}}
     fit_out: Dict[str, Any] = {"before": {}, "after": {}, "held_out": True}
     gate: Dict[str, Any] = {}
@@ -147,7 +122,7 @@ def fit_and_gate(ctx: Context, sel: Selection, plant, ctrl, plant_after, ctrl_af
     rel_before = ctx.relation_nrmse(plant, ctrl, ctx.available)
     rel_after = ctx.relation_nrmse(plant_after, ctrl_after, ctx.available)
     if simulate_fit:
-        sims["before"] = closed_loop(ctx, plant, ctrl)
+        sims["before"] = before if before is not None else closed_loop(ctx, plant, ctrl)
         fit_out["before"] = signal_nrmse(ctx, sims["before"])
         if sel.kept:
             sims["after"] = closed_loop(ctx, plant_after, ctrl_after)

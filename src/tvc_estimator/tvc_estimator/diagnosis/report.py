@@ -40,13 +40,13 @@ from tvc_estimator.diagnosis.fit import contract_with_ci
 from tvc_estimator.diagnosis.fit_gate import (
     GATE_GAIN,
     GATE_WORSEN,
-    closed_loop,
     fit_and_gate,
     signal_nrmse,
 )
 from tvc_estimator.diagnosis.library import CANDIDATES, Candidate
 from tvc_estimator.diagnosis.linear_update import update_linear
 from tvc_estimator.diagnosis.localise import Located, localise
+from tvc_estimator.diagnosis.model_floor import closed_loop, relation_floors
 from tvc_estimator.diagnosis.prepared import prepare
 from tvc_estimator.diagnosis.select import (
     STAT_MIN,
@@ -113,6 +113,13 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
             f"{k} {v['from']:.5g} -> {v['to']:.5g} {v['unit']}"
             for k, v in lin.shifted.items()))
 
+    # the model's own response under every recording's inputs: each relation's floor on
+    # it joins the noise levels (and it is the fit gate's "before")
+    t1 = time.perf_counter()
+    start_sims = closed_loop(ctx, start, ctrl) if simulate_fit else None
+    floors = relation_floors(ctx, start, ctrl, start_sims) if start_sims else {}
+    timings["floors"] = time.perf_counter() - t1
+
     t1 = time.perf_counter()
     located, summaries = localise(ctx, start, ctrl)
     timings["localise"] = time.perf_counter() - t1
@@ -128,14 +135,18 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
         {"name": cand.name, "where": cand.where,
          "parameters": contract_with_ci(sel.final_fit, cand),
          "evidence": _evidence(ctx, sel, cand, located)} for cand in sel.kept]
-    effects += _unexplained(ctx, sel, plant_after, ctrl_after, summaries)
 
     # closed loop before / after, NRMSE per signal on the held-out blocks; the fit gate
     # judges each effect against the model with the linear update (the update is not the
     # effect's); "before" is the model as given
     t1 = time.perf_counter()
     gated = fit_and_gate(ctx, sel, start, ctrl, plant_after, ctrl_after, effects, shifted,
-                         simulate_fit)
+                         simulate_fit, before=start_sims)
+    # what no candidate explains, judged on the model after against its own floors
+    after_sims = gated.sims.get("after")
+    if simulate_fit and after_sims and after_sims is not start_sims:
+        floors = relation_floors(ctx, gated.plant_after, gated.ctrl_after, after_sims)
+    effects += _unexplained(ctx, sel, gated.plant_after, gated.ctrl_after, summaries)
     gated.fit["updated_parameters"] = lin.parameters
     if lin.shifted and simulate_fit:
         gated.fit["linear_update"] = dict(gated.fit["before"])
@@ -152,6 +163,7 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     diagnostics["fit_gate"] = {"gain_min": GATE_GAIN, "worsen_max": GATE_WORSEN,
                                "effects": gated.gate}
     diagnostics["below_fit_gate"] = gated.below
+    diagnostics["relation_floors"] = {k: round(v, 9) for k, v in floors.items()}
     diagnostics["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
     return Diagnosis(verdict, located, effects, gated.fit, sel, plant, gated.plant_after, ctrl,
                      gated.ctrl_after, diagnostics, gated.sims, timings)
