@@ -10,6 +10,7 @@ check of the mechanics, not a proof: the proof runs on the independent reference
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from tvc_common.errors import UnusableInput
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis import model_floor
-from tvc_estimator.diagnosis.relations.controller import controller_prediction
+from tvc_estimator.diagnosis.relations.controller import controller_prediction, how_it_differs
 from tvc_estimator.diagnosis.report import _context, diagnose
 from tvc_estimator.diagnosis.resimulate import resimulate
 
@@ -101,3 +102,21 @@ def test_closed_loop_in_worker_processes_is_the_same_run(null_logged_slow, monke
     for name in serial:
         for sig, v in serial[name].signals.items():
             assert np.array_equal(v, parallel[name].signals[sig], equal_nan=True), (name, sig)
+
+
+@pytest.mark.parametrize("kind", ["gain", "lag", "dff", "none"])
+def test_how_a_recorded_command_differs_from_the_model_is_said(kind):
+    rng = np.random.default_rng(8)
+    T = 1e-3
+    t = np.arange(3000) * T
+    pred = 5.0 * np.sin(2 * np.pi * 3.0 * t) + 2.0 * np.sin(2 * np.pi * 11.0 * t)
+    Ft = 200.0 * rng.standard_normal(t.size)
+    fast = Ft - np.convolve(Ft, np.ones(25) / 25.0, mode="same")
+    rec = {"gain": 1.3 * pred, "lag": np.r_[np.full(4, pred[0]), pred[:-4]],
+           "dff": pred - 0.2 * fast, "none": pred + 0.05 * rng.standard_normal(t.size)}[kind]
+    pr = SimpleNamespace(Ic=rec, Ft=Ft, T=T)
+    said = how_it_differs(pr, pred, np.ones(t.size, dtype=bool))
+    expected = {"gain": "1.3x the model's command", "lag": "lagging it by 4 ms",
+                "dff": "-0.2 A/N of the load force's fast part",
+                "none": "no gain, lag or load-force term explains it"}[kind]
+    assert expected in said, said

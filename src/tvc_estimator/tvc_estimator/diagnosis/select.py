@@ -51,6 +51,7 @@ import numpy as np
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.fit import FitResult, fit
 from tvc_estimator.diagnosis.library import CANDIDATES, Candidate, applicable
+from tvc_estimator.diagnosis.relations.controller import how_it_differs
 from tvc_estimator.diagnosis.signal_tools import integrated_time
 
 STAT_PER_PARAM = 10.0
@@ -257,9 +258,11 @@ def leftover_structure(ctx: Context, plant, ctrl, subsystems: Optional[Sequence[
                 sel = rel.valid & m_out
                 big = float(np.max(np.abs(rel.r[sel]))) if sel.any() else 0.0
                 if big > 1e-3:
+                    how = how_it_differs(ctx.preps[i], ctx.controller_prediction(i, ctrl), sel)
                     out.append({"subsystem": s, "bag": ctx.preps[i].name, "z": math.inf,
                                 "excess": big, "detail": f"current command differs by up to "
-                                                         f"{big:.3g} A"})
+                                                         f"{big:.3g} A; the recorded command "
+                                                         f"is {how}"})
             continue
         for i, rel in rows:
             sig2 = ctx.sigma_at(i, s) ** 2
@@ -274,8 +277,11 @@ def leftover_structure(ctx: Context, plant, ctrl, subsystems: Optional[Sequence[
             excess = ms / sig2 - 1.0
             z = excess * math.sqrt(n / (2.0 * max(tau, 1.0)))
             if z >= UNEXPLAINED_Z and excess >= UNEXPLAINED_EXCESS:
+                detail = (f"residual {math.sqrt(ms):.3g} {rel.unit} rms against noise "
+                          f"{math.sqrt(sig2):.3g}")
+                if s == "controller":
+                    detail += "; the recorded command is " + how_it_differs(
+                        ctx.preps[i], ctx.controller_prediction(i, ctrl), sel)
                 out.append({"subsystem": s, "bag": ctx.preps[i].name, "z": z,
-                            "excess": excess,
-                            "detail": f"residual {math.sqrt(ms):.3g} {rel.unit} rms against "
-                                      f"noise {math.sqrt(sig2):.3g}"})
+                            "excess": excess, "detail": detail})
     return out

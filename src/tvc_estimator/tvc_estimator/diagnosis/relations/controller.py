@@ -89,3 +89,42 @@ def controller_relation(pr: Prepared, ctrl, pred: Optional[np.ndarray] = None
     valid[:pr.skip] = False
     valid &= ~unobserved_steps(pr)
     return Relation("controller", "current_command", pr.t, r, valid, "A")
+
+
+#: Largest lag tried between the recorded command and the model's [samples].
+LAG_MAX = 20
+
+
+def how_it_differs(pr: Prepared, pred: np.ndarray, mask: np.ndarray) -> str:
+    """How the recorded current command departs from the controller model's, in words: a
+    gain (the recorded one a multiple of the model's), a lag (whole samples), and a term in
+    the load force's fast part (a DFF the model does not have, or has in another form),
+    each said where it explains a material part of the difference."""
+    sel = mask & np.isfinite(pr.Ic) & np.isfinite(pred)
+    rec, mod = pr.Ic[sel], pred[sel]
+    if rec.size < 50 or not np.any(mod):
+        return "no gain, lag or load-force term explains it"
+    r0 = float(np.sum((rec - mod) ** 2))
+    parts = []
+    a, c = np.linalg.lstsq(np.c_[mod, np.ones_like(mod)], rec, rcond=None)[0]
+    if abs(a - 1.0) > 0.02 and np.sum((rec - a * mod - c) ** 2) < 0.7 * r0:
+        parts.append(f"{a:.3g}x the model's command")
+    best, lag = r0, 0
+    full = pred
+    for k in range(1, LAG_MAX + 1):
+        shifted = np.r_[np.full(k, full[0]), full[:-k]][sel]
+        e = float(np.sum((rec - shifted) ** 2))
+        if e < best:
+            best, lag = e, k
+    if lag and best < 0.7 * r0:
+        parts.append(f"lagging it by {lag * pr.T * 1e3:.3g} ms")
+    if pr.Ft is not None:
+        fast = pr.Ft - np.convolve(pr.Ft, np.ones(25) / 25.0, mode="same")
+        f = fast[sel]
+        d = rec - mod
+        if np.any(f):
+            g = float(f @ d) / float(f @ f)
+            if float(np.sum((d - g * f) ** 2)) < 0.7 * r0:
+                parts.append(f"with {g:.3g} A/N of the load force's fast part (a DFF the model "
+                             "does not have, or has in another form)")
+    return ", ".join(parts) if parts else "no gain, lag or load-force term explains it"
