@@ -19,6 +19,7 @@ from tvc_common.errors import UnusableInput
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis import model_floor
+from tvc_estimator.diagnosis.library import CANDIDATES, observable
 from tvc_estimator.diagnosis.relations.controller import controller_prediction, how_it_differs
 from tvc_estimator.diagnosis.report import _context, diagnose
 from tvc_estimator.diagnosis.resimulate import resimulate
@@ -120,3 +121,13 @@ def test_how_a_recorded_command_differs_from_the_model_is_said(kind):
                 "dff": "-0.2 A/N of the load force's fast part",
                 "none": "no gain, lag or load-force term explains it"}[kind]
     assert expected in said, said
+
+
+def test_a_mode_above_what_the_recording_observes_is_not_searched():
+    def mode_top(T):
+        (mode,) = [c for c in observable(CANDIDATES, T) if c.name == "unmodeled_mode"]
+        return mode.params[0].hi
+
+    assert mode_top(2.5e-4) == 300.0                     # 4 kHz: the library's own bound
+    assert mode_top(2.5e-3) == pytest.approx(160.0)      # 400 Hz: 0.4 fs
+    assert len(observable(CANDIDATES, 2.5e-3)) == len(CANDIDATES)

@@ -33,6 +33,7 @@ when the effect was absorbed into them, e.g. b1 soaking up Coulomb friction).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -225,6 +226,26 @@ CANDIDATES: Tuple[Candidate, ...] = (
               fixed=(("gravity_spring", True),),
               description="pendulum's gravity spring k2, eq. (12)"),
 )
+
+
+#: A band is observed up to this share of the sampling rate (0.4 fs: below Nyquist, with
+#: room for the relations' low-pass and the anti-alias filter of a real logger).
+OBSERVED_SHARE = 0.4
+
+
+def observable(cands: Sequence[Candidate], period: float) -> List[Candidate]:
+    """The candidates with their frequency parameters limited to what a recording sampled at
+    ``period`` [s] observes (a mode above ``OBSERVED_SHARE`` of the sampling rate cannot be
+    seen in it, so it is not searched there)."""
+    top = OBSERVED_SHARE / period
+    out = []
+    for c in cands:
+        params = tuple(Param(p.field, p.unit, p.lo, min(p.hi, top), p.kind, p.on)
+                       if p.unit == "Hz" and p.hi > top else p for p in c.params)
+        if any(p.unit == "Hz" and p.hi <= p.lo for p in params):
+            continue
+        out.append(dataclasses.replace(c, params=params) if params != c.params else c)
+    return out
 
 
 def candidate(key: str) -> Candidate:

@@ -43,7 +43,7 @@ from tvc_estimator.diagnosis.fit_gate import (
     fit_and_gate,
     signal_nrmse,
 )
-from tvc_estimator.diagnosis.library import CANDIDATES, Candidate
+from tvc_estimator.diagnosis.library import CANDIDATES, Candidate, observable
 from tvc_estimator.diagnosis.linear_update import update_linear
 from tvc_estimator.diagnosis.localise import Located, localise
 from tvc_estimator.diagnosis.model_floor import closed_loop, relation_floors
@@ -126,7 +126,8 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     say(f"located {len(located)} windows")
 
     t1 = time.perf_counter()
-    sel = forward_select(ctx, start, ctrl, candidates, max_effects, log=say,
+    sel = forward_select(ctx, start, ctrl, observable(candidates, ctx.period), max_effects,
+                         log=say,
                          linked_from=plant if lin.shifted else None)
     timings["select"] = time.perf_counter() - t1
 
