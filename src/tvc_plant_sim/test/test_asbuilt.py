@@ -171,3 +171,27 @@ def test_sensor_fields_exist_and_are_validated():
         with pytest.raises(InvalidParameter) as info:
             P.with_(**bad)
         assert next(iter(bad)) in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("limit", [150.0, 8.0], ids=["between-clamps", "clamping"])
+def test_analog_period_in_one_step_is_the_sub_step_run(limit, monkeypatch):
+    # the linear plant under an analog loop takes a period in one exact step where it stays
+    # between the clamps; the sub-steps decide elsewhere: both runs must be the same
+    def run():
+        p = PlantParameters(current_noise=0.0)
+        sim = PlantSimulator(p, T)
+        drive = AnalogPICurrent(K_PI, K_II, voltage_limit=limit, rate_hz=16000.0)
+        out = []
+        for k in range(400):
+            ic = 20.0 * math.sin(2 * math.pi * 15.0 * k * T)
+            m = sim.step_drive(ic, drive)
+            out.append((m.motor_current, m.actuator_position, m.motor_voltage, drive.integral))
+        return np.array(out)
+
+    fast = run()
+    monkeypatch.setattr(PlantSimulator, "_analog_period", lambda *a, **k: None)
+    slow = run()
+    np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-12)
+    assert np.abs(fast[:, 2]).max() <= limit + 1e-9
+    clamped = np.isclose(np.abs(fast[:, 2]), limit).any()
+    assert clamped == (limit < 100.0)          # the second case reaches its clamp

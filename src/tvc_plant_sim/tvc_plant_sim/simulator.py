@@ -239,6 +239,10 @@ class PlantSimulator:
             Ac_d, Bc_d = self._disc[key]
         h = self.period / n
         ci = s.current_index
+        if continuous and not self.elements and not self._hammer_in(self.t, self.t + self.period):
+            done = self._analog_period(ic, drive, n, key)
+            if done is not None:
+                return done
         u = np.zeros(s.n_inputs)
         x = self.x
         v_sum = 0.0
@@ -278,6 +282,57 @@ class PlantSimulator:
             v_sum += u[0]
         self.x = x
         self._voltage = v_sum / n
+        self.step_index += 1
+        self.t = self.step_index * self.period
+        self._hammers = [hp for hp in self._hammers if hp.t0 + hp.duration > self.t]
+        self.last = self._measure(self.t)
+        return self.last
+
+    def _hammer_in(self, t0: float, t1: float) -> bool:
+        """Whether a scheduled blow acts anywhere in ``[t0, t1]``."""
+        return any(hp.t0 < t1 and hp.t0 + hp.duration > t0 for hp in self._hammers)
+
+    def _analog_period(self, ic: float, drive, n: int, key) -> Optional[Measurement]:
+        """One period of the linear plant under an analog current loop in one step, when it
+        stays between the clamps: the same result as ``n`` exact sub-steps (each sub-step's
+        start voltage and end integrator checked against the clamps by precomputed
+        matrices, as the sub-step loop checks them), in two matrix products instead of
+        ``n`` rounds. None where a clamp or the rail is reached: the sub-steps decide then."""
+        fkey = ("analog-period", drive.voltage_limit, drive.integrator_rail) + key
+        fast = self._disc.get(fkey)
+        if fast is None:
+            lim = min(self.params.voltage_limit, drive.voltage_limit)
+            Ac_d, Bc_d = self._disc[key]
+            m = Ac_d.shape[0]
+            ci = self.structure.current_index
+            # the state at each sub-step's start (k = 0..n-1) and end (1..n), for u = e0 I_c
+            Ak = [np.eye(m)]
+            bk = [np.zeros(m)]
+            for _ in range(n):
+                Ak.append(Ac_d @ Ak[-1])
+                bk.append(Ac_d @ bk[-1] + Bc_d[:, 0])
+            # the unclamped voltage k_pi (I_c - I) + x_i at each start, as rows on z and I_c
+            cv = np.zeros(m)
+            cv[ci] = -drive.k_pi
+            cv[m - 1] = 1.0
+            # rows: the n start voltages, then the n end integrators; their bounds
+            M_z = np.array([cv @ Ak[k] for k in range(n)] + [Ak[k][m - 1]
+                                                            for k in range(1, n + 1)])
+            M_i = np.array([cv @ bk[k] + drive.k_pi for k in range(n)] + [bk[k][m - 1]
+                                                                         for k in range(1, n + 1)])
+            bound = np.r_[np.full(n, lim), np.full(n, drive.integrator_rail)]
+            fast = (Ak[n], bk[n], M_z, M_i, bound, np.zeros(m))
+            self._disc[fkey] = fast
+        A_n, b_n, M_z, M_i, bound, z = fast
+        z[:-1] = self.x
+        z[-1] = drive.integral
+        w = M_z @ z + M_i * ic
+        if not (np.abs(w) <= bound).all():
+            return None
+        z_new = A_n @ z + b_n * ic
+        drive.set_integral(float(z_new[-1]))
+        self.x = z_new[:-1]
+        self._voltage = float(w[:n].sum()) / n
         self.step_index += 1
         self.t = self.step_index * self.period
         self._hammers = [hp for hp in self._hammers if hp.t0 + hp.duration > self.t]
