@@ -1,12 +1,15 @@
 """Candidate effects against the relations they change: each is at the noise level only
 with the right parameter, and the fit recovers it (with an interval that holds it)."""
+import math
+
 import pytest
 
 from tvc_controller.profiles import Profile
 from tvc_estimator.diagnosis import generator as G
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.fit import fit
-from tvc_estimator.diagnosis.library import CANDIDATES, candidate, contract_parameters
+from tvc_estimator.diagnosis.intervals import interval
+from tvc_estimator.diagnosis.library import CANDIDATES, Param, candidate, contract_parameters
 from tvc_estimator.diagnosis.prepared import prepare
 from tvc_estimator.diagnosis.select import compare, passes
 from tvc_estimator.model.closed_loop import simulate
@@ -86,3 +89,11 @@ def test_a_candidate_on_null_data_does_not_pass():
         d, stat, gain, tau, share = compare(ctx, (PLANT, CTRL), (fr.plant, fr.ctrl),
                                             fr.extra["subsystems"], len(fr.params))
         assert not passes(stat, gain, len(fr.params), share), key
+
+
+def test_an_uninformed_log_parameter_has_an_open_interval_not_an_overflow():
+    p = Param("b2_detached", "N s/m", 1e-2, 1e7, "log")
+    lo, hi = interval(p, 125.0, 1e6, None, 1.0, 1e-3)        # log-space sd of 1000
+    assert 0.0 <= lo < 1e-300 and hi == float("inf")
+    lo, hi = interval(p, 125.0, 0.01, None, 1.0, 1e-3)       # sd 0.1: 125 x/÷ e^0.196
+    assert (lo, hi) == pytest.approx((125.0 * math.exp(-0.196), 125.0 * math.exp(0.196)))

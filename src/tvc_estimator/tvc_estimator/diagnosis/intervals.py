@@ -58,7 +58,10 @@ def interval(p: Param, value: float, var_u: Optional[float],
     if var_u is not None and var_u >= 0:
         sd = math.sqrt(var_u)
         if p.kind == "log":
-            return (value * math.exp(-1.96 * sd), value * math.exp(1.96 * sd))
+            # a parameter the data do not inform has a log-space spread beyond exp's range:
+            # its interval is then everything above zero
+            w = min(1.96 * sd, 700.0)
+            return (value * math.exp(-w), value * math.exp(w) if w < 700.0 else math.inf)
         return (value - 1.96 * sd, value + 1.96 * sd)
     if profile:
         best = min(c for _, c in profile)
