@@ -1,5 +1,6 @@
 """The estimation chain on in-process recordings with the issue's sensor imperfections."""
 import dataclasses
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -181,3 +182,16 @@ def test_design_data_that_is_not_a_mapping_is_one_line(tmp_path):
     path.write_text("J_m: [1, 2\n")
     with pytest.raises(ExperimentError, match="not valid YAML"):
         load_design_data(str(path))
+
+
+def test_the_free_swings_b2_reaches_the_model_file_as_the_detached_damping():
+    prior = PlantParameters()
+    rep = SimpleNamespace(results={}, parameters={
+        "b2": {"value": 10168.2}, "b2_load_cell": {"value": 10168.2},
+        "b2_decrement": {"value": 128.4}})
+    m = updated_model(prior, rep)
+    assert m.b2 == 10168.2 and m.b2_detached == 128.4
+    assert m.with_(attachment="detached").pendulum_damping == 128.4
+    # without an attached b2 the decrement's is the only b2: no separate detached value
+    rep.parameters = {"b2": {"value": 128.4}, "b2_decrement": {"value": 128.4}}
+    assert updated_model(prior, rep).b2_detached == prior.b2_detached

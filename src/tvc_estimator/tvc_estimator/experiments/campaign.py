@@ -512,6 +512,11 @@ def updated_model(model: PlantParameters, rep: EstimationReport) -> PlantParamet
                "coulomb_friction": "coulomb_friction"}
     changes = {field: rep.parameters[name]["value"] for name, field in mapping.items()
                if name in rep.parameters and rep.parameters[name]["value"] > 0}
+    dec = rep.parameters.get("b2_decrement")
+    if dec and "b2_load_cell" in rep.parameters and dec["value"] > 0:
+        # the attached b2 is the load cell's; the free swing's is the detached pendulum's own
+        # damping, which the plant uses when a run is detached
+        changes["b2_detached"] = dec["value"]
     if rep.results.get("rigid_axis"):
         # the rigid rig: m1 is the whole moving mass (eq. 1 plus the load)
         changes.update(rig="rigid", load_mass=0.0)
