@@ -24,7 +24,9 @@ Run (20 campaigns, two at a time)::
     .venv/bin/python bench/bench_reference_estimator.py --campaigns 20 --jobs 2 \\
         --json out/bench_ref_est.json
 
-``--rescore OUT.json`` scores the stored rows again (no generation, no estimation).
+``--rescore A.json [B.json ...]`` scores the stored rows again, pooled (no generation, no
+estimation). ``--keep DIR`` keeps the campaigns; ``--reuse DIR`` estimates kept campaigns again
+(after a change to the estimator) without generating them.
 """
 
 from __future__ import annotations
@@ -205,8 +207,9 @@ def _parse(argv):
     ap.add_argument("--reuse", default=None, metavar="DIR",
                     help="estimate the campaigns already kept under DIR (by --keep) instead of "
                          "generating them")
-    ap.add_argument("--rescore", default=None, metavar="JSON",
-                    help="score the rows stored in an earlier --json again")
+    ap.add_argument("--rescore", default=None, metavar="JSON", nargs="+",
+                    help="score the rows stored in earlier --json files again, pooled (e.g. "
+                         "two runs of different --seed)")
     args = ap.parse_args(argv)
     if args.campaigns < 1:
         ap.error("--campaigns must be at least 1")
@@ -232,9 +235,15 @@ def reuse_case(item):
 def main(argv=None) -> int:
     args = _parse(argv)
     if args.rescore:
-        with open(args.rescore, encoding="utf-8") as fh:
-            stored = json.load(fh)
-        return _report(stored["cases"], stored["wall_s"], stored["settings"], args)
+        rows, wall, settings = [], 0.0, []
+        for path in args.rescore:
+            with open(path, encoding="utf-8") as fh:
+                stored = json.load(fh)
+            rows += stored["cases"]
+            wall += stored["wall_s"]
+            settings.append(stored["settings"])
+        rows.sort(key=lambda r: r["seed"])
+        return _report(rows, wall, {"pooled": settings}, args)
     keep = os.path.abspath(args.keep) if args.keep else None
     reuse = os.path.abspath(args.reuse) if args.reuse else None
     if keep:
