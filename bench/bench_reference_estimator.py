@@ -173,8 +173,9 @@ def markdown(res, rows) -> str:
             continue
         lo, hi = s["coverage_ci95"]
         lines.append(
-            f"| {name} | {s['label']} | {s['n']} | {s['median_rel_error']:+.3%} | "
-            f"{s['median_abs_rel_error']:.3%} | {s['median_rel_halfwidth']:.3%} | "
+            f"| {name} | {s['label']} | {s['n']} | {100 * s['median_rel_error']:+.2g} % | "
+            f"{100 * s['median_abs_rel_error']:.2g} % | "
+            f"{100 * s['median_rel_halfwidth']:.2g} % | "
             f"{s['median_abs_z']:.2f} | {s['held']}/{s['n']} = {s['coverage']:.0%} "
             f"({lo:.0%}-{hi:.0%}) |")
     return "\n".join(lines) + "\n"
