@@ -10,6 +10,7 @@ from tvc_controller.parameters import ControllerParameters, paper_controller_val
 from tvc_controller.profiles import Profile
 from tvc_estimator.experiments.campaign import (
     Run,
+    analyse_run,
     estimate_campaign,
     estimate_parameters,
     load_design_data,
@@ -20,6 +21,7 @@ from tvc_estimator.experiments.protocols import (
     decrement_protocol,
     friction_protocols,
     resonance_protocol,
+    reversal_protocol,
     spring_braced_protocol,
 )
 from tvc_estimator.experiments.result import ExperimentError
@@ -195,3 +197,19 @@ def test_the_free_swings_b2_reaches_the_model_file_as_the_detached_damping():
     # without an attached b2 the decrement's is the only b2: no separate detached value
     rep.parameters = {"b2": {"value": 128.4}, "b2_decrement": {"value": 128.4}}
     assert updated_model(prior, rep).b2_detached == prior.b2_detached
+
+
+def test_the_reversal_analysis_uses_the_estimated_spring_rate():
+    # the chain keeps the spring rate as "spring_rate": the lost motion x1 - x2 - F/k must
+    # be computed with it, not with the prior's
+    p = reversal_protocol()
+    truth = PlantParameters(mount_backlash=20e-6)
+    tr = simulate(truth.with_(**p.rig), C, Profile.from_spec(p.profile), p.duration)
+    tr.description = p.describe()
+    run = Run("reversal", tr)
+    prior = truth.with_(spring_rate=truth.spring_rate * 0.7)
+    with_estimate = analyse_run(run, prior, {"spring_rate": truth.spring_rate})
+    with_truth = analyse_run(run, truth, {})
+    assert with_estimate.estimates.keys() == with_truth.estimates.keys()
+    for name, est in with_truth.estimates.items():
+        assert with_estimate.estimates[name].value == pytest.approx(est.value), name

@@ -200,7 +200,7 @@ def analyse_run(run: Run, model: PlantParameters,
             t, run.signal("load_force"), run.signal("hammer_force"), d1=model.d1, d2=model.d2))
     if e == "reversal":
         return reversal.lost_motion(t, run.signal("actuator_position"), run.signal("load_force"),
-                                    k=est.get("k", model.spring_rate))
+                                    k=est.get("spring_rate", model.spring_rate))
     if e == "rigid_axis":
         return analyse_rigid_axis(run, model)
     raise UnusableRun(f"{run.source}: no single-run analysis for {e!r}")
