@@ -297,9 +297,11 @@ def at_samples(sim: Trace, t: np.ndarray) -> Trace:
 # NRMSE and held-out blocks
 # ------------------------------------------------------------------------------------------
 
-def nrmse(measured: np.ndarray, simulated: np.ndarray,
-          mask: Optional[np.ndarray] = None) -> float:
-    """rms(measured - simulated) / rms(measured - mean(measured)) over ``mask``."""
+def paired_samples(measured: np.ndarray, simulated: np.ndarray,
+                   mask: Optional[np.ndarray] = None
+                   ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """The measured and simulated samples compared: the common length, both finite, in
+    ``mask``; None when fewer than two remain."""
     m = np.asarray(measured, dtype=float)
     s = np.asarray(simulated, dtype=float)
     n = min(len(m), len(s))
@@ -308,11 +310,21 @@ def nrmse(measured: np.ndarray, simulated: np.ndarray,
     if mask is not None:
         sel &= np.asarray(mask[:n], dtype=bool)
     if sel.sum() < 2:
+        return None
+    return m[sel], s[sel]
+
+
+def nrmse(measured: np.ndarray, simulated: np.ndarray,
+          mask: Optional[np.ndarray] = None) -> float:
+    """rms(measured - simulated) / rms(measured - mean(measured)) over ``mask``."""
+    pair = paired_samples(measured, simulated, mask)
+    if pair is None:
         return math.nan
-    den = np.sqrt(np.mean((m[sel] - m[sel].mean()) ** 2))
+    m, s = pair
+    den = np.sqrt(np.mean((m - m.mean()) ** 2))
     if den == 0:
         return math.nan
-    return float(np.sqrt(np.mean((m[sel] - s[sel]) ** 2)) / den)
+    return float(np.sqrt(np.mean((m - s) ** 2)) / den)
 
 
 def pooled_nrmse(pairs: Sequence[Tuple[np.ndarray, np.ndarray, np.ndarray]]) -> float:

@@ -43,6 +43,7 @@ from tvc_estimator.diagnosis.prepared import SKIP
 from tvc_estimator.diagnosis.resimulate import (
     OUTPUT_SIGNALS,
     nrmse,
+    paired_samples,
     recorded_inputs,
     resimulate,
 )
@@ -64,19 +65,14 @@ def relative_error(measured: np.ndarray, simulated: np.ndarray,
     """The relative error in %: ``100 ||measured - simulated||_2 / ||measured||_2`` over the
     finite samples in ``mask`` (the EMPS benchmark's relative force error); nan when the
     measurement is all zero or fewer than two samples remain."""
-    m = np.asarray(measured, dtype=float)
-    s = np.asarray(simulated, dtype=float)
-    n = min(len(m), len(s))
-    m, s = m[:n], s[:n]
-    sel = np.isfinite(m) & np.isfinite(s)
-    if mask is not None:
-        sel &= np.asarray(mask[:n], dtype=bool)
-    if sel.sum() < 2:
+    pair = paired_samples(measured, simulated, mask)
+    if pair is None:
         return math.nan
-    den = float(np.linalg.norm(m[sel]))
+    m, s = pair
+    den = float(np.linalg.norm(m))
     if den == 0:
         return math.nan
-    return 100.0 * float(np.linalg.norm(m[sel] - s[sel])) / den
+    return 100.0 * float(np.linalg.norm(m - s)) / den
 
 
 @dataclass
