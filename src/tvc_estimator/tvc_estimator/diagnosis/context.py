@@ -100,6 +100,9 @@ class Context:
             # the contact force is computed from the model current (noise-free); a small
             # hysteresis keeps it from chattering on the screw acceleration's quantisation
             pr.gap_hysteresis = 5.0
+        #: the per-recording noise levels from the sensors alone, before any model's floor
+        #: (:func:`~tvc_estimator.diagnosis.model_floor.relation_floors` starts from these)
+        self.sensor_sigma_recording = dict(self.sigma_recording)
 
     def inter_sample_noise(self, ctrl) -> None:
         """Per recording, what a correct model leaves in the relations whose inputs change

@@ -67,9 +67,7 @@ def relation_floors(ctx: Context, plant, ctrl, sims: Dict[str, Trace]) -> Dict[s
     ``{"recording/relation": floor}`` for the diagnostics."""
     out: Dict[str, float] = {}
     # floors replace the previous model's: the noise levels start from the sensors' again
-    if not hasattr(ctx, "sigma_without_floors"):
-        ctx.sigma_without_floors = dict(ctx.sigma_recording)
-    ctx.sigma_recording = dict(ctx.sigma_without_floors)
+    ctx.sigma_recording = dict(ctx.sensor_sigma_recording)
     offset = ctx.current_offset(plant)        # the recordings' (the runs carry it too)
     for i, pr in enumerate(ctx.preps):
         sim = sims.get(pr.name)

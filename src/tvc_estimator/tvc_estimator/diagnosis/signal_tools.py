@@ -224,3 +224,22 @@ def frequency_response(t: np.ndarray, u: np.ndarray, y: np.ndarray, f_lo: float,
                                 if Pyy[k] > 0 else 0.0)
     return out
 
+
+def control_grid(t: np.ndarray, Tc: float) -> Tuple[np.ndarray, np.ndarray]:
+    """The control instants ``tc`` (period ``Tc``, from 0) over sample times ``t`` [s, from
+    0], and for each sample the index of the last control instant at or before it: what a
+    logger that reads the latest published value records."""
+    tc = np.arange(int(np.floor(t[-1] / Tc + 1e-6)) + 1) * Tc
+    k = np.clip(np.floor(t / Tc + 1e-6).astype(int), 0, len(tc) - 1)
+    return tc, k
+
+
+def between_noise_gain(t: np.ndarray, tc: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """At the control instants ``tc`` between logged samples ``t`` (``k``: the control
+    instant of each sample), the rms of a white noise sample less its interpolation from
+    the two logged ones around it, per unit noise: ``sqrt(1 + (1-w)^2 + w^2)``; 0 at the
+    logged instants (the log holds them)."""
+    w = np.interp(tc, t, np.arange(len(t), dtype=float)) % 1.0
+    gain = np.sqrt(1.0 + (1.0 - w) ** 2 + w ** 2)
+    gain[k] = 0.0
+    return gain

@@ -13,7 +13,7 @@ import numpy as np
 
 from tvc_controller.controller import Controller, ControllerInputs
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
-from tvc_estimator.diagnosis.relations.electrics import between_noise_gain
+from tvc_estimator.diagnosis.signal_tools import between_noise_gain, control_grid
 
 
 def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
@@ -36,9 +36,8 @@ def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]]
     T = float(ctrl.period)
     if abs(pr.T - T) <= 1e-6 * T:
         return _rerun(ctrl, pr.inputs.profile, pr.t, pr.x1, pr.current, Ft, x2)
-    tc = np.arange(int(np.floor(pr.t[-1] / T + 1e-6)) + 1) * T
+    tc, k = control_grid(pr.t, T)
     on = [np.interp(tc, pr.t, a) for a in (pr.x1, pr.current, Ft, x2)]
-    k = np.clip(np.floor(pr.t / T + 1e-6).astype(int), 0, len(tc) - 1)
     if between is not None:
         rng = np.random.default_rng(seed)
         gain = between_noise_gain(pr.t, tc, k)

@@ -20,7 +20,7 @@ from scipy.signal import lfilter
 
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
 from tvc_estimator.diagnosis.relations.gear_play import gear_motor_model
-from tvc_estimator.diagnosis.signal_tools import shift_back
+from tvc_estimator.diagnosis.signal_tools import between_noise_gain, control_grid, shift_back
 
 
 def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0,
@@ -54,8 +54,7 @@ def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0,
 def _at_control_rate(pr: Prepared, p, current_offset: float, Tc: float, between: float,
                      seed: int) -> np.ndarray:
     t = pr.t - pr.t[0]
-    tc = np.arange(int(np.floor(t[-1] / Tc + 1e-6)) + 1) * Tc
-    k = np.clip(np.floor(t / Tc + 1e-6).astype(int), 0, len(tc) - 1)
+    tc, k = control_grid(t, Tc)
     V = CubicSpline(t, pr.V)(tc)
     if between > 0:
         V = V + between * between_noise_gain(t, tc, k) * \
@@ -68,17 +67,6 @@ def _at_control_rate(pr: Prepared, p, current_offset: float, Tc: float, between:
     i0 = pr.current[0] - current_offset
     y, _ = lfilter([1.0], [1.0, -a], u, zi=[a * i0])
     return np.r_[i0, y][k]
-
-
-def between_noise_gain(t: np.ndarray, tc: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """At the control instants ``tc`` between logged samples ``t`` (``k``: the control
-    instant of each sample), the rms of a white noise sample less its interpolation from
-    the two logged ones around it, per unit noise: ``sqrt(1 + (1-w)^2 + w^2)``; 0 at the
-    logged instants (the log holds them)."""
-    w = np.interp(tc, t, np.arange(len(t), dtype=float)) % 1.0
-    gain = np.sqrt(1.0 + (1.0 - w) ** 2 + w ** 2)
-    gain[k] = 0.0
-    return gain
 
 
 def electrics(pr: Prepared, p, current_offset: float = 0.0) -> Optional[Relation]:
