@@ -14,6 +14,7 @@ import math
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 from scipy.signal import butter, csd, sosfiltfilt, welch
 from scipy.stats import chi2
 
@@ -234,12 +235,21 @@ def control_grid(t: np.ndarray, Tc: float) -> Tuple[np.ndarray, np.ndarray]:
     return tc, k
 
 
-def between_noise_gain(t: np.ndarray, tc: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """At the control instants ``tc`` between logged samples ``t`` (``k``: the control
-    instant of each sample), the rms of a white noise sample less its interpolation from
-    the two logged ones around it, per unit noise: ``sqrt(1 + (1-w)^2 + w^2)``; 0 at the
-    logged instants (the log holds them)."""
-    w = np.interp(tc, t, np.arange(len(t), dtype=float)) % 1.0
-    gain = np.sqrt(1.0 + (1.0 - w) ** 2 + w ** 2)
-    gain[k] = 0.0
-    return gain
+def between_noise(t: np.ndarray, tc: np.ndarray, k: np.ndarray, rng: np.random.Generator,
+                  cubic: bool = False) -> np.ndarray:
+    """Unit white noise at the control instants ``tc`` less its interpolation from the
+    logged samples ``t`` (``k``: the control instant of each sample; linear, or a cubic
+    spline with ``cubic``): the error a reconstruction from logged noisy samples makes
+    between them, per unit noise, with its correlation (neighbouring control instants
+    share the interpolated part) and 0 at the logged instants (the log holds them).
+
+    A re-run on reconstructed inputs plus this noise scaled by the sensor's rms, against
+    the re-run on the reconstruction alone, is the residual a correct model leaves there.
+    Independent draws of the same marginal rms (``sqrt(1 + w^2 + (1-w)^2)``) would be
+    wrong for filters with memory: the DFF's washout on a 1 kHz log of a 5 kHz loop gave
+    0.93 A where the recording left 1.33 A, and this 1.32 A."""
+    z = rng.standard_normal(len(tc))
+    at = z[k]
+    if cubic and len(t) >= 4:
+        return z - CubicSpline(t, at)(tc)
+    return z - np.interp(tc, t, at)

@@ -13,7 +13,7 @@ import numpy as np
 
 from tvc_controller.controller import Controller, ControllerInputs
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
-from tvc_estimator.diagnosis.signal_tools import between_noise_gain, control_grid
+from tvc_estimator.diagnosis.signal_tools import between_noise, control_grid
 
 
 def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
@@ -26,9 +26,10 @@ def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]]
     recording has its samples (the last control instant at or before each).
 
     ``between`` = (actuator position, motor current, load force, pendulum position) noise
-    rms adds seeded white noise at the control instants between logged samples only: what
-    the real controller saw there and the log did not (the relation's expected noise,
-    :meth:`~tvc_estimator.diagnosis.context.Context.controller_noise`)."""
+    rms adds seeded white noise less its interpolation from the logged instants
+    (:func:`~tvc_estimator.diagnosis.signal_tools.between_noise`): what the real controller
+    saw between logged samples and the log did not (the relation's expected noise,
+    :meth:`~tvc_estimator.diagnosis.context.Context.inter_sample_noise`)."""
     if pr.Ic is None:
         return None
     Ft = pr.Ft if pr.Ft is not None else np.zeros(pr.n)
@@ -40,8 +41,7 @@ def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]]
     on = [np.interp(tc, pr.t, a) for a in (pr.x1, pr.current, Ft, x2)]
     if between is not None:
         rng = np.random.default_rng(seed)
-        gain = between_noise_gain(pr.t, tc, k)
-        on = [a + gain * s * rng.standard_normal(len(tc)) for a, s in zip(on, between)]
+        on = [a + s * between_noise(pr.t, tc, k, rng) for a, s in zip(on, between)]
     out = _rerun(ctrl, pr.inputs.profile, tc, *on)
     return out[k]
 

@@ -20,7 +20,7 @@ from scipy.signal import lfilter
 
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
 from tvc_estimator.diagnosis.relations.gear_play import gear_motor_model
-from tvc_estimator.diagnosis.signal_tools import between_noise_gain, control_grid, shift_back
+from tvc_estimator.diagnosis.signal_tools import between_noise, control_grid, shift_back
 
 
 def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0,
@@ -34,7 +34,8 @@ def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0,
     spline through the logged ones (a command is a smooth signal sampled, far below the
     logging's Nyquist frequency for everything the current loop passes), the current is
     simulated at the control period and read where the samples are. ``between`` [V rms]
-    adds seeded white noise to the reconstructed commands between logged samples only:
+    adds seeded white noise, less its spline through the logged instants, to the
+    reconstructed commands (:func:`~tvc_estimator.diagnosis.signal_tools.between_noise`):
     what the drive applied there and the log did not show (the relation's expected noise,
     :meth:`~tvc_estimator.diagnosis.context.Context.inter_sample_noise`)."""
     if not pr.at_control_rate and pr.control_period:
@@ -57,8 +58,7 @@ def _at_control_rate(pr: Prepared, p, current_offset: float, Tc: float, between:
     tc, k = control_grid(t, Tc)
     V = CubicSpline(t, pr.V)(tc)
     if between > 0:
-        V = V + between * between_noise_gain(t, tc, k) * \
-            np.random.default_rng(seed).standard_normal(len(tc))
+        V = V + between * between_noise(t, tc, k, np.random.default_rng(seed), cubic=True)
     V = np.clip(V, -p.voltage_limit, p.voltage_limit)
     V = shift_back(V, int(round(p.actuation_delay / Tc)))
     v1 = CubicSpline(t, pr.v1)(tc)
