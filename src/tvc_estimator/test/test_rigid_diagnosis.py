@@ -70,9 +70,10 @@ def _reference(duration=12.0, dt=1e-3):
     return t, np.cumsum(v) * dt + 0.05
 
 
-def _recording(truth, seed=0, noise_q=2e-8, noise_f=0.3):
+def _recording(truth, seed=0, noise_q=2e-8, noise_f=0.3, drive_input=None):
     t, qg = _reference()
-    sim = simulate_closed_loop(truth, CTRL, qg, float(qg[0]), 0.0, 10, 5e-8)
+    sim = simulate_closed_loop(truth, CTRL, qg, float(qg[0]), 0.0, 10, 5e-8,
+                               drive_input=drive_input)
     rng = np.random.default_rng(seed)
     q = sim.q + rng.normal(0.0, noise_q, sim.q.size)
     u = sim.u + rng.normal(0.0, noise_f / CTRL.gain, sim.u.size)
@@ -121,6 +122,41 @@ def test_null_case_is_consistent(synthetic):
         assert t["stat"] < t["threshold"], t
 
 
+#: Force pulses added at the drive (as the EMPS benchmark's validation set has): start [s],
+#: width [s], height [V].
+PULSES = ((1.10, 0.02, 3.0), (2.85, 0.03, -2.5), (4.40, 0.02, 4.0), (6.05, 0.04, -3.5),
+          (8.70, 0.02, 2.0), (10.30, 0.03, -4.5))
+
+
+def test_pulses_added_at_the_drive_are_said_as_a_controller_departure_with_their_events():
+    """An input the documented controller law does not make is a controller mismatch, told
+    with its events (times, sizes in V and N), and never becomes a plant effect: the force
+    relation uses the recorded input, and the closed loop is re-simulated under it."""
+    t, _ = _reference()
+    added = np.zeros(t.size)
+    for t0, w, h in PULSES:
+        added[(t >= t0) & (t < t0 + w)] = h
+    rec = _recording(TRUTH, drive_input=added)
+    truth = RigidModel(M=TRUTH.M, Fv=TRUTH.Fv, Fc=TRUTH.Fc, offset=TRUTH.offset)
+    d = diagnose_axis(rec, truth, "pulses", block=1.0)
+    c = d.contract()
+    assert c["verdict"] == "mismatch"
+    assert [(e["name"], e["where"]) for e in c["effects"]] == [("unexplained", "controller")]
+    eff = c["effects"][0]
+    assert "departs from the documented controller law" in eff["evidence"]
+    check = d.diagnostics["controller_check"]
+    assert check["departs"] and check["events"] == len(PULSES)
+    for (t0, w, h), ev in zip(PULSES, sorted(eff["events"], key=lambda e: e["t_peak_s"])):
+        assert t0 - 0.002 <= ev["t_peak_s"] <= t0 + w + 0.002, (t0, ev)
+        assert ev["peak_V"] == pytest.approx(h, rel=0.05)
+        assert ev["peak_N"] == pytest.approx(h * CTRL.gain, rel=0.05)
+        assert ev["impulse_N_s"] == pytest.approx(h * w * CTRL.gain, rel=0.15)
+    # the closed loop under the recorded input follows the recording as well as without
+    # pulses does (the pulses' motion is the plant's response, explained)
+    quiet = diagnose_axis(_recording(TRUTH), truth, "quiet", block=1.0).contract()
+    assert c["fit"]["after"]["tracking_error"] < 1.5 * quiet["fit"]["after"]["tracking_error"]
+
+
 def test_model_file_round_trip():
     m = RigidModel(M=95.0, Fv=160.0, Fc=20.9, Fv_neg=239.0, delay_s=0.001)
     assert model_from_mapping(model_to_mapping(m)) == m
@@ -150,6 +186,15 @@ def _emps_recording():
     t = samples.pop("t")
     return AxisRecording.from_trace(Trace(t=t, signals=samples, description=desc),
                                     source=str(EMPS))
+
+
+def test_emps_recorded_voltage_follows_the_documented_law():
+    """On the benchmark's estimation set the recorded voltage is the documented law's (to
+    its 0.01 V step): no departure, so no controller mismatch is said there."""
+    from tvc_estimator.diagnosis.rigid.controller_check import law_departure
+    law = law_departure(_emps_recording())
+    assert not law.departs, law.summary()
+    assert 0.001 < law.rms < 0.01 and law.floor < 0.01
 
 
 def test_emps_from_viscous_only():

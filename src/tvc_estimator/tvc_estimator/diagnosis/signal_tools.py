@@ -253,3 +253,41 @@ def between_noise(t: np.ndarray, tc: np.ndarray, k: np.ndarray, rng: np.random.G
     if cubic and len(t) >= 4:
         return z - CubicSpline(t, at)(tc)
     return z - np.interp(tc, t, at)
+
+
+#: A departure sample stands this many robust noise rms above the floor; samples closer
+#: than ``EVENT_MERGE_S`` belong to one event [s].
+EVENT_Z = 8.0
+EVENT_MERGE_S = 0.005
+
+
+def robust_floor(d: np.ndarray) -> float:
+    """The rms a difference signal has without its events: its 90th percentile of ``|d|``
+    over 1.645 (the normal's; up to 10 % of the samples may be events without moving it)."""
+    a = np.abs(np.asarray(d, float))
+    a = a[np.isfinite(a)]
+    return float(np.percentile(a, 90.0)) / 1.645 if a.size else 0.0
+
+
+def departure_events(t: np.ndarray, d: np.ndarray, floor: float, z: float = EVENT_Z,
+                     merge_s: float = EVENT_MERGE_S) -> List[Dict[str, float]]:
+    """Where a difference signal ``d`` (recorded input less the modelled one) stands out of
+    its noise ``floor``: contiguous runs of ``|d| > z floor`` (gaps under ``merge_s``
+    merged), each with its start and end [s], the signed peak and its time, and the area
+    (``sum d dt``, in ``d``'s unit times s)."""
+    t = np.asarray(t, float)
+    d = np.asarray(d, float)
+    over = np.isfinite(d) & (np.abs(d) > z * max(floor, 1e-300))
+    idx = np.flatnonzero(over)
+    if not idx.size:
+        return []
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    splits = np.flatnonzero(np.diff(t[idx]) > merge_s) + 1
+    events = []
+    for run in np.split(idx, splits):
+        a, b = int(run[0]), int(run[-1])
+        seg = d[a:b + 1]
+        k = a + int(np.argmax(np.abs(seg)))
+        events.append({"t_start": float(t[a]), "t_end": float(t[b]), "t_peak": float(t[k]),
+                       "peak": float(d[k]), "area": float(np.sum(seg) * dt)})
+    return events

@@ -403,7 +403,8 @@ class AxisExtension:
 def simulate_closed_loop(params: RigidAxisParams, controller: CascadedPPV, q_ref: np.ndarray,
                          q0: float = 0.0, v0: float = 0.0, substeps: int = 10,
                          quantum: Optional[float] = None,
-                         extension: Optional[AxisExtension] = None) -> SimResult:
+                         extension: Optional[AxisExtension] = None,
+                         drive_input: Optional[np.ndarray] = None) -> SimResult:
     """Run ``controller`` at its period on the rigid axis ``params`` from reference ``q_ref``.
 
     At sample k the controller reads the position (quantised to ``quantum`` if given),
@@ -416,9 +417,16 @@ def simulate_closed_loop(params: RigidAxisParams, controller: CascadedPPV, q_ref
     With an ``extension`` the friction is direction-dependent with its own break-away force,
     the force is applied ``delay_s`` late and the voltage clipped at ``voltage_limit``
     (:class:`AxisExtension`; the mismatch diagnosis's augmented model).
+
+    ``drive_input`` [V per sample] is added to the controller's output before the drive
+    (the EMPS benchmark's validation set adds force pulses there); ``u`` is then what the
+    drive received, as such a rig records it.
     """
     q_ref = np.asarray(q_ref, dtype=float)
     n = q_ref.size
+    added = np.zeros(n) if drive_input is None else np.asarray(drive_input, dtype=float)
+    if added.shape != (n,):
+        raise AxisError(f"drive_input has {added.size} samples, the reference {n}")
     M, off = float(params.M), float(params.offset)
     if extension is None and M <= 0:
         raise AxisError(f"mass M = {M} must be positive")
@@ -449,7 +457,7 @@ def simulate_closed_loop(params: RigidAxisParams, controller: CascadedPPV, q_ref
         m = meas(x)
         qf = 0.5 * (m + m_prev)
         dq = (qf - qf_prev) / dt
-        u = kpkv * (q_ref[k] - m) - kv * dq
+        u = kpkv * (q_ref[k] - m) - kv * dq + added[k]
         if u > vmax:
             u, sat = vmax, sat + 1
         elif u < -vmax:

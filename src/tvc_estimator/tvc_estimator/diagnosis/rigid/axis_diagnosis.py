@@ -14,6 +14,7 @@ from tvc_estimator.diagnosis import select as S
 from tvc_estimator.diagnosis.fit_gate import GATE_GAIN
 from tvc_estimator.diagnosis.localise import Located
 from tvc_estimator.diagnosis.resimulate import block_masks, nrmse
+from tvc_estimator.diagnosis.rigid.controller_check import LawDeparture, law_departure
 from tvc_estimator.diagnosis.rigid.localise import MAX_LOCATED, localise
 from tvc_estimator.diagnosis.rigid.model import RigidModel, model_to_mapping
 from tvc_estimator.diagnosis.rigid.relation import (
@@ -201,11 +202,18 @@ def diagnose_axis(rec: RA.AxisRecording, model: RigidModel, bag: str = "recordin
 
     left = _leftover(rows, cur_m, st, bag, v_max)
     effects, ci = _effects(rows, kept, st, cur_s, cur_m, left, brk, block, seed)
-    verdict = "mismatch" if (kept or left.unexplained) else "consistent"
+    law = law_departure(rec)
+    if law is not None and law.departs:
+        say(f"controller: {law.sentence()}")
+        effects.append({"name": "unexplained", "where": "controller", "parameters": {},
+                        "evidence": f"{bag}: {law.sentence()}",
+                        "events": law.summary()["largest"]})
+    verdict = "mismatch" if (kept or left.unexplained or (law is not None and law.departs)) \
+        else "consistent"
     fit_out, traces = _fit_before_after(rec, rows, model, cur_m, st, cur_s, left, block,
-                                        options, simulate_fit)
+                                        options, simulate_fit, law)
     diagnostics = _diagnostics(rec, rows, model, cur_m, st, cur_s, th_base, refit, trials, ci,
-                               left, brk, block)
+                               left, brk, block, law)
     return RigidDiagnosis(verdict, st.located, effects, fit_out, model, cur_m, diagnostics,
                           traces)
 
@@ -356,11 +364,14 @@ def _effects(rows: Rows, kept: Sequence[Trial], st: _Start, cur_s: Structure,
 
 def _fit_before_after(rec: RA.AxisRecording, rows: Rows, model: RigidModel, cur_m: RigidModel,
                       st: _Start, cur_s: Structure, left: _Leftover, block: float,
-                      options: RA.IdimOptions, simulate_fit: bool
+                      options: RA.IdimOptions, simulate_fit: bool,
+                      law: Optional[LawDeparture] = None
                       ) -> Tuple[Dict[str, Any], Dict[str, Any]]:
     """The contract's ``fit`` on the held-out blocks: the closed loop re-simulated with the
-    model before and after (NRMSE per signal; with a controller and a reference), and the
-    force relation's one-step NRMSE; and the re-simulations for the plot."""
+    model before and after (NRMSE per signal; with a controller and a reference; with the
+    recorded input's departure from the law added at the drive, so the plant is judged
+    under the recorded actuation), and the force relation's one-step NRMSE; and the
+    re-simulations for the plot."""
     s0, r_start, r_end = st.s0, st.r_start, left.r_end
     ctrl = rec.controller
     fit_out: Dict[str, Any] = {"before": {}, "after": {}, "held_out": True}
@@ -372,9 +383,13 @@ def _fit_before_after(rec: RA.AxisRecording, rows: Rows, model: RigidModel, cur_
     if simulate_fit and ctrl is not None and rec.q_ref is not None:
         q0, v0 = RA.initial_state(rec, options)
         h_in_full, h_out_full = block_masks(rec.t, float(rows.t[0]), block)
+        added = law.drive_input() if law is not None and law.departs else None
+        if added is not None:
+            fit_out["note"] = "closed loop under the recorded input (law departure added)"
         sims = {}
         for key, mm in (("before", model), ("after", cur_m)):
-            sims[key] = simulate_model(mm, ctrl, rec.q_ref, q0, v0, rec.quantum)
+            sims[key] = simulate_model(mm, ctrl, rec.q_ref, q0, v0, rec.quantum,
+                                       drive_input=added)
             fit_out[key] = closed_loop_nrmse(rec, sims[key], h_out_full, options)
         traces = {"sims": sims, "held_out_full": h_out_full}
     elif simulate_fit:
@@ -389,8 +404,8 @@ def _fit_before_after(rec: RA.AxisRecording, rows: Rows, model: RigidModel, cur_
 def _diagnostics(rec: RA.AxisRecording, rows: Rows, model: RigidModel, cur_m: RigidModel,
                  st: _Start, cur_s: Structure, th_base: np.ndarray, refit: Tuple,
                  trials: Sequence[Trial], ci: Mapping[str, Tuple[float, float]],
-                 left: _Leftover, brk: Optional[Dict[str, Any]], block: float
-                 ) -> Dict[str, Any]:
+                 left: _Leftover, brk: Optional[Dict[str, Any]], block: float,
+                 law: Optional[LawDeparture] = None) -> Dict[str, Any]:
     """The diagnostics beside the contract: the relation, the models, the linear re-fit, every
     trial, the thresholds, regimes, what is left, whiteness, cross-correlations with the
     regressors, position dependence, break-away, and the controller check."""
@@ -436,13 +451,12 @@ def _diagnostics(rec: RA.AxisRecording, rows: Rows, model: RigidModel, cur_m: Ri
         "position_dependence": _position_dependence(rows, r_end),
         "breakaway": brk,
     }
-    if ctrl is not None and rec.u is not None and rec.q_ref is not None:
-        u_law = ctrl.output(rec.q_ref, rec.q)
-        diagnostics["controller_check"] = {
-            "rms_V": float(np.sqrt(np.mean((u_law - rec.u) ** 2))),
-            "std_u_V": float(np.std(rec.u)),
-            "max_abs_u_V": float(np.max(np.abs(rec.u))), "v_max_V": ctrl.v_max,
-            "note": "documented controller law on the recorded q_ref, q against the recorded u"}
+    if law is not None:
+        diagnostics["controller_check"] = dict(
+            law.summary(), std_u_V=float(np.std(rec.u)),
+            max_abs_u_V=float(np.max(np.abs(rec.u))), v_max_V=ctrl.v_max,
+            departs=law.departs,
+            note="documented controller law on the recorded q_ref, q against the recorded u")
     return diagnostics
 
 

@@ -14,7 +14,8 @@ from tvc_estimator.model import rigid_axis as RA
 
 
 def simulate_model(m: RigidModel, ctrl: RA.CascadedPPV, q_ref: np.ndarray, q0: float, v0: float,
-                   quantum: Optional[float] = None, substeps: int = 10) -> RA.SimResult:
+                   quantum: Optional[float] = None, substeps: int = 10,
+                   drive_input: Optional[np.ndarray] = None) -> RA.SimResult:
     """Closed loop of ``ctrl`` on the axis ``m`` from the reference ``q_ref``.
 
     The benchmark model (symmetric friction, no delay, no extra limit) runs through
@@ -22,15 +23,17 @@ def simulate_model(m: RigidModel, ctrl: RA.CascadedPPV, q_ref: np.ndarray, q0: f
     runs through the same scheme (controller at its period, the force held over it, the mass
     integrated with trapezoidal sub-steps, stick-slip at reversals) with direction-dependent
     friction, a break-away force ``static`` at rest, the force applied ``delay_s`` late and
-    the voltage clipped at ``voltage_limit``."""
+    the voltage clipped at ``voltage_limit``. ``drive_input`` [V] is added at the drive (an
+    input the recorded output holds beyond the controller law)."""
     std = m.standard()
     if std is not None:
-        return RA.simulate_closed_loop(std, ctrl, q_ref, q0, v0, substeps, quantum)
+        return RA.simulate_closed_loop(std, ctrl, q_ref, q0, v0, substeps, quantum,
+                                       drive_input=drive_input)
     params = RA.RigidAxisParams(M=m.M, Fv=m.Fv, Fc=m.Fc, offset=m.offset)
     extension = RA.AxisExtension(Fv_neg=m.fv_neg, Fc_neg=m.fc_neg, static=m.static,
                                  delay_s=m.delay_s, voltage_limit=m.voltage_limit)
     return RA.simulate_closed_loop(params, ctrl, q_ref, q0, v0, substeps, quantum,
-                                   extension=extension)
+                                   extension=extension, drive_input=drive_input)
 
 
 def closed_loop_signals(rec: RA.AxisRecording, sim: RA.SimResult, options: RA.IdimOptions
