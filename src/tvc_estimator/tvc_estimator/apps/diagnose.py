@@ -377,7 +377,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         log(f"verdict: {diag.verdict}; effects: {eff}; "
             + (f"significant but below the fit gate: {below}; " if below else "")
             + f"{diag.timings.get('total', 0):.1f} s")
+        _log_events(diag.effects, log)
     return 0
+
+
+def _log_events(effects: Sequence[Dict[str, Any]], log: Log) -> None:
+    """One line per effect located by its events (an input the recorded commands do not
+    explain): how many, and the largest three with their times."""
+    for e in effects:
+        events = e.get("events") or []
+        if not events:
+            continue
+        unit = "V" if "peak_V" in events[0] else "A"
+        big = sorted(events, key=lambda ev: -abs(ev[f"peak_{unit}"]))[:3]
+        where = ", ".join(f"{ev[f'peak_{unit}']:+.3g} {unit}"
+                          + (f" ({ev['peak_N']:+.4g} N)" if "peak_N" in ev else "")
+                          + (f" in {ev['bag']}" if "bag" in ev else "")
+                          + f" at t = {ev['t_peak_s']:.3f} s" for ev in big)
+        log(f"{e['name']}@{e['where']}: {len(events)} event(s) listed, the largest {where}")
 
 
 def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
@@ -408,6 +425,7 @@ def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
         for r in results:
             eff = ", ".join(f"{e['name']}@{e['where']}" for e in r.diagnosis.effects) or "none"
             log(f"{r.name}: verdict: {r.diagnosis.verdict}; effects: {eff}")
+            _log_events(r.diagnosis.effects, log)
     return 0
 
 

@@ -48,6 +48,7 @@ from tvc_estimator.diagnosis.linear_update import update_linear
 from tvc_estimator.diagnosis.localise import Located, localise
 from tvc_estimator.diagnosis.model_floor import closed_loop, relation_floors
 from tvc_estimator.diagnosis.prepared import prepare
+from tvc_estimator.diagnosis.relations.controller import command_events
 from tvc_estimator.diagnosis.select import (
     STAT_MIN,
     STAT_PER_PARAM,
@@ -170,6 +171,9 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
                      gated.ctrl_after, diagnostics, gated.sims, timings)
 
 
+#: Command-departure events listed in the contract over all recordings, largest first.
+COMMAND_EVENTS_LISTED = 10
+
 #: The slowest logging the diagnosis reads [Hz]: its relations resolve the pendulum's
 #: loaded resonance (~27 Hz) and the ring-down with ~7 samples per period at the mode's
 #: upper search bound, the motor electrics' L/R (0.8 ms) with a sample per time constant.
@@ -215,11 +219,34 @@ def _unexplained(ctx: Context, sel: Selection, plant_after, ctrl_after,
     for sub, items in unexplained.items():
         bags = ", ".join(sorted({it["bag"] for it in items}))
         detail = "; ".join(f"{it['bag']}: {it['detail']}" for it in items[:3])
-        effects.append({"name": "unexplained", "where": sub, "parameters": {},
-                        "evidence": f"residual structure left in {sub} ({bags}) that no "
-                                    f"candidate explains: {detail}"})
+        eff = {"name": "unexplained", "where": sub, "parameters": {},
+               "evidence": f"residual structure left in {sub} ({bags}) that no candidate "
+                           f"explains: {detail}"}
+        if sub == "controller":
+            # an input the recorded commands hold beyond the model: where it acts, by its
+            # events over every recording (not only the held-out blocks the test used)
+            events, said = _command_events(ctx, plant_after, ctrl_after)
+            if events:
+                eff["events"] = events
+                eff["evidence"] += f"; over all recordings {said}"
+        effects.append(eff)
     sel.unexplained = [it for items in unexplained.values() for it in items]
     return effects
+
+
+def _command_events(ctx: Context, plant, ctrl) -> Tuple[List[Dict[str, Any]], str]:
+    """The controller relation's events on every recording (largest first, each with its
+    bag), and a phrase with their count and the largest."""
+    events: List[Dict[str, Any]] = []
+    for i, rel in ctx.relations(plant, ctrl, ["controller"]).get("controller", []):
+        found, _ = command_events(rel, rel.valid, ctx.sigma_at(i, "controller"))
+        events += [dict(e, bag=ctx.preps[i].name) for e in found]
+    events.sort(key=lambda e: -abs(e["peak_A"]))
+    if not events:
+        return [], ""
+    big = ", ".join(f"{e['peak_A']:+.3g} A in {e['bag']} at t = {e['t_peak_s']:.3f} s"
+                    for e in events[:3])
+    return events[:COMMAND_EVENTS_LISTED], f"{len(events)} event(s), the largest {big}"
 
 
 def _evidence(ctx: Context, sel: Selection, cand: Candidate, located: List[Located]) -> str:

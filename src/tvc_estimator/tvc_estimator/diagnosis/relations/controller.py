@@ -13,7 +13,7 @@ import numpy as np
 
 from tvc_controller.controller import Controller, ControllerInputs
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
-from tvc_estimator.diagnosis.signal_tools import between_noise, control_grid
+from tvc_estimator.diagnosis.signal_tools import between_noise, control_grid, departure_events
 
 
 def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
@@ -127,3 +127,17 @@ def how_it_differs(pr: Prepared, pred: np.ndarray, mask: np.ndarray) -> str:
                 parts.append(f"with {g:.3g} A/N of the load force's fast part (a DFF the model "
                              "does not have, or has in another form)")
     return ", ".join(parts) if parts else "no gain, lag or load-force term explains it"
+
+
+def command_events(rel: Relation, sel: np.ndarray, floor: float):
+    """Where the recorded current command departs from the controller model's beyond its
+    noise ``floor`` [A] on the samples ``sel``: every event (start, end, peak time, signed
+    peak [A], area [A s]), largest first, and one phrase saying how many and the largest."""
+    r = np.where(sel, rel.r, 0.0)
+    events = sorted(departure_events(rel.t, r, floor), key=lambda e: -abs(e["peak"]))
+    if not events:
+        return [], ""
+    big = ", ".join(f"{e['peak']:+.3g} A at t = {e['t_peak']:.3f} s" for e in events[:3])
+    listed = [{"t_start_s": e["t_start"], "t_end_s": e["t_end"], "t_peak_s": e["t_peak"],
+               "peak_A": e["peak"], "area_A_s": e["area"]} for e in events]
+    return listed, f"{len(events)} event(s), the largest {big}"
