@@ -183,3 +183,26 @@ def test_stream_writer_keeps_every_raw_message_over_several_chunks(tmp_path):
     assert counts == per_topic == expected
     with pytest.raises(BagWriteError, match="closed"):
         bag.write("/clock", msgs[0][2])
+
+
+@pytest.mark.parametrize("mapping", [None, {
+    "x": ("/tvc/resolver", "position[actuator]"), "v": ("/tvc/resolver", "velocity[0]"),
+    "absent": ("/tvc/resolver", "position[nope]"), "far": ("/tvc/resolver", "position[3]"),
+    "fy": ("/tvc/load_cell", "wrench.force.y"), "dff": ("/tvc/current_command", "vector.y"),
+    "torque": ("/tvc/load_cell", "wrench.torque.z")}], ids=["contract", "custom"])
+def test_the_fixed_layout_decoder_reads_what_the_typestore_reads(tmp_path, monkeypatch,
+                                                                 mapping):
+    """The contract's messages decoded straight from their bytes give the very arrays the
+    typestore's message objects give (the typestore stays for every other path)."""
+    from tvc_estimator.recording import bag as B
+    samples = _samples(300)
+    samples["pendulum_position"][5:9] = np.nan
+    write_bag(tmp_path / "bag", samples)
+    fast = read_bag(tmp_path / "bag", mapping=mapping)
+    monkeypatch.setattr(B, "FAST_DECODE", False)
+    slow = read_bag(tmp_path / "bag", mapping=mapping)
+    assert sorted(fast.signals) == sorted(slow.signals)
+    for name in slow.signals:
+        for a, b in zip(fast.signals[name], slow.signals[name]):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(fast.stamps_ns[name], slow.stamps_ns[name])

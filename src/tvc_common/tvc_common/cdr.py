@@ -23,7 +23,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 __all__ = [
     "Layout", "stamp_ns", "encode_resolver", "encode_string_pot", "encode_vector3_stamped",
     "encode_wrench_force", "encode_clock", "encode_string", "decode_joint_state",
-    "decode_first_vector", "decode_string", "string_json", "NS_PER_S",
+    "decode_first_vector", "decode_joint_state_arrays", "decode_string", "string_json", "NS_PER_S",
 ]
 
 NS_PER_S = 1_000_000_000
@@ -196,6 +196,33 @@ def decode_joint_state(raw: Raw, joint: str) -> Tuple[int, float, float]:
         out.append(value)
         off += 8 * n
     return stamp, out[0], out[1]
+
+
+def decode_joint_state_arrays(raw: Raw) -> Tuple[int, List[str], Tuple[float, ...],
+                                                 Tuple[float, ...]]:
+    """(stamp ns, names, positions, velocities) of a sensor_msgs/JointState (its efforts
+    are not read). Raises :class:`struct.error` or :class:`IndexError` on a truncated
+    message."""
+    e, stamp, off = _header(raw)
+    off += (-off) % 4
+    (count,) = struct.unpack_from(e + "I", raw, 4 + off)
+    off += 4
+    names = []
+    for _ in range(count):
+        off += (-off) % 4
+        (n,) = struct.unpack_from(e + "I", raw, 4 + off)
+        names.append(str(raw[4 + off + 4: 4 + off + 3 + n], "utf-8", "replace"))
+        off += 4 + n
+    arrays = []
+    for _ in range(2):                  # position, velocity
+        off += (-off) % 4
+        (n,) = struct.unpack_from(e + "I", raw, 4 + off)
+        off += 4
+        if n:
+            off += (-off) % 8
+        arrays.append(struct.unpack_from(f"{e}{n}d", raw, 4 + off))
+        off += 8 * n
+    return stamp, names, arrays[0], arrays[1]
 
 
 def decode_first_vector(raw: Raw) -> Tuple[int, float, float, float]:

@@ -23,9 +23,23 @@ import functools
 import json
 import math
 import os
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Set, Tuple, Union
+from typing import (
+    Any,
+    Callable,
+    Dict,
+    Iterable,
+    Iterator,
+    List,
+    Mapping,
+    Optional,
+    Sequence,
+    Set,
+    Tuple,
+    Union,
+)
 
 import numpy as np
 from rosbags.interfaces import (
@@ -39,6 +53,7 @@ from rosbags.interfaces import (
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from tvc_common import cdr
 from tvc_common.cdr import NS_PER_S, stamp_ns
 from tvc_common.contract import (
     DEFAULT_MAPPING,
@@ -447,6 +462,59 @@ def _json_or_text(text: str) -> Any:
         return text
 
 
+#: The contract's fixed-layout message types, decoded straight from their CDR bytes
+#: (:mod:`tvc_common.cdr`) instead of a typestore object per message: the field of each
+#: compiled path's first part -> which of the decoder's values it reads.
+_VECTOR_FIELDS = {("vector", None): "", ("wrench", None): "force"}
+_AXES = {"x": 1, "y": 2, "z": 3}
+
+
+def _fast_decoder(msgtype: str, paths: Sequence[FieldPath]) -> Optional[Callable]:
+    """A function ``raw -> (stamp ns, [value per path])`` for the contract's fixed-layout
+    messages, or None where only the typestore can decode (any other type or path). It
+    raises on a message it cannot decode; the caller then asks the typestore, so an error
+    reads as the typestore's."""
+    if msgtype == "sensor_msgs/msg/JointState":
+        picks = []
+        for path in paths:
+            if len(path) != 1 or path[0][0] not in ("position", "velocity") or \
+                    path[0][1] is None:
+                return None
+            picks.append((0 if path[0][0] == "position" else 1, path[0][1]))
+
+        def joint_state(raw):
+            stamp, names, pos, vel = cdr.decode_joint_state_arrays(raw)
+            out = []
+            for which, index in picks:
+                arr = pos if which == 0 else vel
+                if isinstance(index, str):           # a joint by name
+                    index = names.index(index) if index in names else len(arr)
+                out.append(arr[index] if 0 <= index < len(arr) else math.nan)
+            return stamp, out
+        return joint_state
+    if msgtype in ("geometry_msgs/msg/Vector3Stamped", "geometry_msgs/msg/WrenchStamped"):
+        first = "vector" if msgtype.endswith("Vector3Stamped") else "wrench"
+        axes = []
+        for path in paths:
+            inner = [p for p, _ in path]
+            want = [first, "x"] if first == "vector" else [first, "force", "x"]
+            if len(inner) != len(want) or inner[:-1] != want[:-1] or \
+                    inner[-1] not in _AXES or any(i is not None for _, i in path):
+                return None
+            axes.append(_AXES[inner[-1]])
+
+        def vector(raw):
+            v = cdr.decode_first_vector(raw)
+            return v[0], [v[a] for a in axes]
+        return vector
+    return None
+
+
+#: Decode the fixed-layout messages without the typestore (False: every message through it;
+#: a test compares the two).
+FAST_DECODE = True
+
+
 def wanted_topics(mapping: Mapping[str, Tuple[str, str]]) -> Set[str]:
     """The topics :func:`recording_from_messages` reads for ``mapping``: the mapped signals'
     and the event topics."""
@@ -487,9 +555,27 @@ def recording_from_messages(messages: Iterable[RawMessage],
     stamps: Dict[str, List[int]] = {s: [] for s in mapping}
     values: Dict[str, List[float]] = {s: [] for s in mapping}
     states: List[Tuple[int, Dict[str, Any]]] = []
+    fast: Dict[Tuple[str, str], Optional[Callable]] = {}
     for topic, msgtype, log_ns, raw in messages:
         if topic not in wanted:
             continue
+        if topic in by_topic and topic not in EVENT_TOPICS:
+            key = (topic, msgtype)
+            if key not in fast:
+                fast[key] = _fast_decoder(msgtype, [c for _, c in by_topic[topic]]) \
+                    if FAST_DECODE else None
+            decode = fast[key]
+            if decode is not None:
+                try:
+                    ns, vals = decode(raw)
+                except (struct.error, IndexError, ValueError):
+                    pass            # the typestore below says what is wrong with it
+                else:
+                    for (signal, _), v in zip(by_topic[topic], vals):
+                        if not math.isnan(v):
+                            stamps[signal].append(ns)
+                            values[signal].append(v)
+                    continue
         try:
             msg = ts.deserialize_cdr(raw, msgtype)
         except Exception as exc:
