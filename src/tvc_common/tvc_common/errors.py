@@ -55,6 +55,11 @@ class RecordingError(UnusableInput):
     """A recording or mapping that cannot be read; the message names the file."""
 
 
+class OutputError(OSError):
+    """An output directory that cannot be made or written; the message is one line naming
+    it and what to do."""
+
+
 def fail(message: object, code: int = 2) -> int:
     """One line on stderr (whitespace folded), and the exit code: how every CLI reports bad
     input."""

@@ -1,6 +1,9 @@
 """Atomic output and the one JSON policy of every tool.
 
-A reader of any file the suite writes sees the old file or the whole new one, never half of it.
+A reader of any file the suite writes sees the old file or the whole new one, never half of it;
+a tool that writes a set of files (``params.yaml`` beside ``summary.json`` and plots) writes
+them into a staging directory first (:class:`StagedOutput`) and moves them into place only
+once every one of them is written, so a failed run leaves the previous set as it was.
 """
 
 from __future__ import annotations
@@ -8,12 +11,16 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import tempfile
-from typing import Any
+from typing import Any, List, Optional
+
+from tvc_common.errors import OutputError
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "json_safe", "write_json"]
+__all__ = ["StagedOutput", "atomic_write_bytes", "atomic_write_text", "json_safe",
+           "output_directory", "write_json"]
 
 
 def atomic_write_bytes(path: str, data: bytes) -> None:
@@ -57,3 +64,63 @@ def json_safe(obj: Any) -> Any:
 def write_json(path: str, obj: Any) -> None:
     """``obj`` through :func:`json_safe`, indented, written atomically."""
     atomic_write_text(path, json.dumps(json_safe(obj), indent=2, sort_keys=False) + "\n")
+
+
+def output_directory(out: str) -> str:
+    """``out``, created if need be; :class:`~tvc_common.errors.OutputError` (one line, what
+    to do) when it is a file or cannot be created."""
+    if os.path.lexists(out) and not os.path.isdir(out):
+        raise OutputError(f"{out}: exists and is not a directory; choose another --out")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot create the output directory "
+                          f"({exc.strerror or exc}); choose a writable --out") from None
+    return out
+
+
+class StagedOutput:
+    """A set of output files written all or nothing: write them under :attr:`dir` (a
+    staging directory inside ``out``, same file system), then :meth:`commit` moves each into
+    ``out`` (each move an atomic rename, none before all are written). Leaving the ``with``
+    block by an exception removes the staging directory and leaves ``out`` as it was.
+
+    Examples
+    --------
+    >>> with StagedOutput("out/estimate") as stage:            # doctest: +SKIP
+    ...     write_json(os.path.join(stage.dir, "summary.json"), summary)
+    ...     written = stage.commit()
+    """
+
+    def __init__(self, out: str):
+        self.out = output_directory(out)
+        try:
+            self.dir = tempfile.mkdtemp(prefix=".staging-", dir=self.out)
+        except OSError as exc:
+            raise OutputError(f"{out}: cannot write there ({exc.strerror or exc}); choose "
+                              "a writable --out") from None
+        self._committed: Optional[List[str]] = None
+
+    def final(self, path: str) -> str:
+        """Where a file written at ``path`` under :attr:`dir` ends up."""
+        return os.path.join(self.out, os.path.relpath(path, self.dir))
+
+    def commit(self) -> List[str]:
+        """Move every staged file into ``out`` (subdirectories kept); returns the final
+        paths. Call once, after every file is written."""
+        moved = []
+        for root, _dirs, files in os.walk(self.dir):
+            for name in sorted(files):
+                src = os.path.join(root, name)
+                dst = self.final(src)
+                os.makedirs(os.path.dirname(dst), exist_ok=True)
+                os.replace(src, dst)
+                moved.append(dst)
+        self._committed = moved
+        return moved
+
+    def __enter__(self) -> "StagedOutput":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)

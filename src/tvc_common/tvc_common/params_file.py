@@ -10,25 +10,39 @@ campaign, by ``tvc-emps`` and by ``tvc-diagnose``).
 
 from __future__ import annotations
 
-from typing import Any, Dict, Mapping
+import difflib
+from typing import Any, Dict, Iterable, Mapping
 
 import yaml
 
 from tvc_common.errors import InvalidParameter
 from tvc_common.output import atomic_write_text
 
-__all__ = ["PLANT_SECTION", "CONTROLLER_SECTION", "RIGID_AXIS_SECTION", "load_params_file",
-           "write_params_file"]
+__all__ = ["PLANT_SECTION", "CONTROLLER_SECTION", "RIGID_AXIS_SECTION", "KNOWN_SECTIONS",
+           "close_match", "load_params_file", "write_params_file"]
 
 PLANT_SECTION = "tvc_plant_sim"
 CONTROLLER_SECTION = "tvc_controller"
 RIGID_AXIS_SECTION = "tvc_rigid_axis"
+#: Every section a suite's parameters file may hold: the three models and the other nodes
+#: (recorder, replay, estimator node). Anything else is a typo: a misspelt section would
+#: otherwise be ignored and its values silently replaced by the defaults.
+KNOWN_SECTIONS = (PLANT_SECTION, CONTROLLER_SECTION, RIGID_AXIS_SECTION, "tvc_recorder",
+                  "tvc_replay", "tvc_estimator")
+
+
+def close_match(name: str, choices: Iterable[str]) -> str:
+    """`` (did you mean 'x'?)`` for the closest of ``choices`` to a misspelt ``name``, else
+    ``""``: the hint of every unknown-name error."""
+    best = difflib.get_close_matches(str(name), list(choices), n=1, cutoff=0.6)
+    return f" (did you mean {best[0]!r}?)" if best else ""
 
 
 def load_params_file(path: str) -> Dict[str, Dict[str, Any]]:
     """Read a ROS 2 parameters YAML into ``{section: {name: value}}``.
 
-    Raises :class:`InvalidParameter` with the path in the message for unreadable files.
+    Raises :class:`InvalidParameter` with the path in the message for unreadable files and
+    for a section that is not one of :data:`KNOWN_SECTIONS` (naming the closest).
     """
     try:
         with open(path, encoding="utf-8") as fh:
@@ -45,7 +59,12 @@ def load_params_file(path: str) -> Dict[str, Dict[str, Any]]:
     for section, body in raw.items():
         if not isinstance(body, dict) or not isinstance(body.get("ros__parameters", {}), dict):
             raise InvalidParameter(f"{path}: section {section!r} has no ros__parameters mapping")
-        out[str(section).lstrip("/")] = dict(body.get("ros__parameters") or {})
+        name = str(section).lstrip("/")
+        if name not in KNOWN_SECTIONS:
+            raise InvalidParameter(f"{path}: unknown section {name!r}"
+                                   f"{close_match(name, KNOWN_SECTIONS)}; the sections are "
+                                   f"{', '.join(KNOWN_SECTIONS)}")
+        out[name] = dict(body.get("ros__parameters") or {})
     return out
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from typing import Dict
 
@@ -72,14 +73,34 @@ def save_trace(path: str, trace: Trace) -> None:
 
 
 def load_trace(path: str) -> Trace:
-    """Inverse of :func:`save_trace`."""
+    """Inverse of :func:`save_trace`. Raises :class:`~tvc_common.errors.RecordingError` (one
+    line naming the file) for anything that is not such a trace: empty, cut or damaged,
+    without ``t``, a description that is not a JSON object, signals of another length."""
+    def bad(why: str) -> RecordingError:
+        return RecordingError(f"{path}: not a trace saved by save_trace ({why}); re-export "
+                              "it, or give the bag it came from")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        z = np.load(path, allow_pickle=False)
+        if not hasattr(z, "files"):
+            raise bad("a bare .npy array, not an .npz archive")
+        with z:
             t = np.asarray(z["t"], dtype=float)
             signals = {k[5:]: np.asarray(z[k], dtype=float) for k in z.files
                        if k.startswith("sig__")}
             desc = json.loads(str(z["description"])) if "description" in z.files else {}
-    # an empty file (EOFError) or a cut one (BadZipFile) is as unusable as a missing one
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        raise RecordingError(f"{path}: not a trace saved by save_trace ({exc})") from None
-    return Trace(t=t, signals=signals, description=dict(desc or {}))
+    except RecordingError:
+        raise
+    # an empty file (EOFError), a cut one (BadZipFile), a damaged member (zlib.error, CRC)
+    except (OSError, ValueError, KeyError, EOFError, TypeError, zipfile.BadZipFile,
+            zlib.error) as exc:
+        raise bad(" ".join(str(exc).split()) or type(exc).__name__) from None
+    if desc is None:
+        desc = {}
+    if not isinstance(desc, dict):
+        raise bad(f"its description is a JSON {type(desc).__name__}, not an object")
+    if t.ndim != 1:
+        raise bad(f"t has shape {t.shape}, not one dimension")
+    for name, x in signals.items():
+        if x.shape != t.shape:
+            raise bad(f"signal {name!r} has {x.size} samples, t has {t.size}")
+    return Trace(t=t, signals=signals, description=desc)

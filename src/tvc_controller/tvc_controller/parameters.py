@@ -96,6 +96,7 @@ from typing import Any, Dict, Mapping, Tuple
 
 from tvc_common import paper
 from tvc_common.errors import InvalidParameter as _CommonInvalid
+from tvc_common.params_file import close_match
 
 from .laws import (
     CURRENT_LOOPS,
@@ -308,8 +309,9 @@ class ControllerParameters:
         fields = {f.name: f for f in dataclasses.fields(cls)}
         for key in d:
             if key not in fields:
-                raise InvalidParameter(str(key), f"unknown parameter {key!r} "
-                                       f"(not a field of ControllerParameters)")
+                raise InvalidParameter(str(key), f"unknown controller parameter {key!r}"
+                                       f"{close_match(key, fields)} (not a field of "
+                                       "ControllerParameters)")
         for name, f in fields.items():
             if (f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
                     and name not in d):

@@ -14,7 +14,7 @@ from typing import Any, Dict, Mapping
 
 from tvc_common import paper
 from tvc_common.errors import InvalidParameter
-from tvc_common.params_file import PLANT_SECTION, load_params_file
+from tvc_common.params_file import PLANT_SECTION, close_match, load_params_file
 
 #: Rig structures (issue 2): the paper's two-mass rig and a rigid single-axis rig.
 RIGS = ("pendulum", "rigid")
@@ -68,6 +68,11 @@ def motor_force_constant(k_t: float, N: float) -> float:
 def hammer_force_at_actuator(F_h: float, d1: float, d2: float) -> float:
     """Equivalent disturbance force at the actuator's arm, eq. (10) corrected: F_d = F_h d2/d1."""
     return F_h * d2 / d1
+
+
+#: The fields whose infinity means "disabled" (a parameters file's null or .inf); every
+#: other number must be finite.
+INFINITE_ALLOWED = ("voltage_limit", "hard_stop")
 
 
 @dataclass(frozen=True)
@@ -209,8 +214,10 @@ class PlantParameters:
                   "voltage_noise", "voltage_resolution", "hammer_noise", "hammer_resolution")
         for name in positive + nonneg:
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or math.isnan(value):
-                raise InvalidParameter(f"{name}={value!r}: must be a number")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value):
+                # an infinite mass or resistance gives NaN in the simulator
+                raise InvalidParameter(f"{name}={value!r}: must be a finite number")
             if name in positive and not value > 0:
                 raise InvalidParameter(f"{name}={value!r}: must be > 0 (SI units)")
             if name in nonneg and value < 0:
@@ -262,27 +269,40 @@ class PlantParameters:
         kwargs: Dict[str, Any] = {}
         for name, value in values.items():
             if name not in known:
-                raise InvalidParameter(f"{where}: unknown plant parameter {name!r}")
+                raise InvalidParameter(f"{where}: unknown plant parameter {name!r}"
+                                       f"{close_match(name, known)}")
             default = getattr(cls(), name)
-            if value is None and isinstance(default, float):
+            if value is None and name in INFINITE_ALLOWED:
                 value = math.inf
             try:
                 if isinstance(default, bool):
                     if not isinstance(value, bool):
                         raise TypeError
+                elif isinstance(value, bool) or value is None:
+                    raise TypeError        # YAML true is not 1 kg, nor null 0
                 elif isinstance(default, int):
-                    value = int(value)
+                    if float(value) != int(float(value)):
+                        raise ValueError   # 12.7 bits is not 12 bits
+                    value = int(float(value))
                 elif isinstance(default, float):
                     value = float(value)
                 elif isinstance(default, str):
                     value = str(value)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise InvalidParameter(
                     f"{where}: {name}={value!r} has the wrong type "
                     f"(expected {type(default).__name__})") from None
+            if isinstance(value, float) and not math.isfinite(value) and not (
+                    value == math.inf and name in INFINITE_ALLOWED):
+                allowed = ", ".join(INFINITE_ALLOWED)
+                raise InvalidParameter(f"{where}: {name}={value!r} must be a finite number "
+                                       f"(only {allowed} may be .inf or null: disabled)")
             kwargs[name] = value
         out = cls(**kwargs)
-        out.validate()
+        try:
+            out.validate()
+        except InvalidParameter as exc:
+            raise InvalidParameter(f"{where}: {exc}") from None
         return out
 
 

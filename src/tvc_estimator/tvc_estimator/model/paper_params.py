@@ -8,6 +8,7 @@ src/tvc_plant_sim/config/paper.yaml``; a test checks that the shipped file match
 
 from __future__ import annotations
 
+import math
 import sys
 from typing import Any, Dict, Optional, Tuple
 
@@ -48,17 +49,64 @@ def load_models(path: Optional[str], require_plant: bool = False
 
     ``None`` gives the paper's rig. A file's controller section is laid over the paper's
     controller values; a missing plant section means the paper's plant unless
-    ``require_plant``. Raises :class:`~tvc_common.errors.InvalidParameter` (one line).
+    ``require_plant``. The controller's stroke must lie inside the plant's hard stops.
+    Raises :class:`~tvc_common.errors.InvalidParameter` (one line naming the file).
     """
     if path is None:
         values = paper_controller_values()
         return PlantParameters(), ControllerParameters.from_mapping(values), values
     sections = load_params_file(path)
     if require_plant and PLANT_SECTION not in sections:
-        raise InvalidParameter(f"{path}: no {PLANT_SECTION} section")
+        raise InvalidParameter(f"{path}: no {PLANT_SECTION} section; give the plant model "
+                               "there (e.g. copy src/tvc_plant_sim/config/paper.yaml), or "
+                               "leave out the file for the paper's rig")
     plant = PlantParameters.from_mapping(sections.get(PLANT_SECTION, {}), where=path)
     values = {**paper_controller_values(), **sections.get(CONTROLLER_SECTION, {})}
-    return plant, ControllerParameters.from_mapping(values), values
+    try:
+        ctrl = ControllerParameters.from_mapping(values)
+    except InvalidParameter as exc:
+        raise InvalidParameter(f"{path}: {CONTROLLER_SECTION}: {exc}") from None
+    check_limits(plant, ctrl, path)
+    return plant, ctrl, values
+
+
+def check_limits(plant: PlantParameters, ctrl: ControllerParameters, where: str) -> None:
+    """The controller's stroke clamp inside the actuator's hard stops: a command the clamp
+    lets through must not drive the nut into the stop. Raises
+    :class:`~tvc_common.errors.InvalidParameter` (one line)."""
+    if math.isfinite(plant.hard_stop) and not ctrl.stroke_limit < plant.hard_stop:
+        raise InvalidParameter(
+            f"{where}: {CONTROLLER_SECTION}.stroke_limit = {ctrl.stroke_limit:g} m is not "
+            f"inside the hard stops ({PLANT_SECTION}.hard_stop = {plant.hard_stop:g} m); "
+            "lower the stroke limit or move the stops")
+
+
+#: The plant fields a prior's line names when the file leaves them out: the linear model's.
+PRIOR_NAMED = ("m1", "m2", "b1", "b2", "spring_rate", "R", "L", "k_t", "k_b", "N", "d1", "d2")
+
+
+def prior_line(path: Optional[str]) -> str:
+    """One line saying where a model's values come from: the file's sections, and the
+    paper's values for every field a section leaves out (what an engineer must know before
+    trusting an estimate chained on the prior)."""
+    if path is None:
+        return "prior: the paper's rig (no --params)"
+    sections = load_params_file(path)
+    parts = []
+    for name, total, paper in ((PLANT_SECTION, PlantParameters().to_mapping(), ()),
+                               (CONTROLLER_SECTION, ControllerParameters.from_mapping(
+                                   paper_controller_values()).to_mapping(),
+                                paper_controller_values())):
+        given = sections.get(name)
+        if given is None:
+            parts.append(f"no {name} section: the paper's values")
+            continue
+        left = [k for k in total if k not in given]
+        named = [k for k in left if k in PRIOR_NAMED] if name == PLANT_SECTION else left
+        parts.append(f"{name}: {len(given)} given" + (
+            f", the paper's (or default) values for {len(left)}"
+            + (f" (among them {', '.join(named)})" if named else "") if left else ""))
+    return f"prior: {path} ({'; '.join(parts)})"
 
 
 if __name__ == "__main__":  # pragma: no cover - regenerates the shipped file
