@@ -15,9 +15,9 @@ import shutil
 import tempfile
 from typing import Any, List, Optional
 
-from tvc_common.errors import OutputError
-
 import numpy as np
+
+from tvc_common.errors import OutputError
 
 __all__ = ["StagedOutput", "atomic_write_bytes", "atomic_write_text", "json_safe",
            "output_directory", "write_json"]

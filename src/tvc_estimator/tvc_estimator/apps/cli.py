@@ -13,8 +13,8 @@ import os
 import sys
 from typing import List, Optional, Sequence
 
-from tvc_common.errors import InvalidParameter, RecordingError, fail
-from tvc_common.output import json_safe
+from tvc_common.errors import InvalidParameter, OutputError, RecordingError, fail
+from tvc_common.output import StagedOutput, json_safe, output_directory
 from tvc_controller.parameters import ControllerParameters
 from tvc_estimator.apps import demo
 from tvc_estimator.experiments.campaign import (
@@ -23,15 +23,18 @@ from tvc_estimator.experiments.campaign import (
     load_design_data,
     load_names,
     load_runs,
+    recording_findings,
 )
 from tvc_estimator.experiments.campaign_report import (
     experiment_line,
     parameter_line,
+    unit_suspects,
+    unusable_results,
     write_outputs,
 )
 from tvc_estimator.experiments.protocols import LIVE_SENSORS, all_protocols
 from tvc_estimator.experiments.result import ExperimentError
-from tvc_estimator.model.paper_params import load_models
+from tvc_estimator.model.paper_params import load_models, prior_line
 from tvc_estimator.model.report import model_report, summarise_report, write_report
 from tvc_estimator.recording.configuration import configuration_line
 from tvc_estimator.ros.live import run_protocols, terminal_progress
@@ -63,14 +66,29 @@ def model_report_main(argv: Optional[Sequence[str]] = None) -> int:
                         help="skip the in-process stepped-sine check (faster)")
     args = parser.parse_args(argv)
     try:
-        plant, ctrl, _ = load_models(args.params)
-    except InvalidParameter as exc:
+        plant, ctrl, _ = load_models(args.params, require_plant=bool(args.params))
+        stage = StagedOutput(args.out)
+    except (InvalidParameter, OutputError) as exc:
         return fail(str(exc))
-    report = model_report(plant, ctrl, simulate_check=not args.no_sim)
-    written = write_report(report, args.out)
+    with stage:
+        report = model_report(plant, ctrl, simulate_check=not args.no_sim)
+        try:
+            written = [stage.final(p) for p in write_report(report, stage.dir)]
+            stage.commit()
+        except OSError as exc:
+            return fail(_not_written(args.out, exc))
     print(json.dumps(json_safe(summarise_report(report)), indent=2))
     print(f"wrote {written[-1]} and {', '.join(written[:-1])}")
     return 0
+
+
+def _not_written(out: str, exc: OSError) -> str:
+    """The one line of an output set that could not be written (nothing of it was)."""
+    if isinstance(exc, OutputError):
+        return str(exc)
+    where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+    return (f"{out}: cannot write the outputs: {exc.strerror or exc}{where}; nothing was "
+            "changed there (free space or choose another --out)")
 
 
 # ------------------------------------------------------------------------------------------
@@ -123,10 +141,14 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     ``tvc-estimate --help``."""
     args = _estimate_parser().parse_args(argv)
     try:
-        prior, ctrl, _ = load_models(args.params)
+        # a prior file must hold the plant: without it every parameter not estimated would be
+        # the paper's without a word (the line below says what the file leaves out)
+        prior, ctrl, _ = load_models(args.params, require_plant=bool(args.params))
+        prior_text = prior_line(args.params)
         design = load_design_data(args.design) if args.design else None
         names = load_names(args.mapping)
-    except (InvalidParameter, ExperimentError, RecordingError) as exc:
+        output_directory(args.out)
+    except (InvalidParameter, ExperimentError, RecordingError, OutputError) as exc:
         return fail(str(exc))
     if not args.recordings and not args.live:
         return fail("give recordings (bags, .npz) or --live; see --help")
@@ -140,7 +162,14 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     for line in unreadable:
         print(f"error: {line}", file=sys.stderr)
     if not runs and not design:
-        return fail("no usable recording", 1)
+        # each unreadable recording said why already: one line per bad input
+        return 1 if unreadable else fail("no usable recording", 1)
+    flagged = recording_findings(runs)
+    for line in flagged.errors:
+        print(f"error: {line}", file=sys.stderr)
+    runs = [r for r in runs if r.source not in flagged.refused]
+    if not runs and not design:
+        return 1
     params_text = ""
     if args.params:
         with open(args.params, encoding="utf-8") as fh:
@@ -149,13 +178,26 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         campaign = estimate_campaign(runs, prior, design, params_text, names)
     except ExperimentError as exc:
         return fail(f"{args.design or 'design data'}: {exc}")
+    campaign.provenance["prior"] = prior_text
+    campaign.provenance["recording_findings"] = flagged.json
     for line in campaign.report.errors:
         print(f"error: {line}", file=sys.stderr)
-    written = write_outputs(campaign, args.out, ctrl)
+    unusable = unusable_results(campaign.report) + unit_suspects(campaign)
+    for line in unusable:
+        print(f"error: {line}", file=sys.stderr)
+    try:
+        with StagedOutput(args.out) as stage:
+            written = [stage.final(p) for p in write_outputs(campaign, stage.dir, ctrl)]
+            stage.commit()
+    except OSError as exc:     # OutputError too: nothing of the set was written
+        return fail(_not_written(args.out, exc))
+    print(prior_text)
     print("\n".join(f"{r.source}: {configuration_line(r.description)}" for r in runs))
+    if flagged.warnings:
+        print("\n".join(flagged.warnings))
     print("\n".join(campaign_lines(campaign)))
     print("wrote " + ", ".join(written))
-    return 1 if unreadable or campaign.report.errors else 0
+    return 1 if (unreadable or flagged.errors or campaign.report.errors or unusable) else 0
 
 
 def campaign_lines(campaign: Campaign) -> List[str]:

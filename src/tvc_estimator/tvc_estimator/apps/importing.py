@@ -15,8 +15,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_common.errors import fail
-from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe
+from tvc_common.errors import OutputError, fail
+from tvc_common.output import StagedOutput, atomic_write_bytes, atomic_write_text, json_safe
 from tvc_common.params_file import write_params_file
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.rigid.model import MODEL_SECTION, RigidModel, model_to_mapping
@@ -373,18 +373,27 @@ def emps_main(argv: Optional[Sequence[str]] = None) -> int:
             command="tvc-emps " + " ".join(sys.argv[1:] if argv is None else argv))
     except ValueError as exc:     # ImportFailed, RecordingError, AxisError: one line
         return fail(str(exc), 1)
-    print(emps_tables(run.summary))
-    os.makedirs(args.out, exist_ok=True)
-    json_path = os.path.join(args.out, "emps.json")
-    atomic_write_text(json_path, json.dumps(json_safe(run.summary), indent=2) + "\n")
-    written = [json_path]
-    if not args.no_plots:
-        written += emps_plots(args.out, run.recording, run.estimate, run.traces)
+    try:
+        # all or nothing: the set is staged, then moved in (the model file last)
+        with StagedOutput(args.out) as stage:
+            json_path = os.path.join(stage.dir, "emps.json")
+            atomic_write_text(json_path, json.dumps(json_safe(run.summary), indent=2) + "\n")
+            written = [json_path]
+            if not args.no_plots:
+                written += emps_plots(stage.dir, run.recording, run.estimate, run.traces)
+            written = [stage.final(p) for p in written]
+            stage.commit()
+    except OSError as exc:     # OutputError too
+        return fail(exc if isinstance(exc, OutputError) else
+                    f"{args.out}: cannot write the outputs ({exc.strerror or exc}); nothing "
+                    "was changed there (free space or choose another --out)", 1)
     if args.viscous_only_model:
         try:
             write_viscous_model(args.viscous_only_model, run, args.recording)
         except OSError as exc:
-            return fail(f"cannot write {args.viscous_only_model}: {exc}", 1)
+            return fail(f"{args.viscous_only_model}: cannot write the model "
+                        f"({exc.strerror or exc}); choose another path", 1)
         written.append(args.viscous_only_model)
+    print(emps_tables(run.summary))
     print("wrote " + ", ".join(written))
     return 0

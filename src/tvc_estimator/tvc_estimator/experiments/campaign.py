@@ -53,7 +53,8 @@ from tvc_estimator.experiments.result import (
     to_jsonable,
 )
 from tvc_estimator.model import rigid_axis
-from tvc_estimator.recording.reader import load_experiment_names, load_recording
+from tvc_estimator.recording.quality import Finding
+from tvc_estimator.recording.reader import load_experiment_names, load_recording_checked
 from tvc_plant_sim.parameters import PlantParameters
 
 #: Which signals each experiment's analysis needs (an imported recording may lack some).
@@ -83,6 +84,8 @@ class Run:
     source: str
     trace: Trace
     taken_as: Optional[recognise.Recognition] = None
+    #: the recording's data faults (:mod:`tvc_estimator.recording.quality`)
+    findings: List[Finding] = field(default_factory=list)
 
     @property
     def description(self) -> Dict[str, Any]:
@@ -564,10 +567,37 @@ def load_runs(paths: Sequence[str], mapping_file: Optional[str] = None
     errors: List[str] = []
     for path in paths:
         try:
-            runs.append(Run(path, load_recording(path, mapping_file)))
+            trace, findings = load_recording_checked(path, mapping_file)
         except RecordingError as exc:
             errors.append(str(exc))
+            continue
+        runs.append(Run(path, trace, findings=findings))
     return runs, errors
+
+
+@dataclass
+class Findings:
+    """The runs' data faults as a campaign takes them: ``errors`` (one line each; those
+    runs, ``refused``, are not used), ``warnings`` (used, flagged), all as JSON."""
+
+    errors: List[str]
+    warnings: List[str]
+    refused: List[str]
+    json: List[Dict[str, Any]]
+
+
+def recording_findings(runs: Sequence[Run]) -> Findings:
+    """What :func:`load_runs` found in each run's data (:mod:`~tvc_estimator.recording.
+    quality`): a run with an ``error`` finding (too short, implausible scale, ...) is
+    refused, the others are used with their warnings."""
+    errors, warnings, refused, js = [], [], [], []
+    for run in runs:
+        for f in run.findings:
+            js.append(f.to_json())
+            (errors if f.severity == "error" else warnings).append(f.message)
+            if f.severity == "error" and run.source not in refused:
+                refused.append(run.source)
+    return Findings(errors, [f"warning: {w}" for w in warnings], refused, js)
 
 
 def load_design_data(path: str) -> Dict[str, Any]:

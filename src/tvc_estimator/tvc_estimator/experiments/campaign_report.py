@@ -22,6 +22,7 @@ from tvc_common.params_file import (
 from tvc_estimator.experiments.campaign import Campaign, EstimationReport
 from tvc_estimator.experiments.result import ExperimentResult
 from tvc_estimator.model.linear_closed_loop import sampled_response
+from tvc_estimator.recording.quality import unit_mixup
 from tvc_plant_sim.parameters import PlantParameters
 
 SCHEMA_VERSION = 1
@@ -36,6 +37,57 @@ def parameter_line(name: str, p: Dict[str, Any]) -> str:
 def experiment_line(name: str, result: ExperimentResult) -> str:
     """One experiment's result: its message, marked when the experiment was not usable."""
     return f"{name}: {'' if result.ok else 'NOT USABLE: '}{result.message}"
+
+
+#: What parameter each experiment's analysis gives (the report's experiment names and the
+#: analyses' own): a result NOT USABLE whose parameter another experiment supplied is
+#: superseded (the chain says so), not a failure of the campaign.
+PROVIDES = {"decrement": "b2", "log_decrement": "b2", "pendulum_damping_load_cell": "b2",
+            "spring_braced": "spring_rate", "spring_rate_braced": "spring_rate",
+            "resonance": "spring_rate", "resonance_from_sweep": "spring_rate",
+            "friction": "b1_plus_b2", "friction_from_triangles": "b1_plus_b2",
+            "rigid_axis": "m1", "masses": "m1", "masses_from_design_data": "m1"}
+
+
+def unusable_results(rep: EstimationReport) -> List[str]:
+    """The experiment lines of results NOT USABLE that nothing superseded: a check that
+    was not done, or a parameter no other experiment gave. tvc-estimate prints each on
+    stderr and exits 1."""
+    out = []
+    for name, results in rep.results.items():
+        for r in results:
+            if r.ok:
+                continue
+            gives = PROVIDES.get(r.experiment, PROVIDES.get(name))
+            if gives is not None and gives in rep.parameters:
+                continue
+            out.append(experiment_line(name, r))
+    return out
+
+
+#: Estimates compared with the prior for a unit mix-up (parameter -> the prior's field).
+UNIT_CHECKED = {"spring_rate": "spring_rate", "spring_rate_eq16": "spring_rate",
+                "b1_plus_b2": None, "m1": "m1", "m2": "m2"}
+
+
+def unit_suspects(campaign: Campaign) -> List[str]:
+    """One line per estimate off the prior by a unit factor (39.37, 0.0254, 1000, 0.001;
+    :func:`~tvc_estimator.recording.quality.unit_mixup`): a recording in inches or
+    millimetres read as metres gives such an estimate with every check passing."""
+    out = []
+    prior = campaign.prior
+    for name, fld in UNIT_CHECKED.items():
+        p = campaign.report.parameters.get(name)
+        if p is None:
+            continue
+        ref = prior.b1 + prior.b2 if fld is None else getattr(prior, fld)
+        unit = unit_mixup(p["value"] / ref) if ref else None
+        if unit is not None:
+            out.append(f"{name} = {p['value']:.6g} {p['unit']} is {p['value'] / ref:.4g}x "
+                       f"the prior's {ref:.6g}: a unit factor, so the recordings' positions "
+                       f"look like {unit}, not metres; give their scale to SI in the mapping "
+                       "file (signals: ... scale:)")
+    return out
 
 
 def _png(plt, fig, path: str) -> str:

@@ -326,6 +326,11 @@ class IdimResult:
                 "options": asdict(self.options)}
 
 
+#: The fewest bootstrap blocks a record must hold for the block bootstrap's spread to mean
+#: anything (with fewer, most draws repeat the same blocks).
+MIN_BOOTSTRAP_BLOCKS = 10
+
+
 def idim_ls(rec: AxisRecording, options: IdimOptions = IdimOptions(), draws: int = 500,
             block_s: float = 1.0, seed: int = 0) -> IdimResult:
     """IDIM-LS of ``tau = M ddq + Fv dq [+ Fc sign(dq)] [+ offset]`` on a recording.
@@ -345,6 +350,13 @@ def idim_ls(rec: AxisRecording, options: IdimOptions = IdimOptions(), draws: int
     cov = sigma2 * np.linalg.inv(W.T @ W)
     row_dt = dt * max(options.decimate, 1)
     block = max(1, int(round(block_s / row_dt)))
+    if draws > 0 and len(y) < MIN_BOOTSTRAP_BLOCKS * block:
+        # a record of a few blocks resamples the same rows every draw: a spread of ~0
+        # that looks like certainty
+        raise AxisError(f"bootstrap blocks of {block_s:g} s: the record ({len(y) * row_dt:.4g}"
+                        f" s) holds {len(y) / block:.3g} of them, the spread needs "
+                        f"{MIN_BOOTSTRAP_BLOCKS}; use --block-s "
+                        f"{len(y) * row_dt / MIN_BOOTSTRAP_BLOCKS:.3g} or less")
     if draws > 0:
         boot = block_bootstrap(W, y, block, draws, seed).std(axis=0, ddof=1)
     else:

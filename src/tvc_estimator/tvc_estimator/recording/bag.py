@@ -515,6 +515,9 @@ def recording_from_messages(messages: Iterable[RawMessage],
                 if not math.isnan(v):
                     stamps[signal].append(ns)
                     values[signal].append(v)
+                else:       # dropped here; counted, so that quality.py can say so
+                    nan = rec.info.setdefault("nan_samples", {})
+                    nan[signal] = nan.get(signal, 0) + 1
     _set_signals(rec, stamps, values)
     _set_controller_state(rec, states)
     return rec
@@ -530,8 +533,15 @@ def _set_signals(rec: Recording, stamps: Mapping[str, List[int]],
         v = np.asarray(values[signal], dtype=float)
         order = np.argsort(s, kind="stable")
         s, v = s[order], v[order]
+        s_all, v_all = s, v
         s, first = np.unique(s, return_index=True)     # a re-sent sample once
         v = v[first]
+        if s.size < s_all.size:
+            # counted (and how many differ from the kept one) for recording.quality
+            kept = np.repeat(v, np.diff(np.append(first, s_all.size)))
+            differing = int(np.sum(~((v_all == kept) | (np.isnan(v_all) & np.isnan(kept)))))
+            rec.info.setdefault("duplicates", {})[signal] = (int(s_all.size - s.size),
+                                                             differing)
         rec.stamps_ns[signal] = s
         rec.signals[signal] = (s * 1e-9, v)
 
@@ -595,7 +605,7 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
         messages = ((conn.topic, conn.msgtype, log_ns, raw)
                     for conn, log_ns, raw in reader.messages(connections=conns))
         rec = recording_from_messages(messages, mapping, path=path, description=description)
-        rec.info = info
+        rec.info = {**rec.info, **info}       # what reading counted, and the metadata's
     except BagError:
         raise
     except Exception as exc:

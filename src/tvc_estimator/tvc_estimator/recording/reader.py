@@ -29,6 +29,7 @@ from tvc_common.contract import DEFAULT_MAPPING
 from tvc_common.errors import BagError, RecordingError
 from tvc_common.trace import TRACE_SIGNALS, Trace, load_trace
 from tvc_estimator.recording.bag import Recording, read_bag
+from tvc_estimator.recording.quality import Finding, check_recording, check_trace
 
 #: How samples are placed in time (:func:`trace_from_recording`).
 TIME_BASES = ("sensor", "grid")
@@ -255,17 +256,27 @@ def _signal_on_grid(rec: Recording, name: str, t0_ns: int, period_ns: int,
 
 def load_recording(path: str, mapping_file: Optional[str] = None, *, time_base: str = "sensor",
                    gaps: str = "nan", period: Optional[float] = None) -> Trace:
+    """:func:`load_recording_checked` without the findings (the one reader)."""
+    return load_recording_checked(path, mapping_file, time_base=time_base, gaps=gaps,
+                                  period=period)[0]
+
+
+def load_recording_checked(path: str, mapping_file: Optional[str] = None, *,
+                           time_base: str = "sensor", gaps: str = "nan",
+                           period: Optional[float] = None) -> Tuple[Trace, List[Finding]]:
     """The one reader: a bag directory, an ``.mcap`` file or an ``.npz`` trace -> :class:`Trace`.
 
     ``mapping_file`` maps a foreign bag's topics to the contract's signals (module docstring);
     ``time_base``, ``gaps`` and ``period`` are :func:`trace_from_recording`'s. An ``.npz``
     trace is returned as saved. Raises :class:`RecordingError` (one line, with the path) for
-    anything unusable.
+    anything unusable; returns the trace and its data faults
+    (:mod:`~tvc_estimator.recording.quality`: gaps, duplicated stamps, NaN, cut short, ...).
     """
     if not os.path.exists(path):
         raise RecordingError(f"{path}: no such recording")
     if path.endswith(".npz"):
-        return load_trace(path)
+        trace = load_trace(path)
+        return trace, check_trace(path, trace)
     if not (os.path.isdir(path) or path.endswith((".mcap", ".db3"))):
         raise RecordingError(f"{path}: unknown recording format (expected .npz or a rosbag2 "
                              "bag)")
@@ -274,5 +285,6 @@ def load_recording(path: str, mapping_file: Optional[str] = None, *, time_base: 
         rec = read_bag(path, mapping)
     except BagError as exc:
         raise RecordingError(str(exc)) from None
-    return trace_from_recording(rec, scales, desc, time_base=time_base, gaps=gaps,
-                                period=period)
+    trace = trace_from_recording(rec, scales, desc, time_base=time_base, gaps=gaps,
+                                 period=period)
+    return trace, check_recording(rec) + check_trace(path, trace, time_checks=False)
