@@ -13,11 +13,17 @@ import argparse
 import json
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
-from tvc_common.errors import InvalidParameter, UnusableInput, fail
-from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe
+from tvc_common.errors import InvalidParameter, OutputError, UnusableInput, fail
+from tvc_common.output import (
+    StagedOutput,
+    atomic_write_bytes,
+    atomic_write_text,
+    json_safe,
+    output_directory,
+)
 from tvc_common.params_file import load_params_file, write_params_file
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.plots import plot
@@ -36,7 +42,8 @@ from tvc_estimator.diagnosis.rigid.plots import plot_png
 from tvc_estimator.model.paper_params import load_models
 from tvc_estimator.model.rigid_axis import AxisRecording, IdimOptions, idim_ls
 from tvc_estimator.recording.importer import trace_from_file
-from tvc_estimator.recording.reader import load_recording
+from tvc_estimator.recording.quality import Finding
+from tvc_estimator.recording.reader import load_recording, load_recording_checked
 from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
 
 EPILOG = """\
@@ -93,56 +100,144 @@ class PendulumDiagnosis:
     recordings: List[Tuple[str, Trace]]
     controller_values: Dict[str, Any]
     model_source: str             # the parameters file, or "the paper's model"
+    #: the data faults of the recordings diagnosed (recording name -> findings)
+    findings: Dict[str, List[Finding]] = field(default_factory=dict)
 
     def contract(self) -> Dict[str, Any]:
-        """The contract JSON (verdict, located, effects, fit), JSON-safe."""
-        return json_safe(self.diagnosis.contract(with_diagnostics=False))
+        """The contract JSON (verdict, located, effects, fit), JSON-safe, with the
+        recordings' data faults as ``data_fault`` effects at ``where: sensors``
+        (:func:`with_data_faults`)."""
+        return json_safe(with_data_faults(self.diagnosis.contract(with_diagnostics=False),
+                                          self.findings))
 
     def diagnostics(self) -> Dict[str, Any]:
         """The diagnostics (``diagnostics.json``), JSON-safe."""
         return json_safe(self.diagnosis.diagnostics)
 
 
+def with_data_faults(contract: Dict[str, Any], findings: Dict[str, List[Finding]]
+                     ) -> Dict[str, Any]:
+    """The hook that lets the diagnosis report a data fault as one: each finding of
+    :mod:`~tvc_estimator.recording.quality` (a gap, dropped messages, duplicated stamps, NaN,
+    a recording cut short) becomes a ``data_fault`` effect at ``where: sensors`` and a
+    located window of subsystem ``sensors``; the verdict is then ``mismatch`` (the data are
+    not what a sound sensor gives), and an ``unexplained`` effect in a recording with data
+    faults says that they may be its cause."""
+    faults = [(name, f) for name, fs in findings.items() for f in fs]
+    if not faults:
+        return contract
+    out = dict(contract)
+    effects = []
+    for e in contract.get("effects", []):
+        if e.get("name") == "unexplained":
+            bags = sorted({n for n, _ in faults if n in e.get("evidence", "")})
+            if bags:
+                e = {**e, "evidence": e["evidence"] + f"; {', '.join(bags)} has data faults "
+                     "(data_fault at sensors): they may be its cause, not the physics"}
+        effects.append(e)
+    effects += [{"name": "data_fault", "where": "sensors", "parameters": {},
+                 "evidence": f"{f.kind}: {f.message}"} for _, f in faults]
+    out["effects"] = effects
+    out["located"] = list(contract.get("located", [])) + [
+        {"bag": name, "subsystem": "sensors", "signal": f.signal or None,
+         "t_start": f.t_start, "t_end": f.t_end, "band_hz": None, "regime": f.kind,
+         "score": float(f.count)} for name, f in faults]
+    out["verdict"] = "mismatch"
+    return out
+
+
+def read_pendulum_recordings(paths: Sequence[str], block: float,
+                             preloaded: Optional[Dict[str, Trace]] = None,
+                             errors: Optional[List[str]] = None
+                             ) -> Tuple[List[Tuple[str, Trace]], Dict[str, List[Finding]]]:
+    """The recordings as the diagnosis reads them (named uniquely), and their data faults.
+
+    A recording that cannot be read, has an ``error`` finding (too short, implausible
+    scale) or is shorter than two held-out blocks is one line in ``errors`` and left out (the
+    others go on); with ``errors`` None the first such raises
+    :class:`~tvc_common.errors.UnusableInput`."""
+    preloaded = {} if preloaded is None else preloaded
+    recs: List[Tuple[str, Trace]] = []
+    faults: Dict[str, List[Finding]] = {}
+    names: set = set()
+    for path in paths:
+        try:
+            tr, found = load_recording_checked(path, **READ_OPTIONS)
+            preloaded.pop(path, None)
+            # an .npz's own time base with holes is off the grid the diagnosis needs (a
+            # bag's stamps are read onto it, holes held, and stay data faults)
+            refused = [f.message + ("; the diagnosis needs one sample per control period"
+                                    if f.kind == "gap" else "")
+                       for f in found if f.severity == "error"
+                       or (f.kind == "gap" and f.signal == "t")]
+            span = float(tr.t[-1] - tr.t[0]) if len(tr.t) else 0.0
+            if not refused and span < 2 * block:
+                refused.append(f"{path}: {span:.3g} s long; the diagnosis holds out blocks of "
+                               f"--block {block:g} s and needs two or more "
+                               f"({2 * block:g} s): record longer or lower --block")
+            if refused:
+                raise UnusableInput(refused[0])
+        except UnusableInput as exc:       # RecordingError too
+            if errors is None:
+                raise
+            errors.append(str(exc))
+            continue
+        base = os.path.basename(os.path.normpath(path))
+        name = _unique_name(base, base[:-4] if base.endswith(".npz") else base, names)
+        recs.append((name, tr))
+        if found:
+            faults[name] = found
+    return recs, faults
+
+
 def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
                       block: float = 0.3, holdout: str = "blocks", max_effects: int = 3,
                       simulate_fit: bool = True, log: Log = None,
                       preloaded: Optional[Dict[str, Trace]] = None,
-                      jobs: int = 1) -> PendulumDiagnosis:
-    """Read the recordings (``preloaded``: path -> trace already read), load the model
-    (``params``: a parameters YAML with a plant section; None: the paper's) and diagnose.
+                      jobs: int = 1, errors: Optional[List[str]] = None
+                      ) -> PendulumDiagnosis:
+    """Read the recordings (:func:`read_pendulum_recordings`; ``errors``: collect one line
+    per recording left out instead of raising), load the model (``params``: a parameters
+    YAML with a plant section; None: the paper's) and diagnose.
 
     Raises :class:`~tvc_common.errors.InvalidParameter` or
     :class:`~tvc_common.errors.UnusableInput` (one line) for input that cannot be used.
     """
     plant, ctrl, ctrl_values = load_models(params, require_plant=True)
-    preloaded = {} if preloaded is None else preloaded
-    recs: List[Tuple[str, Trace]] = []
-    names: set = set()
-    for path in paths:
-        tr = preloaded.pop(path, None) or load_recording(path, **READ_OPTIONS)
-        base = os.path.basename(os.path.normpath(path))
-        recs.append((_unique_name(base, base[:-4] if base.endswith(".npz") else base, names),
-                     tr))
+    recs, faults = read_pendulum_recordings(paths, block, preloaded, errors)
+    if not recs:
+        raise UnusableInput("no usable recording" + (" (each said why above)" if errors
+                                                      else ""))
     diag = diagnose(recs, plant, ctrl, block=block, holdout=holdout, max_effects=max_effects,
                     simulate_fit=simulate_fit, log=log, jobs=jobs)
-    return PendulumDiagnosis(diag, recs, ctrl_values, params or "the paper's model")
+    return PendulumDiagnosis(diag, recs, ctrl_values, params or "the paper's model", faults)
 
 
 def write_pendulum_diagnosis(result: PendulumDiagnosis, json_path: str,
                              out: Optional[str] = None, block: float = 0.3,
                              plots: bool = True) -> None:
     """The contract JSON; with ``out``, params_fitted.yaml, diagnostics.json and (``plots``)
-    the plots there. Raises OSError."""
+    the plots there, all or nothing (staged, then moved in; the JSON last). Raises
+    OSError."""
+    if out:
+        with StagedOutput(out) as stage:
+            write_params(os.path.join(stage.dir, "params_fitted.yaml"), result.diagnosis,
+                         result.controller_values, source=result.model_source)
+            atomic_write_text(os.path.join(stage.dir, "diagnostics.json"),
+                              json.dumps(result.diagnostics(), indent=1) + "\n")
+            if plots:
+                plot(result.diagnosis, result.recordings, stage.dir, block)
+            _check_json_path(json_path)
+            stage.commit()
     atomic_write_text(json_path, json.dumps(result.contract(), indent=2) + "\n")
-    if not out:
-        return
-    os.makedirs(out, exist_ok=True)
-    write_params(os.path.join(out, "params_fitted.yaml"), result.diagnosis,
-                 result.controller_values, source=result.model_source)
-    atomic_write_text(os.path.join(out, "diagnostics.json"),
-                      json.dumps(result.diagnostics(), indent=1) + "\n")
-    if plots:
-        plot(result.diagnosis, result.recordings, out, block)
+
+
+def _check_json_path(path: str) -> None:
+    """Raise :class:`~tvc_common.errors.OutputError` where the contract JSON cannot go (a
+    directory, a folder that cannot be made), before any output is moved in."""
+    if os.path.isdir(path):
+        raise OutputError(f"{path}: is a directory; give --json a file name")
+    output_directory(os.path.dirname(os.path.abspath(path)))
 
 
 # ------------------------------------------------------------------------------------------
@@ -223,10 +318,12 @@ def _read_rigid(path: str, mapping: Optional[str], preloaded: Dict[str, Any]) ->
 def diagnose_rigid(paths: Sequence[str], model: Optional[RigidModel], *,
                    mapping: Optional[str] = None, block: float = 1.0, max_effects: int = 3,
                    simulate_fit: bool = True, log: Log = None,
-                   preloaded: Optional[Dict[str, Any]] = None) -> List[RigidResult]:
+                   preloaded: Optional[Dict[str, Any]] = None,
+                   errors: Optional[List[str]] = None) -> List[RigidResult]:
     """Diagnose each rigid-axis recording (:mod:`tvc_estimator.diagnosis.rigid`) from
-    ``model``, or, if None, from its own viscous-only IDIM-LS fit (M, Fv). Raises ValueError
-    (one line) at the first recording that cannot be used."""
+    ``model``, or, if None, from its own viscous-only IDIM-LS fit (M, Fv). A recording that
+    cannot be used is one line in ``errors`` and the others go on; with ``errors`` None the
+    first raises ValueError (one line)."""
     preloaded = {} if preloaded is None else preloaded
     results = []
     names: set = set()
@@ -234,9 +331,15 @@ def diagnose_rigid(paths: Sequence[str], model: Optional[RigidModel], *,
         base = os.path.basename(os.path.normpath(path))
         stem = os.path.splitext(base)[0] if base.lower().endswith(
             SOURCE_EXTENSIONS + (".npz",)) else base
+        try:
+            trace = _read_rigid(path, mapping, preloaded)
+            rec = AxisRecording.from_trace(trace, source=path)
+        except ValueError as exc:
+            if errors is None:
+                raise
+            errors.append(str(exc))
+            continue
         name = _unique_name(base, stem, names)
-        trace = _read_rigid(path, mapping, preloaded)
-        rec = AxisRecording.from_trace(trace, source=path)
         m = model if model is not None else (lambda p: RigidModel(M=p.M, Fv=p.Fv))(
             idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0).params)
         if log:
@@ -277,11 +380,17 @@ def write_rigid_diagnosis(results: Sequence[RigidResult], json_path: str,
     """The contract JSON; with ``out``, params_fitted.yaml (a tvc_rigid_axis model file, from
     the first recording), diagnostics.json and (``plots``) fit_<name>.png there. Raises
     OSError."""
+    if out:
+        with StagedOutput(out) as stage:
+            _write_rigid_set(results, stage.dir, model_source, plots)
+            _check_json_path(json_path)
+            stage.commit()
     atomic_write_text(json_path, json.dumps(json_safe(rigid_contract(results)), indent=2)
                       + "\n")
-    if not out:
-        return
-    os.makedirs(out, exist_ok=True)
+
+
+def _write_rigid_set(results: Sequence[RigidResult], out: str, model_source: Optional[str],
+                     plots: bool) -> None:
     first = results[0]
     diag = first.diagnosis
     effects = ", ".join(e["name"] for e in diag.effects) or "none"
@@ -358,26 +467,44 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     block = 0.3 if args.block is None else args.block
     if not (block > 0):
         return fail(f"--block {block!r}: must be > 0 s")
+    errors: List[str] = []
     try:
         result = diagnose_pendulum(args.recordings, args.params, block=block,
                                    holdout=args.holdout, max_effects=args.max_effects,
                                    simulate_fit=not args.no_sim, log=log, preloaded=preloaded,
-                                   jobs=max(1, args.jobs))
+                                   jobs=max(1, args.jobs), errors=errors)
     except (UnusableInput, InvalidParameter) as exc:
-        return fail(str(exc))
+        for line in errors:         # the recordings left out, one line each
+            print(f"error: {line}", file=sys.stderr)
+        return 2 if errors and str(exc).startswith("no usable recording") else fail(str(exc))
+    for line in errors:
+        print(f"error: {line}", file=sys.stderr)
     try:
         write_pendulum_diagnosis(result, args.json, args.out, block, plots=not args.no_sim)
     except OSError as exc:
-        return fail(f"cannot write output: {exc}")
+        return fail(_not_written(args, exc))
     if log:
         diag = result.diagnosis
-        eff = ", ".join(f"{e['name']}@{e['where']}" for e in diag.effects) or "none"
+        contract = result.contract()
+        eff = ", ".join(f"{e['name']}@{e['where']}" for e in contract["effects"]) or "none"
         below = ", ".join(f"{e['name']}@{e['where']}"
                           for e in diag.diagnostics.get("below_fit_gate", []))
-        log(f"verdict: {diag.verdict}; effects: {eff}; "
+        for f in (f for fs in result.findings.values() for f in fs):
+            log(f"data fault: {f.message}")
+        log(f"verdict: {contract['verdict']}; effects: {eff}; "
             + (f"significant but below the fit gate: {below}; " if below else "")
             + f"{diag.timings.get('total', 0):.1f} s")
-    return 0
+    # recordings left out: the diagnosis of the others is written, the batch is not whole
+    return 1 if errors else 0
+
+
+def _not_written(args, exc: OSError) -> str:
+    """The one line of outputs that could not be written (the set is staged: nothing of it
+    was)."""
+    if isinstance(exc, OutputError):
+        return str(exc)
+    return (f"{args.out or args.json}: cannot write the outputs ({exc.strerror or exc}); "
+            "nothing was changed there (free space or choose another --out/--json)")
 
 
 def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
@@ -392,23 +519,28 @@ def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
     if args.holdout != "blocks":
         return fail("--holdout recordings: the rigid-axis diagnosis holds out blocks of each "
                     "recording (--block seconds); drop --holdout")
+    errors: List[str] = []
     try:
         model = load_rigid_model(args.params, args.viscous_only)
         results = diagnose_rigid(args.recordings, model, mapping=args.mapping, block=block,
                                  max_effects=args.max_effects, simulate_fit=not args.no_sim,
-                                 log=log, preloaded=preloaded)
+                                 log=log, preloaded=preloaded, errors=errors)
     except ValueError as exc:    # unusable input of every kind: one line
         return fail(str(exc))
+    for line in errors:
+        print(f"error: {line}", file=sys.stderr)
+    if not results:
+        return 2
     try:
         write_rigid_diagnosis(results, args.json, args.out, args.params,
                               plots=not args.no_sim)
     except OSError as exc:
-        return fail(f"cannot write output: {exc}")
+        return fail(_not_written(args, exc))
     if log:
         for r in results:
             eff = ", ".join(f"{e['name']}@{e['where']}" for e in r.diagnosis.effects) or "none"
             log(f"{r.name}: verdict: {r.diagnosis.verdict}; effects: {eff}")
-    return 0
+    return 1 if errors else 0
 
 
 if __name__ == "__main__":

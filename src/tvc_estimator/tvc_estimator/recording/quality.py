@@ -91,8 +91,7 @@ def _gaps(source: str, signal: str, t: np.ndarray, t0: float) -> List[Finding]:
     return [Finding("gap", source, signal, "warning",
                     f"{source}: {signal}: {big.size} gap(s), about {missing} sample(s) missing "
                     f"(dropped messages?); the longest {dt[worst] * 1e3:.3g} ms at "
-                    f"t = {t[worst] - t0:.6g} s; nothing is interpolated across a gap on the "
-                    "grid, the sensor time base interpolates it",
+                    f"t = {t[worst] - t0:.6g} s",
                     float(t[big[0]] - t0), float(t[big[-1] + 1] - t0), missing)]
 
 
@@ -131,8 +130,13 @@ def _velocity_scale(source: str, t: np.ndarray, x: np.ndarray, v: np.ndarray
     ok = np.isfinite(x) & np.isfinite(v)
     if ok.sum() < 10:
         return []
-    dxdt = np.gradient(x[ok], t[ok])
-    vv = v[ok]
+    with np.errstate(divide="ignore", invalid="ignore"):     # repeated times: no rate
+        dxdt = np.gradient(x[ok], t[ok])
+    good = np.isfinite(dxdt)
+    dxdt, v = dxdt[good], v[ok][good]
+    if dxdt.size < 10:
+        return []
+    vv = v
     if not np.sum(vv * vv) > 0 or not np.std(vv) > 0:
         return []
     ratio = float(np.sum(dxdt * vv) / np.sum(vv * vv))
