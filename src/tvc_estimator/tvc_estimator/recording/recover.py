@@ -30,6 +30,8 @@ from __future__ import annotations
 import argparse
 import ctypes
 import errno
+import functools
+import io
 import json
 import os
 import shutil
@@ -38,7 +40,7 @@ import sys
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, BinaryIO, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import yaml
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -216,19 +218,35 @@ def _chunk_records(offset: int, body: memoryview) -> List[Tuple[int, memoryview]
         raise _Corrupt(f"chunk at byte {offset} is damaged: {exc.args[0]}", offset) from None
 
 
-class _Scan:
-    """One scan of an MCAP file's bytes: the schemas and channels defined so far, the
-    messages passed on."""
+#: The largest record the scan reads into memory [bytes]: rosbag2's chunks are ~1 MB, so a
+#: larger length is a damaged header (the scan stops there), and memory stays bounded
+#: whatever the file's size.
+MAX_RECORD = 256 * 1024 * 1024
+#: The records the scan reads; every other record is skipped without being read.
+_READ_OPS = (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK)
 
-    def __init__(self, data: bytes, on_message: Sink):
-        self.data = data
+Check = Callable[[Channel, Schema, bytes], None]
+
+
+class _Scan:
+    """One scan of an MCAP stream, record by record (bounded memory: one record at a time):
+    the schemas and channels defined so far, the messages passed on. ``check`` (optional)
+    raises for a message that does not decode: the chunk holding it is then not taken
+    and the scan stops there."""
+
+    def __init__(self, fh: BinaryIO, size: int, on_message: Sink,
+                 check: Optional[Check] = None):
+        self.fh = fh
         self.on_message = on_message
-        self.res = ScanResult(size=len(data))
+        self.check = check
+        self.res = ScanResult(size=size)
         self.schemas: Dict[int, Schema] = {}
         self.channels: Dict[int, Channel] = {}
 
-    def handle(self, op: int, body: memoryview, in_chunk: bool) -> None:
-        """One Schema, Channel or Message record (others are skipped)."""
+    def handle(self, op: int, body: memoryview, in_chunk: bool,
+               pending: List[Tuple[Channel, Schema, int, bytes]]) -> None:
+        """One Schema, Channel or Message record (others are skipped); messages are
+        appended to ``pending``, checked."""
         r = _Reader(body)
         if op == OP_SCHEMA:
             sid = r.u16()
@@ -237,63 +255,110 @@ class _Scan:
             cid = r.u16()
             self.channels[cid] = Channel(cid, r.u16(), r.string(), r.string(), r.str_map())
         elif op == OP_MESSAGE:
-            self.message(body)
+            self.message(body, pending)
         elif op == OP_CHUNK and in_chunk:
             raise _Corrupt("chunk nested in a chunk")
 
-    def message(self, body: memoryview) -> None:
-        res = self.res
+    def message(self, body: memoryview, pending: List[Tuple[Channel, Schema, int, bytes]]
+                ) -> None:
         if len(body) < _MSG.size:
             raise _Corrupt("message record shorter than its header")
         cid, _seq, log_ns, _pub = _MSG.unpack_from(body, 0)
         ch = self.channels.get(cid)
         if ch is None:
-            res.orphans += 1
+            self.res.orphans += 1
             return
         schema = self.schemas.get(ch.schema_id, Schema(0, "", "", b""))
-        self.on_message(ch, schema, log_ns, bytes(body[_MSG.size:]))
-        res.messages += 1
-        res.counts[ch.topic] = res.counts.get(ch.topic, 0) + 1
-        if res.first_ns is None or log_ns < res.first_ns:
-            res.first_ns = log_ns
-        if res.last_ns is None or log_ns > res.last_ns:
-            res.last_ns = log_ns
+        raw = bytes(body[_MSG.size:])
+        if self.check is not None:
+            try:
+                self.check(ch, schema, raw)
+            except Exception as exc:
+                raise _Corrupt(f"a {schema.name or 'message'} on {ch.topic} at log time "
+                               f"{log_ns * 1e-9:.9g} s does not decode ({exc})") from None
+        pending.append((ch, schema, log_ns, raw))
+
+    def emit(self, pending: List[Tuple[Channel, Schema, int, bytes]]) -> None:
+        res = self.res
+        for ch, schema, log_ns, raw in pending:
+            self.on_message(ch, schema, log_ns, raw)
+            res.messages += 1
+            res.counts[ch.topic] = res.counts.get(ch.topic, 0) + 1
+            if res.first_ns is None or log_ns < res.first_ns:
+                res.first_ns = log_ns
+            if res.last_ns is None or log_ns > res.last_ns:
+                res.last_ns = log_ns
+
+    def _stop(self, reason: str, offset: int) -> ScanResult:
+        self.res.reason = reason
+        self.res.stop_offset = offset
+        return self.res
 
     def run(self) -> ScanResult:
-        res = self.res
-        if self.data[:8] != MAGIC:
+        res, fh = self.res, self.fh
+        if fh.read(8) != MAGIC:
             raise _Corrupt("does not start with the MCAP magic")
         pos = 8
-        try:
-            for offset, op, body in _records(memoryview(self.data)[8:], 8):
-                pos = offset
-                if op in (OP_DATA_END, OP_FOOTER):
-                    res.complete = True
-                    res.stop_offset = offset
-                    return res
+        while True:
+            head = fh.read(9)
+            if not head:
+                return self._stop("file ends without its summary (the writer did not close "
+                                  "it)", pos)
+            if len(head) < 9:
+                return self._stop("file ends inside a record header", pos)
+            op = head[0]
+            (length,) = _U64.unpack_from(head, 1)
+            if op == 0 or (0x10 < op < 0x80):
+                return self._stop(f"invalid record opcode 0x{op:02x}", pos)
+            if op in (OP_DATA_END, OP_FOOTER):
+                res.complete = True
+                res.stop_offset = pos
+                return res
+            name = OP_NAMES.get(op, "record")
+            if pos + 9 + length > res.size:
+                return self._stop(f"{name} record truncated ({res.size - pos - 9} of "
+                                  f"{length} bytes)", pos)
+            if op not in _READ_OPS:
+                fh.seek(length, os.SEEK_CUR)       # not needed: never read into memory
+                pos += 9 + length
+                continue
+            if length > MAX_RECORD:
+                return self._stop(f"{name} record at byte {pos} claims {length} bytes, more "
+                                  f"than any writer makes ({MAX_RECORD}): a damaged length",
+                                  pos)
+            body = memoryview(fh.read(length))
+            if len(body) < length:
+                return self._stop(f"{name} record truncated ({len(body)} of {length} "
+                                  "bytes)", pos)
+            pending: List[Tuple[Channel, Schema, int, bytes]] = []
+            try:
                 if op == OP_CHUNK:
-                    for iop, ibody in _chunk_records(offset, body):
-                        self.handle(iop, ibody, True)
+                    for iop, ibody in _chunk_records(pos, body):
+                        self.handle(iop, ibody, True, pending)
                 else:
-                    try:
-                        self.handle(op, body, False)
-                    except _Corrupt as exc:
-                        raise _Corrupt(f"{OP_NAMES.get(op, 'record')} record at byte "
-                                       f"{offset}: {exc.args[0]}", offset) from None
-                pos = offset + 9 + len(body)
-        except _Corrupt as exc:
-            res.reason = exc.args[0]
-            res.stop_offset = exc.args[1] if len(exc.args) > 1 else pos
-            return res
-        res.reason = "file ends without its summary (the writer did not close it)"
-        res.stop_offset = len(self.data)
-        return res
+                    self.handle(op, body, False, pending)
+            except _Corrupt as exc:
+                msg = exc.args[0]
+                if op != OP_CHUNK or not msg.startswith("chunk at byte"):
+                    msg = f"{name} record at byte {pos}: {msg}"
+                return self._stop(msg, pos)
+            self.emit(pending)        # a chunk whole or not at all
+            pos += 9 + length
 
 
-def scan_mcap(data: bytes, on_message: Sink) -> ScanResult:
+def scan_mcap(data: bytes, on_message: Sink, check: Optional[Check] = None) -> ScanResult:
     """Scan an MCAP file's bytes from the start; call ``on_message(channel, schema, log_ns,
-    raw)`` for every complete message, in file order, until the first unreadable record."""
-    return _Scan(data, on_message).run()
+    raw)`` for every complete message, in file order, until the first unreadable record
+    (``check(channel, schema, raw)`` raising: a message that does not decode)."""
+    return _Scan(io.BytesIO(data), len(data), on_message, check).run()
+
+
+def scan_mcap_file(path: Path, on_message: Sink, check: Optional[Check] = None
+                   ) -> ScanResult:
+    """:func:`scan_mcap` streaming from a file: one record in memory at a time, whatever the
+    file's size. Raises OSError."""
+    with open(path, "rb") as fh:
+        return _Scan(fh, os.fstat(fh.fileno()).st_size, on_message, check).run()
 
 
 # ------------------------------------------------------------------------------------------
@@ -434,6 +499,21 @@ class _Rewriter:
         shutil.rmtree(self.out, ignore_errors=True)
 
 
+@functools.lru_cache(maxsize=1)
+def _store() -> Any:
+    return typestore()
+
+
+def decodes(ch: Channel, schema: Schema, raw: bytes) -> None:
+    """Raise unless ``raw`` decodes as its channel's message type (the suite's types; a type
+    the type store does not know is not checked). A flipped bit in a chunk without a CRC
+    shows here: the reader could not decode the message either."""
+    store = _store()
+    msgtype = schema.name or ch.metadata.get("type", "")
+    if msgtype in store.types and (ch.encoding or "cdr") == "cdr":
+        store.deserialize_cdr(raw, msgtype)
+
+
 def _rename_storage(out: Path, name: str) -> None:
     """Give the recovered bag's .mcap the original's file name (metadata.yaml updated)."""
     src = out / f"{out.name}.mcap"
@@ -482,17 +562,22 @@ def recover(arg: str) -> Optional[Recovery]:
             raise RecoverError(f"{p} exists already (an earlier recovery?); move it away and "
                                "run again")
     try:
-        data = mcap.read_bytes()
+        with open(mcap, "rb") as fh:
+            magic = fh.read(8)
     except OSError as exc:
         raise RecoverError(f"{mcap}: cannot read ({exc.strerror})") from None
-    if data[:8] != MAGIC:
+    if magic != MAGIC:
         raise RecoverError(f"{mcap}: not an MCAP file (bad magic); nothing to recover")
     try:
         rewriter = _Rewriter(staging)
     except Exception as exc:
         raise RecoverError(f"{staging}: cannot create the recovered bag ({exc})") from None
     try:
-        res = scan_mcap(data, rewriter)
+        try:
+            res = scan_mcap_file(mcap, rewriter, check=decodes)
+        except OSError as exc:
+            raise RecoverError(f"{mcap}: cannot read ({exc.strerror}); the bag is left as "
+                               "it was") from None
         if res.messages == 0:
             raise RecoverError(f"{mcap}: no complete message to recover (the data stops at "
                                f"byte {res.stop_offset} of {res.size}: "
@@ -512,6 +597,10 @@ def recover(arg: str) -> Optional[Recovery]:
         custom[LAST_STAMP_KEY] = str(res.last_ns)
         rewriter.close(custom)
         _rename_storage(staging, mcap.name)
+        why_not = _readable(staging)
+        if why_not is not None:      # never said "recovered" of a bag that does not open
+            raise RecoverError(f"{staging}: the recovered bag does not open ({why_not}); "
+                               "the bag is left as it was")
     except RecoverError:
         rewriter.abort()
         raise
