@@ -1,0 +1,417 @@
+"""The tools' contract on bad input (issue 12, item 4): one line on stderr naming what, where
+and what to do, a non-zero exit, no traceback, nothing half-written; a bad file in a batch is
+reported and the others go on; data faults are flagged, not taken for physics.
+
+Each row of the tables is one bad input that gave a traceback, a silent wrong result or a
+half-written output set before (docs/faults.md lists them with the lines the tools print).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import struct
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.trace import Trace, save_trace
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
+from tvc_controller.profiles import Profile
+from tvc_estimator.apps import cli, diagnose
+from tvc_estimator.experiments import campaign_report
+from tvc_estimator.experiments.protocols import spring_braced_protocol
+from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.model.rigid_axis import AxisError, AxisRecording, idim_ls
+from tvc_estimator.recording import recover as recover_mod
+from tvc_estimator.recording.bag import Recording, read_bag, write_bag
+from tvc_estimator.recording.quality import check_recording, check_trace
+from tvc_plant_sim.parameters import PlantParameters
+
+C = ControllerParameters.from_mapping(paper_controller_values())
+RECOVER = Path(recover_mod.__file__).resolve().parents[2] / "bin" / "tvc-bag-recover"
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A good braced run (4 s, simulated with sensor noise) and the bad inputs made of it."""
+    d = tmp_path_factory.mktemp("inputs")
+    p = spring_braced_protocol()
+    truth = PlantParameters(current_noise=0.15, load_noise=40.0, resolver_bits=12)
+    tr = simulate(truth.with_(**p.rig), C, Profile.from_spec(p.profile), p.duration,
+                  hammer=p.hammer)
+    tr.description = p.describe()
+    out = {"good": d / "braced.npz"}
+    save_trace(str(out["good"]), tr)
+    data = out["good"].read_bytes()
+    (d / "empty.npz").write_bytes(b"")
+    (d / "truncated.npz").write_bytes(data[: len(data) // 2])
+    out["empty"], out["truncated"] = d / "empty.npz", d / "truncated.npz"
+    z = dict(np.load(out["good"]))
+    z["description"] = np.array(json.dumps([1, 2]))
+    np.savez(d / "desc_list.npz", **z)
+    out["desc_list"] = d / "desc_list.npz"
+
+    def variant(name, fn):
+        t = copy.deepcopy(tr)
+        fn(t)
+        save_trace(str(d / f"{name}.npz"), t)
+        out[name] = d / f"{name}.npz"
+
+    def inches(t):
+        for k in ("actuator_position", "pendulum_position", "position_command"):
+            t.signals[k] = t.signals[k] / 0.0254
+
+    def inches_no_velocity(t):
+        inches(t)
+        del t.signals["actuator_velocity"]
+
+    def cut(n):
+        def f(t):
+            t.t = t.t[:n]
+            t.signals = {k: v[:n] for k, v in t.signals.items()}
+        return f
+
+    def duplicated(t):
+        idx = np.sort(np.r_[np.arange(t.t.size), np.arange(100, 200)])
+        t.t = t.t[idx]
+        t.signals = {k: v[idx] for k, v in t.signals.items()}
+
+    def dropped(t):
+        keep = np.random.default_rng(1).random(t.t.size) > 0.1
+        keep[[0, -1]] = True
+        t.t = t.t[keep]
+        t.signals = {k: v[keep] for k, v in t.signals.items()}
+
+    variant("inches", inches)
+    variant("inches_no_velocity", inches_no_velocity)
+    variant("short", cut(400))                      # 0.1 s
+    variant("cut_short", cut(12000))                # 3 s of the described 4 s
+    variant("duplicated", duplicated)
+    variant("dropped", dropped)
+    out["dir"] = d
+    return out
+
+
+def _params(tmp_path, text):
+    path = tmp_path / "params.yaml"
+    path.write_text(text)
+    return str(path)
+
+
+PLANT = "tvc_plant_sim:\n  ros__parameters:\n"
+CTRL = "tvc_controller:\n  ros__parameters:\n"
+
+#: tvc-estimate: (id, argv builder, exit code, what the one line must say)
+ESTIMATE_CASES = [
+    ("npz-empty", lambda f, t: [f["empty"]], 1, "not a trace saved by save_trace"),
+    ("npz-truncated", lambda f, t: [f["truncated"]], 1, "not a trace saved by save_trace"),
+    ("npz-description-a-list", lambda f, t: [f["desc_list"]], 1,
+     "description is a JSON list"),
+    ("out-is-a-file", lambda f, t: [f["good"], "--out", f["good"]], 2,
+     "exists and is not a directory"),
+    ("params-bool-mass", lambda f, t: [f["good"], "--params",
+                                       _params(t, PLANT + "    m1: true\n")], 2,
+     "m1=True has the wrong type"),
+    ("params-inf-spring-rate", lambda f, t: [f["good"], "--params",
+                                             _params(t, PLANT + "    spring_rate: .inf\n")],
+     2, "spring_rate=inf must be a finite number"),
+    ("params-nan-resistance", lambda f, t: [f["good"], "--params",
+                                            _params(t, PLANT + "    R: .nan\n")], 2,
+     "must be a finite number"),
+    ("params-null-mass", lambda f, t: [f["good"], "--params",
+                                       _params(t, PLANT + "    m2: null\n")], 2,
+     "m2=None has the wrong type"),
+    ("params-section-typo", lambda f, t: [f["good"], "--params", _params(
+        t, "tvc_plant_sm:\n  ros__parameters:\n    m1: 3.0\n")], 2,
+     "did you mean 'tvc_plant_sim'"),
+    ("params-key-typo", lambda f, t: [f["good"], "--params",
+                                      _params(t, PLANT + "    spring_rat: 8.0e6\n")], 2,
+     "did you mean 'spring_rate'"),
+    ("params-controller-key-typo", lambda f, t: [f["good"], "--params", _params(
+        t, PLANT + "    m1: 3.0\n" + CTRL + "    k_pp: 1.0\n")], 2, "did you mean 'k_p'"),
+    ("params-missing-plant-section", lambda f, t: [f["good"], "--params",
+                                                   _params(t, CTRL + "    k_p: 2000.0\n")],
+     2, "no tvc_plant_sim section"),
+    ("params-stroke-beyond-hard-stop", lambda f, t: [f["good"], "--params", _params(
+        t, PLANT + "    hard_stop: 0.04\n")], 2, "not inside the hard stops"),
+    ("positions-in-inches", lambda f, t: [f["inches"]], 1, "inches, not metres"),
+    ("positions-in-inches-no-velocity", lambda f, t: [f["inches_no_velocity"]], 1,
+     "look like inches"),
+    ("recording-0.1-s", lambda f, t: [f["short"]], 1, "the shortest experiment needs"),
+    ("duplicated-times", lambda f, t: [f["duplicated"]], 1, "duplicated sample time"),
+]
+
+
+def _run(main, argv, capsys):
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, [ln for ln in err.splitlines() if ln.strip()]
+
+
+def _assert_one_line(rc, code, err, needle):
+    assert rc == code, (rc, err)
+    assert len(err) == 1, err
+    assert err[0].startswith("error: ") and needle in err[0], err
+    assert "Traceback" not in err[0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,argv,code,needle", ESTIMATE_CASES,
+                         ids=[c[0] for c in ESTIMATE_CASES])
+def test_tvc_estimate_bad_input_is_one_line(files, tmp_path, capsys, name, argv, code,
+                                            needle):
+    out = tmp_path / "out"
+    args = argv(files, tmp_path)
+    if "--out" not in args:
+        args += ["--out", out]
+    rc, _, err = _run(cli.estimate_main, args, capsys)
+    _assert_one_line(rc, code, err, needle)
+    if rc == 2:     # refused before any work: nothing written
+        assert not out.exists() or not any(out.iterdir())
+    else:           # nothing staged is left behind
+        assert not [p for p in out.rglob(".staging-*")] if out.exists() else True
+
+
+def test_plant_infinity_is_kept_where_it_disables():
+    """hard_stop and voltage_limit document inf as "disabled" (null in the file)."""
+    p = PlantParameters.from_mapping({"hard_stop": None, "voltage_limit": float("inf")})
+    assert p.hard_stop == float("inf") and p.voltage_limit == float("inf")
+    with pytest.raises(ValueError, match="wrong type"):
+        PlantParameters.from_mapping({"resolver_bits": 12.5})
+
+
+@pytest.mark.slow
+def test_a_read_only_output_directory_is_one_line_and_nothing_is_written(
+        files, tmp_path, capsys, monkeypatch):
+    """Root ignores permission bits, so the read-only directory is what the OS answers."""
+    out = tmp_path / "ro"
+    out.mkdir()
+
+    def denied(*a, **k):
+        raise PermissionError(13, "Permission denied", str(out))
+
+    monkeypatch.setattr(tempfile, "mkdtemp", denied)
+    for main, argv in ((cli.estimate_main, [files["good"], "--out", out]),
+                       (cli.model_report_main, ["--no-sim", "--out", out])):
+        rc, _, err = _run(main, argv, capsys)
+        _assert_one_line(rc, 2, err, "cannot write there (Permission denied)")
+        assert list(out.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_a_rerun_whose_summary_cannot_be_written_keeps_the_old_set(files, tmp_path, capsys,
+                                                                   monkeypatch):
+    out = tmp_path / "est"
+    rc, _, _ = _run(cli.estimate_main, [files["good"], "--out", out], capsys)
+    assert rc == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) == {"params.yaml", "summary.json"}
+
+    def disk_full(path, obj):
+        raise OSError(28, "No space left on device", path)
+
+    monkeypatch.setattr(campaign_report, "write_json", disk_full)
+    rc, _, err = _run(cli.estimate_main, [files["cut_short"], "--out", out], capsys)
+    _assert_one_line(rc, 2, err, "No space left on device")
+    assert "nothing was changed there" in err[0]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_model_report_output_path_that_is_a_file(tmp_path, capsys):
+    f = tmp_path / "f"
+    f.write_text("x")
+    rc, _, err = _run(cli.model_report_main, ["--no-sim", "--out", f], capsys)
+    _assert_one_line(rc, 2, err, "exists and is not a directory")
+    assert f.read_text() == "x"
+
+
+@pytest.mark.slow
+def test_warnings_flag_faulty_data_and_the_estimate_goes_on(files, tmp_path, capsys):
+    """Dropped messages and a recording cut short are used, each flagged in one line."""
+    for name, needle in (("dropped", "sample(s) missing (dropped messages?)"),
+                         ("cut_short", "cut short: 2.99975 s of the described 4 s")):
+        rc, out, err = _run(cli.estimate_main, [files[name], "--out", tmp_path / name],
+                            capsys)
+        assert rc == 0, err
+        assert any(ln.startswith("warning: ") and needle in ln for ln in out.splitlines()), out
+        summary = json.loads((tmp_path / name / "summary.json").read_text())
+        assert summary["provenance"]["recording_findings"]
+        assert "spring_rate" in summary["parameters"]
+
+
+def test_unusable_results_exit_non_zero():
+    """A NOT USABLE result that nothing superseded makes the campaign fail; one another
+    experiment replaced (the overdamped swing's b2 by the load cell's) does not."""
+    from tvc_estimator.experiments.campaign import EstimationReport
+    from tvc_estimator.experiments.result import ExperimentResult
+    rep = EstimationReport()
+    rep.results["decrement"] = [ExperimentResult("log_decrement", {}, {}, False, "overdamped")]
+    assert campaign_report.unusable_results(rep) == ["decrement: NOT USABLE: overdamped"]
+    rep.parameters["b2"] = {"value": 1.0}
+    assert campaign_report.unusable_results(rep) == []
+    rep.results["hammer"] = [ExperimentResult("ring_down", {}, {}, False, "no blow")]
+    assert campaign_report.unusable_results(rep) == ["hammer: NOT USABLE: no blow"]
+
+
+def test_bootstrap_with_too_few_blocks_is_refused():
+    """--block-s 1e6 gave a bootstrap std of 0.0: one block resampled into itself."""
+    t = np.arange(0, 20.0, 1e-3)
+    q = 0.1 * np.sin(2 * np.pi * 0.5 * t)
+    rng = np.random.default_rng(0)
+    force = 95 * np.gradient(np.gradient(q, t), t) + 200 * np.gradient(q, t) \
+        + rng.normal(0, 1.0, t.size)
+    rec = AxisRecording(t=t, q=q, force=force)
+    assert np.all(idim_ls(rec, draws=20, block_s=1.0).bootstrap > 0)
+    with pytest.raises(AxisError, match="the spread needs 10; use --block-s"):
+        idim_ls(rec, draws=20, block_s=1e6)
+
+
+# ---------------------------------------------------------------------------- tvc-diagnose
+
+@pytest.mark.slow
+def test_tvc_diagnose_batch_reports_bad_files_and_goes_on(files, tmp_path, capsys):
+    js = tmp_path / "d.json"
+    argv = [files["short"], files["empty"], files["good"], "--json", js, "--out",
+            tmp_path / "diag", "--no-sim", "--quiet", "--jobs", "1"]
+    rc, _, err = _run(diagnose.main, argv, capsys)
+    assert rc == 1
+    assert len(err) == 2 and all(ln.startswith("error: ") for ln in err), err
+    assert "short.npz: 0.0998 s long" in err[0] and "empty.npz: not a trace" in err[1]
+    contract = json.loads(js.read_text())
+    assert {w["bag"] for w in contract["located"]} <= {"braced"}
+    assert (tmp_path / "diag" / "params_fitted.yaml").exists()
+
+
+@pytest.mark.parametrize("name,needle", [
+    ("short", "0.0998 s long"), ("dropped", "the diagnosis needs one sample per control"),
+    ("duplicated", "duplicated sample time"), ("inches", "inches, not metres")],
+    ids=["0.1-s-not-consistent", "dropped-messages", "duplicated-times", "inches"])
+@pytest.mark.slow
+def test_tvc_diagnose_refuses_faulty_recordings(files, tmp_path, capsys, name, needle):
+    js = tmp_path / "d.json"
+    rc, _, err = _run(diagnose.main, [files[name], "--json", js, "--no-sim", "--quiet"],
+                      capsys)
+    _assert_one_line(rc, 2, err, needle)
+    assert not js.exists()
+
+
+def test_data_faults_are_reported_at_the_sensors():
+    """The hook: a gap becomes a data_fault effect at where: sensors, never 'consistent'."""
+    t = np.r_[np.arange(0, 1.0, 1e-3), np.arange(1.2, 2.0, 1e-3)]
+    rec = Recording("bags/run", signals={"actuator_position": (t, np.zeros(t.size))},
+                    stamps_ns={"actuator_position": np.rint(t * 1e9).astype(np.int64)},
+                    info={"duplicates": {"motor_current": (3, 1)}})
+    found = check_recording(rec)
+    kinds = sorted(f.kind for f in found)
+    assert kinds == ["duplicate_stamps", "gap"], found
+    gap = next(f for f in found if f.kind == "gap")
+    assert gap.count == 200 and abs(gap.t_start - 0.999) < 1e-9
+    dup = next(f for f in found if f.kind == "duplicate_stamps")
+    assert "3 duplicated stamp(s), the first received of each kept (1 with a different" \
+        in dup.message
+    base = {"verdict": "consistent", "located": [], "effects": [], "fit": {}}
+    out = diagnose.with_data_faults(base, {"run": found})
+    assert out["verdict"] == "mismatch"
+    assert {(e["name"], e["where"]) for e in out["effects"]} == {("data_fault", "sensors")}
+    assert all(w["subsystem"] == "sensors" for w in out["located"])
+    assert diagnose.with_data_faults(base, {}) == base
+
+
+def test_check_trace_nan_stretch_and_cut_short():
+    t = np.arange(0, 2.0, 1e-3)
+    x = np.zeros(t.size)
+    x[500:700] = np.nan
+    found = check_trace("r.npz", Trace(t, {"load_force": x}, {"duration": 3.0}))
+    assert sorted(f.kind for f in found) == ["cut_short", "nan"]
+    nan = next(f for f in found if f.kind == "nan")
+    assert nan.count == 200 and nan.t_start == pytest.approx(0.5)
+
+
+def test_bag_duplicates_are_counted(tmp_path):
+    """read_bag keeps the first of a re-sent stamp; it now says how many it dropped."""
+    n = 200
+    t = np.arange(n) * 2.5e-4
+    samples = {"t": np.r_[t, t[50:60]],
+               **{k: np.r_[np.arange(n, dtype=float), np.full(10, -1.0)]
+                  for k in DEFAULT_MAPPING}}
+    try:
+        write_bag(tmp_path / "b", samples, {"experiment": "x"})
+    except Exception as exc:      # the writer may refuse unsorted stamps: then say so
+        pytest.fail(f"write_bag refused re-sent stamps: {exc}")
+    rec = read_bag(tmp_path / "b")
+    assert rec.info["duplicates"]["actuator_position"] == (10, 10)
+    kinds = {f.kind for f in check_recording(rec)}
+    assert "duplicate_stamps" in kinds
+
+
+# ------------------------------------------------------------------------- tvc-bag-recover
+
+def _bag(tmp_path, n=4000):
+    t = np.arange(n) * 2.5e-4
+    rng = np.random.default_rng(7)
+    write_bag(tmp_path / "full", {"t": t, **{k: rng.standard_normal(n)
+                                             for k in DEFAULT_MAPPING}}, {"experiment": "x"})
+    return (tmp_path / "full" / "full.mcap").read_bytes()
+
+
+def _chunks(data):
+    pos, out = 8, []
+    while pos < len(data):
+        op = data[pos]
+        (ln,) = struct.unpack_from("<Q", data, pos + 1)
+        if op == 0x06:
+            out.append(pos)
+        if op in (0x0F, 0x02):
+            break
+        pos += 9 + ln
+    return out
+
+
+def test_recover_does_not_take_a_chunk_that_does_not_decode(tmp_path):
+    """A flipped bit in a CRC-less chunk (a string length of a message): the old recovery
+    said "recovered" and read_bag then failed on that message."""
+    data = _bag(tmp_path)
+    c = _chunks(data)
+    assert len(c) >= 3
+    b = bytearray(data[:c[2]])
+    b[c[1] + 9 + 40 + 9 + 34 + 3] ^= 0x40      # frame_id length of the chunk's first message
+    bag = tmp_path / "flip"
+    bag.mkdir()
+    (bag / "flip.mcap").write_bytes(bytes(b))
+    rec = recover_mod.recover(str(bag))
+    assert rec is not None and "does not decode" in rec.reason
+    back = read_bag(bag)         # decodes: what was recovered is readable
+    n = len(back.signals["actuator_position"][0])
+    assert 0 < n < 4000
+
+
+@pytest.mark.slow
+def test_recover_streams_a_4_gib_file_in_bounded_memory(tmp_path):
+    data = _bag(tmp_path)
+    c = _chunks(data)
+    bag = tmp_path / "huge"
+    bag.mkdir()
+    with open(bag / "huge.mcap", "wb") as fh:      # sparse: 4 GiB on disk costs nothing
+        fh.write(data[:c[2]])
+        fh.truncate(4 * 1024 ** 3)
+    code = ("import resource, sys, runpy; sys.argv = ['tvc-bag-recover', sys.argv[1]];"
+            "rc = 0\ntry:\n    runpy.run_path(sys.argv[0] if False else %r, "
+            "run_name='__main__')\nexcept SystemExit as e:\n    rc = e.code\n"
+            "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+            "sys.exit(rc)" % str(RECOVER))
+    p = subprocess.run([sys.executable, "-c", code, str(bag)], capture_output=True, text=True,
+                       timeout=120, env={**os.environ})
+    assert p.returncode == 0, p.stderr
+    assert "recovered" in p.stdout and "invalid record opcode 0x00" in p.stdout
+    rss_kb = int(p.stdout.split("maxrss_kb")[1].split()[0])
+    assert rss_kb < 400_000, rss_kb       # the old scan read the whole 4 GiB file
+    assert read_bag(bag).signals["actuator_position"][0].size > 0
+    shutil.rmtree(tmp_path / "huge.broken")
