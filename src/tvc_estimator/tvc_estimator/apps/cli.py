@@ -113,7 +113,10 @@ def _estimate_parser() -> argparse.ArgumentParser:
                "          tvc-estimate --live --rig my_rig.yaml --out out/live   "
                "(runs every experiment over ROS first, one bag each in OUT/bags)\n"
                "          tvc-estimate out/refrig/*/ --mapping src/tvc_estimator/config/"
-               "reference_rig_mapping.yaml --out out/refrig_est   (another rig's names)",
+               "reference_rig_mapping.yaml --out out/refrig_est   (another rig's names)\n"
+               "exit status: 0 every input used; 1 some recording or result unusable (one "
+               "error: line each; the rest estimated and written); 2 bad arguments, params "
+               "or output directory (nothing written). See docs/faults.md.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("recordings", nargs="*", help="bag directories, .mcap or .npz files")
     parser.add_argument("--live", action="store_true",

@@ -2,9 +2,12 @@
 
 Pendulum-rig recordings are diagnosed by :mod:`report` (relations of :mod:`residuals`),
 rigid single-axis recordings (EMPS) by :mod:`rigid`; this module reads, dispatches, writes.
-Exit code 0 whatever the verdict; 2 with one ``error:`` line when the input is unusable
-(unreadable model or recording, unknown parameter, recordings that do not fit the model's
-control period, ...).
+Exit code 0 whatever the verdict; 1 when some recordings were left out (one ``error:`` line
+each: unreadable, too short, off the grid, implausible scale; the others are diagnosed); 2
+with one ``error:`` line when the input is unusable (unreadable model, unknown parameter, no
+usable recording, recordings that do not fit the model's control period, ...). Data faults of
+the recordings used (:mod:`tvc_estimator.recording.quality`) are ``data_fault`` effects at
+``where: sensors`` (:func:`with_data_faults`).
 """
 
 from __future__ import annotations
