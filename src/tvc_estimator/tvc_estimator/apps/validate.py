@@ -14,8 +14,8 @@ import os
 import sys
 from typing import Any, Dict, List, Optional, Sequence
 
-from tvc_common.errors import InvalidParameter, UnusableInput, fail
-from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe
+from tvc_common.errors import InvalidParameter, OutputError, UnusableInput, fail
+from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe, output_directory
 from tvc_common.params_file import PLANT_SECTION, RIGID_AXIS_SECTION, load_params_file
 from tvc_common.trace import Trace
 from tvc_estimator.apps.diagnose import _unique_name
@@ -26,6 +26,7 @@ from tvc_estimator.diagnosis.validate_plots import plot_png
 from tvc_estimator.model.paper_params import load_models
 from tvc_estimator.model.rigid_axis import PUBLISHED_EMPS_REL_ERROR
 from tvc_estimator.recording.importer import trace_from_file
+from tvc_estimator.recording.quality import check_trace
 from tvc_estimator.recording.reader import load_recording
 from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
 
@@ -161,8 +162,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     written: List[str] = []
     names: set = set()
     plots = bool(args.out) and not args.no_plots
-    if args.out:
-        os.makedirs(args.out, exist_ok=True)
+    try:
+        if args.out:
+            output_directory(args.out)
+        if args.json and os.path.isdir(args.json):
+            raise OutputError(f"{args.json}: is a directory; give --json a file name")
+    except OutputError as exc:
+        return fail(str(exc))
     for path in args.recordings:
         base_name = os.path.basename(os.path.normpath(path))
         stem = os.path.splitext(base_name)[0] if base_name.lower().endswith(
@@ -170,6 +176,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         name = _unique_name(base_name, stem, names)
         try:
             trace = read_recording(path, args.mapping)
+            if not path.lower().endswith(SOURCE_EXTENSIONS):
+                refused = [f for f in check_trace(path, trace, time_checks=False)
+                           if f.severity == "error"]
+                if refused:
+                    raise UnusableInput(refused[0].message)
             fit = validate(model, trace, name)
             bfit = validate(base, trace, name) if base is not None else None
         except (ValueError, OSError) as exc:        # one line, and the batch goes on
@@ -192,7 +203,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         try:
             atomic_write_text(args.json, json.dumps(json_safe(doc), indent=2) + "\n")
         except OSError as exc:
-            return fail(f"cannot write {args.json}: {exc}")
+            return fail(f"{args.json}: cannot write ({exc.strerror or exc}); choose another "
+                        "--json")
         written.append(args.json)
     if written:
         print("wrote " + ", ".join(written))
