@@ -415,3 +415,12 @@ def test_recover_streams_a_4_gib_file_in_bounded_memory(tmp_path):
     assert rss_kb < 400_000, rss_kb       # the old scan read the whole 4 GiB file
     assert read_bag(bag).signals["actuator_position"][0].size > 0
     shutil.rmtree(tmp_path / "huge.broken")
+
+
+def test_a_rigid_axis_travel_is_not_taken_for_inches():
+    """The stops bound the pendulum rig's actuator only: EMPS travels 0.2 m."""
+    t = np.arange(0, 2.0, 1e-3)
+    tr = Trace(t, {"actuator_position": 0.2 * np.sin(t)}, {})
+    assert [f.kind for f in check_trace("axis.npz", tr)] == []
+    tr.signals["load_force"] = np.zeros(t.size)
+    assert [f.kind for f in check_trace("rig.npz", tr)] == ["implausible_scale"]

@@ -166,7 +166,8 @@ def check_trace(source: str, trace: Trace, *, hard_stop: float = paper.chosen("h
     """The findings of a trace (``signals``: the ones to check; default all): gaps and
     duplicated times of ``t`` (unless ``time_checks`` is False: a bag's stamps are
     :func:`check_recording`'s), NaN stretches, too short, cut short against the described
-    duration, positions beyond the rig's stops, position against velocity."""
+    duration, positions beyond the rig's stops (a pendulum rig's: one with a pendulum or a
+    load cell), position against velocity."""
     t = np.asarray(trace.t, dtype=float)
     out: List[Finding] = []
     if t.size < 2:
@@ -181,13 +182,17 @@ def check_trace(source: str, trace: Trace, *, hard_stop: float = paper.chosen("h
     if time_checks:
         out += _gaps(source, "t", t, t0)
     names = list(signals) or list(trace.signals)
+    # the stops bound the pendulum rig's actuator; a rigid axis (no pendulum, no load cell:
+    # EMPS travels 0.2 m) has its own travel, unknown here
+    pendulum_rig = any(np.isfinite(np.asarray(trace.signals[k], dtype=float)).any()
+                       for k in ("pendulum_position", "load_force") if k in trace.signals)
     for name in names:
         x = trace.signals.get(name)
         if x is None:
             continue
         x = np.asarray(x, dtype=float)
         out += _nan(source, name, t, x, t0)
-        if name in POSITIONS:
+        if name in POSITIONS and pendulum_rig:
             out += _scale(source, name, x, hard_stop)
     if "actuator_position" in trace.signals and "actuator_velocity" in trace.signals:
         out += _velocity_scale(source, t, np.asarray(trace.signals["actuator_position"]),
