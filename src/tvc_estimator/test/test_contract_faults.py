@@ -323,6 +323,15 @@ def test_data_faults_are_reported_at_the_sensors():
     assert {(e["name"], e["where"]) for e in out["effects"]} == {("data_fault", "sensors")}
     assert all(w["subsystem"] == "sensors" for w in out["located"])
     assert diagnose.with_data_faults(base, {}) == base
+    # structure no physics explains, in the faulty recording: the data's, not the pendulum's
+    physics = {**base, "verdict": "mismatch", "effects": [
+        {"name": "unexplained", "where": "pendulum", "parameters": {},
+         "evidence": "residual structure left in pendulum (run): ..."},
+        {"name": "gear_backlash", "where": "transmission", "parameters": {}, "evidence": ""}]}
+    out = diagnose.with_data_faults(physics, {"run": found})
+    where = [(e["name"], e["where"]) for e in out["effects"]]
+    assert ("unexplained", "pendulum") not in where and ("unexplained", "sensors") in where
+    assert ("gear_backlash", "transmission") in where       # a kept effect stays
 
 
 def test_check_trace_nan_stretch_and_cut_short():

@@ -124,20 +124,29 @@ def with_data_faults(contract: Dict[str, Any], findings: Dict[str, List[Finding]
     :mod:`~tvc_estimator.recording.quality` (a gap, dropped messages, duplicated stamps, NaN,
     a recording cut short) becomes a ``data_fault`` effect at ``where: sensors`` and a
     located window of subsystem ``sensors``; the verdict is then ``mismatch`` (the data are
-    not what a sound sensor gives), and an ``unexplained`` effect in a recording with data
-    faults says that they may be its cause."""
+    not what a sound sensor gives), and ``unexplained`` structure found in recordings with
+    data faults is reported once at ``where: sensors`` (with the subsystems it was in), not
+    as physics. Effects kept by the fit gate are left as they are."""
     faults = [(name, f) for name, fs in findings.items() for f in fs]
     if not faults:
         return contract
     out = dict(contract)
     effects = []
+    moved = []
     for e in contract.get("effects", []):
         if e.get("name") == "unexplained":
             bags = sorted({n for n, _ in faults if n in e.get("evidence", "")})
             if bags:
-                e = {**e, "evidence": e["evidence"] + f"; {', '.join(bags)} has data faults "
-                     "(data_fault at sensors): they may be its cause, not the physics"}
+                # structure no physics explains, in a recording whose data are faulty: the
+                # data's, until a clean recording shows it
+                moved.append(f"{e['where']}: {e['evidence']}")
+                continue
         effects.append(e)
+    if moved:
+        effects.append({"name": "unexplained", "where": "sensors", "parameters": {},
+                        "evidence": "residual structure in recordings with data faults (see "
+                                    "data_fault), not taken for physics; it was in "
+                        + " | ".join(moved)})
     effects += [{"name": "data_fault", "where": "sensors", "parameters": {},
                  "evidence": f"{f.kind}: {f.message}"} for _, f in faults]
     out["effects"] = effects

@@ -236,10 +236,17 @@ def check_recording(rec: Recording, t0_ns: Optional[int] = None) -> List[Finding
         out.append(Finding("nan", src, name, "warning",
                            f"{src}: {name}: {count} NaN sample(s) dropped (read as gaps)",
                            count=count))
+    gaps: Dict[tuple, List[str]] = {}
     for name, (t, values) in rec.signals.items():
         if np.asarray(values).dtype.kind != "f" or name not in _SENSORS:
             continue
-        out += _gaps(src, name, np.asarray(t, dtype=float), t0)
+        for f in _gaps(src, name, np.asarray(t, dtype=float), t0):
+            # one line for the signals that miss the same samples (whole messages dropped)
+            gaps.setdefault((f.count, f.t_start, f.t_end, f.message.split(": ", 2)[2]),
+                            []).append(name)
+    for (count, t_start, t_end, what), names in gaps.items():
+        out.append(Finding("gap", src, ", ".join(names), "warning",
+                           f"{src}: {', '.join(names)}: {what}", t_start, t_end, count))
     if rec.info.get("incomplete"):
         out.append(Finding("cut_short", src, "", "warning",
                            f"{src}: cut short (recovered: "
