@@ -148,6 +148,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         # the paper's without a word (the line below says what the file leaves out)
         prior, ctrl, _ = load_models(args.params, require_plant=bool(args.params))
         prior_text = prior_line(args.params)
+        rig = load_models(args.rig, require_plant=True)[0] if args.rig else None
         design = load_design_data(args.design) if args.design else None
         names = load_names(args.mapping)
         output_directory(args.out)
@@ -158,7 +159,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     recordings = list(args.recordings)
     if args.live:
         try:
-            recordings += _live_runs(args, ctrl)
+            recordings += _live_runs(args, ctrl, rig)
         except Exception as exc:  # a failed run: one line, not a traceback
             return fail(f"live run failed: {' '.join(str(exc).split())}", 1)
     runs, unreadable = load_runs(recordings, args.mapping)
@@ -218,10 +219,8 @@ def campaign_lines(campaign: Campaign) -> List[str]:
     return lines
 
 
-def _live_runs(args, ctrl: ControllerParameters) -> List[str]:
-    if args.rig:
-        rig, _, _ = load_models(args.rig)
-    else:
+def _live_runs(args, ctrl: ControllerParameters, rig: Optional[PlantParameters]) -> List[str]:
+    if rig is None:
         rig = PlantParameters(**LIVE_SENSORS)
     table = all_protocols()
     names = args.experiments or list(table)
