@@ -118,6 +118,11 @@ class PendulumDiagnosis:
         return json_safe(self.diagnosis.diagnostics)
 
 
+#: The findings that are faults of the data diagnosed; a recording cut short is whole up to
+#: its cut (a note on stderr, not a fault of what was recorded).
+DATA_FAULT_KINDS = ("gap", "duplicate_stamps", "nan")
+
+
 def with_data_faults(contract: Dict[str, Any], findings: Dict[str, List[Finding]]
                      ) -> Dict[str, Any]:
     """The hook that lets the diagnosis report a data fault as one: each finding of
@@ -127,7 +132,8 @@ def with_data_faults(contract: Dict[str, Any], findings: Dict[str, List[Finding]
     not what a sound sensor gives), and ``unexplained`` structure found in recordings with
     data faults is reported once at ``where: sensors`` (with the subsystems it was in), not
     as physics. Effects kept by the fit gate are left as they are."""
-    faults = [(name, f) for name, fs in findings.items() for f in fs]
+    faults = [(name, f) for name, fs in findings.items() for f in fs
+              if f.kind in DATA_FAULT_KINDS]
     if not faults:
         return contract
     out = dict(contract)
@@ -502,7 +508,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         below = ", ".join(f"{e['name']}@{e['where']}"
                           for e in diag.diagnostics.get("below_fit_gate", []))
         for f in (f for fs in result.findings.values() for f in fs):
-            log(f"data fault: {f.message}")
+            log(f"{'data fault' if f.kind in DATA_FAULT_KINDS else 'note'}: {f.message}")
         log(f"verdict: {contract['verdict']}; effects: {eff}; "
             + (f"significant but below the fit gate: {below}; " if below else "")
             + f"{diag.timings.get('total', 0):.1f} s")
