@@ -433,3 +433,47 @@ def test_a_rigid_axis_travel_is_not_taken_for_inches():
     assert [f.kind for f in check_trace("axis.npz", tr)] == []
     tr.signals["load_force"] = np.zeros(t.size)
     assert [f.kind for f in check_trace("rig.npz", tr)] == ["implausible_scale"]
+
+
+@pytest.fixture(scope="module")
+def axis_npz(tmp_path_factory):
+    """A synthetic rigid-axis recording tvc-emps reads (cascaded P/PV loop, 3 s)."""
+    from tvc_estimator.model.rigid_axis import CascadedPPV, RigidAxisParams, simulate_closed_loop
+    ctrl = CascadedPPV(kp=150.0, kv=200.0, gain=30.0)
+    t = np.arange(12000) * ctrl.dt
+    qref = 0.05 * np.sin(2 * np.pi * 0.5 * t)
+    sim = simulate_closed_loop(RigidAxisParams(M=50.0, Fv=120.0, Fc=15.0, offset=-2.0), ctrl,
+                               qref, quantum=5e-8)
+    path = tmp_path_factory.mktemp("axis") / "axis.npz"
+    save_trace(str(path), Trace(t=sim.t, signals={"actuator_position": sim.q,
+                                                  "position_command": qref,
+                                                  "motor_voltage": sim.u},
+                                description={"drive_gain_N_per_V": ctrl.gain,
+                                             "controller": ctrl.to_dict()}))
+    return path
+
+
+@pytest.mark.parametrize("case,needle", [
+    ("out-is-a-file", "exists and is not a directory"),
+    ("block-s-1e6", "the spread needs 10; use --block-s"),
+    ("disk-full", "No space left on device"),
+], ids=["out-is-a-file", "block-s-1e6", "disk-full"])
+def test_tvc_emps_bad_output_and_bootstrap(axis_npz, tmp_path, capsys, monkeypatch, case,
+                                           needle):
+    from tvc_estimator.apps import importing
+    out = tmp_path / "emps"
+    argv = [axis_npz, "--out", out, "--no-sim", "--no-plots", "--draws", "10",
+            "--no-published"]
+    if case == "out-is-a-file":
+        out.write_text("x")
+    if case == "block-s-1e6":
+        argv += ["--block-s", "1e6"]
+    if case == "disk-full":
+        def disk_full(path, text):
+            raise OSError(28, "No space left on device", path)
+        monkeypatch.setattr(importing, "atomic_write_text", disk_full)
+    rc, out_text, err = _run(importing.emps_main, argv, capsys)
+    _assert_one_line(rc, 1, err, needle)
+    assert out.is_file() and out.read_text() == "x" if case == "out-is-a-file" else \
+        not out.exists() or list(out.iterdir()) == []
+    assert out_text == ""        # no tables of a run whose outputs were not written
