@@ -16,7 +16,6 @@ import struct
 import subprocess
 import sys
 import tempfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,7 +35,6 @@ from tvc_estimator.recording.quality import check_recording, check_trace
 from tvc_plant_sim.parameters import PlantParameters
 
 C = ControllerParameters.from_mapping(paper_controller_values())
-RECOVER = Path(recover_mod.__file__).resolve().parents[2] / "bin" / "tvc-bag-recover"
 
 
 @pytest.fixture(scope="module")
@@ -411,11 +409,12 @@ def test_recover_streams_a_4_gib_file_in_bounded_memory(tmp_path):
     with open(bag / "huge.mcap", "wb") as fh:      # sparse: 4 GiB on disk costs nothing
         fh.write(data[:c[2]])
         fh.truncate(4 * 1024 ** 3)
-    code = ("import resource, sys, runpy; sys.argv = ['tvc-bag-recover', sys.argv[1]];"
-            "rc = 0\ntry:\n    runpy.run_path(sys.argv[0] if False else %r, "
-            "run_name='__main__')\nexcept SystemExit as e:\n    rc = e.code\n"
+    # tvc-bag-recover's main in a fresh process: its peak memory is the recovery's
+    code = ("import resource, sys\n"
+            "from tvc_estimator.recording.recover import main\n"
+            "rc = main([sys.argv[1]])\n"
             "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
-            "sys.exit(rc)" % str(RECOVER))
+            "sys.exit(rc)\n")
     p = subprocess.run([sys.executable, "-c", code, str(bag)], capture_output=True, text=True,
                        timeout=120, env={**os.environ})
     assert p.returncode == 0, p.stderr
