@@ -206,3 +206,7 @@ def test_the_fixed_layout_decoder_reads_what_the_typestore_reads(tmp_path, monke
         for a, b in zip(fast.signals[name], slow.signals[name]):
             np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(fast.stamps_ns[name], slow.stamps_ns[name])
+    # what reading counted (a field a message does not have is a NaN: no sample) alike
+    assert fast.info == slow.info
+    if mapping is not None:
+        assert fast.info["nan_samples"] == {"absent": 300, "far": 300}
