@@ -210,3 +210,37 @@ def test_the_fixed_layout_decoder_reads_what_the_typestore_reads(tmp_path, monke
     assert fast.info == slow.info
     if mapping is not None:
         assert fast.info["nan_samples"] == {"absent": 300, "far": 300}
+
+
+def test_the_mcap_stream_reads_what_rosbags_reads(tmp_path, monkeypatch):
+    """recording.mcap_stream walks the file chunk by chunk; rosbags' reader gives the same
+    recording (every signal, stamp, event, description and count), over several chunks."""
+    from tvc_estimator.recording import bag as B
+    samples = _samples(6000)
+    write_bag(tmp_path / "bag", samples, {"source": "test"})
+    assert (tmp_path / "bag").is_dir()
+    fast = read_bag(tmp_path / "bag")
+    monkeypatch.setattr(B, "STREAM_MCAP", False)
+    slow = read_bag(tmp_path / "bag")
+    assert sorted(fast.signals) == sorted(slow.signals) and fast.signals
+    for name in slow.signals:
+        for a, b in zip(fast.signals[name], slow.signals[name]):
+            np.testing.assert_array_equal(a, b)
+    assert fast.events == slow.events and fast.description == slow.description
+    assert fast.info == slow.info
+
+
+def test_an_mcap_the_stream_cannot_read_whole_is_read_by_rosbags(tmp_path, monkeypatch):
+    """A file the stream does not take (here: it does not know the magic) is read by the
+    general reader, whole: the recording is the same."""
+    from tvc_estimator.recording import bag as B
+    from tvc_estimator.recording import mcap_stream
+    write_bag(tmp_path / "bag", _samples(500))
+    expected = read_bag(tmp_path / "bag")
+    mcap = next((tmp_path / "bag").glob("*.mcap"))
+    monkeypatch.setattr(mcap_stream, "MAGIC", b"not-mcap")
+    with pytest.raises(mcap_stream.Unsupported):
+        list(mcap_stream.iter_messages(mcap, {"/tvc/resolver"}))
+    got = read_bag(tmp_path / "bag")            # falls back to rosbags
+    np.testing.assert_array_equal(got.signals["motor_current"][1],
+                                  expected.signals["motor_current"][1])

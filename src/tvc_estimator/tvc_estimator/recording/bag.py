@@ -65,6 +65,7 @@ from tvc_common.contract import (
     TOPICS,
 )
 from tvc_common.errors import BagError, BagReadError, BagWriteError
+from tvc_estimator.recording import mcap_stream
 
 __all__ = ["Recording", "BagWriter", "write_bag", "read_bag", "recording_from_messages",
            "wanted_topics", "typestore", "bag_custom_data", "BAGS_DIR", "INCOMPLETE_KEY",
@@ -510,6 +511,9 @@ def _fast_decoder(msgtype: str, paths: Sequence[FieldPath]) -> Optional[Callable
     return None
 
 
+#: Read single-file MCAP bags with :mod:`.mcap_stream` (False: always rosbags' reader; a
+#: test compares the two).
+STREAM_MCAP = True
 #: Decode the fixed-layout messages without the typestore (False: every message through it;
 #: a test compares the two).
 FAST_DECODE = True
@@ -692,10 +696,21 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
     try:
         description, info = _metadata(reader)
         wanted = wanted_topics(mapping)
-        conns = [c for c in reader.connections if c.topic in wanted]
-        messages = ((conn.topic, conn.msgtype, log_ns, raw)
-                    for conn, log_ns, raw in reader.messages(connections=conns))
-        rec = recording_from_messages(messages, mapping, path=path, description=description)
+        rec = None
+        files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
+        if STREAM_MCAP and len(files) == 1 and files[0].suffix == ".mcap" and \
+                not reader.compression_mode:
+            try:
+                rec = recording_from_messages(mcap_stream.iter_messages(files[0], wanted),
+                                              mapping, path=path, description=description)
+            except mcap_stream.Unsupported:
+                rec = None          # read by rosbags below, whole
+        if rec is None:
+            conns = [c for c in reader.connections if c.topic in wanted]
+            messages = ((conn.topic, conn.msgtype, log_ns, raw)
+                        for conn, log_ns, raw in reader.messages(connections=conns))
+            rec = recording_from_messages(messages, mapping, path=path,
+                                          description=description)
         rec.info = {**rec.info, **info}       # what reading counted, and the metadata's
     except BagError:
         raise

@@ -1,0 +1,148 @@
+"""The messages of an MCAP bag file, chunk by chunk, without a Python object per record
+beyond the message's bytes (issue 13, item 2).
+
+rosbags' MCAP reader builds a file-like object per record and merges the chunks through a
+heap: most of the time a recording takes to read. Bags that rosbag2 and this suite write
+are simpler: uncompressed (or lz4/zstd-compressed) chunks in log-time order, schemas and
+channels inside them. This reader walks such a file one chunk at a time (memory: one chunk)
+and yields ``(topic, message type, log time ns, CDR bytes)`` as
+:func:`~tvc_estimator.recording.bag.recording_from_messages` takes them, in log-time order.
+
+What it does not handle it says before yielding anything (:class:`Unsupported`: chunks out
+of log-time order, an unknown compression, a record cut short), and the caller reads the file
+with rosbags instead, so a bag either reads through here whole or not at all.
+
+Format: https://mcap.dev/spec (records: opcode u8, length u64, body; little endian).
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+from typing import BinaryIO, Dict, Iterator, List, Optional, Set, Tuple
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
+
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_RECORD = struct.Struct("<BQ")
+_MESSAGE = struct.Struct("<HIQQ")          # channel, sequence, log time, publish time
+_CHUNK = struct.Struct("<QQQI")            # start, end, uncompressed size, crc
+
+
+class Unsupported(Exception):
+    """This file needs the general reader (the reason is the message)."""
+
+
+def _string(buf, off: int) -> Tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, off)
+    return bytes(buf[off + 4:off + 4 + n]).decode("utf-8"), off + 4 + n
+
+
+def _decompress(kind: str, data: bytes, size: int) -> bytes:
+    if kind == "":
+        return data
+    try:
+        if kind == "lz4":
+            import lz4.frame  # optional: rosbag2's own compression choice
+            return lz4.frame.decompress(data)
+        if kind == "zstd":
+            from backports import zstd  # optional (Python 3.14 has compression.zstd)
+            return zstd.decompress(data)
+    except ImportError:
+        pass
+    raise Unsupported(f"chunk compression {kind!r}")
+
+
+def _chunks(fh: BinaryIO, size: int) -> List[Tuple[int, int, int, int]]:
+    """(offset of the body, body length, start ns, end ns) of every chunk, from their
+    headers alone; Unsupported if their times overlap out of order."""
+    out = []
+    off = len(MAGIC)
+    prev_end = -1
+    while off + 9 <= size:
+        fh.seek(off)
+        op, length = _RECORD.unpack(fh.read(9))
+        if off + 9 + length > size:
+            raise Unsupported(f"a record at byte {off} runs past the end of the file")
+        if op == OP_DATA_END:
+            break
+        if op == OP_CHUNK:
+            start, end, _, _ = _CHUNK.unpack(fh.read(_CHUNK.size))
+            if start < prev_end:
+                raise Unsupported("chunks are not in log-time order")
+            prev_end = max(prev_end, end)
+            out.append((off + 9, length, start, end))
+        off += 9 + length
+    return out
+
+
+def iter_messages(path: Path, topics: Set[str]) -> Iterator[Tuple[str, str, int, memoryview]]:
+    """The messages on ``topics`` in the MCAP file ``path``, in log-time order.
+
+    Raises :class:`Unsupported` before the first message for a file it cannot read whole
+    (the caller falls back to rosbags), :class:`OSError` if it cannot be read."""
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        if fh.read(len(MAGIC)) != MAGIC:
+            raise Unsupported("not an MCAP file")
+        chunks = _chunks(fh, size)
+        schemas: Dict[int, str] = {}
+        channels: Dict[int, Tuple[str, Optional[str], int]] = {}
+
+        def chunk_messages(body_off: int, length: int):
+            fh.seek(body_off)
+            body = fh.read(length)
+            start, end, usize, _ = _CHUNK.unpack_from(body, 0)
+            off = _CHUNK.size
+            kind, off = _string(body, off)
+            (rlen,) = _U64.unpack_from(body, off)
+            off += 8
+            records = memoryview(_decompress(kind, body[off:off + rlen], usize))
+            msgs = []
+            o, n = 0, len(records)
+            while o + 9 <= n:
+                op, ln = _RECORD.unpack_from(records, o)
+                b = o + 9
+                if b + ln > n:
+                    raise Unsupported("a record in a chunk is cut short")
+                if op == OP_MESSAGE:
+                    ch, _, log_ns, _ = _MESSAGE.unpack_from(records, b)
+                    c = channels.get(ch)
+                    if c is None:
+                        raise Unsupported(f"a message on channel {ch} before its channel")
+                    if c[0] in topics:
+                        msgs.append((log_ns, c[0], c[1], records[b + _MESSAGE.size:b + ln]))
+                elif op == OP_CHANNEL:
+                    (cid,) = _U16.unpack_from(records, b)
+                    (sid,) = _U16.unpack_from(records, b + 2)
+                    topic, q = _string(records, b + 4)
+                    encoding, _ = _string(records, q)
+                    if encoding != "cdr":
+                        raise Unsupported(f"message encoding {encoding!r} on {topic}")
+                    channels[cid] = (topic, schemas.get(sid), sid)
+                elif op == OP_SCHEMA:
+                    (sid,) = _U16.unpack_from(records, b)
+                    name, _ = _string(records, b + 2)
+                    schemas[sid] = name
+                o = b + ln
+            # rosbag2 writes a chunk in log-time order; a stable sort keeps re-sent samples
+            # in the order received
+            msgs.sort(key=lambda m: m[0])
+            return msgs
+
+        first = chunk_messages(*chunks[0][:2]) if chunks else []
+        for log_ns, topic, msgtype, raw in first:
+            yield topic, _msgtype(msgtype, topic), log_ns, raw
+        for body_off, length, _, _ in chunks[1:]:
+            for log_ns, topic, msgtype, raw in chunk_messages(body_off, length):
+                yield topic, _msgtype(msgtype, topic), log_ns, raw
+
+
+def _msgtype(name: Optional[str], topic: str) -> str:
+    if not name:
+        raise Unsupported(f"no schema for {topic}")
+    return name
