@@ -233,7 +233,6 @@ def test_the_mcap_stream_reads_what_rosbags_reads(tmp_path, monkeypatch):
 def test_an_mcap_the_stream_cannot_read_whole_is_read_by_rosbags(tmp_path, monkeypatch):
     """A file the stream does not take (here: it does not know the magic) is read by the
     general reader, whole: the recording is the same."""
-    from tvc_estimator.recording import bag as B
     from tvc_estimator.recording import mcap_stream
     write_bag(tmp_path / "bag", _samples(500))
     expected = read_bag(tmp_path / "bag")
