@@ -117,6 +117,12 @@ CHOSEN: Dict[str, ChosenValue] = {c.symbol: c for c in (
     ChosenValue("current_limit", 30.0, "A", "amplifier current-command limit (not printed)"),
     ChosenValue("stroke_limit", 0.05, "m", "controller's stroke limit, about +/-5.7 deg at d1"),
     ChosenValue("hard_stop", 0.06, "m", "mechanical end of stroke, beyond the soft limit"),
+    ChosenValue("drive_voltage_limit", 160.0, "V", "the drive's own output limit (its bus, "
+                "not printed): above the controller's 150 V, so the controller's clip acts "
+                "first and the drive's only on what bypasses it"),
+    ChosenValue("drive_current_limit", 35.0, "A", "the drive's own current limit (not "
+                "printed): a little above the controller's 30 A command limit, for the "
+                "current loop's overshoot"),
     ChosenValue("rate_limit", 0.25, "m/s", "position-command rate limit"),
 )}
 

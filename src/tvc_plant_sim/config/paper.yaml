@@ -36,7 +36,8 @@ tvc_plant_sim:
     friction_asymmetry: 0.0
     coulomb_asymmetry: 0.0
     nonlinear_stiffness: 0.0
-    voltage_limit: null
+    voltage_limit: 160.0
+    drive_current_limit: 35.0
     actuation_delay: 0.0
     mode_frequency: 0.0
     mode_damping: 0.02

@@ -14,7 +14,7 @@ from typing import Any, Dict, List, Mapping, Tuple
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from tvc_common.errors import StartupError
-from tvc_plant_sim.parameters import ATTACHMENTS, RIGS, PlantParameters
+from tvc_plant_sim.parameters import ATTACHMENTS, DRIVE_HARDWARE_LIMITS, RIGS, PlantParameters
 
 __all__ = [
     "PLANT_RANGES", "PLANT_INT_RANGES", "PLANT_OTHER_DOCS", "NODE_PARAMETERS", "NODE_RANGES",
@@ -55,7 +55,9 @@ PLANT_RANGES: Dict[str, Tuple[float, float, str, str]] = {
     "friction_asymmetry": (0.0, 1.0, "1", "viscous b1 is b1 (1 +/- a) for +/- velocity"),
     "nonlinear_stiffness": (0.0, INF, "N/m^3", "cubic spring term k3 (0: off)"),
     "force_offset": (-INF, INF, "N", "load-cell offset"),
-    "voltage_limit": (0.0, INF, "V", "amplifier output limit (null/inf: none)"),
+    "voltage_limit": (0.0, INF, "V", "the drive's output voltage limit (null/inf: none)"),
+    "drive_current_limit": (0.0, INF, "A", "the drive's own current limit, acting every "
+                                           "sub-step (null/inf: none)"),
     "actuation_delay": (0.0, INF, "s", "transport delay on the applied voltage"),
     "mode_frequency": (0.0, INF, "Hz", "unmodelled structural mode (0: off)"),
     "mode_damping": (0.0, INF, "1", "damping ratio of the structural mode"),
@@ -164,8 +166,10 @@ def descriptor(name: str) -> ParameterDescriptor:
 
 def declarations() -> List[Tuple[str, Any, ParameterDescriptor]]:
     """(name, default, descriptor) of every parameter: the plant's fields (defaults
-    ``PlantParameters()``, the paper's rig), then the node's own."""
-    defaults = PlantParameters()
+    ``PlantParameters()``, the paper's rig, with the drive's hardware limits
+    :data:`~tvc_plant_sim.parameters.DRIVE_HARDWARE_LIMITS`: the node is the hardware), then
+    the node's own."""
+    defaults = PlantParameters(**DRIVE_HARDWARE_LIMITS)
     out = [(n, getattr(defaults, n), descriptor(n)) for n in PLANT_FIELDS]
     out += [(n, default, descriptor(n)) for n, (default, _, _) in NODE_PARAMETERS.items()]
     return out

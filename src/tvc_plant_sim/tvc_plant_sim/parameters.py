@@ -34,6 +34,13 @@ SENSOR_FIELDS = {
 
 
 
+#: The simulated drive's hardware limits (the values a real drive has; :mod:`tvc_common.paper`
+#: CHOSEN). ``PlantParameters()`` leaves them off (infinite) so that a trace computed without
+#: them stays bit-identical; the shipped parameters files (``config/paper.yaml``) set them.
+DRIVE_HARDWARE_LIMITS = {"voltage_limit": paper.chosen("drive_voltage_limit"),
+                         "drive_current_limit": paper.chosen("drive_current_limit")}
+
+
 def screw_ratio(n1: float, n2: float, lead: float) -> float:
     """Nut travel per motor radian, eq. (2): N = n1 l / (2 pi n2)  [m/rad]."""
     return n1 * lead / (2.0 * math.pi * n2)
@@ -119,7 +126,8 @@ class PlantParameters:
     friction_asymmetry: float = 0.0      # viscous b1 is b1 (1 +/- a) for +/- velocity
     coulomb_asymmetry: float = 0.0       # Coulomb/static friction is F (1 +/- a) for +/- motion
     nonlinear_stiffness: float = 0.0     # cubic spring term k3 (x1 - x2)^3 [N/m^3]
-    voltage_limit: float = math.inf      # amplifier output limit [V]
+    voltage_limit: float = math.inf      # the drive's output voltage limit [V]; inf: none
+    drive_current_limit: float = math.inf  # the drive's own current limit [A]; inf: none
     actuation_delay: float = 0.0         # transport delay on the applied voltage [s]
     mode_frequency: float = 0.0          # unmodelled structural mode of the pendulum [Hz]; 0 off
     mode_damping: float = 0.02
@@ -229,8 +237,11 @@ class PlantParameters:
             raise InvalidParameter(
                 f"static_friction={self.static_friction!r}: must be >= coulomb_friction "
                 f"({self.coulomb_friction!r}) or 0")
-        if not self.voltage_limit > 0:
-            raise InvalidParameter(f"voltage_limit={self.voltage_limit!r}: must be > 0")
+        for name in ("voltage_limit", "drive_current_limit"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                    not value > 0:
+                raise InvalidParameter(f"{name}={value!r}: must be > 0 (inf: no limit)")
         if not self.hard_stop > 0:
             raise InvalidParameter(f"hard_stop={self.hard_stop!r}: must be > 0 (inf disables)")
         for name in ("resolver_offset", "current_offset", "force_offset", "position_offset",

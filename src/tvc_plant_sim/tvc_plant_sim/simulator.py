@@ -13,6 +13,30 @@ controller hands over a current command instead of a voltage and :meth:`PlantSim
 step_drive` integrates the drive's law with the plant; the law itself is the controller's
 (:mod:`tvc_controller.laws`), passed in, so the plant does not import the controller.
 
+Drive limits (what the plant enforces whatever arrives, as a real drive does)
+----------------------------------------------------------------------------
+All in two functions, applied at one place each: :func:`drive_input` at the start of
+:meth:`PlantSimulator.step` and :meth:`~PlantSimulator.step_drive` (the command the drive
+accepts), :func:`current_fold_back` after every sub-step's state update (the drive's current
+limit). A compiled copy of the stepper must call the same two.
+
+* A non-finite command (NaN, inf) is garbage: the drive outputs 0 V for that period (its safe
+  state; its current limit still acts, so a motor braked at speed stays within it) and the
+  simulator counts it in ``rejected_commands``. A finite command is clipped to
+  ``+-voltage_limit``.
+* ``drive_current_limit`` acts inside the drive on every sub-step, cycle by cycle as a PWM
+  drive's current limit does: where the sub-step's voltage would end it with ``|I|`` above
+  the limit, the drive folds its voltage back to the value that ends the sub-step at the limit
+  exactly (the linear part is affine in the held voltage, so that value is one division),
+  itself within ``+-voltage_limit``. Over a sub-step much shorter than the motor's L/R the
+  current is monotone, so it stays within the limit between the ends too. Only a limit the
+  voltage rail cannot reach (back-emf above the rail) lets ``|I|`` exceed it.
+* The actuator's hard stops are the ``hard_stop`` element (:mod:`tvc_plant_sim.nonlinear`),
+  acting on the state whatever the drive does.
+
+Inside the limits nothing is changed (the clip and the fold-back return their input itself),
+so a trace that stays inside them is bit-identical to one computed without limits.
+
 Sensors: every channel is ``quantise(true + offset + noise)`` with its datasheet fields
 (:data:`tvc_plant_sim.parameters.SENSOR_FIELDS`); the logged voltage channel, which the
 controller publishes, is :meth:`PlantSimulator.measured_voltage` of the voltage in-process.
@@ -74,6 +98,31 @@ def zoh_discretise(A: np.ndarray, B: np.ndarray, h: float) -> Tuple[np.ndarray, 
     return E[:n, :n], E[:n, n:]
 
 
+def drive_input(command: float, limit: float) -> Tuple[float, bool]:
+    """The command the drive accepts: ``(value, rejected)``. Non-finite: ``(0.0, True)``, the
+    safe state; else clipped to ``+-limit`` (the value itself when inside)."""
+    if not math.isfinite(command):
+        return 0.0, True
+    return max(-limit, min(limit, float(command))), False
+
+
+def current_fold_back(x_new: np.ndarray, v: float, b_v: np.ndarray, ci: int,
+                      current_limit: float, voltage_limit: float) -> Tuple[np.ndarray, float]:
+    """The drive's current limit on one sub-step: ``(state, voltage applied)``.
+
+    ``x_new`` is the state at the sub-step's end under voltage ``v`` and ``b_v`` the column of
+    the discretised input matrix for the voltage (the end state is ``x_new + b_v dv`` under
+    ``v + dv``). If ``|I|`` at the end exceeds ``current_limit`` the voltage is folded back to
+    the one that ends it at the limit, clipped to ``+-voltage_limit``; otherwise ``x_new`` and
+    ``v`` are returned unchanged (the same objects)."""
+    i = x_new[ci]
+    if not abs(i) > current_limit:
+        return x_new, v
+    target = math.copysign(current_limit, i)
+    v_f = max(-voltage_limit, min(voltage_limit, v + (target - i) / b_v[ci]))
+    return x_new + b_v * (v_f - v), v_f
+
+
 class HammerPulse:
     """A half-sine impulse-hammer force, as a real hammer's contact pulse [N]."""
 
@@ -130,6 +179,8 @@ class PlantSimulator:
         self.rng = np.random.default_rng(self.params.seed)
         self._hammers: List[HammerPulse] = []
         self._voltage = 0.0
+        self.rejected_commands = 0       # non-finite commands, given the safe state (0 V)
+        self.current_limited = 0         # sub-steps on which the drive's current limit acted
         n_delay = int(round(self.params.actuation_delay / self.period))
         self._v_queue: Deque[float] = deque([0.0] * n_delay)
         n_sdelay = int(round(self.params.sensor_delay / self.period))
@@ -156,10 +207,9 @@ class PlantSimulator:
 
     def step(self, voltage: float) -> Measurement:
         """Apply ``voltage`` over one period and return the sensors at the end of it."""
-        if not math.isfinite(voltage):
-            voltage = 0.0   # an amplifier given garbage outputs nothing
         p = self.params
-        v = max(-p.voltage_limit, min(p.voltage_limit, float(voltage)))
+        v, rejected = drive_input(voltage, p.voltage_limit)     # module docstring: limits
+        self.rejected_commands += rejected
         if self._v_queue:
             self._v_queue.append(v)
             v = self._v_queue.popleft()
@@ -169,10 +219,13 @@ class PlantSimulator:
         h = self.period / n
         s = self.structure
         u = np.zeros(s.n_inputs)
-        u[0] = v
         x = self.x
+        ci, i_lim, b_v = s.current_index, p.drive_current_limit, Bd[:, 0]
+        v_sum = 0.0
+        folded = False
         for k in range(n):
             t_mid = self.t + (k + 0.5) * h
+            u[0] = v
             u[1] = hammer_force_at_actuator(self.hammer_force(t_mid), p.d1, p.d2) \
                 if s.pendulum_body is not None else 0.0
             f = u[2:]
@@ -180,9 +233,16 @@ class PlantSimulator:
             for el in self.elements:
                 el.forces(x, f, self._net_force_fn(x, u))
             x_new = Ad @ x + Bd @ u
+            x_new, v_k = current_fold_back(x_new, v, b_v, ci, i_lim, p.voltage_limit)
+            if v_k is not v:
+                folded = True
+                self.current_limited += 1
+            v_sum += v_k
             for el in self.elements:
                 el.after_substep(x, x_new)
             x = x_new
+        if folded:
+            self._voltage = v_sum / n
         self.x = x
         self.step_index += 1
         self.t = self.step_index * self.period
@@ -211,11 +271,14 @@ class PlantSimulator:
         its loop). ``actuation_delay`` delays the current command. ``motor_voltage`` of the
         result is the mean applied voltage over the period's sub-steps.
         """
-        ic = float(current_command) if math.isfinite(current_command) else 0.0
+        p = self.params
+        # the drive's command input (module docstring: limits): garbage gives 0 A, and it
+        # regulates no more than its own current limit
+        ic, rejected = drive_input(current_command, p.drive_current_limit)
+        self.rejected_commands += rejected
         if self._v_queue:
             self._v_queue.append(ic)
             ic = self._v_queue.popleft()
-        p = self.params
         s = self.structure
         continuous = bool(drive.continuous)
         n = self._substeps()
@@ -248,6 +311,7 @@ class PlantSimulator:
         v_sum = 0.0
         v_held = 0.0
         plant_lim = p.voltage_limit
+        i_lim, b_v = p.drive_current_limit, Bd[:, 0]
         for k in range(n):
             t_mid = self.t + (k + 0.5) * h
             u[1] = hammer_force_at_actuator(self.hammer_force(t_mid), p.d1, p.d2) \
@@ -266,16 +330,24 @@ class PlantSimulator:
             f[:] = 0.0
             for el in self.elements:
                 el.forces(x, f, self._net_force_fn(x, u))
+            x_new = None
             if linear:
                 u_c = u.copy()
                 u_c[0] = ic
                 z = Ac_d @ np.append(x, drive.integral) + Bc_d @ u_c
-                x_new = z[:-1]
-                drive.set_integral(float(z[-1]))
-            else:
+                if abs(z[ci]) <= i_lim:
+                    x_new = z[:-1]
+                    drive.set_integral(float(z[-1]))
+                # else the drive's current limit overrides its loop on this sub-step: open
+                # loop at the loop's voltage, folded back below
+            if x_new is None:
                 x_new = Ad @ x + Bd @ u
                 if continuous:
                     drive.integrate_clamped(ic, x[ci], h)
+                x_new, v_k = current_fold_back(x_new, u[0], b_v, ci, i_lim, plant_lim)
+                if v_k != u[0]:
+                    self.current_limited += 1
+                    u[0] = v_k
             for el in self.elements:
                 el.after_substep(x, x_new)
             x = x_new
@@ -321,13 +393,22 @@ class PlantSimulator:
             M_i = np.array([cv @ bk[k] + drive.k_pi for k in range(n)] + [bk[k][m - 1]
                                                                          for k in range(1, n + 1)])
             bound = np.r_[np.full(n, lim), np.full(n, drive.integrator_rail)]
-            fast = (Ak[n], bk[n], M_z, M_i, bound, np.zeros(m))
+            # the drive's current limit: the current at each sub-step's end (only when it is
+            # finite, so that a run without it computes exactly what it did before)
+            i_rows = None
+            if math.isfinite(self.params.drive_current_limit):
+                i_rows = (np.array([Ak[k][ci] for k in range(1, n + 1)]),
+                          np.array([bk[k][ci] for k in range(1, n + 1)]))
+            fast = (Ak[n], bk[n], M_z, M_i, bound, np.zeros(m), i_rows)
             self._disc[fkey] = fast
-        A_n, b_n, M_z, M_i, bound, z = fast
+        A_n, b_n, M_z, M_i, bound, z, i_rows = fast
         z[:-1] = self.x
         z[-1] = drive.integral
         w = M_z @ z + M_i * ic
         if not (np.abs(w) <= bound).all():
+            return None
+        if i_rows is not None and not (np.abs(i_rows[0] @ z + i_rows[1] * ic)
+                                       <= self.params.drive_current_limit).all():
             return None
         z_new = A_n @ z + b_n * ic
         drive.set_integral(float(z_new[-1]))

@@ -19,7 +19,7 @@ from tvc_common.params_file import (
     write_params_file,
 )
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
-from tvc_plant_sim.parameters import PlantParameters
+from tvc_plant_sim.parameters import DRIVE_HARDWARE_LIMITS, PlantParameters
 
 PAPER_PARAMS_HEADER = (
     "The paper's rig in SI, generated from tvc_common/paper.py (the one table).\n"
@@ -34,12 +34,14 @@ CONTROLLER_BUILD_FIELDS = ("integrator", "derivative_discretisation", "dff_discr
 
 
 def paper_params_sections() -> Dict[str, Dict[str, Any]]:
-    """The paper's rig as parameters-file sections (plant and controller, with the
+    """The paper's rig as parameters-file sections (plant, with the drive's hardware limits
+    :data:`~tvc_plant_sim.parameters.DRIVE_HARDWARE_LIMITS`, and controller, with the
     controller's build at its defaults)."""
     values = paper_controller_values()
     build = ControllerParameters.from_mapping(values).to_mapping()
     values.update({name: build[name] for name in CONTROLLER_BUILD_FIELDS})
-    return {PLANT_SECTION: PlantParameters().to_mapping(), CONTROLLER_SECTION: values}
+    plant = PlantParameters(**DRIVE_HARDWARE_LIMITS)
+    return {PLANT_SECTION: plant.to_mapping(), CONTROLLER_SECTION: values}
 
 
 def load_models(path: Optional[str], require_plant: bool = False
