@@ -23,7 +23,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 __all__ = [
     "Layout", "stamp_ns", "encode_resolver", "encode_string_pot", "encode_vector3_stamped",
     "encode_wrench_force", "encode_clock", "encode_string", "decode_joint_state",
-    "decode_first_vector", "decode_string", "string_json", "NS_PER_S",
+    "decode_first_vector", "decode_string", "string_json", "NS_PER_S", "FrameEncoders",
+    "frame_id_is", "frame_id",
 ]
 
 NS_PER_S = 1_000_000_000
@@ -72,9 +73,9 @@ class Layout:
         self.args.append(data)
         return self
 
-    def header(self) -> "Layout":
-        """std_msgs/Header with slots ``sec``, ``nsec`` and an empty frame_id."""
-        return self.prim("i", 0, "sec").prim("I", 0, "nsec").string("")
+    def header(self, frame_id: str = "") -> "Layout":
+        """std_msgs/Header with slots ``sec``, ``nsec`` and the constant ``frame_id``."""
+        return self.prim("i", 0, "sec").prim("I", 0, "nsec").string(frame_id)
 
     def doubles(self, *slots: str) -> "Layout":
         """float64 fields, one slot each."""
@@ -104,8 +105,9 @@ class Layout:
         return namespace["encode"]
 
 
-def _joint_state_encoder(joint: str, with_velocity: bool) -> Callable[..., bytes]:
-    lay = Layout().header()
+def _joint_state_encoder(joint: str, with_velocity: bool, frame_id: str = ""
+                         ) -> Callable[..., bytes]:
+    lay = Layout().header(frame_id)
     lay.prim("I", 1).string(joint)
     lay.sequence(["p"])
     lay.sequence(["v"] if with_velocity else [])
@@ -123,6 +125,49 @@ _enc_vector3 = Layout().header().doubles("x", "y", "z").encoder("sec", "nsec", "
 encode_wrench_force = Layout().header().doubles("fx", "fy", "fz", "tx", "ty", "tz").encoder(
     "sec", "nsec", "fx")
 _enc_clock = Layout().prim("i", 0, "sec").prim("I", 0, "nsec").encoder("sec", "nsec")
+
+
+class FrameEncoders:
+    """The stamped encoders of this module with ``header.frame_id`` = ``frame_id`` (a run's
+    identity, :mod:`tvc_common.contract`): ``resolver(sec, nsec, p, v)``,
+    ``string_pot(sec, nsec, p)``, ``wrench_force(sec, nsec, fx)``,
+    ``vector3_stamped(stamp_ns, x, y=0, z=0)``. ``frame_id=""`` gives the module's own."""
+
+    def __init__(self, frame_id: str = "") -> None:
+        self.frame_id = frame_id
+        self.resolver = _joint_state_encoder("actuator", True, frame_id)
+        self.string_pot = _joint_state_encoder("pendulum", False, frame_id)
+        self.wrench_force = Layout().header(frame_id).doubles(
+            "fx", "fy", "fz", "tx", "ty", "tz").encoder("sec", "nsec", "fx")
+        enc = Layout().header(frame_id).doubles("x", "y", "z").encoder("sec", "nsec", "x", "y",
+                                                                         "z")
+
+        def vector3_stamped(stamp: int, x: float, y: float = 0.0, z: float = 0.0) -> bytes:
+            sec, nsec = divmod(stamp, NS_PER_S)
+            return enc(sec, nsec, x, y, z)
+
+        self.vector3_stamped = vector3_stamped
+
+
+def frame_id_is(raw: Raw, expected: bytes) -> bool:
+    """Whether the ``header.frame_id`` of a stamped CDR message is ``expected`` (UTF-8,
+    without the NUL), without decoding the message; False on a truncated one."""
+    try:
+        (n,) = struct.unpack_from(_endian(raw) + "I", raw, 12)
+    except (struct.error, IndexError):
+        return False
+    return n == len(expected) + 1 and raw[16:16 + n - 1] == expected
+
+
+def frame_id(raw: Raw) -> Optional[str]:
+    """The ``header.frame_id`` of a stamped CDR message, None if it cannot be read."""
+    try:
+        (n,) = struct.unpack_from(_endian(raw) + "I", raw, 12)
+        if n < 1 or 16 + n > len(raw):
+            return None
+        return bytes(raw[16:16 + n - 1]).decode("utf-8")
+    except (struct.error, IndexError, UnicodeDecodeError):
+        return None
 
 
 def encode_vector3_stamped(stamp: int, x: float, y: float = 0.0, z: float = 0.0) -> bytes:

@@ -32,6 +32,12 @@ last answered one by exactly one period, means the plant runs another period: th
 if none arrives for ``watchdog_timeout`` wall seconds the node publishes 0 V and resets the
 controller (it re-enters its mode from rest when samples resume).
 
+Hardware maxima: ``current_limit``, ``voltage_limit`` and ``stroke_limit`` may be lowered at
+run time but never raised above the read-only ``max_current_limit`` (default the drive's
+35 A), ``max_voltage_limit`` (160 V) and ``max_stroke_limit`` (the 0.06 m hard stops): such a
+change is refused with one log line (and the ``set_parameters`` reason), as is a start
+beyond them. (The plant's drive enforces its own limits anyway.)
+
 Parameters: every field of :class:`~tvc_controller.parameters.ControllerParameters`; the gains
 have no default, so a missing gain stops the node with one line (exit 2). Run-time changes are
 validated the same way and take effect at the next sample with the controller reset, except
@@ -70,8 +76,15 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from tvc_common import errors
-from tvc_common.cdr import decode_first_vector, decode_joint_state, encode_vector3_stamped
+from tvc_common import errors, paper
+from tvc_common.cdr import (
+    FrameEncoders,
+    decode_first_vector,
+    decode_joint_state,
+    encode_vector3_stamped,
+    frame_id,
+    frame_id_is,
+)
 from tvc_common.config import config_file
 from tvc_common.contract import CONTROLLER_STATE_TOPIC, PROFILE_TOPIC, SIGNAL_TOPICS, TOPICS
 from tvc_common.errors import StartupError
@@ -125,7 +138,22 @@ NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
     "wait_for_profile": (False, "answer no sample before a profile is set", False),
     # the plant's sim time (/clock); rclpy's own parameter, with this node's default
     "use_sim_time": (True, "take the node's time from /clock (the plant's sim time)", False),
+    "run_id": ("", "the run's identity (the plant's header.frame_id): only samples carrying "
+                   "it are answered, answers carry it (empty: the one of the first sample "
+                   "at t=0)", True),
+    "stamp_window": (1.0, "sim s: a sample stamped further than this ahead of the last "
+                          "answered one (or of 0 before the first) is rejected", True),
+    # the hardware's maxima: the limits can be lowered at run time, never raised beyond these
+    "max_current_limit": (paper.chosen("drive_current_limit"),
+                          "hardware maximum of current_limit [A] (the drive's)", True),
+    "max_voltage_limit": (paper.chosen("drive_voltage_limit"),
+                          "hardware maximum of voltage_limit [V] (the drive's)", True),
+    "max_stroke_limit": (paper.chosen("hard_stop"),
+                         "hardware maximum of stroke_limit [m] (the hard stops)", True),
 }
+#: Limit field -> the node parameter holding its hardware maximum.
+HARDWARE_MAXIMA = {"current_limit": "max_current_limit", "voltage_limit": "max_voltage_limit",
+                   "stroke_limit": "max_stroke_limit"}
 HOLD = Setpoint(mode=Mode.POSITION, position=0.0)
 _CACHE = 16             # answered stamps kept for re-sending
 #: Fields the node itself uses beyond the core (the stamp grid): fixed once configured.
@@ -192,12 +220,26 @@ class ControllerNode(Node):
             self._declare_parameters()
             self._declared = True
         self.params = self._read_params({n: self.get_parameter(n).value for n in _FIELDS})
+        beyond = self._beyond_hardware(self.params)
+        if beyond:
+            raise StartupError(beyond)
         self.controller = Controller(self.params)
         self.period = float(self.params.period)
         self.period_ns = int(round(self.period * 1e9))
         if abs(self.period * 1e9 - self.period_ns) > 1e-6:
             raise StartupError(f"period={self.period!r}: must be a whole number of ns")
         self.real_time = bool(self.get_parameter("real_time").value)
+        self.run_id: Optional[str] = str(self.get_parameter("run_id").value or "") or None
+        self._adopt = self.run_id is None      # take it from the plant's t=0 sample
+        self._set_run_id(self.run_id)
+        self.stamp_window_ns = int(round(float(self.get_parameter("stamp_window").value) * 1e9))
+        if not self.stamp_window_ns >= self.period_ns:
+            raise StartupError(f"stamp_window={self.get_parameter('stamp_window').value!r}: "
+                               f"must be at least one period ({self.period:g} s)")
+        self.foreign = 0                  # samples without this run's id, dropped
+        self.rejected_stamps = 0          # samples stamped outside the window, dropped
+        self._foreign_logged = False
+        self._window_logged = False
         self.profile: Optional[Profile] = None
         text = str(self.get_parameter("profile").value or "")
         if text:
@@ -273,6 +315,49 @@ class ControllerNode(Node):
         called from a signal handler."""
         self._stop_requested = True
 
+    def _set_run_id(self, run_id: Optional[str]) -> None:
+        """Adopt ``run_id`` (None: not known yet) for the answers and the sample check."""
+        self.run_id = run_id
+        self._frame = None if run_id is None else run_id.encode("utf-8")
+        enc = FrameEncoders(run_id or "")
+        self._encode = enc.vector3_stamped if run_id else encode_vector3_stamped
+
+    def _admit(self, raw: bytes, stamp: Optional[int] = None) -> bool:
+        """Whether a sample belongs to this run: its frame_id is the run's (the first at
+        t=0 sets it when ``run_id`` was not given), and its stamp is within
+        ``stamp_window`` of the last answer. Others are counted, logged once, dropped."""
+        if self._frame is None or (self._adopt and stamp == 0 and
+                                   not frame_id_is(raw, self._frame)):
+            # not given: the plant's sample t=0 names the run (again after a plant restart)
+            if stamp != 0:
+                return self._drop_foreign(raw, "before the run's first sample (t=0)")
+            if self._frame is not None:
+                self._restart()
+            self._set_run_id(frame_id(raw) or "")
+            self.get_logger().info(f"run_id {self.run_id!r} taken from the sample at t=0")
+        elif not frame_id_is(raw, self._frame):
+            return self._drop_foreign(raw, f"not run {self.run_id!r}")
+        if stamp is not None:
+            last = self._last_answered if self._last_answered is not None else 0
+            if stamp > last + self.stamp_window_ns or stamp < 0:
+                self.rejected_stamps += 1
+                if not self._window_logged:
+                    self._window_logged = True
+                    self.get_logger().warning(
+                        f"sample t={stamp * 1e-9:.6f} s rejected: beyond stamp_window "
+                        f"{self.stamp_window_ns * 1e-9:g} s of t={last * 1e-9:.6f} s "
+                        "(counting the others silently)")
+                return False
+        return True
+
+    def _drop_foreign(self, raw: bytes, why: str) -> bool:
+        self.foreign += 1
+        if not self._foreign_logged:
+            self._foreign_logged = True
+            self.get_logger().warning(f"sample with frame_id {frame_id(raw)!r} dropped: {why} "
+                                      "(counting the others silently)")
+        return False
+
     def _reset_state(self) -> None:
         self._samples: Dict[int, Dict[str, float]] = {}
         self._answers: "OrderedDict[int, bytes]" = OrderedDict()
@@ -327,6 +412,16 @@ class ControllerNode(Node):
                 "current_loop: digital at the control rate here")
         return params
 
+    def _beyond_hardware(self, params: ControllerParameters) -> str:
+        """The one line for a limit above its hardware maximum (:data:`HARDWARE_MAXIMA`),
+        or ''."""
+        for name, maximum in HARDWARE_MAXIMA.items():
+            value, top = getattr(params, name), float(self.get_parameter(maximum).value)
+            if value > top:
+                return (f"{name}={value:g} exceeds the hardware maximum {maximum}={top:g} "
+                        "(read-only, set at start)")
+        return ""
+
     def _on_set_parameters(self, params: List[Parameter]) -> SetParametersResult:
         changes = {p.name: p.value for p in params if p.name in _FIELDS}
         profile = next((p.value for p in params if p.name == "profile"), None)
@@ -337,6 +432,10 @@ class ControllerNode(Node):
                 new = self._read_params(values)
             except StartupError as exc:
                 return SetParametersResult(successful=False, reason=str(exc))
+            beyond = self._beyond_hardware(new)
+            if beyond:
+                self.get_logger().error(f"parameter change refused: {beyond}")
+                return SetParametersResult(successful=False, reason=beyond)
         else:
             new = None
         if profile is not None:
@@ -396,6 +495,8 @@ class ControllerNode(Node):
             stamp, x1, _ = decode_joint_state(raw, "actuator")
         except (struct.error, IndexError):
             return
+        if not self._admit(raw, stamp):
+            return
         if stamp in self._answers:        # the plant re-sent the sample: same answer
             self._pub_voltage.publish(self._answers[stamp])
             self.resent += 1
@@ -407,6 +508,8 @@ class ControllerNode(Node):
             stamp, i, _, _ = decode_first_vector(raw)
         except struct.error:
             return
+        if not self._admit(raw, stamp):
+            return
         self._on_sensor(stamp, "I", i)
 
     def _on_load_cell(self, raw: bytes) -> None:
@@ -414,12 +517,16 @@ class ControllerNode(Node):
             stamp, f, _, _ = decode_first_vector(raw)
         except struct.error:
             return
+        if not self._admit(raw, stamp):
+            return
         self._on_sensor(stamp, "Ft", f)
 
     def _on_string_pot(self, raw: bytes) -> None:
         try:
             stamp, x2, _ = decode_joint_state(raw, "pendulum")
         except (struct.error, IndexError):
+            return
+        if not self._admit(raw, stamp):
             return
         self._on_sensor(stamp, "x2", x2)
 
@@ -510,11 +617,17 @@ class ControllerNode(Node):
             out = self.controller.step(ControllerInputs(
                 actuator_position=s["x1"], motor_current=s["I"],
                 load_force=s.get("Ft", 0.0), pendulum_position=s.get("x2", math.nan)), sp)
-        v = encode_vector3_stamped(stamp, out.voltage)
+        encode = self._encode
+        v = encode(stamp, out.voltage)
         self._pub_voltage.publish(v)
-        self._pub_position.publish(encode_vector3_stamped(stamp, out.position_command))
-        self._pub_current.publish(encode_vector3_stamped(stamp, out.current_command,
-                                                         out.dff_term))
+        self._pub_position.publish(encode(stamp, out.position_command))
+        self._pub_current.publish(encode(stamp, out.current_command, out.dff_term))
+        if fault:
+            # a fault answer (0 V) tells the plant, but moves nothing: the run's next sample
+            # is still answered normally, so no stray sample can stall the lockstep
+            self._samples.pop(stamp, None)
+            self._publish_state(out, False, t)
+            return
         self.answered += 1
         self._answers[stamp] = v
         while len(self._answers) > _CACHE:
@@ -550,7 +663,7 @@ class ControllerNode(Node):
             self._watchdog_tripped = True
             self.controller.reset()
             stamp = self._last_answered
-            self._pub_voltage.publish(encode_vector3_stamped(stamp, 0.0))
+            self._pub_voltage.publish(self._encode(stamp, 0.0))
             fault = f"watchdog: no sensor samples for {self.params.watchdog_timeout:g} s"
             self._publish_state(ControllerOutput(0.0, 0.0, 0.0, 0.0, Mode.OFF, fault), False,
                                 stamp * 1e-9)
@@ -567,7 +680,9 @@ class ControllerNode(Node):
         """After the spin: wait until the answers are acknowledged, log what was done."""
         self.flush()
         self.get_logger().info(f"stopping: {self.answered} samples answered, {self.resent} "
-                               f"answers re-sent, {self.stale} stale samples ignored")
+                               f"answers re-sent, {self.stale} stale samples ignored, "
+                               f"{self.foreign} foreign samples and {self.rejected_stamps} "
+                               "out-of-window stamps dropped")
 
 
 def main(args: Optional[List[str]] = None) -> int:

@@ -114,6 +114,13 @@ NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
     "command_timeout": (0.05, "real time: wall s without a voltage before 0 V is applied",
                         False),
     "stats_file": ("", "write run statistics (JSON) here at exit", True),
+    "run_id": ("", "the run's identity, sent as header.frame_id of every sample; only "
+                   "voltages carrying it step the plant (empty: a random one)", True),
+    "hold_periods": (4, "real time: periods a missed answer holds the last voltage, then 0 V",
+                     True),
+    "hammer_peak_limit": (2.2e4, "largest hammer peak accepted [N] (an impulse hammer's "
+                                 "range)", True),
+    "hammer_duration_limit": (0.05, "longest hammer pulse accepted [s]", True),
     "hammer_schedule": ("", "JSON list of hammer blows [{t, peak, duration}] in sim time, "
                             "scheduled before the first sample (deterministic, unlike "
                             "/tvc/hammer_request, which acts when it arrives)", True),
@@ -125,6 +132,8 @@ NODE_RANGES: Dict[str, Tuple[float, float, str]] = {
     "start_timeout": (0.0, INF, "s"),
     "resend_timeout": (0.0, INF, "s"),
     "command_timeout": (0.0, INF, "s"),
+    "hammer_peak_limit": (0.0, INF, "N"),
+    "hammer_duration_limit": (0.0, INF, "s"),
 }
 
 PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
@@ -202,3 +211,13 @@ def check_node_values(values: Mapping[str, Any]) -> None:
     for name in ("resend_timeout", "command_timeout"):
         if name in values and not values[name] > 0:
             raise StartupError(f"{name}={values[name]!r}: must be > 0 s")
+    if "hold_periods" in values:
+        v = values["hold_periods"]
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 1000:
+            raise StartupError(f"hold_periods={v!r}: must be a whole number 0..1000")
+    for name in ("hammer_peak_limit", "hammer_duration_limit"):
+        if name in values:
+            v = values[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or \
+                    not (0 < v < math.inf):
+                raise StartupError(f"{name}={v!r}: must be a finite number > 0")

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import json
 import math
+import secrets
 import struct
 import sys
 import time
@@ -73,14 +74,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from tvc_common.cdr import (
-    decode_first_vector,
-    encode_clock,
-    encode_resolver,
-    encode_string_pot,
-    encode_vector3_stamped,
-    encode_wrench_force,
-)
+from tvc_common.cdr import FrameEncoders, decode_first_vector, encode_clock, frame_id, frame_id_is
 from tvc_common.contract import (
     CLOCK_TOPIC,
     HAMMER_REQUEST_TOPIC,
@@ -168,6 +162,13 @@ class PlantNode(Node):
             self.sim = PlantSimulator(self.plant_params, self.period)
         except (InvalidParameter, ValueError) as exc:
             raise StartupError(str(exc)) from None
+        self.run_id = str(self.get_parameter("run_id").value or "") or \
+            f"tvc-{secrets.token_hex(4)}"
+        self._enc = FrameEncoders(self.run_id)
+        self._frame = self.run_id.encode("utf-8")
+        self.hold_periods = int(self.get_parameter("hold_periods").value)
+        self.hammer_peak_limit = float(self.get_parameter("hammer_peak_limit").value)
+        self.hammer_duration_limit = float(self.get_parameter("hammer_duration_limit").value)
         self._schedule_hammer(str(self.get_parameter("hammer_schedule").value))
         self.real_time = bool(self.get_parameter("real_time").value)
         self._pending: Optional[Tuple[PlantParameters, PlantSimulator]] = None
@@ -179,7 +180,9 @@ class PlantNode(Node):
         self.get_logger().info(
             f"rig={self.plant_params.rig} attachment={self.plant_params.attachment} "
             f"period={self.period:g} s duration={self.duration:g} s "
-            f"mode={'real time' if self.real_time else 'lockstep'}")
+            f"mode={'real time' if self.real_time else 'lockstep'} run_id={self.run_id} "
+            f"drive limits {self.plant_params.voltage_limit:g} V "
+            f"{self.plant_params.drive_current_limit:g} A")
 
     def activate(self) -> None:
         """Publishers, subscriptions and the poll timer (lifecycle: on_activate): the run
@@ -257,6 +260,11 @@ class PlantNode(Node):
         self._t_end = 0.0
         self.resends = 0
         self.ignored_voltages = 0
+        self.foreign_voltages = 0        # not carrying this run's id (counted in ignored too)
+        self.missed_answers = 0          # real time: ticks without the current sample's answer
+        self.zero_holds = 0              # real time: ticks given 0 V (answer too old or none)
+        self._foreign_logged = False
+        self._v_stamp = -1
         self._v_latest = 0.0
         self._v_wall = -math.inf
         self._watchdog_tripped = False
@@ -272,11 +280,28 @@ class PlantNode(Node):
             if not isinstance(blows, list):
                 raise ValueError("not a list")
             for b in blows:
-                self.sim.strike(float(b["peak"]), float(b.get("duration", 2.0e-3)),
-                                t0=float(b["t"]))
+                peak, duration = self._check_blow(b)
+                self.sim.strike(peak, duration, t0=float(b["t"]))
         except (ValueError, TypeError, KeyError) as exc:
             raise StartupError(f"hammer_schedule={text!r}: expected a JSON list of "
                                f"{{\"t\", \"peak\", \"duration\"}} objects ({exc})") from None
+
+    def _check_blow(self, req: Dict[str, Any]) -> Tuple[float, float]:
+        """(peak, duration) of a hammer blow, bounded by ``hammer_peak_limit`` and
+        ``hammer_duration_limit``; ValueError (one line) otherwise."""
+        peak = float(req["peak"])
+        duration = float(req.get("duration", 2.0e-3))
+        if not abs(peak) <= self.hammer_peak_limit:
+            raise ValueError(f"peak {peak:g} N beyond hammer_peak_limit "
+                             f"{self.hammer_peak_limit:g} N")
+        if not 0.0 < duration <= self.hammer_duration_limit:
+            raise ValueError(f"duration {duration:g} s outside (0, hammer_duration_limit "
+                             f"{self.hammer_duration_limit:g} s]")
+        return peak, duration
+
+    def _run_active(self) -> bool:
+        """Whether the plant has stepped and the run is not over: the rig is in use."""
+        return self.started and not self.done and self._k > 0
 
     def _declare_parameters(self) -> None:
         given = given_parameters(self)
@@ -315,6 +340,11 @@ class PlantNode(Node):
             if "duration" in node_changes:
                 self._set_duration(node_changes["duration"])
             return SetParametersResult(successful=True)
+        if self._run_active():
+            reason = (f"rig change ({', '.join(sorted(changes))}) refused at t="
+                      f"{self.sim.t:.6f} s: a run is active (change it before the first step)")
+            self.get_logger().error(reason)
+            return SetParametersResult(successful=False, reason=reason)
         mapping = self._plant_mapping() if self._pending is None else \
             self._pending[0].to_mapping()
         mapping.update({n: plant_value(n, v) for n, v in changes.items()})
@@ -358,8 +388,7 @@ class PlantNode(Node):
             req = json.loads(msg.data)
             if not isinstance(req, dict):
                 raise ValueError("expected a JSON object")
-            peak = float(req["peak"])
-            duration = float(req.get("duration", 2.0e-3))
+            peak, duration = self._check_blow(req)
             t0 = req.get("t")
             t0 = None if t0 is None else float(t0)
             if t0 is not None and not math.isfinite(t0):
@@ -404,19 +433,29 @@ class PlantNode(Node):
             self.get_logger().error(f"rig_config refused: {' '.join(str(exc).split())}")
             return
         if not result.successful:
-            self.get_logger().error(f"rig_config refused: {result.reason}")
+            if not self._run_active():     # while active the callback logged it already
+                self.get_logger().error(f"rig_config refused: {result.reason}")
         else:
             self.get_logger().info(f"rig_config accepted ({', '.join(sorted(req))}); "
                                    "applied before the next step")
 
     def _on_voltage(self, raw: bytes) -> None:
+        if not frame_id_is(raw, self._frame):
+            self._foreign(raw)
+            return
         try:
             stamp, v, _, _ = decode_first_vector(raw)
         except (struct.error, IndexError):
             self.ignored_voltages += 1
             return
         if self.real_time:
+            # the answer to a sample already published, the newest one; a stamp ahead of
+            # the plant is no answer at all
+            if not self.started or stamp > self._await_ns or stamp < self._v_stamp:
+                self.ignored_voltages += 1
+                return
             self._v_latest = v
+            self._v_stamp = stamp
             self._v_wall = time.monotonic()
             return
         if not self.started or self.done or stamp != self._await_ns:
@@ -424,19 +463,30 @@ class PlantNode(Node):
             return
         self._advance(v)
 
+    def _foreign(self, raw: bytes) -> None:
+        """A voltage without this run's id: counted, logged once, dropped."""
+        self.ignored_voltages += 1
+        self.foreign_voltages += 1
+        if not self._foreign_logged:
+            self._foreign_logged = True
+            self.get_logger().warning(
+                f"motor voltage from outside run {self.run_id} (frame_id "
+                f"{frame_id(raw)!r}) dropped; counting the others silently")
+
     # ------------------------------------------------------------------ stepping
     def _publish(self, m: Measurement) -> None:
         ns = m.step * self.period_ns
         sec, nsec = divmod(ns, 1_000_000_000)
         # what the controller always needs first, so it computes while the rest goes out
-        self._pub_resolver.publish(encode_resolver(sec, nsec, m.actuator_position,
-                                                   m.actuator_velocity))
-        self._pub_current.publish(encode_vector3_stamped(ns, m.motor_current))
+        enc = self._enc
+        self._pub_resolver.publish(enc.resolver(sec, nsec, m.actuator_position,
+                                                m.actuator_velocity))
+        self._pub_current.publish(enc.vector3_stamped(ns, m.motor_current))
         if not math.isnan(m.load_force):
-            self._pub_load_cell.publish(encode_wrench_force(sec, nsec, m.load_force))
+            self._pub_load_cell.publish(enc.wrench_force(sec, nsec, m.load_force))
         if not math.isnan(m.pendulum_position):
-            self._pub_string_pot.publish(encode_string_pot(sec, nsec, m.pendulum_position))
-        self._pub_hammer.publish(encode_wrench_force(sec, nsec, m.hammer_force))
+            self._pub_string_pot.publish(enc.string_pot(sec, nsec, m.pendulum_position))
+        self._pub_hammer.publish(enc.wrench_force(sec, nsec, m.hammer_force))
         self._pub_clock.publish(encode_clock(ns))
         self._await_ns = ns
         self._t_published = time.monotonic()
@@ -464,7 +514,11 @@ class PlantNode(Node):
         self.get_logger().info(
             f"done: {self._k + 1} samples ({self._k} steps) in {wall:.3f} s wall, "
             f"{self._k / wall:.0f} steps/s, {self.resends} resends, "
-            f"{self.ignored_voltages} voltages ignored")
+            f"{self.ignored_voltages} voltages ignored ({self.foreign_voltages} foreign), "
+            f"{self.sim.rejected_commands} non-finite, drive current limit on "
+            f"{self.sim.current_limited} sub-steps"
+            + (f", {self.missed_answers} answers missed, {self.zero_holds} at 0 V"
+               if self.real_time else ""))
 
     def _peers_ready(self) -> bool:
         rec = 1 if self.get_parameter("wait_for_recorder").value else 0
@@ -503,13 +557,23 @@ class PlantNode(Node):
             self._finish()
             return
         now = time.monotonic()
-        if now - self._v_wall > float(self.get_parameter("command_timeout").value):
+        # the answer to the sample just published is due; an older one is held for at most
+        # hold_periods periods, then 0 V (as is no answer for command_timeout wall s)
+        age = (self._await_ns - self._v_stamp) // self.period_ns if self._v_stamp >= 0 \
+            else math.inf
+        if age > 0:
+            self.missed_answers += 1
+        if age > self.hold_periods:
+            self.zero_holds += 1
+        if age > self.hold_periods or \
+                now - self._v_wall > float(self.get_parameter("command_timeout").value):
             v = 0.0
             if not self._watchdog_tripped:
                 self._watchdog_tripped = True
                 self.get_logger().warning(
-                    f"t={self.sim.t:.4f} s: no motor voltage for "
-                    f"{self.get_parameter('command_timeout').value:g} s: applying 0 V")
+                    f"t={self.sim.t:.4f} s: no answer to the last {self.hold_periods} "
+                    f"samples or none for {self.get_parameter('command_timeout').value:g} s: "
+                    "applying 0 V")
         else:
             v = self._v_latest
             if self._watchdog_tripped:
@@ -570,6 +634,10 @@ class PlantNode(Node):
         return {"samples": self._k + 1 if self.started else 0, "steps": self._k,
                 "wall_s": wall, "steps_per_s": self._k / wall if wall > 0 else 0.0,
                 "resends": self.resends, "ignored_voltages": self.ignored_voltages,
+                "foreign_voltages": self.foreign_voltages, "run_id": self.run_id,
+                "rejected_commands": self.sim.rejected_commands if self.sim else 0,
+                "current_limited_substeps": self.sim.current_limited if self.sim else 0,
+                "missed_answers": self.missed_answers, "zero_holds": self.zero_holds,
                 "t_end": self._m.t, "period": self.period, "real_time": self.real_time,
                 "completed": bool(self.done and self.exit_code == 0)}
 

@@ -52,7 +52,7 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
-from tvc_common.cdr import stamp_ns, string_json
+from tvc_common.cdr import frame_id, frame_id_is, stamp_ns, string_json
 from tvc_common.contract import DESCRIPTION_TOPIC, TOPICS
 from tvc_common.errors import BagError
 from tvc_common.ros_runtime import (
@@ -81,6 +81,11 @@ PARAMETERS = {
     "duration": (0.0, "sim s after which to stop, once idle (0: until shut down)", False),
     "idle_timeout": (0.5, "wall s without messages, after duration, before closing", False),
     "description": ("", "JSON object describing the run (stored in the bag)", True),
+    "run_id": ("", "the run's identity (header.frame_id): stamped messages without it are "
+                   "not the run's data (empty: the frame_id of the first message at t=0)",
+               True),
+    "stamp_window": (1.0, "sim s: a /clock further than this from the run's newest stamp "
+                          "is not the run's", True),
 }
 
 
@@ -169,6 +174,9 @@ class RecorderNode(Node):
         except BagError as exc:
             raise StartupError(str(exc)) from None
         self.output = output
+        self.run_id = str(values["run_id"] or "") or None
+        self._frame = None if self.run_id is None else self.run_id.encode("utf-8")
+        self._window_ns = int(round(float(values["stamp_window"]) * 1e9))
         if description:
             self.bag.write_json(DESCRIPTION_TOPIC, description, 0)
 
@@ -198,11 +206,15 @@ class RecorderNode(Node):
             return
         missing = self.missing()
         self.bag.set_info(counts=dict(self.bag.counts), repeated_stamps=dict(self.repeated),
+                          foreign=dict(self.foreign), run_id=self.run_id,
                           missing_samples=missing, last_clock_ns=self._clock_ns,
                           period_ns=self._period_ns if self._period_ns < _NO_PERIOD else None)
         self.bag.close()
         if missing:
             self.get_logger().warning(f"samples missing from the bag: {missing}")
+        if self.foreign:
+            self.get_logger().warning(f"messages not of run {self.run_id!r}, not recorded: "
+                                      f"{self.foreign}")
         self.get_logger().info(f"bag closed: {self.output} ({self.received} messages)")
 
     # ------------------------------------------------------------------ receiving
@@ -214,6 +226,9 @@ class RecorderNode(Node):
         self._unique: Dict[str, int] = {}
         self.repeated: Dict[str, int] = {}
         self.received = 0
+        self.foreign: Dict[str, int] = {}        # per topic: not the run's, not recorded
+        self._foreign_logged = False
+        self._newest_ns = 0                      # newest stamp of the run's own messages
         self._last_rx = time.monotonic()
         self._drain_since: Optional[float] = None
         self._drain_count = 0
@@ -235,6 +250,11 @@ class RecorderNode(Node):
             ns = stamp_ns(raw)
             self.received += 1
             self._last_rx = monotonic()
+            if topic != "/clock":
+                if not self._is_runs(raw, ns, topic):
+                    return
+                if ns > self._newest_ns:
+                    self._newest_ns = ns
             if ns <= last.get(topic, -1):
                 repeated[topic] = repeated.get(topic, 0) + 1
             else:
@@ -246,6 +266,12 @@ class RecorderNode(Node):
 
         def on_clock(raw: bytes) -> None:
             ns = stamp_ns(raw)
+            if abs(ns - self._newest_ns) > self._window_ns:
+                # /clock has no frame_id: the run's own is near the run's own stamps
+                self.received += 1
+                self._drop(topic, f"/clock at {ns * 1e-9:g} s, "
+                                  f"{self._newest_ns * 1e-9:g} s in the run")
+                return
             step = ns - self._clock_ns
             if 0 < step < self._period_ns:
                 self._period_ns = step
@@ -264,6 +290,28 @@ class RecorderNode(Node):
         if topic == "/clock":
             return on_clock
         return on_stamped if stamped else on_plain
+
+    def _is_runs(self, raw: bytes, ns: int, topic: str) -> bool:
+        """Whether a stamped message carries the run's id (the first at t=0 names the run
+        when ``run_id`` was not given); the others are counted, logged once, dropped."""
+        if self._frame is None:
+            if ns != 0:
+                return self._drop(topic, "before the run's first message (t=0)")
+            self.run_id = frame_id(raw) or ""
+            self._frame = self.run_id.encode("utf-8")
+            self.get_logger().info(f"run_id {self.run_id!r} taken from {topic} at t=0")
+            return True
+        if frame_id_is(raw, self._frame):
+            return True
+        return self._drop(topic, f"frame_id {frame_id(raw)!r} is not run {self.run_id!r}")
+
+    def _drop(self, topic: str, why: str) -> bool:
+        self.foreign[topic] = self.foreign.get(topic, 0) + 1
+        if not self._foreign_logged:
+            self._foreign_logged = True
+            self.get_logger().warning(f"{topic}: message not recorded: {why} (counting the "
+                                      "others silently; see custom_data foreign)")
+        return False
 
     def _watch(self) -> None:
         """Timer: the end of the recording (stop asked, or duration reached and idle), then

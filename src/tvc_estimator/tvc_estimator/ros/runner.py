@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import secrets
 import sys
 import tempfile
 import time
@@ -139,11 +140,14 @@ class LockstepRun:
         """Write the run's parameter overrides, then start the recorder (if a bag is wanted),
         the controller and the plant (or both composed in one process); returns self."""
         overrides = self.work_dir / "run_params.yaml"
+        # the run's identity, given to all three: only messages carrying it are the run's
+        self.run_id = f"tvc-{secrets.token_hex(6)}"
         plant = {"duration": self.duration, "stats_file": str(self.stats_file),
+                 "run_id": self.run_id,
                  "wait_for_recorder": self.bag is not None, "real_time": self.real_time,
                  "start_timeout": min(60.0, self.timeout)}
         plant.update(self.plant_parameters)
-        controller = {"real_time": self.real_time}
+        controller = {"real_time": self.real_time, "run_id": self.run_id}
         if self.profile is not None:
             controller["profile"] = self.profile
         controller.update(self.controller_parameters)
@@ -156,7 +160,7 @@ class LockstepRun:
                     "controller_overrides": self.controller_parameters,
                     "source": "ros lockstep" if not self.real_time else "ros real time"}
             desc.update(self.description)
-            sections["tvc_recorder"] = {"output": str(self.bag),
+            sections["tvc_recorder"] = {"output": str(self.bag), "run_id": self.run_id,
                                         "description": json.dumps(desc, sort_keys=True,
                                                                   default=str)}
         _write_overrides(overrides, sections)
