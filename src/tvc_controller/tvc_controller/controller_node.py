@@ -26,9 +26,15 @@ line; the core still clips every setpoint and limits rate, current and voltage, 
 publisher sends can bypass them. Non-finite setpoints are refused by the core (fault, last
 valid setpoint kept) and logged.
 
+Run identity: only samples whose ``header.frame_id`` is the run's ``run_id`` are used (not
+given: the frame_id of the first sample at t=0, again after a plant restart); the answers
+carry it. A sample stamped more than ``stamp_window`` sim s ahead of the last answer (of 0
+before the first) is rejected, not waited for. Both are counted, logged once and dropped.
+
 Lockstep checks: a stamp that is not a multiple of ``period``, or that does not follow the
-last answered one by exactly one period, means the plant runs another period: the node answers
-0 V with a fault (and logs it once). Real time (``real_time: true``): samples may be skipped;
+last answered one by exactly one period, means the plant runs another period (or a stray
+sample): the node answers 0 V with a fault (and logs it once), and keeps waiting for the next
+sample, so a stray cannot stall the lockstep. Real time (``real_time: true``): samples may be skipped;
 if none arrives for ``watchdog_timeout`` wall seconds the node publishes 0 V and resets the
 controller (it re-enters its mode from rest when samples resume).
 

@@ -18,15 +18,29 @@ acknowledged, and exits 0.
 
 Real time (``real_time: true``)
 -------------------------------
-Steps on a wall (steady-clock) timer of ``period`` with the latest voltage received, whatever
-its stamp; if none arrived for ``command_timeout`` wall seconds it applies 0 V (as an amplifier
-whose command stream stopped). If Python cannot keep the timer's pace, sim time runs slower
-than wall time (logged once).
+Steps on a wall (steady-clock) timer of ``period`` with the newest answer of the run (a
+voltage stamped with a sample already published); a missed answer holds the previous one for
+at most ``hold_periods`` periods, then 0 V, as does no voltage for ``command_timeout`` wall
+seconds (an amplifier whose command stream stopped). The drive's own limits act every
+sample, whatever arrives. If Python cannot keep the timer's pace, sim time runs slower than
+wall time (logged once); if most periods get 0 V, the loop is not closed at this rate (logged
+once after 4000 periods; ``missed_answers`` and ``zero_holds`` in the statistics).
+
+Run identity
+------------
+Every sample carries the run's ``run_id`` (parameter; empty: a random one, logged) as
+``header.frame_id``; only voltages carrying it step the plant. Others are counted
+(``foreign_voltages``, within ``ignored_voltages``), logged once and dropped. A foreign
+participant that copies the id from the traffic is not stopped by this (that needs SROS2); the
+drive's limits (:mod:`tvc_plant_sim.simulator`) bound what it can do.
 
 Inputs
 ------
 ``/tvc/hammer_request`` (JSON ``{"peak": N, "duration": s, "t": sim s (optional)}``) schedules a
-blow (``t`` absent: now). ``/tvc/rig_config`` (JSON ``{"attachment": ..., <any plant
+blow (``t`` absent: now); a peak beyond ``hammer_peak_limit`` or a duration beyond
+``hammer_duration_limit`` is refused with one line. Rig changes (``/tvc/rig_config``, ``ros2
+param set`` on a plant field) are refused with one line while a run is active (stepped at
+least once, not done). Before that, ``/tvc/rig_config`` (JSON ``{"attachment": ..., <any plant
 parameter>: value}``) and ``ros2 param set`` on a plant parameter rebuild the simulator before
 the next step: the state (positions, velocities, current) is kept when the new rig has the same
 bodies (e.g. attached <-> detached <-> braced, any coefficient change), else the new rig starts
@@ -583,6 +597,11 @@ class PlantNode(Node):
         self._m = self.sim.step(v)
         self._k = self._m.step
         self._publish(self._m)
+        if self._k == 4000 and self.zero_holds > 400:
+            self.get_logger().warning(
+                f"real time: {self.zero_holds} of the first 4000 periods had no answer within "
+                f"{self.hold_periods} periods and got 0 V: the loop is not closed at this "
+                "rate (use lockstep, or a longer period)")
         if not self._behind_logged and self._k >= 4000:
             rate = self._k / max(now - self._t_start, 1e-9)
             if rate < 0.9 / self.period:
