@@ -34,9 +34,9 @@ before the first) is rejected, not waited for. Both are counted, logged once and
 Lockstep checks: a stamp that is not a multiple of ``period``, or that does not follow the
 last answered one by exactly one period, means the plant runs another period (or a stray
 sample): the node answers 0 V with a fault (and logs it once), and keeps waiting for the next
-sample, so a stray cannot stall the lockstep. Real time (``real_time: true``): samples may be skipped;
-if none arrives for ``watchdog_timeout`` wall seconds the node publishes 0 V and resets the
-controller (it re-enters its mode from rest when samples resume).
+sample, so a stray cannot stall the lockstep. Real time (``real_time: true``): samples may be
+skipped; if none arrives for ``watchdog_timeout`` wall seconds the node publishes 0 V and
+resets the controller (it re-enters its mode from rest when samples resume).
 
 Hardware maxima: ``current_limit``, ``voltage_limit`` and ``stroke_limit`` may be lowered at
 run time but never raised above the read-only ``max_current_limit`` (default the drive's
