@@ -24,7 +24,7 @@ at most ``hold_periods`` periods, then 0 V, as does no voltage for ``command_tim
 seconds (an amplifier whose command stream stopped). The drive's own limits act every
 sample, whatever arrives. If Python cannot keep the timer's pace, sim time runs slower than
 wall time (logged once); if most periods get 0 V, the loop is not closed at this rate (logged
-once after 4000 periods; ``missed_answers`` and ``zero_holds`` in the statistics).
+once after 2000 periods; ``missed_answers`` and ``zero_holds`` in the statistics).
 
 Run identity
 ------------
@@ -597,9 +597,9 @@ class PlantNode(Node):
         self._m = self.sim.step(v)
         self._k = self._m.step
         self._publish(self._m)
-        if self._k == 4000 and self.zero_holds > 400:
+        if self._k == 2000 and self.zero_holds > 200:
             self.get_logger().warning(
-                f"real time: {self.zero_holds} of the first 4000 periods had no answer within "
+                f"real time: {self.zero_holds} of the first 2000 periods had no answer within "
                 f"{self.hold_periods} periods and got 0 V: the loop is not closed at this "
                 "rate (use lockstep, or a longer period)")
         if not self._behind_logged and self._k >= 4000:

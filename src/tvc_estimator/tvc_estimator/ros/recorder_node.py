@@ -6,6 +6,13 @@ the contract's QoS (``docs/topics.md``): per-step topics reliable and transient-
 recorder matched a little after the plant started still gets the first samples; the reader
 history is deep (100000) so a recorder that falls behind for a while loses nothing.
 
+Only the run's data is recorded: a stamped message must carry the run's ``run_id`` as
+``header.frame_id`` (parameter; empty: the frame_id of the first stamped message at t=0) and a
+stamp at most ``stamp_window`` sim s ahead of the run's newest; ``/clock``, which has no
+frame_id, must lie within ``stamp_window`` of it. Others are counted per topic (metadata
+``custom_data`` ``foreign``), logged once and not written. Unstamped topics (profile,
+requests, controller state) are recorded from whoever sends them: they are the run's inputs.
+
 Log time of a message = its ``header.stamp`` (``/clock``: its clock), i.e. sim time in ns;
 messages without a header (profile, requests, controller state) get the latest ``/clock``
 received. Parameters:
@@ -84,8 +91,8 @@ PARAMETERS = {
     "run_id": ("", "the run's identity (header.frame_id): stamped messages without it are "
                    "not the run's data (empty: the frame_id of the first message at t=0)",
                True),
-    "stamp_window": (1.0, "sim s: a /clock further than this from the run's newest stamp "
-                          "is not the run's", True),
+    "stamp_window": (1.0, "sim s: a stamp further than this ahead of the run's newest (for "
+                          "/clock: either way) is not the run's", True),
 }
 
 
@@ -301,9 +308,12 @@ class RecorderNode(Node):
             self._frame = self.run_id.encode("utf-8")
             self.get_logger().info(f"run_id {self.run_id!r} taken from {topic} at t=0")
             return True
-        if frame_id_is(raw, self._frame):
-            return True
-        return self._drop(topic, f"frame_id {frame_id(raw)!r} is not run {self.run_id!r}")
+        if not frame_id_is(raw, self._frame):
+            return self._drop(topic, f"frame_id {frame_id(raw)!r} is not run {self.run_id!r}")
+        if ns > self._newest_ns + self._window_ns:
+            return self._drop(topic, f"stamp {ns * 1e-9:g} s beyond stamp_window of the run's "
+                                     f"newest, {self._newest_ns * 1e-9:g} s")
+        return True
 
     def _drop(self, topic: str, why: str) -> bool:
         self.foreign[topic] = self.foreign.get(topic, 0) + 1
