@@ -73,12 +73,14 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
     from geometry_msgs.msg import Vector3Stamped
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
 
     plant, ctrl = _params()
     ref = simulate(plant, ctrl, Profile.from_spec(PROFILE), DURATION)
     period_ns = int(round(ctrl.period * 1e9))
     run = LockstepRun(PARAMS_FILE, DURATION, bag=ros_env.tmp / "bag", group=ros_env.group,
-                      work_dir=ros_env.tmp / "run", timeout=60, profile=PROFILE)
+                      work_dir=ros_env.tmp / "run", timeout=60,
+                      controller_parameters={"wait_for_profile": True})
     sent = {"volts": 0, "commands": 0, "clock": 0, "future": 0}
     rogue = FrameEncoders("")
     with ros_env.node_context() as t:
@@ -108,9 +110,15 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
                 pub_i.publish(own.vector3_stamped(future, 0.0))
                 sent["future"] += 1
 
-        t.node.create_subscription(JointState, "/tvc/resolver", on_resolver, _qos(depth=1),
-                                   raw=True)
+        sub = t.node.create_subscription(JointState, "/tvc/resolver", on_resolver,
+                                         _qos(depth=1), raw=True)
+        pub_profile = t.node.create_publisher(String, "/tvc/profile", _qos(latched=True, depth=1))
         run.start()
+        # the run starts (the profile) once the rogue hears the plant and the recorder (the
+        # only reader of the commands) and the controller hear the rogue
+        _wait(lambda: sub.get_publisher_count() >= 1 and pub_pos.get_subscription_count() >= 1
+              and pub_profile.get_subscription_count() >= 2, 30, "peers never matched", t)
+        pub_profile.publish(String(data=json.dumps(PROFILE)))
         _wait(lambda: not run.group.running("plant"), 60, "lockstep run hung", t)
         result = run.wait()
     stats = result.plant_stats
@@ -127,7 +135,7 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
           f"({stats['foreign_voltages']} foreign); recorder dropped {foreign}; "
           f"peak |I| {np.max(np.abs(rec.signals['motor_current'][1])):.3f} A; diffs {diffs}")
     assert stats["completed"] and stats["samples"] == n
-    assert sent["future"] == 1 and sent["volts"] > n // 4
+    assert sent["future"] == 1 and sent["volts"] >= 50
     assert diffs["actuator_position"] < 1e-9 and diffs["motor_current"] < 1e-6, diffs
     assert diffs["motor_voltage"] < 1e-6 and diffs["position_command"] < 1e-12, diffs
     assert diffs["current_command"] < 1e-6, diffs
