@@ -142,3 +142,31 @@ def test_decoders_take_any_buffer(kind):
     assert cdr.decode_first_vector(kind(cdr.encode_vector3_stamped(ns, 3.0, 4.0))) == \
         (ns, 3.0, 4.0, 0.0)
     assert cdr.stamp_ns(kind(cdr.encode_clock(ns))) == ns
+
+
+@pytest.mark.parametrize("frame", ["", "a", "tvc-0123abcd", "tvc-0123abcd4567"])
+def test_frame_encoders_are_rclpys_with_the_run_id(frame):
+    """Every stamped encoder with a run id as frame_id (lengths 0..16: each alignment case of
+    what follows the string), and the frame_id readers on rclpy's bytes."""
+    enc = cdr.FrameEncoders(frame)
+    ns = 12_345_678_901_234
+    sec, nsec = divmod(ns, 1_000_000_000)
+    js = _stamp(JointState(name=["actuator"], position=[0.0123], velocity=[-4.5e-3]), ns)
+    sp = _stamp(JointState(name=["pendulum"], position=[-0.002]), ns)
+    v3 = _stamp(Vector3Stamped(), ns)
+    v3.vector.x, v3.vector.y = 1.5, -2.25
+    wr = _stamp(WrenchStamped(), ns)
+    wr.wrench.force.x = 2170.25
+    for msg in (js, sp, v3, wr):
+        msg.header.frame_id = frame
+    assert same_cdr(enc.resolver(sec, nsec, 0.0123, -4.5e-3), js)
+    assert same_cdr(enc.string_pot(sec, nsec, -0.002), sp)
+    assert same_cdr(enc.vector3_stamped(ns, 1.5, -2.25), v3)
+    assert same_cdr(enc.wrench_force(sec, nsec, 2170.25), wr)
+    for msg in (js, sp, v3, wr):
+        raw = serialization.serialize_message(msg)
+        assert cdr.frame_id(raw) == frame
+        assert cdr.frame_id_is(raw, frame.encode())
+        assert not cdr.frame_id_is(raw, (frame + "x").encode())
+        assert not cdr.frame_id_is(raw, frame[:-1].encode()) or not frame
+    assert not cdr.frame_id_is(b"\x00\x01\x00\x00", b"")       # truncated: not the run's

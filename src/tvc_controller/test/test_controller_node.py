@@ -97,3 +97,20 @@ def test_life_cycle_steps_can_be_repeated(make):
     node.stop()
     node.poll()
     assert node.finished.done()
+
+
+def test_limits_cannot_go_beyond_the_hardware_maxima(make):
+    """Issue 12: set_parameters raised current_limit to 1000 A and voltage_limit to 1000 V.
+    Lowering is accepted; raising beyond max_* is refused, at start and at run time."""
+    with pytest.raises(StartupError, match="current_limit=40 exceeds the hardware maximum"):
+        make(current_limit=40.0)
+    node = make()
+    for name, value in (("current_limit", 1000.0), ("voltage_limit", 1000.0),
+                        ("stroke_limit", 0.5)):
+        result = node.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful and "hardware maximum" in result.reason, result
+    assert node.set_parameters([Parameter("current_limit", value=20.0)])[0].successful
+    assert node._pending_params.current_limit == 20.0
+    # the maxima are read-only, and may be given at start for another drive
+    assert not node.set_parameters([Parameter("max_current_limit", value=1e3)])[0].successful
+    assert make(current_limit=40.0, max_current_limit=50.0).params.current_limit == 40.0
