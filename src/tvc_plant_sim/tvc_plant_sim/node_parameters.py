@@ -14,7 +14,7 @@ from typing import Any, Dict, List, Mapping, Tuple
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from tvc_common.errors import StartupError
-from tvc_plant_sim.parameters import ATTACHMENTS, RIGS, PlantParameters
+from tvc_plant_sim.parameters import ATTACHMENTS, DRIVE_HARDWARE_LIMITS, RIGS, PlantParameters
 
 __all__ = [
     "PLANT_RANGES", "PLANT_INT_RANGES", "PLANT_OTHER_DOCS", "NODE_PARAMETERS", "NODE_RANGES",
@@ -55,7 +55,9 @@ PLANT_RANGES: Dict[str, Tuple[float, float, str, str]] = {
     "friction_asymmetry": (0.0, 1.0, "1", "viscous b1 is b1 (1 +/- a) for +/- velocity"),
     "nonlinear_stiffness": (0.0, INF, "N/m^3", "cubic spring term k3 (0: off)"),
     "force_offset": (-INF, INF, "N", "load-cell offset"),
-    "voltage_limit": (0.0, INF, "V", "amplifier output limit (null/inf: none)"),
+    "voltage_limit": (0.0, INF, "V", "the drive's output voltage limit (null/inf: none)"),
+    "drive_current_limit": (0.0, INF, "A", "the drive's own current limit, acting every "
+                                           "sub-step (null/inf: none)"),
     "actuation_delay": (0.0, INF, "s", "transport delay on the applied voltage"),
     "mode_frequency": (0.0, INF, "Hz", "unmodelled structural mode (0: off)"),
     "mode_damping": (0.0, INF, "1", "damping ratio of the structural mode"),
@@ -112,6 +114,13 @@ NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
     "command_timeout": (0.05, "real time: wall s without a voltage before 0 V is applied",
                         False),
     "stats_file": ("", "write run statistics (JSON) here at exit", True),
+    "run_id": ("", "the run's identity, sent as header.frame_id of every sample; only "
+                   "voltages carrying it step the plant (empty: a random one)", True),
+    "hold_periods": (4, "real time: periods a missed answer holds the last voltage, then 0 V",
+                     True),
+    "hammer_peak_limit": (2.2e4, "largest hammer peak accepted [N] (an impulse hammer's "
+                                 "range)", True),
+    "hammer_duration_limit": (0.05, "longest hammer pulse accepted [s]", True),
     "hammer_schedule": ("", "JSON list of hammer blows [{t, peak, duration}] in sim time, "
                             "scheduled before the first sample (deterministic, unlike "
                             "/tvc/hammer_request, which acts when it arrives)", True),
@@ -123,6 +132,8 @@ NODE_RANGES: Dict[str, Tuple[float, float, str]] = {
     "start_timeout": (0.0, INF, "s"),
     "resend_timeout": (0.0, INF, "s"),
     "command_timeout": (0.0, INF, "s"),
+    "hammer_peak_limit": (0.0, INF, "N"),
+    "hammer_duration_limit": (0.0, INF, "s"),
 }
 
 PLANT_FIELDS = tuple(f.name for f in fields(PlantParameters))
@@ -164,8 +175,10 @@ def descriptor(name: str) -> ParameterDescriptor:
 
 def declarations() -> List[Tuple[str, Any, ParameterDescriptor]]:
     """(name, default, descriptor) of every parameter: the plant's fields (defaults
-    ``PlantParameters()``, the paper's rig), then the node's own."""
-    defaults = PlantParameters()
+    ``PlantParameters()``, the paper's rig, with the drive's hardware limits
+    :data:`~tvc_plant_sim.parameters.DRIVE_HARDWARE_LIMITS`: the node is the hardware), then
+    the node's own."""
+    defaults = PlantParameters(**DRIVE_HARDWARE_LIMITS)
     out = [(n, getattr(defaults, n), descriptor(n)) for n in PLANT_FIELDS]
     out += [(n, default, descriptor(n)) for n, (default, _, _) in NODE_PARAMETERS.items()]
     return out
@@ -198,3 +211,13 @@ def check_node_values(values: Mapping[str, Any]) -> None:
     for name in ("resend_timeout", "command_timeout"):
         if name in values and not values[name] > 0:
             raise StartupError(f"{name}={values[name]!r}: must be > 0 s")
+    if "hold_periods" in values:
+        v = values["hold_periods"]
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 1000:
+            raise StartupError(f"hold_periods={v!r}: must be a whole number 0..1000")
+    for name in ("hammer_peak_limit", "hammer_duration_limit"):
+        if name in values:
+            v = values[name]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or \
+                    not (0 < v < math.inf):
+                raise StartupError(f"{name}={v!r}: must be a finite number > 0")
