@@ -1,7 +1,12 @@
 """A run's own ROS 2 world: a leased ``ROS_DOMAIN_ID`` and the environment its processes get.
 
 * :func:`allocate_domain_id` leases a ``ROS_DOMAIN_ID`` in 1..101 with an exclusive lock
-  file, so concurrent test sessions and benchmarks never share a domain.
+  file, so concurrent test sessions and benchmarks never share a domain. It never leases
+  :data:`INTERACTIVE_DOMAIN_ID` (42), the domain ``scripts/env.sh`` and the documented commands
+  use for nodes started by hand, so a hand-started rig and a runner's run never meet.
+* :func:`domain_users`: the processes on this machine that are in a domain (Fast DDS
+  participants, from their shared-memory ports), so a run can refuse a domain that
+  participants without a lease took (a rig started by hand, another user's nodes).
 * :func:`isolated_env`: the workspace on the paths, the domain,
   ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (discovery and data stay on this machine), the
   Fast DDS profile of :data:`FASTDDS_PROFILE_XML`, its own ``ROS_LOG_DIR``, unbuffered
@@ -17,18 +22,23 @@ import itertools
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Set, Union
 
 from tvc_common.errors import RunError
-from tvc_estimator.ros.processes import workspace_env
+from tvc_estimator.ros.processes import shm_port_holders, workspace_env
 
-__all__ = ["DomainLease", "allocate_domain_id", "FASTDDS_PROFILE_XML", "fastdds_profile_file",
-           "isolated_env"]
+__all__ = ["INTERACTIVE_DOMAIN_ID", "DomainLease", "allocate_domain_id", "FASTDDS_PROFILE_XML",
+           "fastdds_profile_file", "isolated_env", "domain_ports", "domain_users"]
 
 # ------------------------------------------------------------------------------------------
 # Domain ids
 # ------------------------------------------------------------------------------------------
 _counter = itertools.count()
+
+#: The ``ROS_DOMAIN_ID`` of nodes started by hand (``scripts/env.sh``, the README's and
+#: docs/topics.md's commands): not ROS's default 0, which any other ROS user on the machine
+#: shares, and never leased by :func:`allocate_domain_id`.
+INTERACTIVE_DOMAIN_ID = 42
 
 
 class DomainLease:
@@ -61,13 +71,16 @@ class DomainLease:
 def allocate_domain_id(lo: int = 1, hi: int = 101,
                        lock_dir: Optional[str] = None) -> DomainLease:
     """Lease a free domain id in ``lo..hi``, starting from one derived from the pid and a
-    counter (so concurrent processes start apart), skipping ids another process holds."""
+    counter (so concurrent processes start apart), skipping ids another process holds and
+    :data:`INTERACTIVE_DOMAIN_ID`."""
     lock_dir = lock_dir or os.path.join(tempfile.gettempdir(), "tvc_ros_domains")
     os.makedirs(lock_dir, exist_ok=True)
     span = hi - lo + 1
     start = (os.getpid() * 7919 + next(_counter) * 13) % span
     for i in range(span):
         domain = lo + (start + i) % span
+        if domain == INTERACTIVE_DOMAIN_ID:
+            continue
         path = os.path.join(lock_dir, f"domain_{domain}.lock")
         fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o666)
         try:
@@ -79,6 +92,51 @@ def allocate_domain_id(lo: int = 1, hi: int = 101,
         os.write(fd, f"{os.getpid()}\n".encode())
         return DomainLease(domain, fd, path)
     raise RunError(f"no free ROS_DOMAIN_ID in {lo}..{hi} (all leased in {lock_dir})")
+
+
+# ------------------------------------------------------------------------------------------
+# Who is in a domain
+# ------------------------------------------------------------------------------------------
+
+
+def domain_ports(domain_id: int) -> range:
+    """The RTPS ports of ``domain_id`` (port base 7400, domain gain 250: the spec's defaults,
+    which Fast DDS uses): every participant of the domain listens on ports in this range."""
+    return range(7400 + 250 * int(domain_id), 7400 + 250 * (int(domain_id) + 1))
+
+
+def _command(pid: int) -> str:
+    try:
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return "?"
+    words = [w.decode("utf-8", "replace") for w in raw.split(b"\0") if w]
+    # "python3 /x/lib/tvc_plant_sim/plant_node --ros-args ...": the program, not its options
+    names = [os.path.basename(w) for w in words[:2] if not w.startswith("-")]
+    return " ".join(names) or "?"
+
+
+def domain_users(domain_id: int, exclude: Optional[Set[int]] = None) -> List[str]:
+    """Processes on this machine with a Fast DDS participant in ``domain_id``, as
+    ``"pid 123 (python3 plant_node)"`` (or ``"a process"`` when the holder cannot be told).
+
+    Read from the participants' shared-memory port files (:func:`shm_port_holders`): instant,
+    unlike a graph check, which sees an idle participant only at its next announcement (up
+    to 3 s here). Participants of another DDS vendor, or without shared memory, are not seen.
+    ``exclude``: pids to leave out (default: this process).
+    """
+    exclude = {os.getpid()} if exclude is None else set(exclude)
+    ports = domain_ports(domain_id)
+    pids = set()
+    unknown = False
+    for holders in shm_port_holders(ports.start, ports.stop).values():
+        if not holders:
+            unknown = True
+        pids.update(holders)
+    users = [f"pid {pid} ({_command(pid)})" for pid in sorted(pids - exclude)]
+    if unknown and not users:
+        users.append("a process")
+    return users
 
 
 # ------------------------------------------------------------------------------------------

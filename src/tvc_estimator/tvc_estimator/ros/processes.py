@@ -43,7 +43,7 @@ from tvc_common.errors import RunError, RunTimeout
 
 __all__ = [
     "PACKAGES", "repo_root", "workspace_env", "resolve_executable", "stale_install_files",
-    "ProcessGroup", "clean_fastdds_shm", "shm_files",
+    "ProcessGroup", "clean_fastdds_shm", "shm_files", "shm_port_holders",
 ]
 
 #: The workspace's packages (``tvc_common`` first: every other one imports it).
@@ -173,6 +173,50 @@ def _lock_held(path: Path) -> bool:
         return True
     except OSError:
         return True          # cannot tell: leave it
+
+
+def _flock_holders() -> Dict[int, List[int]]:
+    """inode -> pids holding a flock on it, from /proc/locks (empty if unreadable)."""
+    holders: Dict[int, List[int]] = {}
+    try:
+        text = Path("/proc/locks").read_text(encoding="ascii", errors="replace")
+    except OSError:
+        return holders
+    for line in text.splitlines():
+        parts = line.split()
+        # "1: FLOCK  ADVISORY  WRITE 10614 00:1c:126823 0 EOF" (blocked waiters: "->")
+        if len(parts) >= 6 and parts[1] == "FLOCK" and parts[4].isdigit():
+            with contextlib.suppress(ValueError, IndexError):
+                holders.setdefault(int(parts[5].split(":")[2]), []).append(int(parts[4]))
+    return holders
+
+
+def shm_port_holders(lo: int, hi: int) -> Dict[int, List[int]]:
+    """Fast DDS shared-memory ports ``lo <= port < hi`` in use: port -> the pids holding its
+    lock file (``fastrtps_port<n>_el``; an empty list: in use, holder not known).
+
+    Every Fast DDS participant with the shared-memory transport (rmw_fastrtps' default, and
+    the only one for user data with LOCALHOST discovery) listens on such a port of its domain.
+    """
+    used: Dict[int, List[int]] = {}
+    holders: Optional[Dict[int, List[int]]] = None
+    for name in shm_files():
+        if not (name.startswith("fastrtps_port") and name.endswith("_el")):
+            continue
+        digits = name[len("fastrtps_port"):-3]
+        if not digits.isdigit() or not lo <= int(digits) < hi:
+            continue
+        path = SHM_DIR / name
+        if not _lock_held(path):
+            continue                    # left by a process that died: nobody listens
+        if holders is None:
+            holders = _flock_holders()
+        try:
+            inode = path.stat().st_ino
+        except OSError:
+            continue
+        used[int(digits)] = sorted(set(holders.get(inode, [])))
+    return used
 
 
 def clean_fastdds_shm(before: Set[str]) -> List[str]:

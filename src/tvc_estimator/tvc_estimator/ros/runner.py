@@ -20,14 +20,14 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Union
 
 from tvc_common.errors import RunError, RunTimeout
 from tvc_common.params_file import write_params_file
-from tvc_estimator.ros.domain import allocate_domain_id, isolated_env
+from tvc_estimator.ros.domain import allocate_domain_id, domain_users, isolated_env
 from tvc_estimator.ros.processes import ProcessGroup
 
-__all__ = ["NODES", "RunResult", "LockstepRun", "run_lockstep"]
+__all__ = ["NODES", "DOMAIN_TRIES", "RunResult", "LockstepRun", "run_lockstep"]
 
 #: label -> (package, executable)
 NODES: Dict[str, tuple] = {
@@ -35,6 +35,8 @@ NODES: Dict[str, tuple] = {
     "controller": ("tvc_controller", "controller_node"),
     "recorder": ("tvc_estimator", "recorder"),
 }
+#: leased domains tried before a run gives up because each had foreign participants
+DOMAIN_TRIES = 5
 
 
 @dataclass
@@ -87,6 +89,11 @@ class LockstepRun:
     real_time : both nodes in real-time mode instead of lockstep.
     composed : plant and controller in one process (:mod:`tvc_estimator.ros.composed`), one
         executor; same topics, about 2.5x the lockstep rate.
+    check_domain : before anything starts, look for participants already in the domain
+        (:func:`~tvc_estimator.ros.domain.domain_users`): a leased domain that has some is
+        given back for another (up to :data:`DOMAIN_TRIES`), a ``domain_id`` given here
+        stops the run with one line (:class:`RunError`). Default: on, except with a
+        ``group`` (its owner put there what is in it).
     """
 
     def __init__(self, params_file: Union[str, Path], duration: float, *,
@@ -97,7 +104,8 @@ class LockstepRun:
                  description: Optional[Mapping[str, Any]] = None,
                  domain_id: Optional[int] = None, group: Optional[ProcessGroup] = None,
                  work_dir: Union[None, str, Path] = None, timeout: float = 120.0,
-                 real_time: bool = False, composed: bool = False):
+                 real_time: bool = False, composed: bool = False,
+                 check_domain: Optional[bool] = None):
         self.params_file = Path(params_file)
         if not self.params_file.exists():
             raise RunError(f"{self.params_file}: no such parameters file")
@@ -120,20 +128,59 @@ class LockstepRun:
         self.work_dir = Path(work_dir)
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self._lease = None
+        #: leased domains given back because others were in them: id -> who
+        self.skipped_domains: Dict[int, List[str]] = {}
+        check = group is None if check_domain is None else bool(check_domain)
         if group is not None:
             self.domain_id = int(group.env["ROS_DOMAIN_ID"])
             self.group = group
             self._own_group = False
         else:
-            if domain_id is None:
-                self._lease = allocate_domain_id()
-                domain_id = self._lease.domain_id
-            self.domain_id = int(domain_id)
+            self.domain_id = self._domain(domain_id, check)
             self.group = ProcessGroup(isolated_env(self.domain_id, self.work_dir / "ros_log"),
                                       self.work_dir)
             self._own_group = True
+        if check and group is not None:
+            self._refuse_if_used(self.domain_id)
         self.stats_file = self.work_dir / "plant_stats.json"
         self._t0 = 0.0
+
+    # ------------------------------------------------------------------ the domain
+    @staticmethod
+    def _refuse_if_used(domain_id: int) -> None:
+        users = domain_users(domain_id)
+        if users:
+            raise RunError(f"ROS domain {domain_id} already has participants that are not "
+                           f"this run's: {', '.join(users[:3])}"
+                           f"{f' and {len(users) - 3} more' if len(users) > 3 else ''}; "
+                           "stop them or give another domain (none: a leased one)")
+
+    def _domain(self, domain_id: Optional[int], check: bool) -> int:
+        """The run's domain: ``domain_id`` (refused if checked and in use), else a leased one
+        without foreign participants (a used one is given back and another leased)."""
+        if domain_id is not None:
+            if check:
+                self._refuse_if_used(int(domain_id))
+            return int(domain_id)
+        refused: Dict[int, Any] = {}
+        try:
+            for _ in range(DOMAIN_TRIES):
+                lease = allocate_domain_id()
+                users = domain_users(lease.domain_id) if check else []
+                if not users:
+                    self._lease = lease
+                    self.skipped_domains = {d: u for d, (_, u) in refused.items()}
+                    return lease.domain_id
+                # held while the next is leased, so the allocator cannot hand it out again
+                refused[lease.domain_id] = (lease, users)
+        finally:
+            for lease, _ in refused.values():
+                lease.release()
+        first = next(iter(refused.items()))
+        raise RunError(f"ROS domains {', '.join(str(d) for d in refused)} (leased) all have "
+                       f"participants that took no lease, e.g. {first[1][1][0]} in domain "
+                       f"{first[0]}: stop them, or give them a domain the runner does not lease "
+                       "(42, scripts/env.sh's, or 0)")
 
     # ------------------------------------------------------------------ control
     def start(self) -> "LockstepRun":
