@@ -53,7 +53,11 @@ one line too. ``use_sim_time`` is true unless given.
 Life cycle: :meth:`ControllerNode.configure` (parameters, controller core, profile),
 :meth:`~ControllerNode.activate` (publishers, subscriptions, the watchdog timer),
 :meth:`~ControllerNode.deactivate`, :meth:`~ControllerNode.cleanup`; the constructor configures
-and activates. SIGINT/SIGTERM: the node waits until its answers are acknowledged and exits 0.
+and activates. With ``--lifecycle`` (``controller_node --lifecycle --ros-args ...``) it is a
+managed node instead (:mod:`tvc_common.lifecycle`): it starts unconfigured and its manager
+drives it through ``/tvc_controller/change_state``; deactivate is the safe state first
+(:meth:`~ControllerNode.safe_state`: 0 V for the pending sample, the core reset), then no
+more answers. SIGINT/SIGTERM: the node waits until its answers are acknowledged and exits 0.
 """
 
 from __future__ import annotations
@@ -69,6 +73,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
 from rclpy.exceptions import (
     InvalidParameterTypeException,
@@ -94,6 +99,7 @@ from tvc_common.cdr import (
 from tvc_common.config import config_file
 from tvc_common.contract import CONTROLLER_STATE_TOPIC, PROFILE_TOPIC, SIGNAL_TOPICS, TOPICS
 from tvc_common.errors import StartupError
+from tvc_common.lifecycle import managed_variant, wants_lifecycle
 from tvc_common.ros_runtime import (
     StopFlag,
     contract_qos,
@@ -204,7 +210,7 @@ def _example_params_file() -> str:
 class ControllerNode(Node):
     """The controller; see the module docstring."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, *, autostart: bool = True, **kwargs: Any) -> None:
         # every override is declared, so the ones this node does not have can be refused
         super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True,
                          **kwargs)
@@ -213,8 +219,13 @@ class ControllerNode(Node):
         self._outputs: List[Any] = []
         self._inputs: List[Any] = []
         self._poll_timer = None
-        self.configure()
-        self.activate()
+        self.controller: Optional[Controller] = None
+        if autostart:
+            self.configure()
+            self.activate()
+        else:                 # managed (tvc_common.lifecycle): its manager configures it
+            self._declare_parameters()
+            self._declared = True
 
     # ------------------------------------------------------------------ life cycle
     def configure(self) -> None:
@@ -315,6 +326,23 @@ class ControllerNode(Node):
             self._parameters_callback = None
         self.controller = None
         self._pending_params = None
+
+    def safe_state(self) -> None:
+        """0 V (lifecycle: first thing of on_deactivate): the core is reset and the newest
+        sample not answered yet (else the last one answered) is answered 0 V, so a real-time
+        plant applies 0 V at once and a lockstep plant's last step is at 0 V."""
+        if self.controller is not None:
+            self.controller.reset()
+        pending = [s for s in self._samples
+                   if self._last_answered is None or s > self._last_answered]
+        stamp = max(pending) if pending else self._last_answered
+        if stamp is None:
+            return
+        self._pub_voltage.publish(self._encode(stamp, 0.0))
+        self._last_answered = stamp
+        self._samples.clear()
+        self._publish_state(ControllerOutput(0.0, 0.0, 0.0, 0.0, Mode.OFF,
+                                             "deactivated: 0 V"), False, stamp * 1e-9)
 
     def stop(self) -> None:
         """End the spin at the next poll (SIGINT/SIGTERM). Only sets a flag, so it may be
@@ -586,6 +614,8 @@ class ControllerNode(Node):
 
     # ------------------------------------------------------------------ the step
     def _try_answer(self, stamp: int) -> None:
+        if not self._inputs:
+            return       # deactivated: a sample the executor had queued gets no answer
         s = self._samples.get(stamp)
         if s is None or "x1" not in s or "I" not in s:
             return
@@ -702,6 +732,13 @@ def main(args: Optional[List[str]] = None) -> int:
     stop = StopFlag()
     node = None
     try:
+        if wants_lifecycle(args):
+            node = managed_variant(ControllerNode)()
+            stop.notify(node.stop)
+            executor = make_executor()
+            executor.add_node(node)
+            spin_until_done(executor, node.lifecycle_done)
+            return node.end_managed()
         node = ControllerNode()
         stop.notify(node.stop)
         executor = make_executor()
@@ -713,6 +750,9 @@ def main(args: Optional[List[str]] = None) -> int:
         return 0
     except StartupError as exc:
         rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {exc}")
+        return 2
+    except RCLError as exc:   # the node cannot join the domain (e.g. security settings)
+        print(f"[ERROR] [{NODE_NAME}]: cannot start: {one_line(exc)}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0

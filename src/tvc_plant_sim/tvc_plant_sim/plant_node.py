@@ -56,7 +56,12 @@ does not have.
 
 Life cycle: :meth:`PlantNode.configure` (parameters, simulator), :meth:`~PlantNode.activate`
 (publishers, subscriptions, timers), :meth:`~PlantNode.deactivate`, :meth:`~PlantNode.cleanup`;
-the constructor configures and activates. SIGINT/SIGTERM end the run: the node waits until
+the constructor configures and activates. With ``--lifecycle`` (``plant_node --lifecycle
+--ros-args ...``) it is a managed node instead (:mod:`tvc_common.lifecycle`): it starts
+unconfigured and its manager drives it through ``/tvc_plant_sim/change_state``; deactivate
+is the drive's safe state (:meth:`~PlantNode.safe_state`, 0 V, no more steps), then the
+acknowledgements and ``stats_file``; ``shutdown`` (or SIGINT/SIGTERM) exits with the last
+run's code. SIGINT/SIGTERM end the run: the node waits until
 what it published is acknowledged, writes ``stats_file`` and exits 0 (a second signal: 130).
 
 The sensor messages are published as serialized CDR (:mod:`tvc_common.cdr`: the same bytes as
@@ -75,6 +80,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
 from rclpy.exceptions import (
     InvalidParameterTypeException,
@@ -97,6 +103,7 @@ from tvc_common.contract import (
     TOPICS,
 )
 from tvc_common.errors import InvalidParameter, StartupError
+from tvc_common.lifecycle import managed_variant, wants_lifecycle
 from tvc_common.output import write_json
 from tvc_common.ros_runtime import (
     StopFlag,
@@ -137,7 +144,7 @@ POLL_PERIOD = 0.05
 class PlantNode(Node):
     """The simulated rig; see the module docstring."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, *, autostart: bool = True, **kwargs: Any) -> None:
         # every override is declared, so the ones this node does not have can be refused
         super().__init__(NODE_NAME, automatically_declare_parameters_from_overrides=True,
                          **kwargs)
@@ -147,8 +154,13 @@ class PlantNode(Node):
         self._inputs: List[Any] = []
         self._poll_timer = None
         self._tick_timer = None
-        self.configure()
-        self.activate()
+        self.sim: Optional[PlantSimulator] = None
+        if autostart:
+            self.configure()
+            self.activate()
+        else:                 # managed (tvc_common.lifecycle): its manager configures it
+            self._declare_parameters()
+            self._declared = True
 
     # ------------------------------------------------------------------ life cycle
     def configure(self) -> None:
@@ -254,6 +266,15 @@ class PlantNode(Node):
             self._parameters_callback = None
         self.sim = None
         self._pending = None
+
+    def safe_state(self) -> None:
+        """The drive's safe state (lifecycle: first thing of on_deactivate): the voltage held
+        is 0 V and no answer received so far is applied; the plant steps no more once
+        deactivated (a reactivated real-time plant steps at 0 V until an answer arrives)."""
+        self._v_latest = 0.0
+        self._v_stamp = -1
+        if self.sim is not None:
+            self.get_logger().info(f"t={self.sim.t:.6f} s: drive at 0 V, stepping stops")
 
     def stop(self) -> None:
         """End the run at the next poll (SIGINT/SIGTERM). Only sets a flag, so it may be
@@ -454,6 +475,8 @@ class PlantNode(Node):
                                    "applied before the next step")
 
     def _on_voltage(self, raw: bytes) -> None:
+        if not self._inputs:
+            return       # deactivated: a message the executor had queued steps nothing
         if not frame_id_is(raw, self._frame):
             self._foreign(raw)
             return
@@ -706,6 +729,13 @@ def main(args: Optional[List[str]] = None) -> int:
     stop = StopFlag()
     node = None
     try:
+        if wants_lifecycle(args):
+            node = managed_variant(PlantNode)()
+            stop.notify(node.stop)
+            executor = make_executor()
+            executor.add_node(node)
+            spin_until_done(executor, node.lifecycle_done)
+            return node.end_managed()
         node = PlantNode()
         stop.notify(node.stop)
         executor = make_executor()
@@ -717,6 +747,9 @@ def main(args: Optional[List[str]] = None) -> int:
         return code
     except StartupError as exc:
         rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {exc}")
+        return 2
+    except RCLError as exc:   # the node cannot join the domain (e.g. security settings)
+        print(f"[ERROR] [{NODE_NAME}]: cannot start: {one_line(exc)}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         return 130 if node is None or not node.done else node.exit_code
