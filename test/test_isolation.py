@@ -129,7 +129,6 @@ def test_lifecycle_nodes_configure_activate_deactivate_to_zero_volts(ros_env):
     from geometry_msgs.msg import Vector3Stamped
     from lifecycle_msgs.msg import Transition
     from sensor_msgs.msg import JointState
-
     from test_ros_limits import _qos, _wait
 
     stats = ros_env.tmp / "plant_stats.json"
