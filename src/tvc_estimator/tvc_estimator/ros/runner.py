@@ -15,12 +15,13 @@ from __future__ import annotations
 import json
 import math
 import secrets
+import signal
 import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
 
 from tvc_common.errors import RunError, RunTimeout
 from tvc_common.params_file import write_params_file
@@ -89,6 +90,8 @@ class LockstepRun:
     real_time : both nodes in real-time mode instead of lockstep.
     composed : plant and controller in one process (:mod:`tvc_estimator.ros.composed`), one
         executor; same topics, about 2.5x the lockstep rate.
+    ros_args : extra ``--ros-args`` per node label (``"plant"``, ``"controller"``,
+        ``"recorder"``), after the parameters files: remappings, e.g. a relay in between.
     check_domain : before anything starts, look for participants already in the domain
         (:func:`~tvc_estimator.ros.domain.domain_users`): a leased domain that has some is
         given back for another (up to :data:`DOMAIN_TRIES`), a ``domain_id`` given here
@@ -105,7 +108,8 @@ class LockstepRun:
                  domain_id: Optional[int] = None, group: Optional[ProcessGroup] = None,
                  work_dir: Union[None, str, Path] = None, timeout: float = 120.0,
                  real_time: bool = False, composed: bool = False,
-                 check_domain: Optional[bool] = None):
+                 check_domain: Optional[bool] = None,
+                 ros_args: Optional[Mapping[str, Sequence[str]]] = None):
         self.params_file = Path(params_file)
         if not self.params_file.exists():
             raise RunError(f"{self.params_file}: no such parameters file")
@@ -121,6 +125,11 @@ class LockstepRun:
         self.timeout = float(timeout)
         self.real_time = real_time
         self.composed = composed
+        self.ros_args = {label: list(args) for label, args in (ros_args or {}).items()}
+        unknown = sorted(set(self.ros_args) - set(NODES))
+        if unknown:
+            raise RunError(f"ros_args for {', '.join(unknown)}: the nodes are "
+                           f"{', '.join(NODES)}")
         self._own_tmp = None
         if work_dir is None:
             self._own_tmp = tempfile.TemporaryDirectory(prefix="tvc_run_")
@@ -213,15 +222,24 @@ class LockstepRun:
         _write_overrides(overrides, sections)
         args = ["--params-file", str(self.params_file), "--params-file", str(overrides)]
         self._t0 = time.monotonic()
+        extra = self.ros_args.get
         if self.bag is not None:
-            self.group.start("recorder", *NODES["recorder"], ["--params-file", str(overrides)])
+            self.group.start("recorder", *NODES["recorder"],
+                             ["--params-file", str(overrides), *extra("recorder", [])])
         if self.composed:
             self.group.start_command("plant", [sys.executable, "-m", "tvc_estimator.ros.composed",
-                                               "--ros-args", *args])
+                                               "--ros-args", *args, *extra("plant", [])])
         else:
-            self.group.start("controller", *NODES["controller"], args)
-            self.group.start("plant", *NODES["plant"], args)
+            self.group.start("controller", *NODES["controller"],
+                             [*args, *extra("controller", [])])
+            self.group.start("plant", *NODES["plant"], [*args, *extra("plant", [])])
+        self.node_args = {"plant": [*args, *extra("plant", [])],
+                          "controller": [*args, *extra("controller", [])]}
         return self
+
+    #: after :meth:`start`: each node's ``--ros-args`` (label -> list), e.g. to start a
+    #: killed controller again with the same parameters
+    node_args: Dict[str, List[str]]
 
     def _tail(self, label: str, n: int = 3) -> str:
         lines = [ln for ln in self.group.stderr(label).splitlines() if ln.strip()]
@@ -248,7 +266,8 @@ class LockstepRun:
         if self.stats_file.exists():
             stats = json.loads(self.stats_file.read_text(encoding="utf-8"))
         if rc != 0:
-            raise RunError(f"plant_node exited {rc}: {self._tail('plant')}")
+            how = f"was killed by {signal.Signals(-rc).name}" if rc < 0 else f"exited {rc}"
+            raise RunError(f"plant_node {how}: {self._tail('plant')}")
         if self.bag is not None and codes.get("recorder") not in (0, None):
             raise RunError(f"recorder exited {codes['recorder']}: {self._tail('recorder')}")
         return RunResult(bag=self.bag, plant_stats=stats, returncodes=codes, logs=logs,

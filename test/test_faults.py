@@ -1,0 +1,343 @@
+"""Issue 12, item 5: live faults injected into real lockstep runs (plant, controller and
+recorder as processes, conftest's isolated domain), each asserting the safe state, the exit
+codes and messages, and that the bag is whole (every sample of the run present, readable).
+
+| fault | here |
+| --- | --- |
+| controller killed mid-run, then restarted | test_controller_killed_and_restarted |
+| controller stopped (SIGSTOP) mid-run, continued | test_stopped_node_changes_nothing |
+| plant stopped (SIGSTOP) mid-run, continued | test_stopped_node_changes_nothing |
+| plant killed mid-run | test_plant_killed_mid_run |
+| plant killed mid-run, then restarted | test_plant_killed_and_restarted |
+| 10 % of the controller's answers lost (a relay) | test_ten_percent_of_answers_lost |
+| two rigs on one domain | test_two_rigs_on_one_domain |
+| rogue voltages, /clock, commands, future stamps, NaN, rogue set_parameters, hammer and |
+| rig changes: test_ros_limits.py (not repeated here) | |
+
+The figures each test saw are printed (``pytest -s``); docs/faults.md has them as a table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from test_ros_limits import _params, _qos, _wait
+
+from tvc_common.errors import RunError
+from tvc_controller.profiles import Profile
+from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.recording.bag import read_bag
+from tvc_estimator.ros import runner as runner_module
+from tvc_estimator.ros.domain import allocate_domain_id, domain_users
+from tvc_estimator.ros.runner import NODES, LockstepRun
+
+from conftest import PARAMS_FILE
+
+pytestmark = pytest.mark.ros
+
+PROFILE = {"kind": "sine", "mode": "position", "offset": 0.00254, "amplitude": 0.00127,
+           "frequency": 5.0, "t_start": 0.02}
+DURATION = 0.25
+#: sim s at which the fault is injected
+AT = 0.1
+PERIOD_NS = 250_000
+HARD_STOP = 0.06          # m, paper.yaml
+DRIVE_CURRENT_LIMIT = 35.0  # A, paper.yaml
+
+
+def _reference():
+    plant, ctrl = _params()
+    return simulate(plant, ctrl, Profile.from_spec(PROFILE), DURATION)
+
+
+def _run(ros_env, **kwargs):
+    kwargs.setdefault("plant_parameters", {"resend_timeout": 0.05})
+    return LockstepRun(PARAMS_FILE, DURATION, profile=PROFILE, bag=ros_env.tmp / "bag",
+                       group=ros_env.group, work_dir=ros_env.tmp / "run", timeout=90, **kwargs)
+
+
+class _Clock:
+    """The plant's /clock as this process sees it (best effort: it never slows the run)."""
+
+    def __init__(self, t):
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock
+
+        self.t = t
+        self.stamps = []
+        t.node.create_subscription(
+            Clock, "/clock", lambda m: self.stamps.append(m.clock.sec * 10**9 + m.clock.nanosec),
+            QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+
+    def latest(self):
+        return self.stamps[-1] if self.stamps else -1
+
+    def wait_for(self, sim_s, seconds=60):
+        _wait(lambda: self.latest() >= sim_s * 1e9, seconds, f"/clock never reached {sim_s} s",
+              self.t)
+
+    def advance_during(self, seconds):
+        """Sim ns the clock moved during ``seconds`` of wall time."""
+        before = self.latest()
+        self.t.spin_for(seconds)
+        return self.latest() - before
+
+
+def _signal(run, label, sig):
+    # each node is its own process group (ProcessGroup): only that one is signalled
+    os.killpg(run.group.pid(label), sig)
+
+
+def _whole_bag(rec, n):
+    """Every sample 0..n-1 of the run is in the bag, once per stamp, inside the limits."""
+    x1 = rec.on_grid("actuator_position", PERIOD_NS * 1e-9, n)
+    current = rec.on_grid("motor_current", PERIOD_NS * 1e-9, n)
+    volts = rec.on_grid("motor_voltage", PERIOD_NS * 1e-9, n)
+    for name, arr in (("x1", x1), ("I", current), ("V", volts)):
+        assert not np.isnan(arr).any(), f"{name}: {int(np.isnan(arr).sum())} samples missing"
+    assert rec.info["missing_samples"] == {}, rec.info
+    assert np.max(np.abs(x1)) < HARD_STOP and np.max(np.abs(current)) <= DRIVE_CURRENT_LIMIT
+    return x1, current, volts
+
+
+def _equal_to_reference(rec, ref, upto=None):
+    n = len(ref.t) if upto is None else upto
+    diffs = {}
+    for name in ("actuator_position", "motor_current", "motor_voltage"):
+        ros = rec.on_grid(name, PERIOD_NS * 1e-9, n)
+        diffs[name] = float(np.max(np.abs(ros - ref.signals[name][:n])))
+    return diffs
+
+
+# ------------------------------------------------------------------ kill, restart
+def test_controller_killed_and_restarted(ros_env):
+    """SIGKILL to the controller at t = 0.1 s: the plant holds (sim time stands, the sample
+    is re-sent, nothing stepped without an answer), then a new controller process with the
+    same parameters takes over from the re-sent sample and the run completes. The bag holds
+    every sample, identical to the in-process run up to the kill; the new controller starts
+    from rest (its integrator state is gone), so after it the run is its own."""
+    ref = _reference()
+    run = _run(ros_env)
+    with ros_env.node_context() as t:
+        clock = _Clock(t)
+        run.start()
+        clock.wait_for(AT)
+        _signal(run, "controller", signal.SIGKILL)
+        assert ros_env.group.wait("controller", 10) == -signal.SIGKILL
+        t.spin_for(0.3)            # the samples already in flight
+        k_kill = clock.latest() // PERIOD_NS
+        moved = clock.advance_during(1.0)
+        assert moved <= PERIOD_NS, f"the plant stepped {moved} ns without a controller"
+        assert ros_env.group.running("plant")
+        ros_env.group.start("controller", *NODES["controller"], run.node_args["controller"])
+        result = run.wait()
+    assert result.returncodes == {"plant": 0, "controller": 0, "recorder": 0}
+    stats = result.plant_stats
+    assert stats["completed"] and stats["samples"] == len(ref.t) and stats["resends"] >= 5
+    rec = read_bag(result.bag)
+    _whole_bag(rec, len(ref.t))
+    diffs = _equal_to_reference(rec, ref, upto=int(k_kill) - 1)
+    assert max(diffs.values()) == 0.0, diffs
+    print(f"\ncontroller killed at sample {k_kill}: plant moved {moved} ns in 1 s, "
+          f"{stats['resends']} re-sends, run completed ({stats['samples']} samples), "
+          f"identical to in-process up to the kill: {diffs}")
+
+
+@pytest.mark.parametrize("label", ["controller", "plant"])
+def test_stopped_node_changes_nothing(ros_env, label):
+    """SIGSTOP to one node at t = 0.1 s for 0.7 s, then SIGCONT: the lockstep waits (no step
+    while either is stopped) and the run completes identical to the in-process run."""
+    ref = _reference()
+    run = _run(ros_env)
+    with ros_env.node_context() as t:
+        clock = _Clock(t)
+        run.start()
+        clock.wait_for(AT)
+        _signal(run, label, signal.SIGSTOP)
+        try:
+            t.spin_for(0.2)        # what was in flight
+            moved = clock.advance_during(0.5)
+        finally:
+            _signal(run, label, signal.SIGCONT)
+        result = run.wait()
+    assert moved <= PERIOD_NS, f"{moved} ns stepped while the {label} was stopped"
+    assert result.returncodes == {"plant": 0, "controller": 0, "recorder": 0}
+    assert result.plant_stats["completed"]
+    rec = read_bag(result.bag)
+    _whole_bag(rec, len(ref.t))
+    diffs = _equal_to_reference(rec, ref)
+    assert max(diffs.values()) < 1e-9, diffs
+    print(f"\n{label} stopped 0.7 s at t={AT} s: {moved} ns stepped meanwhile, "
+          f"{result.plant_stats['resends']} re-sends, max |ROS - in-process| {diffs}")
+
+
+def test_plant_killed_mid_run(ros_env):
+    """SIGKILL to the plant at t = 0.1 s: the runner says so in one line (RunError, the
+    plant's exit code), stops the controller and the recorder cleanly (exit 0), and the bag
+    is readable, every sample up to the kill present, no gap."""
+    run = _run(ros_env)
+    with ros_env.node_context() as t:
+        clock = _Clock(t)
+        run.start()
+        clock.wait_for(AT)
+        _signal(run, "plant", signal.SIGKILL)
+        with pytest.raises(RunError) as err:
+            run.wait()
+    msg = str(err.value)
+    assert msg.startswith("plant_node was killed by SIGKILL: ") and "\n" not in msg, msg
+    assert ros_env.group.returncode("controller") == 0
+    assert ros_env.group.returncode("recorder") == 0, ros_env.group.stderr("recorder")
+    rec = read_bag(ros_env.tmp / "bag")
+    stamps = rec.signals["actuator_position"][0]
+    # the last sample may have been cut mid-publication by the kill: the ones before it
+    n = int(round(float(np.max(stamps)) / (PERIOD_NS * 1e-9)))
+    assert n * PERIOD_NS * 1e-9 >= AT
+    _whole_bag(rec, n)
+    print(f"\nplant killed: {msg}; bag readable, samples 0..{n - 1} all present")
+
+
+def test_plant_killed_and_restarted(ros_env):
+    """SIGKILL to the plant at t = 0.1 s, then a new plant process with the same parameters
+    (the same run id, the same seeded noise): it starts again at t = 0, the controller resets
+    on the stamp 0, and the run completes identical to the in-process run; the recorder
+    reports the samples it heard twice as repeated stamps (equal values), none missing."""
+    ref = _reference()
+    run = _run(ros_env)
+    with ros_env.node_context() as t:
+        clock = _Clock(t)
+        run.start()
+        clock.wait_for(AT)
+        _signal(run, "plant", signal.SIGKILL)
+        assert ros_env.group.wait("plant", 10) == -signal.SIGKILL
+        t.spin_for(0.3)
+        k_kill = clock.latest() // PERIOD_NS
+        assert ros_env.group.running("controller") and ros_env.group.running("recorder")
+        ros_env.group.start("plant", *NODES["plant"], run.node_args["plant"])
+        result = run.wait()
+    assert result.returncodes == {"plant": 0, "controller": 0, "recorder": 0}
+    assert result.plant_stats["completed"] and result.plant_stats["samples"] == len(ref.t)
+    rec = read_bag(result.bag)
+    _whole_bag(rec, len(ref.t))
+    diffs = _equal_to_reference(rec, ref)
+    assert max(diffs.values()) < 1e-9, diffs
+    repeated = rec.info["repeated_stamps"]
+    assert repeated and min(repeated.values()) >= k_kill - 1, repeated
+    print(f"\nplant killed at sample {k_kill} and restarted: run completed, max |ROS - "
+          f"in-process| {diffs}; repeated stamps {repeated}")
+
+
+# ------------------------------------------------------------------ message loss
+def test_ten_percent_of_answers_lost(ros_env):
+    """The controller's voltages go through a relay in this process that drops 10 % of
+    them (seeded): each lost answer costs a re-send, never a step, and the run is identical
+    to the in-process run."""
+    from geometry_msgs.msg import Vector3Stamped
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    ref = _reference()
+    rng = np.random.default_rng(12)
+    run = _run(ros_env, plant_parameters={"resend_timeout": 0.02},
+               ros_args={"controller": ["-r", "/tvc/motor_voltage:=/tvc/motor_voltage_raw"]})
+    counts = {"passed": 0, "dropped": 0}
+    with ros_env.node_context() as t:
+        lockstep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
+                              reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        out = t.node.create_publisher(Vector3Stamped, "/tvc/motor_voltage", lockstep)
+
+        def relay(raw):
+            if rng.random() < 0.10:
+                counts["dropped"] += 1
+                return
+            counts["passed"] += 1
+            out.publish(raw)
+
+        t.node.create_subscription(Vector3Stamped, "/tvc/motor_voltage_raw", relay, _qos(),
+                                   raw=True)
+        run.start()
+        _wait(lambda: not ros_env.group.running("plant"), 80, "the run never ended", t)
+        result = run.wait()
+    assert result.returncodes == {"plant": 0, "controller": 0, "recorder": 0}
+    stats = result.plant_stats
+    n = len(ref.t)
+    assert stats["completed"] and stats["samples"] == n
+    share = counts["dropped"] / (counts["dropped"] + counts["passed"])
+    assert 0.07 < share < 0.13, counts
+    # each answer dropped was re-sent at the plant's request: one re-send per drop at least
+    # (the relay may drop a re-sent answer too)
+    assert stats["resends"] >= counts["dropped"] - 1, (stats, counts)
+    rec = read_bag(result.bag)
+    _whole_bag(rec, n)
+    diffs = _equal_to_reference(rec, ref)
+    assert max(diffs.values()) < 1e-9, diffs
+    print(f"\n10 % loss: {counts['dropped']} of {counts['dropped'] + counts['passed']} answers "
+          f"dropped ({share:.3f}), {stats['resends']} re-sends, max |ROS - in-process| {diffs}")
+
+
+# ------------------------------------------------------------------ two rigs, one domain
+def test_two_rigs_on_one_domain(ros_env, monkeypatch, tmp_path):
+    """Rig A started by hand in the test's domain (a plant waiting for its controller, no
+    lease). A run told to use that domain stops with one line naming A's plant; a run whose
+    lease falls on it gives that domain back, takes another and completes there; rig A is
+    never stepped; the rclpy check names A's node."""
+    domain = ros_env.domain_id
+    stats_a = ros_env.tmp / "rig_a_stats.json"
+    ros_env.group.start("rig_a", "tvc_plant_sim", "plant_node",
+                        ["--params-file", str(PARAMS_FILE), "-p", f"stats_file:={stats_a}",
+                         "-p", "start_timeout:=0.0"])
+    deadline = time.monotonic() + 30
+    while not domain_users(domain):
+        assert time.monotonic() < deadline and ros_env.group.running("rig_a"), \
+            ros_env.group.stderr("rig_a")
+        time.sleep(0.05)
+    pid_a = ros_env.group.pid("rig_a")
+
+    with pytest.raises(RunError) as err:
+        LockstepRun(PARAMS_FILE, 0.02, domain_id=domain, work_dir=tmp_path / "b1")
+    msg = str(err.value)
+    assert "\n" not in msg and f"ROS domain {domain} already has participants" in msg
+    assert f"pid {pid_a} (" in msg and "plant_node" in msg, msg
+
+    # the runner's first lease is the occupied domain (held under another lock directory,
+    # as a lease by someone who did not lease it would be); the next ones are real leases
+    real = allocate_domain_id
+    first = [True]
+
+    def lease_occupied_first():
+        if first[0]:
+            first[0] = False
+            return allocate_domain_id(lo=domain, hi=domain, lock_dir=str(tmp_path / "locks"))
+        return real()
+
+    monkeypatch.setattr(runner_module, "allocate_domain_id", lease_occupied_first)
+    run = LockstepRun(PARAMS_FILE, 0.02, profile=PROFILE, bag=tmp_path / "bag_b",
+                      work_dir=tmp_path / "b2", timeout=60)
+    try:
+        assert run.domain_id != domain and list(run.skipped_domains) == [domain]
+        assert any(f"pid {pid_a} " in u for u in run.skipped_domains[domain])
+        run.start()
+        result = run.wait()
+    finally:
+        run.close()
+    assert result.plant_stats["completed"] and result.plant_stats["samples"] == 81
+    assert read_bag(result.bag).info["missing_samples"] == {}
+
+    check = subprocess.run([sys.executable, "-m", "tvc_estimator.ros.domain_check",
+                            "--seconds", "4"], env=ros_env.env, capture_output=True,
+                           text=True, timeout=60)
+    assert check.returncode == 3, check.stderr
+    found = json.loads(check.stdout)
+    assert "/tvc_plant_sim" in found["nodes"], found
+
+    assert ros_env.group.stop("rig_a", grace=10.0) == 0
+    written = json.loads(stats_a.read_text())
+    assert written["samples"] == 0 and written["completed"] is False
+    print(f"\ntwo rigs: {msg}\n  leased run moved from domain {domain} to {result.domain_id} "
+          f"and completed; domain_check saw {found['nodes']} in {found['seconds']} s")
