@@ -6,6 +6,7 @@ changes, bit for bit."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -120,3 +121,15 @@ def test_limits_must_be_positive():
         PlantParameters(drive_current_limit=0.0).validate()
     with pytest.raises(Exception, match="voltage_limit"):
         PlantParameters(voltage_limit=-1.0).validate()
+
+
+def test_parameters_round_trip_through_their_file_section_with_limits_off():
+    """PlantParameters() leaves the drive's limits off (inf); its file section (inf as null)
+    reads back to the same parameters, as tvc-estimate --live writes and the node reads it
+    (before: drive_current_limit=None refused, so every --live run stopped at exit 2)."""
+    default = PlantParameters()
+    assert math.isinf(default.drive_current_limit)
+    assert default.to_mapping()["drive_current_limit"] is None
+    assert PlantParameters.from_mapping(default.to_mapping()) == default
+    limited = replace(default, drive_current_limit=35.0, voltage_limit=160.0)
+    assert PlantParameters.from_mapping(limited.to_mapping()) == limited
