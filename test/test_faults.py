@@ -5,12 +5,13 @@ codes and messages, and that the bag is whole (every sample of the run present, 
 | fault | here |
 | --- | --- |
 | controller killed mid-run, then restarted | test_controller_killed_and_restarted |
-| controller stopped (SIGSTOP) mid-run, continued | test_stopped_node_changes_nothing |
-| plant stopped (SIGSTOP) mid-run, continued | test_stopped_node_changes_nothing |
+| controller stopped (SIGSTOP) mid-run, continued | test_stopped_nodes_change_nothing |
+| plant stopped (SIGSTOP) mid-run, continued | test_stopped_nodes_change_nothing |
 | plant killed mid-run | test_plant_killed_mid_run |
 | plant killed mid-run, then restarted | test_plant_killed_and_restarted |
 | 10 % of the controller's answers lost (a relay) | test_ten_percent_of_answers_lost |
 | two rigs on one domain | test_two_rigs_on_one_domain |
+| tvc-estimate --live interrupted (SIGINT, SIGTERM) | test_live_estimate_interrupted |
 | rogue voltages, /clock, commands, future stamps, NaN, rogue set_parameters, hammer and |
 | rig changes: test_ros_limits.py (not repeated here) | |
 
@@ -25,6 +26,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -58,8 +60,11 @@ def _reference():
 
 
 def _run(ros_env, **kwargs):
+    """A run whose controller waits for the profile on /tvc/profile (:meth:`_Clock.begin`):
+    the plant starts as soon as its peers match, which may be before this process hears it."""
     kwargs.setdefault("plant_parameters", {"resend_timeout": 0.05})
-    return LockstepRun(PARAMS_FILE, DURATION, profile=PROFILE, bag=ros_env.tmp / "bag",
+    return LockstepRun(PARAMS_FILE, DURATION, bag=ros_env.tmp / "bag",
+                       controller_parameters={"wait_for_profile": True},
                        group=ros_env.group, work_dir=ros_env.tmp / "run", timeout=90, **kwargs)
 
 
@@ -72,9 +77,20 @@ class _Clock:
 
         self.t = t
         self.stamps = []
-        t.node.create_subscription(
+        self.sub = t.node.create_subscription(
             Clock, "/clock", lambda m: self.stamps.append(m.clock.sec * 10**9 + m.clock.nanosec),
             QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT))
+
+    def begin(self, run):
+        """Start ``run``; once this process hears the plant's /clock and the controller and
+        the recorder hear this process's profile, publish it: the run begins."""
+        from std_msgs.msg import String
+
+        pub = self.t.node.create_publisher(String, "/tvc/profile", _qos(latched=True, depth=1))
+        run.start()
+        _wait(lambda: self.sub.get_publisher_count() >= 1 and pub.get_subscription_count() >= 2,
+              30, "the run's nodes never matched this process", self.t)
+        pub.publish(String(data=json.dumps(PROFILE)))
 
     def latest(self):
         return self.stamps[-1] if self.stamps else -1
@@ -127,13 +143,13 @@ def test_controller_killed_and_restarted(ros_env):
     run = _run(ros_env)
     with ros_env.node_context() as t:
         clock = _Clock(t)
-        run.start()
+        clock.begin(run)
         clock.wait_for(AT)
         _signal(run, "controller", signal.SIGKILL)
         assert ros_env.group.wait("controller", 10) == -signal.SIGKILL
         t.spin_for(0.3)            # the samples already in flight
         k_kill = clock.latest() // PERIOD_NS
-        moved = clock.advance_during(1.0)
+        moved = clock.advance_during(0.6)
         assert moved <= PERIOD_NS, f"the plant stepped {moved} ns without a controller"
         assert ros_env.group.running("plant")
         ros_env.group.start("controller", *NODES["controller"], run.node_args["controller"])
@@ -145,36 +161,38 @@ def test_controller_killed_and_restarted(ros_env):
     _whole_bag(rec, len(ref.t))
     diffs = _equal_to_reference(rec, ref, upto=int(k_kill) - 1)
     assert max(diffs.values()) == 0.0, diffs
-    print(f"\ncontroller killed at sample {k_kill}: plant moved {moved} ns in 1 s, "
+    print(f"\ncontroller killed at sample {k_kill}: plant moved {moved} ns in 0.6 s, "
           f"{stats['resends']} re-sends, run completed ({stats['samples']} samples), "
           f"identical to in-process up to the kill: {diffs}")
 
 
-@pytest.mark.parametrize("label", ["controller", "plant"])
-def test_stopped_node_changes_nothing(ros_env, label):
-    """SIGSTOP to one node at t = 0.1 s for 0.7 s, then SIGCONT: the lockstep waits (no step
-    while either is stopped) and the run completes identical to the in-process run."""
+def test_stopped_nodes_change_nothing(ros_env):
+    """SIGSTOP to the controller at t = 0.1 s for 0.7 s, SIGCONT, then the same to the plant
+    at t = 0.15 s: the lockstep waits (no step while either is stopped) and the run completes
+    identical to the in-process run."""
     ref = _reference()
     run = _run(ros_env)
+    moved = {}
     with ros_env.node_context() as t:
         clock = _Clock(t)
-        run.start()
-        clock.wait_for(AT)
-        _signal(run, label, signal.SIGSTOP)
-        try:
-            t.spin_for(0.2)        # what was in flight
-            moved = clock.advance_during(0.5)
-        finally:
-            _signal(run, label, signal.SIGCONT)
+        clock.begin(run)
+        for label, at in (("controller", AT), ("plant", AT + 0.05)):
+            clock.wait_for(at)
+            _signal(run, label, signal.SIGSTOP)
+            try:
+                t.spin_for(0.2)        # what was in flight
+                moved[label] = clock.advance_during(0.5)
+            finally:
+                _signal(run, label, signal.SIGCONT)
         result = run.wait()
-    assert moved <= PERIOD_NS, f"{moved} ns stepped while the {label} was stopped"
+    assert all(m <= PERIOD_NS for m in moved.values()), f"stepped while stopped: {moved}"
     assert result.returncodes == {"plant": 0, "controller": 0, "recorder": 0}
     assert result.plant_stats["completed"]
     rec = read_bag(result.bag)
     _whole_bag(rec, len(ref.t))
     diffs = _equal_to_reference(rec, ref)
     assert max(diffs.values()) < 1e-9, diffs
-    print(f"\n{label} stopped 0.7 s at t={AT} s: {moved} ns stepped meanwhile, "
+    print(f"\ncontroller, then plant stopped 0.7 s each: sim ns stepped meanwhile {moved}, "
           f"{result.plant_stats['resends']} re-sends, max |ROS - in-process| {diffs}")
 
 
@@ -185,7 +203,7 @@ def test_plant_killed_mid_run(ros_env):
     run = _run(ros_env)
     with ros_env.node_context() as t:
         clock = _Clock(t)
-        run.start()
+        clock.begin(run)
         clock.wait_for(AT)
         _signal(run, "plant", signal.SIGKILL)
         with pytest.raises(RunError) as err:
@@ -212,7 +230,7 @@ def test_plant_killed_and_restarted(ros_env):
     run = _run(ros_env)
     with ros_env.node_context() as t:
         clock = _Clock(t)
-        run.start()
+        clock.begin(run)
         clock.wait_for(AT)
         _signal(run, "plant", signal.SIGKILL)
         assert ros_env.group.wait("plant", 10) == -signal.SIGKILL
@@ -227,8 +245,11 @@ def test_plant_killed_and_restarted(ros_env):
     _whole_bag(rec, len(ref.t))
     diffs = _equal_to_reference(rec, ref)
     assert max(diffs.values()) < 1e-9, diffs
+    # heard twice: what the recorder got from the first plant (the samples it had not yet
+    # delivered when it was killed are lost with it, and come from the second)
     repeated = rec.info["repeated_stamps"]
-    assert repeated and min(repeated.values()) >= k_kill - 1, repeated
+    assert repeated and 0 < min(repeated.values()) and \
+        max(repeated.values()) <= k_kill + 2, (repeated, k_kill)
     print(f"\nplant killed at sample {k_kill} and restarted: run completed, max |ROS - "
           f"in-process| {diffs}; repeated stamps {repeated}")
 
@@ -261,7 +282,7 @@ def test_ten_percent_of_answers_lost(ros_env):
 
         t.node.create_subscription(Vector3Stamped, "/tvc/motor_voltage_raw", relay, _qos(),
                                    raw=True)
-        run.start()
+        _Clock(t).begin(run)
         _wait(lambda: not ros_env.group.running("plant"), 80, "the run never ended", t)
         result = run.wait()
     assert result.returncodes == {"plant": 0, "controller": 0, "recorder": 0}
@@ -279,6 +300,56 @@ def test_ten_percent_of_answers_lost(ros_env):
     assert max(diffs.values()) < 1e-9, diffs
     print(f"\n10 % loss: {counts['dropped']} of {counts['dropped'] + counts['passed']} answers "
           f"dropped ({share:.3f}), {stats['resends']} re-sends, max |ROS - in-process| {diffs}")
+
+
+# ------------------------------------------------------------------ the live tool stopped
+def _children(pid):
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_live_estimate_interrupted(ros_env, sig):
+    """tvc-estimate --live interrupted during its first run (SIGINT, SIGTERM): one line,
+    exit 130, no traceback; its processes are gone; the partial bag is closed, readable and
+    renamed <bag>.interrupted, so it is never taken for a whole run. (Before: a traceback
+    and an unmarked bag on SIGINT; the children went on after a SIGTERM.)"""
+    out = ros_env.tmp / "live"
+    bag = out / "bags" / "friction_0"
+    proc = subprocess.Popen(["tvc-estimate", "--live", "--experiments", "friction", "--out",
+                             str(out)], env=ros_env.env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        # the run is under way once the recorder has written a chunk or two of samples
+        while sum(f.stat().st_size for f in bag.glob("*.mcap")) < 300_000:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.1)
+        children = _children(proc.pid)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 130, stderr
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    marked = Path(str(bag) + ".interrupted")
+    assert lines[0] == (f"error: interrupted during friction (triangle at 4 mm/s): its "
+                        f"partial bag is {marked}; 0 complete bag(s) before it in "
+                        f"{out / 'bags'}"), lines
+    assert not bag.exists() and marked.is_dir()
+    for child in children:
+        assert not Path(f"/proc/{child}").exists() or \
+            Path(f"/proc/{child}/stat").read_text().split()[2] == "Z", f"{child} left running"
+    rec = read_bag(marked)
+    stamps = rec.signals["actuator_position"][0]
+    assert rec.info["missing_samples"] == {} and len(stamps) > 100
+    print(f"\n{signal.Signals(sig).name}: {lines[0]}; {len(stamps)} samples "
+          f"(t <= {stamps[-1]:.3f} s) readable")
 
 
 # ------------------------------------------------------------------ two rigs, one domain

@@ -161,19 +161,21 @@ def test_lifecycle_nodes_configure_activate_deactivate_to_zero_volts(ros_env):
         _wait(lambda: len(volts) > 200, 60, "the activated nodes never stepped", t)
         assert max(abs(v) for _, v in volts) > 1.0          # it is driving the step
         assert _change_state(t, "tvc_controller", Transition.TRANSITION_DEACTIVATE)
+        t.spin_for(1.0)           # what was in flight
         n_volts = len(volts)
-        t.spin_for(1.0)
+        t.spin_for(0.5)
         last_stamp, last_v = volts[-1]
         # the 0 V answer (to the sample pending, else again to the last one answered) is the
         # controller's last word: nothing answered after it
         assert last_v == 0.0, f"the controller's last answer was {last_v} V, not 0"
-        assert len(volts) <= n_volts + 1
+        assert len(volts) == n_volts
         # the plant, unanswered, re-sends its sample: no step after the 0 V
         assert samples[-1] == samples[-2] and samples[-1] > last_stamp
         assert _change_state(t, "tvc_plant_sim", Transition.TRANSITION_DEACTIVATE)
         assert _state(t, "tvc_plant_sim") == "inactive"
         written = json.loads(stats.read_text())
-        assert written["completed"] is False and written["steps"] == len(set(samples)) - 1
+        # the plant stepped exactly to the sample it is re-sending
+        assert written["completed"] is False and written["steps"] == samples[-1] // 250_000
         assert written["resends"] >= 5
         for node in ("tvc_controller", "tvc_plant_sim"):
             assert _change_state(t, node, Transition.TRANSITION_CLEANUP)

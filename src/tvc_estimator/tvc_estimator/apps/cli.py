@@ -37,7 +37,12 @@ from tvc_estimator.experiments.result import ExperimentError
 from tvc_estimator.model.paper_params import load_models, prior_line
 from tvc_estimator.model.report import model_report, summarise_report, write_report
 from tvc_estimator.recording.configuration import configuration_line
-from tvc_estimator.ros.live import run_protocols, terminal_progress
+from tvc_estimator.ros.live import (
+    RunInterrupted,
+    interrupt_on_sigterm,
+    run_protocols,
+    terminal_progress,
+)
 from tvc_plant_sim.parameters import PlantParameters
 
 
@@ -158,8 +163,11 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         return fail("give recordings (bags, .npz) or --live; see --help")
     recordings = list(args.recordings)
     if args.live:
+        interrupt_on_sigterm()
         try:
             recordings += _live_runs(args, ctrl, rig)
+        except RunInterrupted as exc:
+            return fail(str(exc), 130)
         except Exception as exc:  # a failed run: one line, not a traceback
             return fail(f"live run failed: {' '.join(str(exc).split())}", 1)
     runs, unreadable = load_runs(recordings, args.mapping)

@@ -7,6 +7,11 @@ plant's ``hammer_schedule``, and the protocol's description into the bag
 (``/tvc/description``).
 The bag is then read back like any recording, so a live run and a replayed bag are analysed
 by exactly the same code.
+
+Interrupted (SIGINT, or SIGTERM turned into it by :func:`interrupt_on_sigterm`), the run's
+processes are stopped (the plant ends its run, the recorder closes the bag), the partial bag
+is renamed ``<bag>.interrupted`` so no later step takes it for a whole run, and
+:class:`RunInterrupted` says so in one line.
 """
 
 from __future__ import annotations
@@ -14,11 +19,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
 from typing import Callable, Dict, List, Mapping, Optional, Sequence
 
+from tvc_common.errors import RunError
 from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
 from tvc_common.trace import HammerBlow, Trace
 from tvc_controller.parameters import ControllerParameters
@@ -26,6 +33,32 @@ from tvc_estimator.experiments.protocols import Protocol
 from tvc_estimator.recording.reader import load_recording
 from tvc_estimator.ros.runner import run_lockstep
 from tvc_plant_sim.parameters import PlantParameters
+
+#: the suffix given to the bag of a run that was interrupted
+INTERRUPTED_SUFFIX = ".interrupted"
+
+
+class RunInterrupted(RunError):
+    """A live run was interrupted (SIGINT/SIGTERM); the message says where its bag went."""
+
+
+def interrupt_on_sigterm() -> None:
+    """SIGTERM raises KeyboardInterrupt in the main thread, as SIGINT does, so a terminated
+    live run stops its processes and marks its bag instead of dying silently."""
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, _raise)
+
+
+def _mark_interrupted(bag: str) -> Optional[str]:
+    """Rename a partial bag to ``bag + INTERRUPTED_SUFFIX`` (replacing an older one)."""
+    if not os.path.exists(bag):
+        return None
+    marked = bag.rstrip(os.sep) + INTERRUPTED_SUFFIX
+    if os.path.exists(marked):
+        shutil.rmtree(marked)
+    os.replace(bag, marked)
+    return marked
 
 
 def _params_file(directory: str, plant: PlantParameters, ctrl: ControllerParameters) -> str:
@@ -74,7 +107,15 @@ def run_protocols(protocols: Sequence[Protocol], bag_dir: str, plant: PlantParam
         counts[p.experiment] = i + 1
         bag = os.path.join(bag_dir, f"{p.experiment}_{i}")
         t0 = time.monotonic()
-        run_protocol(p, bag, plant, ctrl, composed=composed)
+        try:
+            run_protocol(p, bag, plant, ctrl, composed=composed)
+        except KeyboardInterrupt:
+            # run_lockstep's cleanup has stopped the processes: the recorder closed the bag
+            marked = _mark_interrupted(bag)
+            where = f"its partial bag is {marked}" if marked else "no bag was written"
+            raise RunInterrupted(
+                f"interrupted during {p.experiment} ({p.description}): {where}; "
+                f"{len(bags)} complete bag(s) before it in {bag_dir}") from None
         if progress is not None:
             progress(f"{p.experiment} [{p.description}]: {p.duration:.1f} sim s in "
                      f"{time.monotonic() - t0:.1f} s -> {bag}")
