@@ -163,9 +163,9 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         return fail("give recordings (bags, .npz) or --live; see --help")
     recordings = list(args.recordings)
     if args.live:
-        interrupt_on_sigterm()
         try:
-            recordings += _live_runs(args, ctrl, rig)
+            with interrupt_on_sigterm():
+                recordings += _live_runs(args, ctrl, rig)
         except RunInterrupted as exc:
             return fail(str(exc), 130)
         except Exception as exc:  # a failed run: one line, not a traceback

@@ -16,6 +16,7 @@ is renamed ``<bag>.interrupted`` so no later step takes it for a whole run, and
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -23,7 +24,7 @@ import signal
 import sys
 import tempfile
 import time
-from typing import Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Callable, Dict, Iterator, List, Mapping, Optional, Sequence
 
 from tvc_common.errors import RunError
 from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
@@ -42,12 +43,18 @@ class RunInterrupted(RunError):
     """A live run was interrupted (SIGINT/SIGTERM); the message says where its bag went."""
 
 
-def interrupt_on_sigterm() -> None:
-    """SIGTERM raises KeyboardInterrupt in the main thread, as SIGINT does, so a terminated
-    live run stops its processes and marks its bag instead of dying silently."""
+@contextlib.contextmanager
+def interrupt_on_sigterm() -> Iterator[None]:
+    """Within the block SIGTERM raises KeyboardInterrupt in the main thread, as SIGINT does,
+    so a terminated live run stops its processes and marks its bag instead of dying
+    silently; the previous handler is back afterwards."""
     def _raise(signum, frame):
         raise KeyboardInterrupt
-    signal.signal(signal.SIGTERM, _raise)
+    previous = signal.signal(signal.SIGTERM, _raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _mark_interrupted(bag: str) -> Optional[str]:
