@@ -356,8 +356,9 @@ def test_live_estimate_interrupted(ros_env, sig):
 def test_two_rigs_on_one_domain(ros_env, monkeypatch, tmp_path):
     """Rig A started by hand in the test's domain (a plant waiting for its controller, no
     lease). A run told to use that domain stops with one line naming A's plant; a run whose
-    lease falls on it gives that domain back, takes another and completes there; rig A is
-    never stepped; the rclpy check names A's node."""
+    leases all fall on it gives up with one line; a run whose first lease does takes another
+    and completes there; the rclpy check names A's node; a second plant by hand on the
+    domain: one of the two plants refuses (one line, exit 1); A was never stepped."""
     domain = ros_env.domain_id
     stats_a = ros_env.tmp / "rig_a_stats.json"
     ros_env.group.start("rig_a", "tvc_plant_sim", "plant_node",
@@ -387,6 +388,13 @@ def test_two_rigs_on_one_domain(ros_env, monkeypatch, tmp_path):
             return allocate_domain_id(lo=domain, hi=domain, lock_dir=str(tmp_path / "locks"))
         return real()
 
+    tries = iter(range(100))
+    monkeypatch.setattr(runner_module, "allocate_domain_id", lambda: allocate_domain_id(
+        lo=domain, hi=domain, lock_dir=str(tmp_path / f"locks{next(tries)}")))
+    with pytest.raises(RunError) as err_all:
+        LockstepRun(PARAMS_FILE, 0.02, work_dir=tmp_path / "b0")
+    assert str(err_all.value).startswith(f"ROS domains {domain} (leased) all have participants "
+                                         f"that took no lease, e.g. pid {pid_a} (")
     monkeypatch.setattr(runner_module, "allocate_domain_id", lease_occupied_first)
     run = LockstepRun(PARAMS_FILE, 0.02, profile=PROFILE, bag=tmp_path / "bag_b",
                       work_dir=tmp_path / "b2", timeout=60)
@@ -407,8 +415,25 @@ def test_two_rigs_on_one_domain(ros_env, monkeypatch, tmp_path):
     found = json.loads(check.stdout)
     assert "/tvc_plant_sim" in found["nodes"], found
 
-    assert ros_env.group.stop("rig_a", grace=10.0) == 0
+    # a second plant started by hand on the same domain: whichever of the two waiting plants
+    # sees the other's samples' publisher first refuses, one line, exit 1 (a plant already
+    # running does not look: the newcomer refuses); the other stays, unstepped
+    ros_env.group.start("rig_b", "tvc_plant_sim", "plant_node",
+                        ["--params-file", str(PARAMS_FILE), "-p", "start_timeout:=0.0"])
+    deadline = time.monotonic() + 30
+    while ros_env.group.running("rig_a") and ros_env.group.running("rig_b"):
+        assert time.monotonic() < deadline, "neither plant noticed the other"
+        time.sleep(0.05)
+    refused = "rig_a" if not ros_env.group.running("rig_a") else "rig_b"
+    stayed = "rig_b" if refused == "rig_a" else "rig_a"
+    assert ros_env.group.wait(refused, 10) == 1, ros_env.group.stderr(refused)
+    err_b = [ln for ln in ros_env.group.stderr(refused).splitlines() if "[ERROR]" in ln]
+    assert len(err_b) == 1 and "another node publishes /tvc/resolver on ROS domain " \
+        f"{domain} (" in err_b[0] and "): two rigs on one domain; give this one its own " \
+        "ROS_DOMAIN_ID" in err_b[0], err_b
+    assert ros_env.group.stop(stayed, grace=10.0) == 0
     written = json.loads(stats_a.read_text())
     assert written["samples"] == 0 and written["completed"] is False
     print(f"\ntwo rigs: {msg}\n  leased run moved from domain {domain} to {result.domain_id} "
-          f"and completed; domain_check saw {found['nodes']} in {found['seconds']} s")
+          f"and completed; domain_check saw {found['nodes']} in {found['seconds']} s\n  "
+          f"a second plant by hand: {refused} said {err_b[0]}")

@@ -78,8 +78,11 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
     plant, ctrl = _params()
     ref = simulate(plant, ctrl, Profile.from_spec(PROFILE), DURATION)
     period_ns = int(round(ctrl.period * 1e9))
+    # the rogue publishes resolver samples as a stale plant would: the plant must not take
+    # it for a second rig and refuse to start (single_rig), this test is about what it sends
     run = LockstepRun(PARAMS_FILE, DURATION, bag=ros_env.tmp / "bag", group=ros_env.group,
                       work_dir=ros_env.tmp / "run", timeout=60,
+                      plant_parameters={"single_rig": False},
                       controller_parameters={"wait_for_profile": True})
     sent = {"volts": 0, "commands": 0, "clock": 0, "future": 0}
     rogue = FrameEncoders("")

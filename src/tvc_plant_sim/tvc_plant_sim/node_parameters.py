@@ -121,6 +121,9 @@ NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
     "hammer_peak_limit": (2.2e4, "largest hammer peak accepted [N] (an impulse hammer's "
                                  "range)", True),
     "hammer_duration_limit": (0.05, "longest hammer pulse accepted [s]", True),
+    "single_rig": (True, "refuse to start (exit 1) while another node publishes the plant's "
+                         "samples on this domain: two rigs on one domain would cross-talk",
+                   True),
     "hammer_schedule": ("", "JSON list of hammer blows [{t, peak, duration}] in sim time, "
                             "scheduled before the first sample (deterministic, unlike "
                             "/tvc/hammer_request, which acts when it arrives)", True),

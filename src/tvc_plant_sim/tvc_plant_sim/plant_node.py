@@ -653,7 +653,32 @@ class PlantNode(Node):
                                           f"publishing the sample again ({self.resends})")
             self._publish(self._m)
 
+    def _other_rig(self) -> str:
+        """Who else publishes the plant's resolver samples on this domain ('' if nobody)."""
+        others = [f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                  for i in self.get_publishers_info_by_topic(RESOLVER)]
+        if len(others) <= 1:
+            return ""          # this node's own publisher
+        own = f"{self.get_namespace().rstrip('/')}/{self.get_name()}"
+        if own in others:
+            others.remove(own)
+        # a node not yet known by name (rmw's graph info comes after its endpoints)
+        return ", ".join(sorted(set(others))).replace(
+            "_NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_", "a node not named yet")
+
     def _wait_for_peers(self, now: float) -> None:
+        other = self._other_rig() if self.get_parameter("single_rig").value else ""
+        if other:
+            # a second plant on the domain: its peers would answer both, the bags mix
+            self.get_logger().error(
+                f"another node publishes {RESOLVER} on ROS domain "
+                f"{self.context.get_domain_id()} ({other}): two rigs "
+                "on one domain; give this one its own ROS_DOMAIN_ID (TVC_DOMAIN_ID=N source "
+                "scripts/env.sh)")
+            self.exit_code = 1
+            self.done = True
+            self.finished.set_result(False)
+            return
         if self._peers_ready():
             self._start()
             return
