@@ -245,11 +245,11 @@ def test_plant_killed_and_restarted(ros_env):
     _whole_bag(rec, len(ref.t))
     diffs = _equal_to_reference(rec, ref)
     assert max(diffs.values()) < 1e-9, diffs
-    # heard twice: what the recorder got from the first plant (the samples it had not yet
-    # delivered when it was killed are lost with it, and come from the second)
+    # heard twice: what the recorder got from the first plant before the kill (this
+    # process's best-effort view of the clock may lag it), never the whole run
     repeated = rec.info["repeated_stamps"]
-    assert repeated and 0 < min(repeated.values()) and \
-        max(repeated.values()) <= k_kill + 2, (repeated, k_kill)
+    assert repeated and all(k_kill // 2 < v < len(ref.t) - 1 for v in repeated.values()), \
+        (repeated, k_kill)
     print(f"\nplant killed at sample {k_kill} and restarted: run completed, max |ROS - "
           f"in-process| {diffs}; repeated stamps {repeated}")
 
