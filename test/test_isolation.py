@@ -25,8 +25,8 @@ import pytest
 
 from tvc_common.cdr import decode_first_vector, stamp_ns
 from tvc_common.errors import RunError
-from tvc_estimator.ros.domain import INTERACTIVE_DOMAIN_ID, allocate_domain_id
-from tvc_estimator.ros.processes import resolve_executable
+from tvc_estimator.ros.domain import INTERACTIVE_DOMAIN_ID, allocate_domain_id, domain_ports
+from tvc_estimator.ros.processes import flock_holders, resolve_executable
 
 from conftest import PARAMS_FILE, ROOT
 
@@ -59,6 +59,18 @@ def test_leases_never_hand_out_the_interactive_domain(tmp_path):
     finally:
         for lease in leases:
             lease.release()
+
+
+def test_lock_holders_and_domain_ports_are_read_right():
+    """/proc/locks lines -> pids per inode (flock only; a waiter's "->" line is not a
+    holder); a domain's RTPS ports (7400 + 250 d ...)."""
+    text = ("1: POSIX  ADVISORY  WRITE 99 00:1c:5 0 EOF\n"
+            "2: FLOCK  ADVISORY  WRITE 10614 00:1c:126823 0 EOF\n"
+            "2: -> FLOCK  ADVISORY  WRITE 10700 00:1c:126823 0 EOF\n"
+            "3: FLOCK  ADVISORY  READ 12 fd:01:7 0 EOF\n")
+    assert flock_holders(text) == {126823: [10614], 7: [12]}
+    assert domain_ports(0) == range(7400, 7650)
+    assert domain_ports(97).start == 31650 and 31661 in domain_ports(97)
 
 
 def _sh_blocks(path: Path):

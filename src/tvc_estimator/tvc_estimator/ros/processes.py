@@ -43,7 +43,7 @@ from tvc_common.errors import RunError, RunTimeout
 
 __all__ = [
     "PACKAGES", "repo_root", "workspace_env", "resolve_executable", "stale_install_files",
-    "ProcessGroup", "clean_fastdds_shm", "shm_files", "shm_port_holders",
+    "ProcessGroup", "clean_fastdds_shm", "shm_files", "shm_port_holders", "flock_holders",
 ]
 
 #: The workspace's packages (``tvc_common`` first: every other one imports it).
@@ -175,13 +175,15 @@ def _lock_held(path: Path) -> bool:
         return True          # cannot tell: leave it
 
 
-def _flock_holders() -> Dict[int, List[int]]:
-    """inode -> pids holding a flock on it, from /proc/locks (empty if unreadable)."""
+def flock_holders(text: Optional[str] = None) -> Dict[int, List[int]]:
+    """inode -> pids holding a flock on it, from ``text`` in /proc/locks' format (default:
+    /proc/locks itself; empty if unreadable)."""
     holders: Dict[int, List[int]] = {}
-    try:
-        text = Path("/proc/locks").read_text(encoding="ascii", errors="replace")
-    except OSError:
-        return holders
+    if text is None:
+        try:
+            text = Path("/proc/locks").read_text(encoding="ascii", errors="replace")
+        except OSError:
+            return holders
     for line in text.splitlines():
         parts = line.split()
         # "1: FLOCK  ADVISORY  WRITE 10614 00:1c:126823 0 EOF" (blocked waiters: "->")
@@ -210,7 +212,7 @@ def shm_port_holders(lo: int, hi: int) -> Dict[int, List[int]]:
         if not _lock_held(path):
             continue                    # left by a process that died: nobody listens
         if holders is None:
-            holders = _flock_holders()
+            holders = flock_holders()
         try:
             inode = path.stat().st_ino
         except OSError:
