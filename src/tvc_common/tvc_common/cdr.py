@@ -23,7 +23,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 __all__ = [
     "Layout", "stamp_ns", "encode_resolver", "encode_string_pot", "encode_vector3_stamped",
     "encode_wrench_force", "encode_clock", "encode_string", "decode_joint_state",
-    "decode_first_vector", "decode_joint_state_arrays", "decode_string", "string_json",
+    "decode_first_vector", "decode_joint_state_arrays", "joint_state_layout",
+    "first_vector_layout", "decode_string", "string_json",
     "NS_PER_S", "FrameEncoders", "frame_id_is", "frame_id",
 ]
 
@@ -268,6 +269,49 @@ def decode_joint_state_arrays(raw: Raw) -> Tuple[int, List[str], Tuple[float, ..
         arrays.append(struct.unpack_from(f"{e}{n}d", raw, 4 + off))
         off += 8 * n
     return stamp, names, arrays[0], arrays[1]
+
+
+def joint_state_layout(raw: Raw) -> Tuple[List[str], List[int], List[int],
+                                          List[Tuple[int, int]]]:
+    """Where a sensor_msgs/JointState's values sit in ``raw``: (names, byte offset of each
+    position, of each velocity, and the byte ranges that fix the layout: the frame_id's and
+    the names' lengths and bytes, the sequences' lengths; alignment padding excluded, as
+    rclpy leaves it uninitialised). Messages whose layout bytes equal these have their
+    values at the same offsets (a recording's messages of one topic, decoded at once)."""
+    e, _, off = _header(raw)
+    fixed = [(12, 16 + off - 12)]          # frame_id length and bytes (off: after them)
+    off += (-off) % 4
+    (count,) = struct.unpack_from(e + "I", raw, 4 + off)
+    fixed.append((4 + off, 8 + off))
+    off += 4
+    names = []
+    for _ in range(count):
+        off += (-off) % 4
+        (n,) = struct.unpack_from(e + "I", raw, 4 + off)
+        names.append(str(raw[4 + off + 4: 4 + off + 3 + n], "utf-8", "replace"))
+        fixed.append((4 + off, 4 + off + 4 + n))
+        off += 4 + n
+    offsets: List[List[int]] = []
+    for _ in range(2):                  # position, velocity
+        off += (-off) % 4
+        (n,) = struct.unpack_from(e + "I", raw, 4 + off)
+        fixed.append((4 + off, 8 + off))
+        off += 4
+        if n:
+            off += (-off) % 8
+        offsets.append([4 + off + 8 * i for i in range(n)])
+        off += 8 * n
+    return names, offsets[0], offsets[1], fixed
+
+
+def first_vector_layout(raw: Raw) -> Tuple[int, List[Tuple[int, int]]]:
+    """Where the first Vector3 after the header sits in ``raw`` (the byte offset of x; y
+    and z follow), and the byte ranges that fix the layout (the frame_id's length and
+    bytes); see :func:`joint_state_layout`."""
+    _, _, off = _header(raw)
+    fixed = [(12, 4 + off)]
+    off += (-off) % 8
+    return 4 + off, fixed
 
 
 def decode_first_vector(raw: Raw) -> Tuple[int, float, float, float]:

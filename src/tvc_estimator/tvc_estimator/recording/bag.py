@@ -42,6 +42,7 @@ from typing import (
 )
 
 import numpy as np
+import yaml
 from rosbags.interfaces import (
     Qos,
     QosDurability,
@@ -540,8 +541,9 @@ def recording_from_messages(messages: Iterable[RawMessage],
 
     Parameters
     ----------
-    messages : ``(topic, message type, log time ns, CDR bytes)``; topics outside
-        :func:`wanted_topics` are skipped.
+    messages : ``(topic, message type, log time ns, CDR bytes)``, or
+        :class:`~.mcap_stream.Batch` es of them (one topic's messages of a chunk, decoded at
+        once where they share a layout); topics outside :func:`wanted_topics` are skipped.
     mapping : signal -> (topic, field path); default :data:`DEFAULT_MAPPING`.
     path : names the source in the Recording and in errors.
     description : the metadata's description, overridden by description messages as in a bag.
@@ -560,7 +562,9 @@ def recording_from_messages(messages: Iterable[RawMessage],
     values: Dict[str, List[float]] = {s: [] for s in mapping}
     states: List[Tuple[int, Dict[str, Any]]] = []
     fast: Dict[Tuple[str, str], Optional[Callable]] = {}
-    for topic, msgtype, log_ns, raw in messages:
+    pieces: Dict[str, List[Tuple[np.ndarray, np.ndarray]]] = {s: [] for s in mapping}
+    for item in _unbatched(messages, by_topic, rec, stamps, values, pieces):
+        topic, msgtype, log_ns, raw = item
         if topic not in wanted:
             continue
         if topic in by_topic and topic not in EVENT_TOPICS:
@@ -601,9 +605,103 @@ def recording_from_messages(messages: Iterable[RawMessage],
                     raise BagReadError(path, f"signal {signal}: field {mapping[signal][1]!r} "
                                              f"not in {msgtype} ({exc})") from None
                 _keep(rec, stamps, values, signal, ns, v)
-    _set_signals(rec, stamps, values)
+    _flush(stamps, values, pieces)
+    _set_signals(rec, pieces)
     _set_controller_state(rec, states)
     return rec
+
+
+def _flush(stamps: Dict[str, List[int]], values: Dict[str, List[float]],
+           pieces: Dict[str, List[Tuple[np.ndarray, np.ndarray]]]) -> None:
+    """The samples decoded one by one so far, as a piece after those before them."""
+    for signal, st in stamps.items():
+        if st:
+            pieces[signal].append((np.asarray(st, dtype=np.int64),
+                                   np.asarray(values[signal], dtype=float)))
+            st.clear()
+            values[signal].clear()
+
+
+def _unbatched(messages, by_topic, rec: Recording, stamps, values, pieces):
+    """The messages, with each :class:`~.mcap_stream.Batch` of a mapped signal topic decoded
+    at once where its messages share one layout (its samples go to ``pieces`` in order);
+    any other batch, and every single message, passes on to be decoded one by one."""
+    for item in messages:
+        if not isinstance(item, mcap_stream.Batch):
+            yield item
+            continue
+        got = _decode_batch(item, by_topic.get(item.topic)) \
+            if FAST_DECODE and item.topic in by_topic and item.topic not in EVENT_TOPICS \
+            else None
+        if got is None:
+            yield from item.messages()
+            continue
+        _flush(stamps, values, pieces)
+        ns, vals = got
+        for (signal, _), v in zip(by_topic[item.topic], vals):
+            ok = ~np.isnan(v)
+            if not ok.all():
+                nan = rec.info.setdefault("nan_samples", {})
+                nan[signal] = nan.get(signal, 0) + int((~ok).sum())
+            pieces[signal].append((ns[ok], v[ok]))
+
+
+def _decode_batch(batch, paths) -> Optional[Tuple[np.ndarray, List[np.ndarray]]]:
+    """(header stamps [ns], one value array per mapped path) of a batch of the contract's
+    fixed-layout messages whose layout bytes all equal the first message's (then every value
+    sits at the same offset: one gather), or None to decode them one by one."""
+    n = int(batch.lengths.size)
+    if n < 2 or paths is None or np.any(batch.lengths != batch.lengths[0]):
+        return None
+    size = int(batch.lengths[0])
+    buf = np.frombuffer(batch.buf, dtype=np.uint8)
+    first = bytes(buf[batch.offsets[0]:batch.offsets[0] + size])
+    if size < 16 or first[1] != 1:               # little-endian CDR only
+        return None
+    compiled = [c for _, c in paths]
+    try:
+        offsets, fixed = _value_offsets(batch.msgtype, first, compiled)
+    except (struct.error, IndexError, ValueError):
+        return None
+    if offsets is None or any(o is not None and o + 8 > size for o in offsets):
+        return None
+    rows = buf[batch.offsets[:, None] + np.arange(size)[None, :]]
+    if np.any(rows[:, 1] != 1):
+        return None
+    for a, b in fixed:
+        if np.any(rows[:, a:b] != rows[0, a:b]):
+            return None
+    sec = np.ascontiguousarray(rows[:, 4:8]).view("<i4")[:, 0].astype(np.int64)
+    nsec = np.ascontiguousarray(rows[:, 8:12]).view("<u4")[:, 0].astype(np.int64)
+    vals = [np.full(n, math.nan) if o is None else
+            np.ascontiguousarray(rows[:, o:o + 8]).view("<f8")[:, 0].astype(float)
+            for o in offsets]
+    return sec * NS_PER_S + nsec, vals
+
+
+def _value_offsets(msgtype: str, first: bytes, compiled: Sequence[FieldPath]):
+    """Byte offset of each mapped path's value in ``first`` (None: the message has no such
+    element, a NaN), and the layout's byte ranges; (None, []) where only the typestore or the
+    per-message decoder can tell."""
+    if msgtype == "sensor_msgs/msg/JointState":
+        names, pos, vel, fixed = cdr.joint_state_layout(first)
+        out = []
+        for path in compiled:
+            if len(path) != 1 or path[0][0] not in ("position", "velocity") or \
+                    path[0][1] is None:
+                return None, []
+            arr = pos if path[0][0] == "position" else vel
+            index = path[0][1]
+            if isinstance(index, str):
+                index = names.index(index) if index in names else len(arr)
+            out.append(arr[index] if 0 <= index < len(arr) else None)
+        return out, fixed
+    if msgtype in ("geometry_msgs/msg/Vector3Stamped", "geometry_msgs/msg/WrenchStamped"):
+        if _fast_decoder(msgtype, compiled) is None:
+            return None, []
+        x, fixed = cdr.first_vector_layout(first)
+        return [x + 8 * (_AXES[path[-1][0]] - 1) for path in compiled], fixed
+    return None, []
 
 
 def _keep(rec: Recording, stamps: Dict[str, List[int]], values: Dict[str, List[float]],
@@ -618,14 +716,16 @@ def _keep(rec: Recording, stamps: Dict[str, List[int]], values: Dict[str, List[f
         nan[signal] = nan.get(signal, 0) + 1
 
 
-def _set_signals(rec: Recording, stamps: Mapping[str, List[int]],
-                 values: Mapping[str, List[float]]) -> None:
+def _set_signals(rec: Recording,
+                 pieces: Mapping[str, List[Tuple[np.ndarray, np.ndarray]]]) -> None:
     """Sorted by stamp, one sample per stamp (the first received of a re-sent one)."""
-    for signal, sig_stamps in stamps.items():
-        if not sig_stamps:
+    for signal, parts in pieces.items():
+        if not parts:
             continue
-        s = np.asarray(sig_stamps, dtype=np.int64)
-        v = np.asarray(values[signal], dtype=float)
+        s = np.concatenate([p[0] for p in parts]).astype(np.int64)
+        v = np.concatenate([p[1] for p in parts]).astype(float)
+        if not s.size:
+            continue
         order = np.argsort(s, kind="stable")
         s, v = s[order], v[order]
         s_all, v_all = s, v
@@ -660,7 +760,34 @@ def _set_controller_state(rec: Recording, states: List[Tuple[int, Dict[str, Any]
 
 def _metadata(reader: Reader) -> Tuple[Dict[str, Any], Dict[str, Any]]:
     """(description, info) from the bag's metadata ``custom_data``."""
-    custom = bag_custom_data(reader)
+    return _metadata_from_custom(bag_custom_data(reader))
+
+
+def _streamable(path: Path) -> Optional[Tuple[Path, Dict[str, str]]]:
+    """(the MCAP file, the metadata's ``custom_data``) of a bag directory whose
+    metadata.yaml names one uncompressed MCAP file, read with the C YAML loader; None for
+    any other bag (rosbags' reader takes it)."""
+    meta = path / "metadata.yaml"
+    if not meta.is_file():
+        return None
+    try:
+        with open(meta, encoding="utf-8") as fh:
+            doc = yaml.load(fh, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+        info = doc["rosbag2_bagfile_information"]
+        files = list(info.get("relative_file_paths") or [])
+        if info.get("storage_identifier") != "mcap" or info.get("compression_mode") or \
+                len(files) != 1 or not str(files[0]).endswith(".mcap"):
+            return None
+        custom = {str(k): str(v) for k, v in (info.get("custom_data") or {}).items()}
+    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+        return None
+    mcap = path / str(files[0])
+    return (mcap, custom) if mcap.is_file() else None
+
+
+def _metadata_from_custom(custom: Mapping[str, str]
+                          ) -> Tuple[Dict[str, Any], Dict[str, Any]]:
+    """(description, info) from a bag's metadata ``custom_data``."""
     description: Dict[str, Any] = {}
     info: Dict[str, Any] = {}
     if DESCRIPTION_KEY in custom:
@@ -688,6 +815,19 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
     mapping = dict(DEFAULT_MAPPING if mapping is None else mapping)
     if not path.exists():
         raise BagReadError(path, "no such bag")
+    wanted = wanted_topics(mapping)
+    stream = _streamable(path) if STREAM_MCAP and path.is_dir() else None
+    if stream is not None:
+        description, info = _metadata_from_custom(stream[1])
+        try:
+            rec = recording_from_messages(mcap_stream.iter_batches(stream[0], wanted),
+                                          mapping, path=path, description=description)
+            rec.info = {**rec.info, **info}
+            return rec
+        except (mcap_stream.Unsupported, struct.error, IndexError, ValueError):
+            pass                    # read by rosbags below, whole, and its errors said
+        except OSError as exc:
+            raise BagReadError(path, f"cannot read bag ({exc})") from None
     try:
         reader = Reader(path)
         reader.open()
@@ -695,22 +835,10 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
         raise BagReadError(path, f"cannot open bag ({exc})") from None
     try:
         description, info = _metadata(reader)
-        wanted = wanted_topics(mapping)
-        rec = None
-        files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
-        if STREAM_MCAP and len(files) == 1 and files[0].suffix == ".mcap" and \
-                not reader.compression_mode:
-            try:
-                rec = recording_from_messages(mcap_stream.iter_messages(files[0], wanted),
-                                              mapping, path=path, description=description)
-            except mcap_stream.Unsupported:
-                rec = None          # read by rosbags below, whole
-        if rec is None:
-            conns = [c for c in reader.connections if c.topic in wanted]
-            messages = ((conn.topic, conn.msgtype, log_ns, raw)
-                        for conn, log_ns, raw in reader.messages(connections=conns))
-            rec = recording_from_messages(messages, mapping, path=path,
-                                          description=description)
+        conns = [c for c in reader.connections if c.topic in wanted]
+        messages = ((conn.topic, conn.msgtype, log_ns, raw)
+                    for conn, log_ns, raw in reader.messages(connections=conns))
+        rec = recording_from_messages(messages, mapping, path=path, description=description)
         rec.info = {**rec.info, **info}       # what reading counted, and the metadata's
     except BagError:
         raise

@@ -5,12 +5,13 @@ rosbags' MCAP reader builds a file-like object per record and merges the chunks 
 heap: most of the time a recording takes to read. Bags that rosbag2 and this suite write
 are simpler: uncompressed (or lz4/zstd-compressed) chunks in log-time order, schemas and
 channels inside them. This reader walks such a file one chunk at a time (memory: one chunk)
-and yields ``(topic, message type, log time ns, CDR bytes)`` as
-:func:`~tvc_estimator.recording.bag.recording_from_messages` takes them, in log-time order.
+and yields each topic's messages of a chunk at once (:class:`Batch`: their log times and
+where their bytes sit), which :func:`~tvc_estimator.recording.bag.recording_from_messages`
+decodes in one array operation when the topic's messages share a layout.
 
-What it does not handle it says before yielding anything (:class:`Unsupported`: chunks out
-of log-time order, an unknown compression, a record cut short), and the caller reads the file
-with rosbags instead, so a bag either reads through here whole or not at all.
+What it does not handle it says (:class:`Unsupported`: a file without its closing magic,
+chunks out of log-time order, an unknown compression, a record cut short), and the caller
+reads the file with rosbags instead, so a bag either reads through here whole or not at all.
 
 Format: https://mcap.dev/spec (records: opcode u8, length u64, body; little endian).
 """
@@ -18,8 +19,11 @@ Format: https://mcap.dev/spec (records: opcode u8, length u64, body; little endi
 from __future__ import annotations
 
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Dict, Iterator, List, Optional, Set, Tuple
+
+import numpy as np
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
@@ -79,30 +83,55 @@ def _chunks(fh: BinaryIO, size: int) -> List[Tuple[int, int, int, int]]:
     return out
 
 
-def iter_messages(path: Path, topics: Set[str]) -> Iterator[Tuple[str, str, int, memoryview]]:
-    """The messages on ``topics`` in the MCAP file ``path``, in log-time order.
+@dataclass
+class Batch:
+    """One topic's messages in one chunk, in log-time order: their log times, and where
+    their CDR bytes sit in the chunk's records (``buf[offsets[i]:offsets[i] + lengths[i]]``)."""
 
-    Raises :class:`Unsupported` before the first message for a file it cannot read whole
-    (the caller falls back to rosbags), :class:`OSError` if it cannot be read."""
+    topic: str
+    msgtype: str
+    log_ns: np.ndarray
+    buf: bytes
+    offsets: np.ndarray
+    lengths: np.ndarray
+
+    def messages(self) -> Iterator[Tuple[str, str, int, memoryview]]:
+        """The batch as single messages (``RawMessage``)."""
+        view = memoryview(self.buf)
+        for t, o, n in zip(self.log_ns.tolist(), self.offsets.tolist(), self.lengths.tolist()):
+            yield self.topic, self.msgtype, t, view[o:o + n]
+
+
+def iter_batches(path: Path, topics: Set[str]) -> Iterator[Batch]:
+    """The messages on ``topics`` in the MCAP file ``path``, one :class:`Batch` per topic
+    per chunk, chunks in log-time order.
+
+    Raises :class:`Unsupported` for a file it cannot read whole (before the first batch for
+    what the chunk headers show; the caller discards what it read and falls back to
+    rosbags), :class:`OSError` if it cannot be read."""
     path = Path(path)
     size = path.stat().st_size
     with open(path, "rb") as fh:
         if fh.read(len(MAGIC)) != MAGIC:
             raise Unsupported("not an MCAP file")
+        fh.seek(max(size - len(MAGIC), 0))
+        if fh.read(len(MAGIC)) != MAGIC:
+            # cut short (a recorder killed mid-run): the general reader says so
+            raise Unsupported("no closing magic")
         chunks = _chunks(fh, size)
         schemas: Dict[int, str] = {}
-        channels: Dict[int, Tuple[str, Optional[str], int]] = {}
-
-        def chunk_messages(body_off: int, length: int):
+        channels: Dict[int, Tuple[str, Optional[str]]] = {}
+        for body_off, length, _, _ in chunks:
             fh.seek(body_off)
             body = fh.read(length)
-            start, end, usize, _ = _CHUNK.unpack_from(body, 0)
+            _, _, usize, _ = _CHUNK.unpack_from(body, 0)
             off = _CHUNK.size
             kind, off = _string(body, off)
             (rlen,) = _U64.unpack_from(body, off)
             off += 8
-            records = memoryview(_decompress(kind, body[off:off + rlen], usize))
-            msgs = []
+            records = _decompress(kind, body[off:off + rlen], usize)
+            del body
+            found: Dict[int, List[Tuple[int, int, int]]] = {}
             o, n = 0, len(records)
             while o + 9 <= n:
                 op, ln = _RECORD.unpack_from(records, o)
@@ -115,7 +144,8 @@ def iter_messages(path: Path, topics: Set[str]) -> Iterator[Tuple[str, str, int,
                     if c is None:
                         raise Unsupported(f"a message on channel {ch} before its channel")
                     if c[0] in topics:
-                        msgs.append((log_ns, c[0], c[1], records[b + _MESSAGE.size:b + ln]))
+                        found.setdefault(ch, []).append(
+                            (log_ns, b + _MESSAGE.size, ln - _MESSAGE.size))
                 elif op == OP_CHANNEL:
                     (cid,) = _U16.unpack_from(records, b)
                     (sid,) = _U16.unpack_from(records, b + 2)
@@ -123,23 +153,27 @@ def iter_messages(path: Path, topics: Set[str]) -> Iterator[Tuple[str, str, int,
                     encoding, _ = _string(records, q)
                     if encoding != "cdr":
                         raise Unsupported(f"message encoding {encoding!r} on {topic}")
-                    channels[cid] = (topic, schemas.get(sid), sid)
+                    channels[cid] = (topic, schemas.get(sid))
                 elif op == OP_SCHEMA:
                     (sid,) = _U16.unpack_from(records, b)
                     name, _ = _string(records, b + 2)
                     schemas[sid] = name
                 o = b + ln
-            # rosbag2 writes a chunk in log-time order; a stable sort keeps re-sent samples
-            # in the order received
-            msgs.sort(key=lambda m: m[0])
-            return msgs
+            for ch, rows in found.items():
+                a = np.asarray(rows, dtype=np.int64)
+                # rosbag2 writes in log-time order; a stable sort keeps re-sent samples in
+                # the order received
+                order = np.argsort(a[:, 0], kind="stable")
+                a = a[order]
+                topic, name = channels[ch]
+                yield Batch(topic, _msgtype(name, topic), a[:, 0], records, a[:, 1], a[:, 2])
 
-        first = chunk_messages(*chunks[0][:2]) if chunks else []
-        for log_ns, topic, msgtype, raw in first:
-            yield topic, _msgtype(msgtype, topic), log_ns, raw
-        for body_off, length, _, _ in chunks[1:]:
-            for log_ns, topic, msgtype, raw in chunk_messages(body_off, length):
-                yield topic, _msgtype(msgtype, topic), log_ns, raw
+
+def iter_messages(path: Path, topics: Set[str]) -> Iterator[Tuple[str, str, int, memoryview]]:
+    """The messages on ``topics`` in the MCAP file ``path``, one by one (``RawMessage``),
+    chunk after chunk, each topic's in log-time order (:func:`iter_batches`)."""
+    for batch in iter_batches(path, topics):
+        yield from batch.messages()
 
 
 def _msgtype(name: Optional[str], topic: str) -> str:
