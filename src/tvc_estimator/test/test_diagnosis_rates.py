@@ -131,3 +131,28 @@ def test_a_mode_above_what_the_recording_observes_is_not_searched():
     assert mode_top(2.5e-4) == 300.0                     # 4 kHz: the library's own bound
     assert mode_top(2.5e-3) == pytest.approx(160.0)      # 400 Hz: 0.4 fs
     assert len(observable(CANDIDATES, 2.5e-3)) == len(CANDIDATES)
+
+
+@pytest.mark.parametrize("t0", [0.1, 0.1003, 0.10071], ids=["on_sample", "off_0.3", "off_0.71"])
+def test_an_unresolved_blow_enters_the_pendulum_smoother_with_its_whole_impulse(t0):
+    """A 5 ms half sine logged at 1 kHz: the trapezoid of its samples misses its impulse
+    (``2 peak w / pi``) by up to 3 %, by where it falls between samples; the smoother's
+    input carries it whole, wherever it falls, and nothing outside the blow."""
+    from tvc_common.trace import HammerBlow
+    from tvc_estimator.diagnosis.relations.smoother import hammer_interval_means
+    T = 1e-3
+    t = np.arange(400) * T
+    blow = HammerBlow(t=t0, peak=4500.0, duration=0.005)
+    pr = SimpleNamespace(t=t, T=T, n=len(t), inputs=SimpleNamespace(hammer=[blow]))
+    u = hammer_interval_means(pr)
+    assert float(np.sum(u) * T) == pytest.approx(2 * 4500.0 * 0.005 / math.pi, rel=1e-12)
+    outside = (t + T <= t0) | (t >= t0 + 0.005)
+    assert not np.any(u[outside])
+    samples = 4500.0 * np.sin(np.pi * np.clip(t - t0, 0, 0.005) / 0.005)
+    trapezoid = float(np.trapezoid(samples, dx=T))
+    if t0 == 0.1:           # on a sample: the samples' trapezoid is 3 % short
+        assert trapezoid == pytest.approx(0.967 * float(np.sum(u) * T), rel=2e-3)
+    # a blow the samples resolve keeps the samples' own trapezoid
+    slow = SimpleNamespace(t=t, T=T, n=len(t),
+                           inputs=SimpleNamespace(hammer=[HammerBlow(t0, 4500.0, 0.02)]))
+    assert hammer_interval_means(slow) is None

@@ -5,13 +5,13 @@ pendulum's dynamics (a Rauch-Tung-Striebel smoother), where the pot is noisy.
 from __future__ import annotations
 
 import math
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 from scipy.linalg import expm, solve_discrete_are, solve_discrete_lyapunov
 
 from tvc_estimator.diagnosis.prepared import Prepared
-from tvc_estimator.diagnosis.relations.pendulum import ground_damping
+from tvc_estimator.diagnosis.relations.pendulum import BLOW_SAMPLES_MIN, ground_damping
 
 #: The string pot is fused with the pendulum's dynamics only where its noise, seen through
 #: the spring, is a material part of the transmission relation's noise (k sigma_pot against
@@ -45,13 +45,42 @@ def smoothed_pendulum_position(pr: Prepared, p, pot_sigma: float, force_sigma: f
         Its steady-state standard deviation [m] (from the smoother's covariance).
     """
     A, B, K, J, P_s = _steady_state_gains(p, pr.T, pot_sigma, force_sigma)
-    u = pr.Fh * p.d2 / p.d1
-    if pr.Ft is not None:
-        u = u + pr.Ft - p.force_offset
-    u_mid = np.r_[0.5 * (u[:-1] + u[1:]), u[-1]].tolist()
+    u = np.zeros(pr.n) if pr.Ft is None else pr.Ft - p.force_offset
+    hammer = hammer_interval_means(pr)
+    if hammer is None:
+        u = u + pr.Fh * p.d2 / p.d1
+    u_mid = np.r_[0.5 * (u[:-1] + u[1:]), u[-1]]
+    if hammer is not None:
+        u_mid = u_mid + hammer * p.d2 / p.d1
+    u_mid = u_mid.tolist()
     y = np.asarray(pr.x2, dtype=float).tolist()
     xs = np.asarray(_rts_pass(y, u_mid, A, B, K, J))
     return xs, float(math.sqrt(max(P_s[0, 0], 0.0)))
+
+
+def hammer_interval_means(pr: Prepared) -> Optional[np.ndarray]:
+    """The hammer force's mean over each sample interval ``[t_k, t_k+1)`` [N], from the
+    recording's blows (half sines) integrated exactly, where a blow is too short for the
+    samples to carry its impulse (a 5 ms half sine logged at 1 kHz: the trapezoid of its
+    samples is up to 3 % off, by where the blow falls between them, and the smoothed
+    pendulum rang that much off after each blow: 1.33x the transmission relation's noise on
+    the reference rig's ring-down, 1.04x with this); None
+    where the samples resolve every blow (their trapezoid is then what is used)."""
+    blows = list(pr.inputs.hammer)
+    if not blows or all(b.duration >= BLOW_SAMPLES_MIN * pr.T for b in blows):
+        return None
+    t = np.asarray(pr.t, dtype=float)
+    out = np.zeros(len(t))
+    a, b = t, np.r_[t[1:], t[-1] + pr.T]
+    for blow in blows:
+        w = float(blow.duration)
+        if not w > 0:
+            continue
+        lo = np.clip(a - blow.t, 0.0, w)
+        hi = np.clip(b - blow.t, 0.0, w)
+        # the integral of peak sin(pi s / w) from lo to hi, over the interval's length
+        out += blow.peak * w / math.pi * (np.cos(math.pi * lo / w) - np.cos(math.pi * hi / w))
+    return out / (b - a)
 
 
 def _steady_state_gains(p, T: float, pot_sigma: float, force_sigma: float):
