@@ -1,18 +1,19 @@
-"""tvc_estimator.recording.importer and tvc-import: CSV and .mat recordings -> bags in the
-topic contract.
+"""tvc_estimator.recording.importer and tvc-import: CSV, .mat and TDMS recordings -> bags in
+the topic contract.
 
 Every input file is written here, in tmp_path, by the test itself."""
 
 import os
-import sys
-import types
 
+import h5py
 import numpy as np
 import pytest
 import scipy.io
 import yaml
+from nptdms import ChannelObject, TdmsWriter
 
 from tvc_common.errors import BagWriteError
+from tvc_common.paper import INCH, POUND_FORCE
 from tvc_estimator.apps.importing import main as import_main
 from tvc_estimator.recording.bag import read_bag
 from tvc_estimator.recording.import_mapping import ImportFailed, load_mapping
@@ -247,21 +248,6 @@ def test_not_a_number_cell_is_one_line(tmp_path):
     assert "line 6" in _one_line(exc, path) and "'n/a'" in str(exc.value)
 
 
-def test_mat_v73_without_h5py_is_one_line(tmp_path):
-    path = tmp_path / "v73.mat"
-    head = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024 HDF5"
-    path.write_bytes(head.ljust(512, b" ") + b"\x89HDF\r\n\x1a\n" + bytes(64))
-    try:
-        import h5py  # noqa: F401  (optional: only asks whether it is installed)
-        pytest.skip("h5py is installed: v7.3 files are read, not refused")
-    except ImportError:
-        pass
-    with pytest.raises(ImportFailed) as exc:
-        convert(path, EMPS_MAPPING)
-    msg = _one_line(exc, path)
-    assert "v7.3" in msg and "h5py" in msg and "not installed" in msg
-
-
 def test_bad_mappings_are_one_line(tmp_path):
     with pytest.raises(ImportFailed, match="unknown signal 'force'"):
         load_mapping({"time": {"variable": "t"}, "signals": {"force": {"variable": "f"}}})
@@ -337,40 +323,214 @@ def test_failed_write_leaves_no_output(tmp_path, monkeypatch):
     assert os.listdir(tmp_path / "o") == []
 
 
-def test_mat_v73_is_read_through_h5py_when_installed(tmp_path, monkeypatch):
-    """The v7.3 branch with a stand-in h5py (the real one is optional and may be absent):
-    datasets are read transposed (MATLAB's column-major order), groups are structs."""
+# ------------------------------------------------------------------------------ test-stand files
+# LabVIEW TDMS (written with npTDMS's writer) and MATLAB v7.3 (HDF5, written with h5py as
+# MATLAB lays it out) read through tvc-import into the same bags as the equivalent CSV.
+
+def _write_tdms(path, group, channels, units=None):
+    """A TDMS file with one group; ``units`` the channels' unit_string properties."""
+    units = units or {}
+    objs = [ChannelObject(group, name, np.asarray(v, dtype=float),
+                          properties={"unit_string": units[name]} if name in units else {})
+            for name, v in channels.items()]
+    with TdmsWriter(str(path)) as w:
+        w.write_segment(objs)
+    return str(path)
+
+
+def _write_v73(path, variables):
+    """A MATLAB v7.3 MAT-file: HDF5 behind MATLAB's 512-byte header, each array stored the
+    way MATLAB stores it, column-major, so an m x n MATLAB matrix is an n x m dataset; a dict
+    is a struct (an HDF5 group)."""
+    def put(group, name, value):
+        if isinstance(value, dict):
+            sub = group.create_group(name)
+            sub.attrs["MATLAB_class"] = np.bytes_("struct")
+            for k, v in value.items():
+                put(sub, k, v)
+            return
+        arr = np.atleast_2d(np.asarray(value, dtype=float))    # MATLAB: at least 2-D
+        ds = group.create_dataset(name, data=arr.T)             # column-major on disk
+        ds.attrs["MATLAB_class"] = np.bytes_("double")
+
+    with h5py.File(path, "w", userblock_size=512) as f:
+        for k, v in variables.items():
+            put(f, k, v)
+    text = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Thu Jan  1 00:00:00 2026 HDF5"
+    with open(path, "r+b") as fh:
+        fh.write(text.ljust(116, b" ") + bytes(8) + b"\x00\x02" + b"IM")
+    return str(path)
+
+
+def _mapping_file(tmp_path, name, mapping):
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(mapping))
+    return str(path)
+
+
+def _bag_arrays(bag):
+    rec = read_bag(bag)
+    return {name: rec[name] for name in ("actuator_position", "motor_current",
+                                         "position_command")}, rec.description
+
+
+def test_tdms_and_v73_import_into_the_same_bags_as_the_csv(tmp_path, capsys):
     s = _signals()
+    t_ms = 1000.0 * s["t"] + 250.0
+    csv_path = _csv_file(tmp_path, "run_csv.csv")
+    tdms_path = _write_tdms(tmp_path / "run_tdms.tdms", "daq",
+                            {"t_ms": t_ms, "x_mm": s["x_mm"], "i_mA": s["i_mA"],
+                             "xc_mm": s["xc_mm"]})
+    # N x 1 column vectors, a struct, and an N x 2 matrix whose columns must come back as
+    # columns (a missed transpose gives a 2 x N array with no column 1 of N samples)
+    v73_path = _write_v73(tmp_path / "run_v73.mat",
+                          {"t_ms": t_ms[:, None], "daq": {"x_mm": s["x_mm"][:, None]},
+                           "IX": np.column_stack([s["i_mA"], s["xc_mm"]])})
+    with h5py.File(v73_path, "r") as f:
+        assert f["IX"].shape == (2, N)                 # stored transposed, as MATLAB does
+    tdms_map = {"time": {"variable": "daq/t_ms", "scale": 1e-3},
+                "signals": {"actuator_position": {"variable": "daq/x_mm", "scale": 1e-3},
+                            "motor_current": {"column": "daq/i_mA", "scale": 1e-3},
+                            "position_command": {"variable": "daq/xc_mm", "scale": 1e-3}},
+                "description": CSV_MAPPING["description"]}
+    v73_map = {"time": {"variable": "t_ms", "scale": 1e-3},
+               "signals": {"actuator_position": {"variable": "daq.x_mm", "scale": 1e-3},
+                           "motor_current": {"variable": "IX", "column": 0, "scale": 1e-3},
+                           "position_command": {"variable": "IX", "column": 1, "scale": 1e-3}},
+               "description": CSV_MAPPING["description"]}
+    out = tmp_path / "bags"
+    for src, mapping in ((csv_path, CSV_MAPPING), (tdms_path, tdms_map), (v73_path, v73_map)):
+        rc = import_main([src, "--mapping", _mapping_file(tmp_path, "m.yaml", mapping),
+                          "--out", str(out)])
+        assert rc == 0, capsys.readouterr().err
+    ref, ref_desc = _bag_arrays(out / "run_csv")
+    for name in ("run_tdms", "run_v73"):
+        got, desc = _bag_arrays(out / name)
+        for sig, (t, v) in ref.items():
+            np.testing.assert_array_equal(got[sig][0], t)
+            np.testing.assert_array_equal(got[sig][1], v)
+        assert desc["import"]["time"]["t0_s"] == pytest.approx(0.25)
+        assert desc["import"]["samples"] == N
+    np.testing.assert_allclose(ref["motor_current"][1], s["i_mA"] * 1e-3, rtol=1e-12)
+    assert read_bag(out / "run_tdms").description["import"]["format"] == "tdms"
+    assert read_bag(out / "run_v73").description["import"]["signals"]["position_command"][
+        "from"] == "variable 'IX' column 1"
 
-    class Dataset:
-        def __init__(self, arr):
-            self._a = np.asarray(arr)
-            self.shape = self._a.shape
 
-        def __getitem__(self, key):
-            assert key == ()
-            return self._a
+def _stand_csv(path, header, units, cols):
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(", ".join(header) + "\n")
+        if units is not None:
+            fh.write(", ".join(units) + "\n")
+        for row in zip(*cols):
+            fh.write(", ".join(repr(float(v)) for v in row) + "\n")
+    return str(path)
 
-    class File(dict):
-        def __init__(self, path, mode):
-            super().__init__({"t": Dataset(s["t"][None, :]),
-                              "daq": {"x": Dataset(s["x_mm"][None, :])},
-                              "gain": Dataset(np.array([[2.5]])),
-                              "#refs#": {}})
 
-        def close(self):
-            self.closed = True
+STAND_MAPPING = {
+    "time": {"column": "t"},
+    "signals": {"actuator_position": {"column": "x"}, "load_force": {"column": "F"},
+                "motor_current": {"column": "I"}, "motor_voltage": {"column": "V"}},
+}
 
-    monkeypatch.setitem(sys.modules, "h5py", types.SimpleNamespace(File=File))
-    path = tmp_path / "v73.mat"
-    path.write_bytes(b"MATLAB 7.3 MAT-file".ljust(512, b" ") + b"\x89HDF\r\n\x1a\n")
-    samples, desc = convert(path, {"time": {"variable": "t"},
-                                   "signals": {"actuator_position": {"variable": "daq.x",
-                                                                     "scale": 1e-3}},
-                                   "description": {"g": {"variable": "gain"}}})
-    np.testing.assert_allclose(samples["actuator_position"], s["x_mm"] * 1e-3)
+
+def _stand_signals():
+    t = np.arange(N) / FS
+    return (t, 0.02 * np.sin(2 * np.pi * 3.0 * t), 1500.0 * np.cos(2 * np.pi * 3.0 * t),
+            4.0 * np.sin(2 * np.pi * 3.0 * t + 0.3), 40.0 * np.cos(2 * np.pi * 3.0 * t))
+
+
+def test_units_row_in_inches_and_lbf_equals_the_metre_csv(tmp_path):
+    t, x, F, i, v = _stand_signals()
+    si_csv = _stand_csv(tmp_path / "si.csv", ["t", "x", "F", "I", "V"], None, [t, x, F, i, v])
+    ref, _ = convert(si_csv, STAND_MAPPING)
+    # the rack's file: inches and pound-force, a units row under the header
+    inch_csv = _stand_csv(tmp_path / "inch.csv", ["t", "x", "F", "I", "V"],
+                          ["s", "in", "lbf", "A", "V"],
+                          [t, x / INCH, F / POUND_FORCE, i, v])
+    got, desc = convert(inch_csv, {**STAND_MAPPING, "units": "file"})
+    for name in ref:
+        np.testing.assert_allclose(got[name], ref[name], rtol=1e-12, atol=1e-15)
+    assert desc["import"]["signals"]["actuator_position"]["file_unit"] == "in"
+    assert desc["import"]["signals"]["load_force"]["unit_factor"] == POUND_FORCE
+    # the same by a unit: per signal in the mapping (mm, kN, mA; time in ms), no units row
+    mm_csv = _stand_csv(tmp_path / "mm.csv", ["t", "x", "F", "I", "V"], None,
+                        [1e3 * t, 1e3 * x, F / 1e3, 1e3 * i, v])
+    per_signal = {"time": {"column": "t", "unit": "ms"},
+                  "signals": {"actuator_position": {"column": "x", "unit": "mm"},
+                              "load_force": {"column": "F", "unit": "kN"},
+                              "motor_current": {"column": "I", "unit": "mA"},
+                              "motor_voltage": {"column": "V"}}}
+    got, _ = convert(mm_csv, per_signal)
+    for name in ref:
+        np.testing.assert_allclose(got[name], ref[name], rtol=1e-12, atol=1e-15)
+    # and a TDMS file whose channels say their unit in LabVIEW's unit_string property
+    tdms = _write_tdms(tmp_path / "inch.tdms", "rack",
+                       {"t": t, "x": x / INCH, "F": F / POUND_FORCE, "I": i, "V": v},
+                       units={"t": "s", "x": "in", "F": "lbf", "I": "A", "V": "V"})
+    tdms_map = {"units": "file", "time": {"variable": "rack/t"},
+                "signals": {k: {"variable": "rack/" + spec["column"]}
+                            for k, spec in STAND_MAPPING["signals"].items()}}
+    got, _ = convert(tdms, tdms_map)
+    for name in ref:
+        np.testing.assert_allclose(got[name], ref[name], rtol=1e-12, atol=1e-15)
+    # without units: file the units row is not data: one line saying what to do
+    with pytest.raises(ImportFailed) as exc:
+        convert(inch_csv, STAND_MAPPING)
+    assert "units: file" in _one_line(exc, inch_csv)
+
+
+def test_unknown_or_wrong_units_fail_with_one_line_and_nonzero_exit(tmp_path, capsys):
+    t, x, F, i, v = _stand_signals()
+    bad_row = _stand_csv(tmp_path / "bad.csv", ["t", "x", "F", "I", "V"],
+                         ["s", "furlong", "lbf", "A", "V"], [t, x, F, i, v])
+    good = _stand_csv(tmp_path / "good.csv", ["t", "x", "F", "I", "V"],
+                      ["s", "in", "lbf", "A", "V"], [t, x, F, i, v])
+    mapping = _mapping_file(tmp_path, "m.yaml", {**STAND_MAPPING, "units": "file"})
+    rc = import_main([bad_row, good, "--mapping", mapping, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.splitlines()
+    assert rc == 1
+    errors = [ln for ln in err if ln.startswith("error:")]
+    assert len(errors) == 1 and bad_row in errors[0]
+    assert "unknown unit 'furlong'" in errors[0] and "known units:" in errors[0]
+    assert sorted(os.listdir(tmp_path / "o")) == ["good"]      # the batch went on
+    # in the mapping: unknown, or of another quantity: exit 2 before any file
+    for unit, words in (("furlong", "unknown unit 'furlong'"),
+                        ("lbf", "unit 'lbf' is in N, but the signal is in m"),
+                        ("deg", "no signal of the contract is an angle")):
+        m = _mapping_file(tmp_path, "u.yaml", {
+            "time": {"column": "t"},
+            "signals": {"actuator_position": {"column": "x", "unit": unit}}})
+        rc = import_main([good, "--mapping", m, "--out", str(tmp_path / "o2")])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and words in err[0] and m in err[0]
+        assert not os.path.exists(tmp_path / "o2")
+    # a units row that disagrees with the mapping's unit
+    with pytest.raises(ImportFailed) as exc:
+        convert(good, {"units": "file", "time": {"column": "t"},
+                       "signals": {"actuator_position": {"column": "x", "unit": "mm"}}})
+    assert "'in' by units row (line 2) but the mapping says unit: mm" in _one_line(exc, good)
+
+
+def test_tdms_and_v73_bad_names_are_one_line(tmp_path):
+    s = _signals()
+    tdms = _write_tdms(tmp_path / "a.tdms", "daq", {"t": s["t"], "x": s["x_mm"]})
+    with pytest.raises(ImportFailed) as exc:
+        convert(tdms, {"time": {"variable": "daq/t"},
+                       "signals": {"actuator_position": {"variable": "x"}}})
+    assert "channels present: daq/t, daq/x" in _one_line(exc, tdms)
+    v73 = _write_v73(tmp_path / "b.mat", {"t": s["t"][:, None], "gain": np.array([[2.5]])})
+    samples, desc = convert(v73, {"time": {"variable": "t"},
+                                  "signals": {"actuator_position": {"variable": "t"}},
+                                  "description": {"g": {"variable": "gain"}}})
     assert desc["g"] == 2.5
     with pytest.raises(ImportFailed) as exc:
-        convert(path, {"time": {"variable": "t"},
-                       "signals": {"actuator_position": {"variable": "qm"}}})
-    assert "variables present: daq, gain, t" in _one_line(exc, path)
+        convert(v73, {"time": {"variable": "t"},
+                      "signals": {"actuator_position": {"variable": "qm"}}})
+    assert "variables present: gain, t" in _one_line(exc, v73)
+    garbage = tmp_path / "c.tdms"
+    garbage.write_bytes(b"not a tdms file at all" * 10)
+    with pytest.raises(ImportFailed) as exc:
+        convert(garbage, {"time": {"variable": "daq/t"},
+                          "signals": {"actuator_position": {"variable": "daq/x"}}})
+    assert "not a readable TDMS file" in _one_line(exc, garbage)

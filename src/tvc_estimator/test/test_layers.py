@@ -20,7 +20,7 @@ ALLOWED = {
     "apps": {"recording", "model", "experiments", "diagnosis", "ros"},
 }
 #: what may be imported inside a function: optional or platform-dependent modules only
-OPTIONAL = {"matplotlib", "h5py", "lz4", "compression", "backports", "zstandard"}
+OPTIONAL = {"matplotlib", "lz4", "compression", "backports", "zstandard"}
 
 
 def _modules():

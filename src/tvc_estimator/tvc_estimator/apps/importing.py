@@ -1,4 +1,4 @@
-"""Command lines for real data: ``tvc-import`` (CSV/.mat -> bags) and ``tvc-emps`` (the EMPS
+"""Command lines for real data: ``tvc-import`` (CSV/.mat/TDMS -> bags) and ``tvc-emps`` (the EMPS
 benchmark: IDIM-LS estimate with uncertainties and the closed-loop comparison), around
 :func:`~tvc_estimator.recording.importer.import_files` and :func:`emps_benchmark`."""
 
@@ -46,20 +46,24 @@ from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
 # ------------------------------------------------------------------------------------------
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """``tvc-import``: data-acquisition files (CSV, .mat) to bags in the topic contract; see
-    ``tvc-import --help``."""
+    """``tvc-import``: data-acquisition files (CSV, .mat, TDMS) to bags in the topic contract;
+    see ``tvc-import --help``."""
     parser = argparse.ArgumentParser(
         prog="tvc-import",
-        description="Turn data-acquisition files (CSV, MATLAB .mat v5/v7; v7.3 needs h5py) "
+        description="Turn data-acquisition files (CSV, MATLAB .mat v5/v7/v7.3, LabVIEW TDMS) "
                     "into rosbag2 bags in the suite's topic contract, so tvc-estimate, "
                     "tvc-diagnose, replay and plots read them like recorded runs. A mapping "
-                    "YAML says which column/variable is which signal, its scale to SI and the "
-                    "time base. Each FILE becomes OUT/<file stem> (written atomically). A bad "
-                    "file gets one error line and the others go on; exit 1 if any failed.",
-        epilog="example: tvc-import ../shared/data/emps/DATA_EMPS.mat --mapping "
-               "src/tvc_estimator/config/emps_mapping.yaml --out out/bags/emps",
+                    "YAML says which column/variable/channel (a TDMS channel: group/channel) "
+                    "is which signal, its scale or unit (in, mm, lbf, kN ...) to SI and the "
+                    "time base; units: file takes the units from a CSV's units row or TDMS "
+                    "unit_string properties. Each FILE becomes OUT/<file stem> (written "
+                    "atomically). A bad file gets one error line and the others go on; exit 1 "
+                    "if any failed.",
+        epilog="examples:\n  tvc-import ../shared/data/emps/DATA_EMPS.mat --mapping "
+               "src/tvc_estimator/config/emps_mapping.yaml --out out/bags/emps\n"
+               "  tvc-import rack/run_012.tdms --mapping rack_mapping.yaml --out out/bags/rack",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("files", nargs="+", metavar="FILE", help="CSV or .mat files")
+    parser.add_argument("files", nargs="+", metavar="FILE", help="CSV, .mat or .tdms files")
     parser.add_argument("--mapping", required=True,
                         help="mapping YAML (signals, scales, time base); see "
                              "tvc_estimator/recording/importer.py")

@@ -15,9 +15,14 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import yaml
 
-from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.contract import DEFAULT_MAPPING, SIGNAL_UNITS
+from tvc_common.units import UnknownUnit, to_si
 
-__all__ = ["ImportFailed", "SignalSpec", "ImportMapping", "load_mapping"]
+__all__ = ["ImportFailed", "SignalSpec", "ImportMapping", "load_mapping", "si_factor",
+           "FORMATS"]
+
+#: the source formats a mapping may name (``format:``)
+FORMATS = ("csv", "mat", "tdms")
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -32,13 +37,16 @@ class ImportFailed(ValueError):
 @dataclass(frozen=True)
 class SignalSpec:
     """Where one signal is in a source file (variable or column name, or column index; the
-    column of a .mat matrix) and its conversion to SI, ``value * scale + offset``."""
+    column of a .mat matrix; a TDMS channel as ``group/channel``) and its conversion to SI,
+    ``(value * scale + offset) * factor(unit)``: scale and offset in the file's unit, then
+    the unit (:data:`tvc_common.units.DAQ_UNITS`) to SI; no unit: scale and offset give SI."""
 
     signal: str
     source: Union[str, int]          # variable/column name, or column index
     column: Optional[int] = None     # column of a .mat matrix
     scale: float = 1.0
     offset: float = 0.0
+    unit: Optional[str] = None       # the file's unit of this signal, e.g. "in", "lbf"
 
     def label(self) -> str:
         """The source as messages name it: the quoted name or the column index, with the matrix
@@ -60,6 +68,7 @@ class ImportMapping:
     nan: str = "error"
     description: Dict[str, Any] = field(default_factory=dict)
     where: str = "mapping"
+    units: str = "mapping"                    # mapping | file (CSV units row, TDMS unit_string)
 
 
 def _num(value: Any, what: str, where: str) -> float:
@@ -70,6 +79,23 @@ def _num(value: Any, what: str, where: str) -> float:
     if not math.isfinite(out):
         raise ImportFailed(f"{where}: {what} must be finite, got {value!r}")
     return out
+
+
+def si_factor(unit: Optional[str], si_unit: str, what: str) -> float:
+    """The factor from ``unit`` to ``si_unit`` (1 for no unit); :class:`ImportFailed` (one
+    line, starting with ``what``) for an unknown unit or one of another quantity."""
+    if unit is None:
+        return 1.0
+    try:
+        got, factor = to_si(unit)
+    except UnknownUnit as exc:
+        raise ImportFailed(f"{what}: {exc}") from None
+    if got != si_unit:
+        hint = (" (no signal of the contract is an angle: convert at the arm with scale: "
+                "ARM_M * pi/180 and no unit)" if got == "rad" else "")
+        raise ImportFailed(f"{what}: unit {unit!r} is in {got}, but the signal is in "
+                           f"{si_unit}{hint}; fix the unit")
+    return factor
 
 
 def _source_spec(name: str, spec: Any, where: str) -> SignalSpec:
@@ -98,9 +124,15 @@ def _source_spec(name: str, spec: Any, where: str) -> SignalSpec:
             raise ImportFailed(f"{where}: {name}: column must be a header name or a 0-based "
                                f"index, got {col!r}")
         source, column = col, None
+    unit = spec.get("unit")
+    if unit is not None:
+        unit = str(unit)
+        si_factor(unit, "s" if name == "time" else SIGNAL_UNITS.get(name, ""),
+                  f"{where}: {name}")
     return SignalSpec(signal=name, source=source, column=column,
                       scale=_num(spec.get("scale", 1.0), f"{name}: scale", where),
-                      offset=_num(spec.get("offset", 0.0), f"{name}: offset", where))
+                      offset=_num(spec.get("offset", 0.0), f"{name}: offset", where),
+                      unit=unit)
 
 
 def load_mapping(mapping: Union[PathLike, Mapping[str, Any], "ImportMapping"]
@@ -109,15 +141,20 @@ def load_mapping(mapping: Union[PathLike, Mapping[str, Any], "ImportMapping"]
     if isinstance(mapping, ImportMapping):
         return mapping
     raw, where = _raw_mapping(mapping)
-    known = {"format", "csv", "time", "signals", "nan", "description", "sample_rate"}
+    known = {"format", "csv", "time", "signals", "nan", "description", "sample_rate", "units"}
     unknown = set(raw) - known
     if unknown:
         raise ImportFailed(f"{where}: unknown key(s) {', '.join(sorted(map(str, unknown)))} "
                            f"(known: {', '.join(sorted(known))})")
     signals = _signals(raw, where)
     fmt = raw.get("format")
-    if fmt is not None and fmt not in ("csv", "mat"):
-        raise ImportFailed(f"{where}: format must be csv or mat, got {fmt!r}")
+    if fmt is not None and fmt not in FORMATS:
+        raise ImportFailed(f"{where}: format must be {', '.join(FORMATS)}, got {fmt!r}")
+    units = raw.get("units", "mapping")
+    if units not in ("mapping", "file"):
+        raise ImportFailed(f"{where}: units must be 'mapping' (the unit: of each signal) or "
+                           "'file' (also the CSV's units row, a TDMS channel's unit_string), "
+                           f"got {units!r}")
     time_spec, rate, uniform = _time_base(raw, where)
     nan = raw.get("nan", "error")
     if nan not in ("error", "skip"):
@@ -132,7 +169,7 @@ def load_mapping(mapping: Union[PathLike, Mapping[str, Any], "ImportMapping"]
         raise ImportFailed(f"{where}: description must be a mapping")
     return ImportMapping(signals=signals, time=time_spec, sample_rate=rate, uniform=uniform,
                          format=fmt, csv=csv_opts, nan=nan, description=dict(desc),
-                         where=where)
+                         where=where, units=units)
 
 
 def _raw_mapping(mapping: Union[PathLike, Mapping[str, Any]]) -> Tuple[Dict[str, Any], str]:

@@ -1,15 +1,20 @@
-"""Data-acquisition files (CSV, MATLAB .mat) -> rosbag2 bags in the suite's topic contract.
+"""Data-acquisition files (CSV, MATLAB .mat v5/v7/v7.3, LabVIEW TDMS) -> rosbag2 bags in the
+suite's topic contract.
 
 A mapping (YAML file or dict) says which column or variable is which signal of the signal
 table (:data:`tvc_estimator.recording.bag.DEFAULT_MAPPING`), its scale (and offset) to SI, and the
 time base. The bag is written with :func:`tvc_estimator.recording.bag.write_bag`, so everything
 downstream (estimator, diagnosis, replay, plots) reads it like a recorded run. Pure: numpy,
-scipy.io, csv, yaml; no ROS.
+scipy.io, h5py, npTDMS, csv, yaml; no ROS.
 
 Mapping format (every key but ``signals`` and a time base optional)::
 
-    format: mat                 # csv | mat; default from the extension (.csv .tsv .txt | .mat)
+    format: mat                 # csv | mat | tdms; default from the extension
+                                # (.csv .tsv .txt .dat | .mat | .tdms)
     csv: {delimiter: ",", header: auto, comment: "#", skip_rows: 0}
+    units: mapping              # mapping: each signal's unit: only; file: also the unit the
+                                # file gives (a CSV's units row after the header, e.g.
+                                # "s, in, lbf, A, V"; a TDMS channel's unit_string)
     time: {variable: t, scale: 1.0}        # a column/variable of times, scaled to s
     # time: {sample_rate: 1000.0}          # or a rate [Hz] (or period: 0.001 [s])
     #   uniform: auto    # auto: stamps put on the exact grid k*dt when they jitter < 1 % of
@@ -18,11 +23,17 @@ Mapping format (every key but ``signals`` and a time base optional)::
       actuator_position: {variable: qm, scale: 1.0}        # .mat variable (dotted for structs)
       motor_current:     {column: "I_mot [mA]", scale: 1.0e-3}   # CSV header name ...
       load_force:        {column: 3, scale: -1.0, offset: 0.0}   # ... or 0-based index
-    # a .mat matrix: {variable: data, column: 2}
+      pendulum_position: {column: x2, unit: in}   # converted to SI: (v*scale+offset)*0.0254
+    # a .mat matrix: {variable: data, column: 2}; a TDMS channel: {variable: group/channel}
     nan: error                  # error | skip (NaN samples are left out of the bag)
     description:                # the bag's /tvc/description; {variable: x} -> the file's scalar
       rig: rigid
       drive_gain_N_per_V: {variable: gtau}
+
+A ``unit:`` (tvc_common.units.DAQ_UNITS: in, mm, lbf, kN, mA, ms ...) converts the value
+after scale and offset, which are then in the file's unit; without one, scale and offset
+give SI. A unit of the wrong quantity (lbf for a position) or unknown is one error line; so
+is a units row that disagrees with the mapping's unit.
 
 Times are shifted to start at 0 (sim time, like the suite's runs); the original first time is
 kept in the description (``import.time.t0_s``).
@@ -56,6 +67,7 @@ from tvc_estimator.recording.import_mapping import (
     ImportMapping,
     SignalSpec,
     load_mapping,
+    si_factor,
 )
 from tvc_estimator.recording.sources import SourceTable, read_source
 
@@ -117,12 +129,12 @@ def convert(path: PathLike, mapping: MappingLike
 
 
 def trace_from_file(path: str, mapping: Optional[MappingLike] = None) -> Trace:
-    """A CSV/.mat file read straight into a :class:`~tvc_common.trace.Trace` (no bag):
+    """A CSV/.mat/TDMS file read straight into a :class:`~tvc_common.trace.Trace` (no bag):
     through ``mapping``; a .mat file through :data:`EMPS_MAPPING` unless told otherwise."""
     if not os.path.exists(path):
         raise ImportFailed(f"{path}: no such file; check the path")
     if mapping is None and not path.lower().endswith(".mat"):
-        raise ImportFailed(f"{path}: a CSV file needs --mapping")
+        raise ImportFailed(f"{path}: a CSV or TDMS file needs --mapping")
     samples, desc = convert(path, mapping if mapping is not None else EMPS_MAPPING)
     t = samples.pop("t")
     return Trace(t=t, signals=samples, description=desc)
@@ -132,17 +144,20 @@ def _convert(path: str, m: ImportMapping, table: SourceTable, units: Mapping[str
              ) -> Tuple[Dict[str, np.ndarray], Dict[str, Any]]:
     columns: Dict[str, np.ndarray] = {}
     labels: Dict[str, str] = {}
+    converted: Dict[str, Tuple[Optional[str], float]] = {}
     for name, spec in m.signals.items():
         values, _ = table.vector(spec)
-        columns[name] = values * spec.scale + spec.offset
         labels[name] = table.describe(spec)
+        converted[name] = _unit(path, m, table, spec, labels[name], units.get(name, ""))
+        columns[name] = (values * spec.scale + spec.offset) * converted[name][1]
     t_raw = None
     if m.time is not None:
         t_raw, _ = table.vector(m.time)
         labels["t"] = table.describe(m.time)
+        converted["t"] = _unit(path, m, table, m.time, labels["t"], "s")
     n = _common_length(path, t_raw, columns, labels)
     t, time_info = _time_axis(path, m, table, t_raw, labels["t"] if t_raw is not None else "",
-                              n)
+                              n, converted.get("t", (None, 1.0)))
     nan_info = _nan_samples(path, m, table, columns, labels)
     samples: Dict[str, np.ndarray] = {"t": t, **columns}
     desc = _resolve_description(m.description, table, path)
@@ -155,11 +170,33 @@ def _convert(path: str, m: ImportMapping, table: SourceTable, units: Mapping[str
         "samples": int(n),
         "time": time_info,
         "signals": {name: {"from": labels[name], "scale": m.signals[name].scale,
-                           "offset": m.signals[name].offset, "unit": units.get(name, "")}
+                           "offset": m.signals[name].offset, "unit": units.get(name, ""),
+                           **({"file_unit": converted[name][0],
+                               "unit_factor": converted[name][1]}
+                              if converted[name][0] is not None else {})}
                     for name in columns},
         **({"nan_skipped": nan_info} if nan_info else {}),
     }
     return samples, desc
+
+
+def _unit(path: str, m: ImportMapping, table: SourceTable, spec: SignalSpec, label: str,
+          si_unit: str) -> Tuple[Optional[str], float]:
+    """(the file's unit of ``spec``, its factor to ``si_unit``): the mapping's ``unit:``, and
+    with ``units: file`` the file's own (which must agree with the mapping's when both are
+    given); (None, 1.0) when neither says."""
+    what = f"{path}: {label} (for {spec.signal})"
+    factor = si_factor(spec.unit, si_unit, what)
+    if m.units != "file":
+        return spec.unit, factor
+    from_file, where = table.file_unit(spec)
+    if from_file is None:
+        return spec.unit, factor
+    file_factor = si_factor(from_file, si_unit, f"{what}, {where}")
+    if spec.unit is not None and file_factor != factor:
+        raise ImportFailed(f"{what} is in {from_file!r} by {where} but the mapping says "
+                           f"unit: {spec.unit}; fix one of them")
+    return from_file, file_factor
 
 
 def _common_length(path: str, t_raw: Optional[np.ndarray], columns: Mapping[str, np.ndarray],
@@ -178,12 +215,13 @@ def _common_length(path: str, t_raw: Optional[np.ndarray], columns: Mapping[str,
 
 
 def _time_axis(path: str, m: ImportMapping, table: SourceTable, t_raw: Optional[np.ndarray],
-               label: str, n: int) -> Tuple[np.ndarray, Dict[str, Any]]:
+               label: str, n: int, unit: Tuple[Optional[str], float] = (None, 1.0)
+               ) -> Tuple[np.ndarray, Dict[str, Any]]:
     """Sample times from 0 s (the recorded times, or the sample rate's), put on the exact
     grid of whole nanoseconds when they are (nearly) uniform; and how, for the description."""
     time_info: Dict[str, Any] = {}
     if t_raw is not None:
-        t = t_raw * m.time.scale + m.time.offset
+        t = (t_raw * m.time.scale + m.time.offset) * unit[1]
         bad = ~np.isfinite(t)
         if bad.any():
             k = int(np.argmax(bad))
@@ -199,7 +237,8 @@ def _time_axis(path: str, m: ImportMapping, table: SourceTable, t_raw: Optional[
                                "{sample_rate: HZ}")
         t0 = float(t[0])
         t = t - t0
-        time_info = {"from": label, "scale": m.time.scale, "t0_s": t0}
+        time_info = {"from": label, "scale": m.time.scale, "t0_s": t0,
+                     **({"file_unit": unit[0]} if unit[0] is not None else {})}
     else:
         t = np.arange(n) / m.sample_rate
         time_info = {"sample_rate_hz": m.sample_rate}

@@ -1,5 +1,10 @@
-"""The source files of an import: CSV (any delimiter, optional header) and MATLAB .mat
-(v5/v7 through scipy; v7.3 through h5py when it is installed), as named 1-D columns.
+"""The source files of an import: CSV (any delimiter, optional header and units row),
+MATLAB .mat (v5/v7 through scipy, v7.3 through h5py) and LabVIEW TDMS (through npTDMS), as
+named 1-D columns.
+
+A TDMS channel is named ``group/channel``; a v7.3 variable by its name (a dotted name
+reaches into structs), its arrays transposed back from HDF5's row-major storage of MATLAB's
+column-major ones.
 
 Every problem is an :class:`~tvc_estimator.recording.import_mapping.ImportFailed` with one
 line: the file, what is wrong, what to do.
@@ -11,8 +16,10 @@ import csv
 import io
 import math
 import os
-from typing import Any, Dict, List, Mapping, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
+import h5py
+import nptdms
 import numpy as np
 import scipy.io
 
@@ -23,29 +30,34 @@ from tvc_estimator.recording.import_mapping import (
     load_mapping,
 )
 
-__all__ = ["CSV_EXTENSIONS", "MAT_EXTENSIONS", "SOURCE_EXTENSIONS", "SourceTable", "read_csv",
-           "read_mat", "read_source", "format_of"]
+__all__ = ["CSV_EXTENSIONS", "MAT_EXTENSIONS", "TDMS_EXTENSIONS", "SOURCE_EXTENSIONS",
+           "SourceTable", "read_csv", "read_mat", "read_tdms", "read_source", "format_of"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
 CSV_EXTENSIONS = (".csv", ".tsv", ".txt", ".dat")
 MAT_EXTENSIONS = (".mat",)
+TDMS_EXTENSIONS = (".tdms",)
 #: what a source file is called (anything else is read as a bag or a trace)
-SOURCE_EXTENSIONS = MAT_EXTENSIONS + CSV_EXTENSIONS
+SOURCE_EXTENSIONS = MAT_EXTENSIONS + TDMS_EXTENSIONS + CSV_EXTENSIONS
+#: a units-row cell that means "no unit" (the column is taken as it is)
+_NO_UNIT = ("", "-", "1")
 
 
 def format_of(path: str, mapping: ImportMapping) -> str:
-    """The source format of ``path``: the mapping's ``format``, else ``"csv"`` or ``"mat"`` by
-    extension; :class:`ImportFailed` for any other."""
+    """The source format of ``path``: the mapping's ``format``, else ``"csv"``, ``"mat"`` or
+    ``"tdms"`` by extension; :class:`ImportFailed` for any other."""
     if mapping.format:
         return mapping.format
     ext = os.path.splitext(path)[1].lower()
     if ext in MAT_EXTENSIONS:
         return "mat"
+    if ext in TDMS_EXTENSIONS:
+        return "tdms"
     if ext in CSV_EXTENSIONS:
         return "csv"
-    raise ImportFailed(f"{path}: unknown file type {ext or '(no extension)'!r}; name it .csv "
-                       "or .mat, or set format: csv|mat in the mapping")
+    raise ImportFailed(f"{path}: unknown file type {ext or '(no extension)'!r}; name it .csv, "
+                       ".mat or .tdms, or set format: csv|mat|tdms in the mapping")
 
 
 class SourceTable:
@@ -56,8 +68,11 @@ class SourceTable:
         self.header: List[str] = []
         self.rows: List[List[str]] = []       # CSV cells as text
         self.lines: List[int] = []            # CSV line number of each row
+        self.units: List[str] = []            # CSV units row (one cell per header column)
+        self.units_line = 0
         self.vars: Dict[str, Any] = {}        # .mat variables
         self.h5 = None
+        self.channels: Dict[str, Any] = {}    # TDMS channels by "group/channel"
 
     def names(self) -> List[str]:
         """The names a mapping may use: the CSV header (else the column indices) or the .mat
@@ -65,11 +80,13 @@ class SourceTable:
         if self.kind == "csv":
             return self.header or [str(i) for i in range(max((len(r) for r in self.rows),
                                                              default=0))]
+        if self.kind == "tdms":
+            return list(self.channels)
         return sorted(k for k in self.vars if not k.startswith("__"))
 
     def describe(self, spec: SignalSpec) -> str:
-        """How messages name ``spec``'s source in this file (column or variable)."""
-        where = "column" if self.kind == "csv" else "variable"
+        """How messages name ``spec``'s source in this file (column, variable or channel)."""
+        where = {"csv": "column", "tdms": "channel"}.get(self.kind, "variable")
         if isinstance(spec.source, int):
             return f"column {spec.source}"
         return f"{where} {spec.label()}"
@@ -107,10 +124,48 @@ class SourceTable:
             try:
                 out[i] = float(c)
             except ValueError:
+                hint = (" (a units row? set units: file in the mapping)"
+                        if i == 0 and self.header and not self.units else "")
                 raise ImportFailed(f"{self.path}: line {self.lines[i]}: {self.describe(spec)} "
-                                   f"(for {spec.signal}) holds {c!r}, not a number; fix the "
-                                   "file or map another column") from None
+                                   f"(for {spec.signal}) holds {c!r}, not a number{hint}; fix "
+                                   "the file or map another column") from None
         return out, length
+
+    def file_unit(self, spec: SignalSpec) -> Tuple[Optional[str], str]:
+        """(the unit the file gives ``spec``'s column or channel, or None; where it says so):
+        the CSV's units row, a TDMS channel's ``unit_string`` property."""
+        if self.kind == "csv":
+            if not self.units:
+                return None, ""
+            idx = spec.source if isinstance(spec.source, int) else \
+                self.header.index(spec.source)
+            cell = self.units[idx].strip() if idx < len(self.units) else ""
+            return (None if cell in _NO_UNIT else cell), f"units row (line {self.units_line})"
+        if self.kind == "tdms":
+            unit = str(self._channel(spec).properties.get("unit_string", "")).strip()
+            return (None if unit in _NO_UNIT else unit), "its unit_string property"
+        return None, ""
+
+    # ---------------------------------------------------------------- TDMS
+    def _channel(self, spec: SignalSpec) -> Any:
+        if not isinstance(spec.source, str) or spec.source not in self.channels:
+            raise ImportFailed(f"{self.path}: channel {spec.source!r} (for {spec.signal}) not "
+                               f"found; a TDMS channel is named group/channel, channels "
+                               f"present: {', '.join(self.channels) or '(none)'}; fix the "
+                               "mapping")
+        return self.channels[spec.source]
+
+    def tdms_channel(self, spec: SignalSpec) -> np.ndarray:
+        """The TDMS channel of ``spec`` as a float vector; :class:`ImportFailed` otherwise."""
+        if spec.column is not None:
+            raise ImportFailed(f"{self.path}: {spec.signal}: a TDMS channel is a vector, it "
+                               "has no column; drop column: from the mapping")
+        ch = self._channel(spec)
+        try:
+            return np.asarray(ch[:], dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise ImportFailed(f"{self.path}: channel {spec.source!r} (for {spec.signal}) is "
+                               "not numeric; map a numeric channel") from None
 
     # ---------------------------------------------------------------- .mat
     def mat_variable(self, spec: SignalSpec, scalar: bool = False) -> np.ndarray:
@@ -166,13 +221,14 @@ class SourceTable:
         to SI)."""
         if self.kind == "csv":
             return self.csv_column(spec)
-        arr = self.mat_variable(spec)
+        arr = self.tdms_channel(spec) if self.kind == "tdms" else self.mat_variable(spec)
         return arr, arr.size
 
 
-def read_csv(path: str, opts: Mapping[str, Any]) -> SourceTable:
+def read_csv(path: str, opts: Mapping[str, Any], units_row: bool = False) -> SourceTable:
     """Read a CSV file into a :class:`SourceTable` with the mapping's CSV options
-    (``delimiter``, ``comment``, ``skip_rows``, ``header``)."""
+    (``delimiter``, ``comment``, ``skip_rows``, ``header``); with ``units_row`` the row after
+    the header holds each column's unit (e.g. ``s, in, lbf, A, V``)."""
     try:
         with open(path, "r", encoding="utf-8-sig", newline="") as fh:
             text = fh.read()
@@ -220,6 +276,12 @@ def read_csv(path: str, opts: Mapping[str, Any]) -> SourceTable:
     if has_header:
         table.header = [c.strip() for c in first]
         rows, numbered = rows[1:], numbered[1:]
+    if units_row:
+        if not has_header or not rows:
+            raise ImportFailed(f"{path}: units: file needs a header row and then a units row "
+                               "(e.g. t, x / s, in); add them, or give unit: per signal")
+        table.units, table.units_line = [c.strip() for c in rows[0]], numbered[0][0]
+        rows, numbered = rows[1:], numbered[1:]
     table.rows = rows
     table.lines = [i for i, _ in numbered]
     if not rows:
@@ -233,22 +295,17 @@ def _is_v73(path: str) -> bool:
             head = fh.read(528)
     except OSError:
         return False
-    return b"MATLAB 7.3" in head[:128] or head[512:520] == b"\x89HDF\r\n\x1a\n"
+    hdf5 = b"\x89HDF\r\n\x1a\n"
+    return b"MATLAB 7.3" in head[:128] or head[512:520] == hdf5 or head[:8] == hdf5
 
 
 def read_mat(path: str) -> SourceTable:
-    """Read a MATLAB .mat file (v5/v7; v7.3 with the optional h5py) into a :class:`SourceTable`."""
+    """Read a MATLAB .mat file (v5/v7 through scipy; v7.3, HDF5, through h5py) into a
+    :class:`SourceTable`."""
     table = SourceTable(path, "mat")
     if not os.path.isfile(path):
         raise ImportFailed(f"{path}: no such file; check the path")
     if _is_v73(path):
-        try:
-            # h5py is optional: only MATLAB v7.3 (HDF5) files need it
-            import h5py
-        except ImportError:
-            raise ImportFailed(f"{path}: MATLAB v7.3 (HDF5) file, which needs h5py and h5py "
-                               "is not installed; pip install h5py, or re-save it in MATLAB "
-                               "with save(file, '-v7')") from None
         try:
             fh = h5py.File(path, "r")
         except Exception as exc:
@@ -258,9 +315,6 @@ def read_mat(path: str) -> SourceTable:
         return table
     try:
         table.vars = scipy.io.loadmat(path, simplify_cells=True)
-    except NotImplementedError as exc:     # scipy's message for v7.3
-        raise ImportFailed(f"{path}: {exc}; pip install h5py, or re-save with "
-                           "save(file, '-v7')") from None
     except Exception as exc:
         raise ImportFailed(f"{path}: not a readable MATLAB .mat file ({type(exc).__name__}: "
                            f"{exc}); check the file") from None
@@ -279,12 +333,34 @@ class _H5Vars(dict):
             self[k] = _H5Vars(item) if hasattr(item, "keys") else item
 
 
+def read_tdms(path: str) -> SourceTable:
+    """Read a LabVIEW TDMS file into a :class:`SourceTable`: its channels as
+    ``group/channel``."""
+    table = SourceTable(path, "tdms")
+    try:
+        tdms = nptdms.TdmsFile.read(path)
+    except OSError as exc:
+        raise ImportFailed(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except Exception as exc:       # npTDMS raises ValueError/KeyError/struct.error on garbage
+        raise ImportFailed(f"{path}: not a readable TDMS file ({type(exc).__name__}: "
+                           f"{exc}); check the file") from None
+    table.channels = {f"{g.name}/{c.name}": c for g in tdms.groups() for c in g.channels()}
+    if not table.channels:
+        raise ImportFailed(f"{path}: the TDMS file has no channels; nothing to import")
+    return table
+
+
 def read_source(path: PathLike, mapping: Union[PathLike, Mapping[str, Any], ImportMapping]
                 ) -> SourceTable:
-    """Open a source file (CSV or .mat) for the mapping; errors are :class:`ImportFailed`."""
+    """Open a source file (CSV, .mat or TDMS) for the mapping; errors are
+    :class:`ImportFailed`."""
     m = load_mapping(mapping)
     path = os.fspath(path)
     if not os.path.exists(path):
         raise ImportFailed(f"{path}: no such file; check the path")
     fmt = format_of(path, m)
-    return read_mat(path) if fmt == "mat" else read_csv(path, m.csv)
+    if fmt == "mat":
+        return read_mat(path)
+    if fmt == "tdms":
+        return read_tdms(path)
+    return read_csv(path, m.csv, units_row=m.units == "file")
