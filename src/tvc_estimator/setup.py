@@ -16,7 +16,7 @@ setup(
         ("bin", sorted(glob.glob("bin/*"))),
     ],
     install_requires=["setuptools", "numpy", "scipy", "pyyaml", "rosbags", "matplotlib",
-                      "npTDMS", "h5py"],
+                      "npTDMS", "h5py", "control"],
     zip_safe=True,
     # colcon test runs pytest for a package that lists it as a test extra
     extras_require={"test": ["pytest", "pytest-timeout"]},
