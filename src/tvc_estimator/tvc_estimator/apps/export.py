@@ -102,16 +102,21 @@ def export_model(path: str) -> ExportedModel:
     return ExportedModel(path, tuple(systems), params, units, notes)
 
 
-def _summary(s: LinearSystem) -> str:
+def _summary(s: LinearSystem) -> List[str]:
+    """What a system is, in four lines: states, inputs, outputs (with units), its poles."""
     poles = np.linalg.eigvals(s.A)
-    slowest = float(max(poles.real))
-    tol = 1e-9 * float(max(abs(poles)))    # rounding of an exact zero pole
-    stable = ("unstable" if slowest > tol else
-              "marginally stable, a pole at s = 0," if slowest >= -tol else "stable")
-    return (f"  {s.name}: {len(s.states)} states ({', '.join(s.states)}); inputs "
-            f"{', '.join(f'{n} [{u}]' for n, u in zip(s.inputs, s.input_units))}; outputs "
-            f"{', '.join(f'{n} [{u}]' for n, u in zip(s.outputs, s.output_units))}; "
-            f"{stable} (largest pole real part {slowest:.4g} 1/s)")
+    tol = 1e-9 * float(max(abs(poles)))    # an exact zero pole, up to rounding
+    moving = poles[abs(poles.real) > tol]
+    slowest = float(max(moving.real)) if moving.size else 0.0
+    at_zero = int(poles.size - moving.size)
+    stable = ("unstable" if slowest > 0 else
+              f"stable but for {at_zero} pole(s) at s = 0 (position integrates velocity)"
+              if at_zero else "stable")
+    return [f"  {s.name}: {len(s.states)} states: {', '.join(s.states)}",
+            "    inputs: " + ", ".join(f"{n} [{u}]" for n, u in zip(s.inputs, s.input_units)),
+            "    outputs: " + ", ".join(f"{n} [{u}]" for n, u in zip(s.outputs,
+                                                                  s.output_units)),
+            f"    poles: {stable}; slowest {'other ' if at_zero else ''}{slowest:.4g} 1/s"]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -160,7 +165,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             model.notes).encode("utf-8")))
     print(f"{model.source}: " + ", ".join(s.name for s in model.systems))
     for s in model.systems:
-        print(_summary(s))
+        print("\n".join(_summary(s)))
     for key, note in model.notes.items():
         print(f"  note ({key}): {note}")
     written = []

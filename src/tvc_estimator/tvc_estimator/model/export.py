@@ -213,6 +213,8 @@ def python_control_source(source: str, systems: Sequence[LinearSystem],
     in ``systems``) with the exact matrices, and holds ``PARAMETERS`` (SI) and ``UNITS``.
     Read it with ``runpy.run_path(path)["plant"]`` or import it as a module."""
     names = ", ".join(s.name for s in systems)
+    unit_table = {sec: {n: units.get(sec, {}).get(n, "") for n in vals}
+                  for sec, vals in parameters.items()}
     lines = [
         f'"""python-control model of {source}, written by tvc-export (SI units).',
         "",
@@ -227,11 +229,13 @@ def python_control_source(source: str, systems: Sequence[LinearSystem],
         "",
         f"SOURCE = {source!r}",
         f"PARAMETERS = {_py({k: dict(v) for k, v in parameters.items()})}",
-        f"UNITS = {_py({k: {n: units.get(k, {}).get(n, '') for n in v} for k, v in parameters.items()})}",  # noqa: E501
+        f"UNITS = {_py(unit_table)}",
         f"NOTES = {_py(dict(notes or {}))}",
         "",
     ]
     for s in systems:
+        labels = {"states": list(s.state_units), "inputs": list(s.input_units),
+                  "outputs": list(s.output_units)}
         lines += [
             f"# {s.description}",
             f"{s.name} = control.ss(",
@@ -243,7 +247,7 @@ def python_control_source(source: str, systems: Sequence[LinearSystem],
             f"    inputs={list(s.inputs)!r},",
             f"    outputs={list(s.outputs)!r},",
             f"    name={s.name!r})",
-            f"{s.name.upper()}_UNITS = {_py({'states': list(s.state_units), 'inputs': list(s.input_units), 'outputs': list(s.output_units)})}",  # noqa: E501
+            f"{s.name.upper()}_UNITS = {_py(labels)}",
             "",
         ]
     lines.append(f"SYSTEMS = {{{', '.join(f'{s.name!r}: {s.name}' for s in systems)}}}")
