@@ -161,3 +161,16 @@ def test_not_a_model_file_is_one_line(tmp_path, capsys):
 def test_an_output_that_is_a_directory_is_one_line(tmp_path, capsys, flag):
     assert export_main([PAPER_YAML, flag, str(tmp_path)]) == 2
     assert "is a directory" in capsys.readouterr().err
+
+
+def test_an_unwritable_output_leaves_both_outputs_as_they_were(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("not a directory")
+    mat = tmp_path / "model.mat"
+    mat.write_bytes(b"previous export")
+    bad = afile / "model.py"
+    assert export_main([PAPER_YAML, "--mat", str(mat), "--python-control", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "nothing was written" in err[0]
+    assert mat.read_bytes() == b"previous export"
+    assert sorted(os.listdir(tmp_path)) == ["afile", "model.mat"]      # no temporary left

@@ -14,13 +14,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import tempfile
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from tvc_common.errors import InvalidParameter, UnusableInput, fail
-from tvc_common.output import atomic_write_bytes, atomic_write_text
 from tvc_common.params_file import (
     CONTROLLER_SECTION,
     PLANT_SECTION,
@@ -154,7 +154,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         model = export_model(args.model)
     except (ValueError, InvalidParameter) as exc:
         return fail(str(exc))
-    # both rendered before either is written: a failure leaves no half-exported set
+    # both rendered, then written all or nothing
     outputs = []
     if args.mat:
         outputs.append((args.mat, mat_bytes(model.source, model.systems, model.parameters,
@@ -168,16 +168,41 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print("\n".join(_summary(s)))
     for key, note in model.notes.items():
         print(f"  note ({key}): {note}")
-    written = []
-    for path, data in outputs:
-        try:
-            if path.endswith(".py"):
-                atomic_write_text(path, data.decode("utf-8"))
-            else:
-                atomic_write_bytes(path, data)
-        except OSError as exc:
-            return fail(f"{path}: cannot write ({exc.strerror or exc}); choose another path", 1)
-        written.append(path)
-    if written:
-        print("wrote " + ", ".join(written))
+    try:
+        _write_all(outputs)
+    except _WriteFailed as exc:
+        return fail(str(exc))
+    if outputs:
+        print("wrote " + ", ".join(p for p, _ in outputs))
     return 0
+
+
+class _WriteFailed(OSError):
+    """An output that could not be written; nothing was replaced."""
+
+
+def _write_all(outputs: Sequence[Tuple[str, bytes]]) -> None:
+    """Write every output beside its target first, then rename each into place: a failure
+    (an unwritable directory, a full disk) leaves every target as it was."""
+    staged: List[Tuple[str, str]] = []
+    try:
+        for path, data in outputs:
+            directory = os.path.dirname(os.path.abspath(path))
+            try:
+                os.makedirs(directory, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-",
+                                           suffix=os.path.basename(path))
+                staged.append((tmp, path))
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            except OSError as exc:
+                raise _WriteFailed(f"{path}: cannot write ({exc.strerror or exc}); nothing was "
+                                   "written; choose another path") from None
+        for tmp, path in staged:
+            os.replace(tmp, path)
+    finally:
+        for tmp, _ in staged:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
