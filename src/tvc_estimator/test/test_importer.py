@@ -534,3 +534,34 @@ def test_tdms_and_v73_bad_names_are_one_line(tmp_path):
         convert(garbage, {"time": {"variable": "daq/t"},
                           "signals": {"actuator_position": {"variable": "daq/x"}}})
     assert "not a readable TDMS file" in _one_line(exc, garbage)
+
+
+def test_tdms_waveform_timing_gives_the_csvs_time_base(tmp_path):
+    """DAQmx logging writes waveforms: no time channel, the timing in wf_increment and
+    wf_start_offset."""
+    s = _signals()
+    objs = [ChannelObject("daq", name, s[key],
+                          properties={"wf_increment": 1.0 / FS, "wf_start_offset": 0.25})
+            for name, key in (("x_mm", "x_mm"), ("i_mA", "i_mA"), ("xc_mm", "xc_mm"))]
+    path = tmp_path / "wave.tdms"
+    with TdmsWriter(str(path)) as w:
+        w.write_segment(objs)
+    mapping = {"time": {"waveform": "daq/x_mm"},
+               "signals": {"actuator_position": {"variable": "daq/x_mm", "scale": 1e-3},
+                           "motor_current": {"variable": "daq/i_mA", "scale": 1e-3},
+                           "position_command": {"variable": "daq/xc_mm", "scale": 1e-3}}}
+    got, desc = convert(path, mapping)
+    ref, _ = convert(_csv_file(tmp_path), CSV_MAPPING)
+    for name in ref:
+        np.testing.assert_allclose(got[name], ref[name], rtol=1e-12, atol=1e-15)
+    assert desc["import"]["time"]["t0_s"] == pytest.approx(0.25)
+    assert desc["import"]["time"]["uniform"] is True
+    # a channel without waveform timing, or waveform timing asked of a CSV: one line
+    plain = _write_tdms(tmp_path / "plain.tdms", "daq", {"x_mm": s["x_mm"]})
+    with pytest.raises(ImportFailed) as exc:
+        convert(plain, {"time": {"waveform": "daq/x_mm"},
+                        "signals": {"actuator_position": {"variable": "daq/x_mm"}}})
+    assert "no wf_increment property" in _one_line(exc, plain)
+    with pytest.raises(ImportFailed, match="give it alone"):
+        load_mapping({"time": {"waveform": "daq/x", "scale": 2.0},
+                      "signals": {"actuator_position": {"variable": "daq/x"}}})

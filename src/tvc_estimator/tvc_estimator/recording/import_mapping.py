@@ -69,6 +69,7 @@ class ImportMapping:
     description: Dict[str, Any] = field(default_factory=dict)
     where: str = "mapping"
     units: str = "mapping"                    # mapping | file (CSV units row, TDMS unit_string)
+    waveform: bool = False                    # time from the TDMS channel's wf_increment
 
 
 def _num(value: Any, what: str, where: str) -> float:
@@ -155,7 +156,7 @@ def load_mapping(mapping: Union[PathLike, Mapping[str, Any], "ImportMapping"]
         raise ImportFailed(f"{where}: units must be 'mapping' (the unit: of each signal) or "
                            "'file' (also the CSV's units row, a TDMS channel's unit_string), "
                            f"got {units!r}")
-    time_spec, rate, uniform = _time_base(raw, where)
+    time_spec, rate, uniform, waveform = _time_base(raw, where)
     nan = raw.get("nan", "error")
     if nan not in ("error", "skip"):
         raise ImportFailed(f"{where}: nan must be 'error' or 'skip', got {nan!r}")
@@ -169,7 +170,7 @@ def load_mapping(mapping: Union[PathLike, Mapping[str, Any], "ImportMapping"]
         raise ImportFailed(f"{where}: description must be a mapping")
     return ImportMapping(signals=signals, time=time_spec, sample_rate=rate, uniform=uniform,
                          format=fmt, csv=csv_opts, nan=nan, description=dict(desc),
-                         where=where, units=units)
+                         where=where, units=units, waveform=waveform)
 
 
 def _raw_mapping(mapping: Union[PathLike, Mapping[str, Any]]) -> Tuple[Dict[str, Any], str]:
@@ -208,15 +209,23 @@ def _signals(raw: Mapping[str, Any], where: str) -> Dict[str, SignalSpec]:
 
 
 def _time_base(raw: Mapping[str, Any], where: str
-               ) -> Tuple[Optional[SignalSpec], Optional[float], str]:
-    """(time column/variable, or None; sample rate [Hz], or None; uniform: auto|true|false)."""
+               ) -> Tuple[Optional[SignalSpec], Optional[float], str, bool]:
+    """(time column/variable (or the TDMS channel whose waveform timing it is), or None;
+    sample rate [Hz], or None; uniform: auto|true|false; whether the time is a waveform's)."""
     time_raw = raw.get("time")
     rate = raw.get("sample_rate")
-    time_spec, uniform = None, "auto"
+    time_spec, uniform, waveform = None, "auto", False
     if isinstance(time_raw, Mapping):
         time_raw = dict(time_raw)
         uniform = time_raw.pop("uniform", "auto")
-        if "sample_rate" in time_raw or "period" in time_raw:
+        if "waveform" in time_raw:
+            if set(time_raw) != {"waveform"} or rate is not None:
+                raise ImportFailed(f"{where}: time: {{waveform: group/channel}} takes the "
+                                   "times from that TDMS channel's wf_increment and "
+                                   "wf_start_offset; give it alone")
+            time_spec = SignalSpec(signal="time", source=str(time_raw["waveform"]))
+            waveform = True
+        elif "sample_rate" in time_raw or "period" in time_raw:
             if rate is not None or "variable" in time_raw or "column" in time_raw:
                 raise ImportFailed(f"{where}: give the time base once: a time variable/column "
                                    "or a sample_rate/period")
@@ -236,12 +245,13 @@ def _time_base(raw: Mapping[str, Any], where: str
         if rate <= 0:
             raise ImportFailed(f"{where}: sample_rate must be positive (Hz), got {rate}")
     if time_spec is None and rate is None:
-        raise ImportFailed(f"{where}: no time base: add time: {{variable: t}} (or column: ...) "
-                           "or time: {sample_rate: HZ}")
+        raise ImportFailed(f"{where}: no time base: add time: {{variable: t}} (or column: ...), "
+                           "time: {sample_rate: HZ} or, for TDMS, time: {waveform: "
+                           "group/channel}")
     if uniform is True:
         uniform = "true"
     elif uniform is False:
         uniform = "false"
     if uniform not in ("auto", "true", "false"):
         raise ImportFailed(f"{where}: time: uniform must be auto, true or false")
-    return time_spec, rate, uniform
+    return time_spec, rate, uniform, waveform

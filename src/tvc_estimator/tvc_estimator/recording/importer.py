@@ -17,6 +17,8 @@ Mapping format (every key but ``signals`` and a time base optional)::
                                 # "s, in, lbf, A, V"; a TDMS channel's unit_string)
     time: {variable: t, scale: 1.0}        # a column/variable of times, scaled to s
     # time: {sample_rate: 1000.0}          # or a rate [Hz] (or period: 0.001 [s])
+    # time: {waveform: rack/stroke}        # or a TDMS channel's waveform timing
+    #                                      # (wf_increment, wf_start_offset)
     #   uniform: auto    # auto: stamps put on the exact grid k*dt when they jitter < 1 % of
     #                    # dt (the diagnosis reads bags on that grid); true: always; false: never
     signals:
@@ -151,7 +153,10 @@ def _convert(path: str, m: ImportMapping, table: SourceTable, units: Mapping[str
         converted[name] = _unit(path, m, table, spec, labels[name], units.get(name, ""))
         columns[name] = (values * spec.scale + spec.offset) * converted[name][1]
     t_raw = None
-    if m.time is not None:
+    if m.waveform:
+        t_raw = table.waveform_time(m.time)
+        labels["t"] = f"waveform timing of channel {m.time.source!r}"
+    elif m.time is not None:
         t_raw, _ = table.vector(m.time)
         labels["t"] = table.describe(m.time)
         converted["t"] = _unit(path, m, table, m.time, labels["t"], "s")

@@ -167,6 +167,23 @@ class SourceTable:
             raise ImportFailed(f"{self.path}: channel {spec.source!r} (for {spec.signal}) is "
                                "not numeric; map a numeric channel") from None
 
+    def waveform_time(self, spec: SignalSpec) -> np.ndarray:
+        """Sample times [s] of a TDMS waveform channel: ``wf_start_offset + k wf_increment``
+        (LabVIEW's waveform timing; DAQmx logging writes no time channel)."""
+        if self.kind != "tdms":
+            raise ImportFailed(f"{self.path}: time: {{waveform: ...}} is for TDMS files; give "
+                               "time: {variable: NAME} or {sample_rate: HZ}")
+        ch = self._channel(spec)
+        props = ch.properties
+        if "wf_increment" not in props:
+            raise ImportFailed(f"{self.path}: channel {spec.source!r} has no wf_increment "
+                               "property (not a waveform); give time: {variable: "
+                               "group/channel} or {sample_rate: HZ}")
+        dt = float(props["wf_increment"])
+        start = props.get("wf_start_offset", 0.0)
+        start = float(start) if isinstance(start, (int, float, np.number)) else 0.0
+        return start + np.arange(len(ch)) * dt
+
     # ---------------------------------------------------------------- .mat
     def mat_variable(self, spec: SignalSpec, scalar: bool = False) -> np.ndarray:
         """The .mat variable of ``spec`` (a dotted name reaches into structs) as a float vector
