@@ -9,6 +9,7 @@ responses, evaluated by python-control's own ``frequency_response`` and by numpy
 ``q/F = 1/(M s^2 + Fv s)`` written out here.
 """
 
+import dataclasses
 import os
 import runpy
 
@@ -28,7 +29,6 @@ from tvc_estimator.apps.export import main as export_main
 from tvc_estimator.model.linear_closed_loop import closed_loop
 from tvc_estimator.model.paper_params import load_models, paper_controller_values
 from tvc_plant_sim.linear_model import frequency_response, linear_plant
-from tvc_plant_sim.parameters import PlantParameters
 
 ROOT = os.path.dirname(
     os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
@@ -113,9 +113,10 @@ def test_an_estimated_model_with_more_bodies_and_another_controller(tmp_path):
     # what tvc-estimate / tvc-diagnose write: the plant's full mapping and the controller's;
     # here with the gear mesh and a structural mode (two more bodies), braced, DFF off,
     # pendulum feedback, so a wrong state or output order cannot pass
-    plant = PlantParameters(m1=2300.0, b1=24000.0, spring_rate=8.1e6, spring_damping=150.0,
-                            gravity_spring=True, gear_backlash=2e-5, mode_frequency=85.0,
-                            attachment="braced")
+    paper_plant, _, _ = load_models(PAPER_YAML, require_plant=True)
+    plant = dataclasses.replace(paper_plant, m1=2300.0, b1=24000.0, spring_rate=8.1e6,
+                                spring_damping=150.0, gravity_spring=True, gear_backlash=2e-5,
+                                mode_frequency=85.0, attachment="braced")
     ctrl = ControllerParameters.from_mapping({**paper_controller_values(),
                                               "dff_enabled": False,
                                               "position_feedback": "pendulum",
