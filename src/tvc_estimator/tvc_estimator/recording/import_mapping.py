@@ -15,9 +15,14 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import yaml
 
-from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.contract import DEFAULT_MAPPING, SIGNAL_UNITS
+from tvc_common.units import UnknownUnit, to_si
 
-__all__ = ["ImportFailed", "SignalSpec", "ImportMapping", "load_mapping"]
+__all__ = ["ImportFailed", "SignalSpec", "ImportMapping", "load_mapping", "si_factor",
+           "FORMATS"]
+
+#: the source formats a mapping may name (``format:``)
+FORMATS = ("csv", "mat", "tdms")
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -32,13 +37,16 @@ class ImportFailed(ValueError):
 @dataclass(frozen=True)
 class SignalSpec:
     """Where one signal is in a source file (variable or column name, or column index; the
-    column of a .mat matrix) and its conversion to SI, ``value * scale + offset``."""
+    column of a .mat matrix; a TDMS channel as ``group/channel``) and its conversion to SI,
+    ``(value * scale + offset) * factor(unit)``: scale and offset in the file's unit, then
+    the unit (:data:`tvc_common.units.DAQ_UNITS`) to SI; no unit: scale and offset give SI."""
 
     signal: str
     source: Union[str, int]          # variable/column name, or column index
     column: Optional[int] = None     # column of a .mat matrix
     scale: float = 1.0
     offset: float = 0.0
+    unit: Optional[str] = None       # the file's unit of this signal, e.g. "in", "lbf"
 
     def label(self) -> str:
         """The source as messages name it: the quoted name or the column index, with the matrix
@@ -60,6 +68,8 @@ class ImportMapping:
     nan: str = "error"
     description: Dict[str, Any] = field(default_factory=dict)
     where: str = "mapping"
+    units: str = "mapping"                    # mapping | file (CSV units row, TDMS unit_string)
+    waveform: bool = False                    # time from the TDMS channel's wf_increment
 
 
 def _num(value: Any, what: str, where: str) -> float:
@@ -70,6 +80,23 @@ def _num(value: Any, what: str, where: str) -> float:
     if not math.isfinite(out):
         raise ImportFailed(f"{where}: {what} must be finite, got {value!r}")
     return out
+
+
+def si_factor(unit: Optional[str], si_unit: str, what: str) -> float:
+    """The factor from ``unit`` to ``si_unit`` (1 for no unit); :class:`ImportFailed` (one
+    line, starting with ``what``) for an unknown unit or one of another quantity."""
+    if unit is None:
+        return 1.0
+    try:
+        got, factor = to_si(unit)
+    except UnknownUnit as exc:
+        raise ImportFailed(f"{what}: {exc}") from None
+    if got != si_unit:
+        hint = (" (no signal of the contract is an angle: convert at the arm with scale: "
+                "ARM_M * pi/180 and no unit)" if got == "rad" else "")
+        raise ImportFailed(f"{what}: unit {unit!r} is in {got}, but the signal is in "
+                           f"{si_unit}{hint}; fix the unit")
+    return factor
 
 
 def _source_spec(name: str, spec: Any, where: str) -> SignalSpec:
@@ -98,9 +125,15 @@ def _source_spec(name: str, spec: Any, where: str) -> SignalSpec:
             raise ImportFailed(f"{where}: {name}: column must be a header name or a 0-based "
                                f"index, got {col!r}")
         source, column = col, None
+    unit = spec.get("unit")
+    if unit is not None:
+        unit = str(unit)
+        si_factor(unit, "s" if name == "time" else SIGNAL_UNITS.get(name, ""),
+                  f"{where}: {name}")
     return SignalSpec(signal=name, source=source, column=column,
                       scale=_num(spec.get("scale", 1.0), f"{name}: scale", where),
-                      offset=_num(spec.get("offset", 0.0), f"{name}: offset", where))
+                      offset=_num(spec.get("offset", 0.0), f"{name}: offset", where),
+                      unit=unit)
 
 
 def load_mapping(mapping: Union[PathLike, Mapping[str, Any], "ImportMapping"]
@@ -109,16 +142,21 @@ def load_mapping(mapping: Union[PathLike, Mapping[str, Any], "ImportMapping"]
     if isinstance(mapping, ImportMapping):
         return mapping
     raw, where = _raw_mapping(mapping)
-    known = {"format", "csv", "time", "signals", "nan", "description", "sample_rate"}
+    known = {"format", "csv", "time", "signals", "nan", "description", "sample_rate", "units"}
     unknown = set(raw) - known
     if unknown:
         raise ImportFailed(f"{where}: unknown key(s) {', '.join(sorted(map(str, unknown)))} "
                            f"(known: {', '.join(sorted(known))})")
     signals = _signals(raw, where)
     fmt = raw.get("format")
-    if fmt is not None and fmt not in ("csv", "mat"):
-        raise ImportFailed(f"{where}: format must be csv or mat, got {fmt!r}")
-    time_spec, rate, uniform = _time_base(raw, where)
+    if fmt is not None and fmt not in FORMATS:
+        raise ImportFailed(f"{where}: format must be {', '.join(FORMATS)}, got {fmt!r}")
+    units = raw.get("units", "mapping")
+    if units not in ("mapping", "file"):
+        raise ImportFailed(f"{where}: units must be 'mapping' (the unit: of each signal) or "
+                           "'file' (also the CSV's units row, a TDMS channel's unit_string), "
+                           f"got {units!r}")
+    time_spec, rate, uniform, waveform = _time_base(raw, where)
     nan = raw.get("nan", "error")
     if nan not in ("error", "skip"):
         raise ImportFailed(f"{where}: nan must be 'error' or 'skip', got {nan!r}")
@@ -132,7 +170,7 @@ def load_mapping(mapping: Union[PathLike, Mapping[str, Any], "ImportMapping"]
         raise ImportFailed(f"{where}: description must be a mapping")
     return ImportMapping(signals=signals, time=time_spec, sample_rate=rate, uniform=uniform,
                          format=fmt, csv=csv_opts, nan=nan, description=dict(desc),
-                         where=where)
+                         where=where, units=units, waveform=waveform)
 
 
 def _raw_mapping(mapping: Union[PathLike, Mapping[str, Any]]) -> Tuple[Dict[str, Any], str]:
@@ -171,15 +209,23 @@ def _signals(raw: Mapping[str, Any], where: str) -> Dict[str, SignalSpec]:
 
 
 def _time_base(raw: Mapping[str, Any], where: str
-               ) -> Tuple[Optional[SignalSpec], Optional[float], str]:
-    """(time column/variable, or None; sample rate [Hz], or None; uniform: auto|true|false)."""
+               ) -> Tuple[Optional[SignalSpec], Optional[float], str, bool]:
+    """(time column/variable (or the TDMS channel whose waveform timing it is), or None;
+    sample rate [Hz], or None; uniform: auto|true|false; whether the time is a waveform's)."""
     time_raw = raw.get("time")
     rate = raw.get("sample_rate")
-    time_spec, uniform = None, "auto"
+    time_spec, uniform, waveform = None, "auto", False
     if isinstance(time_raw, Mapping):
         time_raw = dict(time_raw)
         uniform = time_raw.pop("uniform", "auto")
-        if "sample_rate" in time_raw or "period" in time_raw:
+        if "waveform" in time_raw:
+            if set(time_raw) != {"waveform"} or rate is not None:
+                raise ImportFailed(f"{where}: time: {{waveform: group/channel}} takes the "
+                                   "times from that TDMS channel's wf_increment and "
+                                   "wf_start_offset; give it alone")
+            time_spec = SignalSpec(signal="time", source=str(time_raw["waveform"]))
+            waveform = True
+        elif "sample_rate" in time_raw or "period" in time_raw:
             if rate is not None or "variable" in time_raw or "column" in time_raw:
                 raise ImportFailed(f"{where}: give the time base once: a time variable/column "
                                    "or a sample_rate/period")
@@ -199,12 +245,13 @@ def _time_base(raw: Mapping[str, Any], where: str
         if rate <= 0:
             raise ImportFailed(f"{where}: sample_rate must be positive (Hz), got {rate}")
     if time_spec is None and rate is None:
-        raise ImportFailed(f"{where}: no time base: add time: {{variable: t}} (or column: ...) "
-                           "or time: {sample_rate: HZ}")
+        raise ImportFailed(f"{where}: no time base: add time: {{variable: t}} (or column: ...), "
+                           "time: {sample_rate: HZ} or, for TDMS, time: {waveform: "
+                           "group/channel}")
     if uniform is True:
         uniform = "true"
     elif uniform is False:
         uniform = "false"
     if uniform not in ("auto", "true", "false"):
         raise ImportFailed(f"{where}: time: uniform must be auto, true or false")
-    return time_spec, rate, uniform
+    return time_spec, rate, uniform, waveform
