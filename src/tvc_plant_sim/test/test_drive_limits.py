@@ -120,3 +120,11 @@ def test_limits_must_be_positive():
         PlantParameters(drive_current_limit=0.0).validate()
     with pytest.raises(Exception, match="voltage_limit"):
         PlantParameters(voltage_limit=-1.0).validate()
+
+
+def test_the_default_plant_round_trips_through_its_mapping():
+    """A params file written from the default plant (no limit: null) is read back (the
+    drive's current limit, like the voltage limit and the hard stop, may be 'none')."""
+    from tvc_plant_sim.parameters import PlantParameters
+    p = PlantParameters()
+    assert PlantParameters.from_mapping(p.to_mapping()) == p

@@ -79,7 +79,7 @@ def hammer_force_at_actuator(F_h: float, d1: float, d2: float) -> float:
 
 #: The fields whose infinity means "disabled" (a parameters file's null or .inf); every
 #: other number must be finite.
-INFINITE_ALLOWED = ("voltage_limit", "hard_stop")
+INFINITE_ALLOWED = ("voltage_limit", "drive_current_limit", "hard_stop")
 
 
 @dataclass(frozen=True)
