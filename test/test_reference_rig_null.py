@@ -81,6 +81,8 @@ def test_a_null_from_the_reference_rig_is_consistent_and_estimated_within_interv
 
     assert contract["verdict"] == "consistent", contract["effects"]
     assert contract["effects"] == []
+    # not even a significant effect held back by the fit gate
+    assert result.diagnosis.diagnostics.get("below_fit_gate", []) == []
     assert not run_errors, run_errors
     for estimate, label in COMPARED.items():
         lo, hi = params[estimate]["ci95"]

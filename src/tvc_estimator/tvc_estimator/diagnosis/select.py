@@ -131,9 +131,14 @@ def compare(ctx: Context, base: Tuple[Any, Any], new: Tuple[Any, Any],
     if e0.size == 0 or e1.size != e0.size:
         return 0.0, -math.inf, 0.0, 1.0, 0.0
     # less the noise energy a mode adds by shaping the noise (see Context.noise_correction)
-    sse0 = float(e0 @ e0) - ctx.noise_correction(base[0], subs, "out")
-    sse1 = float(e1 @ e1) - ctx.noise_correction(new[0], subs, "out")
-    d = sse0 - sse1
+    raw0, raw1 = float(e0 @ e0), float(e1 @ e1)
+    sse0 = raw0 - ctx.noise_correction(base[0], subs, "out")
+    sse1 = raw1 - ctx.noise_correction(new[0], subs, "out")
+    # ... but no credit beyond what the residual itself lost: a mode that makes the
+    # relation's residual larger would otherwise pass on the noise it is predicted to add
+    # (the reference rig's nulls fitted a 70 Hz mode of mass ratio 0.9 that way: the braced
+    # pendulum's residual 186 -> 1301 N, "reduced" 21 % after the correction)
+    d = min(sse0 - sse1, raw0 - raw1)
     tau = _tau(ctx, new[0], new[1], subs)
     s1 = max(sse1 / e1.size, 1e-12)
     stat = d / (s1 * tau)
