@@ -232,11 +232,7 @@ class PlantSimulator:
             per_update = n // div
         Ad, Bd = self._discretisation(n)
         if continuous:
-            key = ("analog", n, drive.k_pi, drive.k_ii)
-            if key not in self._disc:
-                A_c, B_c = drive.closed_loop_matrices(self._A, self._B, s.current_index)
-                self._disc[key] = zoh_discretise(A_c, B_c, self.period / n)
-            Ac_d, Bc_d = self._disc[key]
+            key, (Ac_d, Bc_d) = self._analog_discretisation(drive, n)
         h = self.period / n
         ci = s.current_index
         if continuous and not self.elements and not self._hammer_in(self.t, self.t + self.period):
@@ -288,6 +284,16 @@ class PlantSimulator:
         self.last = self._measure(self.t)
         return self.last
 
+    def _analog_discretisation(self, drive, n: int):
+        """``(key, (Ac_d, Bc_d))``: the zero-order hold of the plant with the analog loop
+        closed around it (:meth:`AnalogPICurrent.closed_loop_matrices`) at ``n`` sub-steps
+        a period (cached under ``key``)."""
+        key = ("analog", n, drive.k_pi, drive.k_ii)
+        if key not in self._disc:
+            A_c, B_c = drive.closed_loop_matrices(self._A, self._B, self.structure.current_index)
+            self._disc[key] = zoh_discretise(A_c, B_c, self.period / n)
+        return key, self._disc[key]
+
     def _hammer_in(self, t0: float, t1: float) -> bool:
         """Whether a scheduled blow acts anywhere in ``[t0, t1]``."""
         return any(hp.t0 < t1 and hp.t0 + hp.duration > t0 for hp in self._hammers)
@@ -298,6 +304,26 @@ class PlantSimulator:
         start voltage and end integrator checked against the clamps by precomputed
         matrices, as the sub-step loop checks them), in two matrix products instead of
         ``n`` rounds. None where a clamp or the rail is reached: the sub-steps decide then."""
+        A_n, b_n, M_z, M_i, bound, z = self._analog_period_matrices(drive, n, key)
+        z[:-1] = self.x
+        z[-1] = drive.integral
+        w = M_z @ z + M_i * ic
+        if not (np.abs(w) <= bound).all():
+            return None
+        z_new = A_n @ z + b_n * ic
+        drive.set_integral(float(z_new[-1]))
+        self.x = z_new[:-1]
+        self._voltage = float(w[:n].sum()) / n
+        self.step_index += 1
+        self.t = self.step_index * self.period
+        self._hammers = [hp for hp in self._hammers if hp.t0 + hp.duration > self.t]
+        self.last = self._measure(self.t)
+        return self.last
+
+    def _analog_period_matrices(self, drive, n: int, key):
+        """The matrices of :meth:`_analog_period` (cached): ``(A_n, b_n, M_z, M_i, bound,
+        z)``, the state and integrator after ``n`` exact sub-steps and the rows that give
+        each sub-step's start voltage and end integrator, with their bounds."""
         fkey = ("analog-period", drive.voltage_limit, drive.integrator_rail) + key
         fast = self._disc.get(fkey)
         if fast is None:
@@ -323,21 +349,7 @@ class PlantSimulator:
             bound = np.r_[np.full(n, lim), np.full(n, drive.integrator_rail)]
             fast = (Ak[n], bk[n], M_z, M_i, bound, np.zeros(m))
             self._disc[fkey] = fast
-        A_n, b_n, M_z, M_i, bound, z = fast
-        z[:-1] = self.x
-        z[-1] = drive.integral
-        w = M_z @ z + M_i * ic
-        if not (np.abs(w) <= bound).all():
-            return None
-        z_new = A_n @ z + b_n * ic
-        drive.set_integral(float(z_new[-1]))
-        self.x = z_new[:-1]
-        self._voltage = float(w[:n].sum()) / n
-        self.step_index += 1
-        self.t = self.step_index * self.period
-        self._hammers = [hp for hp in self._hammers if hp.t0 + hp.duration > self.t]
-        self.last = self._measure(self.t)
-        return self.last
+        return fast
 
     # ------------------------------------------------------------------ truth
     def true_load_force(self, x: Optional[np.ndarray] = None) -> float:

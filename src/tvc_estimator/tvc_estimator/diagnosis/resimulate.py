@@ -138,6 +138,28 @@ class SampledSetpoints:
         c = self._coef[:, k]
         return float(((c[0] * a + c[1]) * a + c[2]) * a + c[3])
 
+    def values(self, t: np.ndarray) -> np.ndarray:
+        """:meth:`value` at every time of ``t`` [s], the same arithmetic vectorised (what the
+        compiled closed loop evaluates ahead, :mod:`~tvc_estimator.model.closed_loop_compiled`)."""
+        t = np.asarray(t, dtype=float)
+        n = len(self._v)
+        u = (t - self._t0) / self._T
+        k = np.floor(u + 1e-9).astype(np.int64)
+        out = np.empty(t.shape)
+        low = k < 0
+        high = ~low & (k >= n - 1)
+        out[low] = self._v[0]
+        out[high] = self._v[-1]
+        inner = ~(low | high)
+        ki = k[inner]
+        a = u[inner] - ki
+        c = self._coef[:, ki] if n > 1 else np.zeros((4, 0))
+        v = ((c[0] * a + c[1]) * a + c[2]) * a + c[3]
+        at_sample = a < 1e-9
+        v[at_sample] = self._v[ki[at_sample]]
+        out[inner] = v
+        return out
+
     def setpoint(self, t: float):
         """The controller's setpoint at time ``t`` [s]: the recorded value as a position or
         current command."""

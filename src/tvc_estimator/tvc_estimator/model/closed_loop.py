@@ -12,7 +12,8 @@ voltage is then the drive's mean over the period.
 from __future__ import annotations
 
 import math
-from typing import Dict, Optional, Sequence
+import os
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -20,8 +21,12 @@ from tvc_common.trace import TRACE_SIGNALS, HammerBlow, Trace
 from tvc_controller.controller import Controller, ControllerInputs, Mode, Setpoint
 from tvc_controller.parameters import ControllerParameters
 from tvc_controller.profiles import Profile
+from tvc_estimator.model import closed_loop_compiled
 from tvc_plant_sim.parameters import PlantParameters
 from tvc_plant_sim.simulator import PlantSimulator
+
+#: Set to 1 to run the closed loop in Python (the nodes' cores) instead of compiled.
+PURE_PYTHON_ENV = "TVC_PURE_PYTHON"
 
 
 def inputs_from(m, feedback_needs_pendulum: bool = False) -> ControllerInputs:
@@ -72,11 +77,38 @@ def simulate(plant: PlantParameters, controller: ControllerParameters,
     for blow in hammer:
         sim.strike(blow.peak, blow.duration, t0=blow.t)
     n = int(round(duration / period)) + 1
+    t = np.arange(n) * period
+    compiled = None if pure_python() else closed_loop_compiled.run(sim, ctrl, drive, profile,
+                                                                   n, truth)
+    if compiled is not None:
+        rows, true_rows = compiled
+        out = dict(zip(TRACE_SIGNALS, rows))
+        extra: Dict[str, np.ndarray] = {}
+        if truth:
+            extra = {f"true_{k}": v for k, v in zip(sim.true_signals(), true_rows)}
+    else:
+        out, extra = _run_python(sim, ctrl, drive, profile, n, truth)
+    out.update(extra)
+    desc = {"plant": plant.to_mapping(), "controller": controller.to_mapping(),
+            "profile": profile.spec if profile is not None else None,
+            "hammer": [blow.__dict__ for blow in hammer], "source": "in-process"}
+    return Trace(t=t, signals=out, description=desc)
+
+
+def pure_python() -> bool:
+    """Whether ``TVC_PURE_PYTHON`` asks for the Python cores (debugging: every step in
+    plain Python, the nodes' own ``step()`` functions) instead of the compiled loop."""
+    return os.environ.get(PURE_PYTHON_ENV, "").strip() not in ("", "0")
+
+
+def _run_python(sim: PlantSimulator, ctrl: Controller, drive, profile: Optional[Profile],
+                n: int, truth: bool) -> Tuple[Dict[str, np.ndarray], Dict[str, np.ndarray]]:
+    """The loop of :func:`simulate` in Python, stepping the nodes' cores: the trace's
+    signals and (``truth``) the true ones."""
     out = {name: np.empty(n) for name in TRACE_SIGNALS}
     extra: Dict[str, np.ndarray] = {}
     if truth:
         extra = {f"true_{k}": np.empty(n) for k in sim.true_signals()}
-    t = np.arange(n) * period
     hold = Setpoint(mode=Mode.POSITION, position=0.0)
     m = sim.last
     for k in range(n):
@@ -108,8 +140,4 @@ def simulate(plant: PlantParameters, controller: ControllerParameters,
             # the drive's voltage over [t_k, t_k+1), as logged; the last sample repeats it
             v = m.motor_voltage if k + 1 < n else out["motor_voltage"][k - 1] if k else 0.0
             out["motor_voltage"][k] = sim.measured_voltage(v) if k + 1 < n else v
-    out.update(extra)
-    desc = {"plant": plant.to_mapping(), "controller": controller.to_mapping(),
-            "profile": profile.spec if profile is not None else None,
-            "hammer": [blow.__dict__ for blow in hammer], "source": "in-process"}
-    return Trace(t=t, signals=out, description=desc)
+    return out, extra
