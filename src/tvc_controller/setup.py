@@ -10,7 +10,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
     ],
-    install_requires=["setuptools", "numpy"],
+    install_requires=["setuptools", "numpy", "numba"],
     zip_safe=True,
     # colcon test runs pytest for a package that lists it as a test extra
     extras_require={"test": ["pytest", "pytest-timeout", "scipy"]},

@@ -15,7 +15,7 @@ setup(
         # command-line tools on PATH once install/setup.sh is sourced
         ("bin", sorted(glob.glob("bin/*"))),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "pyyaml", "rosbags", "matplotlib"],
+    install_requires=["setuptools", "numpy", "numba", "scipy", "pyyaml", "rosbags", "matplotlib"],
     zip_safe=True,
     # colcon test runs pytest for a package that lists it as a test extra
     extras_require={"test": ["pytest", "pytest-timeout"]},

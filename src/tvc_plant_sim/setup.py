@@ -13,7 +13,7 @@ setup(
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", sorted(glob.glob("config/*.yaml"))),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "pyyaml"],
+    install_requires=["setuptools", "numpy", "numba", "scipy", "pyyaml"],
     zip_safe=True,
     # colcon test runs pytest for a package that lists it as a test extra
     extras_require={"test": ["pytest", "pytest-timeout"]},

@@ -1,12 +1,18 @@
-"""In-process closed loop: the plant core and the controller core stepped in one Python loop.
+"""In-process closed loop: the plant core and the controller core stepped in one loop.
 
-This is the fast path the estimator and the diagnosis fit with. It uses exactly the ``step()``
-functions the nodes use, in the same order the lockstep protocol imposes: at sample ``k`` the
+This is the fast path the estimator and the diagnosis fit with. The Python loop
+(:func:`_run_python`) uses exactly the ``step()`` functions the nodes use, in the same order
+the lockstep protocol imposes: at sample ``k`` the
 controller sees the sensors at ``t_k`` and its voltage is applied over ``[t_k, t_k+1)``. With
 the current loop in the drive (``current_loop: analog``, or digital at its own rate) the
 controller's current command is held over ``[t_k, t_k+1)`` instead and the plant integrates
 the drive's loop (:meth:`tvc_plant_sim.simulator.PlantSimulator.step_drive`); the logged
 voltage is then the drive's mean over the period.
+
+:func:`simulate` runs the same loop compiled (:mod:`~tvc_estimator.model.closed_loop_compiled`,
+the same arithmetic on the same simulator and controller, to round-off) wherever it can, and
+the Python loop where it cannot (an element or profile the kernels do not know, a value the
+Python cores would raise on) or when ``TVC_PURE_PYTHON=1`` asks for it (debugging).
 """
 
 from __future__ import annotations
