@@ -84,14 +84,15 @@ def solve_ivp_loop(plant: PlantParameters, ctrl: ControllerParameters, prof: Pro
     return x1
 
 
-def best_of(fn, repeat: int) -> float:
-    """The shortest wall time of ``repeat`` calls [s]."""
-    best = float("inf")
+def best_of(fn, repeat: int):
+    """The shortest wall time and the shortest CPU time of ``repeat`` calls [s]."""
+    best, best_cpu = float("inf"), float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         best = min(best, time.perf_counter() - t0)
-    return best
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return best, best_cpu
 
 
 def compile_times() -> dict:
@@ -139,22 +140,25 @@ def main() -> int:
                                  "solve_ivp": args.ivp_duration}}
     for name, fields in CASES.items():
         plant = PlantParameters().with_(**fields)
-        wall = {"compiled": best_of(lambda: simulate(plant, ctrl, prof, args.duration),
-                                    args.repeat)}
+        times = {"compiled": best_of(lambda: simulate(plant, ctrl, prof, args.duration),
+                                     args.repeat)}
         os.environ[closed_loop.PURE_PYTHON_ENV] = "1"
         try:
-            wall["python"] = best_of(lambda: simulate(plant, ctrl, prof, args.python_duration),
-                                     args.repeat)
+            times["python"] = best_of(
+                lambda: simulate(plant, ctrl, prof, args.python_duration), args.repeat)
         finally:
             os.environ.pop(closed_loop.PURE_PYTHON_ENV, None)
-        wall["solve_ivp"] = best_of(lambda: solve_ivp_loop(plant, ctrl, prof,
-                                                           args.ivp_duration), 1)
-        rate = {k: result["duration_sim_s"][k] / w for k, w in wall.items()}
+        times["solve_ivp"] = best_of(lambda: solve_ivp_loop(plant, ctrl, prof,
+                                                            args.ivp_duration), 1)
+        rate = {k: result["duration_sim_s"][k] / w for k, (w, _) in times.items()}
+        # the machine is shared: CPU time is what the loop itself costs
+        cpu_rate = {k: result["duration_sim_s"][k] / c for k, (_, c) in times.items()}
         # agreement of solve_ivp with the compiled loop (an independent integration)
         ref = simulate(plant, ctrl, prof, args.ivp_duration).signals["actuator_position"]
         ivp = solve_ivp_loop(plant, ctrl, prof, args.ivp_duration)
         result[name] = {
             "sim_s_per_wall_s": rate,
+            "sim_s_per_cpu_s": cpu_rate,
             "compiled_vs_python": rate["compiled"] / rate["python"],
             "compiled_vs_solve_ivp": rate["compiled"] / rate["solve_ivp"],
             "solve_ivp_x1_rms_diff_rel": float(np.sqrt(np.mean((ivp - ref) ** 2))
@@ -164,12 +168,14 @@ def main() -> int:
     result["load_average_1min"] = os.getloadavg()[0]
     print(json.dumps(result))
     print(f"{'case':<10} {'compiled':>10} {'python':>9} {'solve_ivp':>10} "
-          f"{'x python':>9} {'x solve_ivp':>11}   (sim s per wall s)")
+          f"{'x python':>9} {'x solve_ivp':>11}   (sim s per wall s; compiled per CPU s)")
     for name in CASES:
         r = result[name]
         s = r["sim_s_per_wall_s"]
         print(f"{name:<10} {s['compiled']:>10.1f} {s['python']:>9.2f} {s['solve_ivp']:>10.3f} "
-              f"{r['compiled_vs_python']:>9.0f} {r['compiled_vs_solve_ivp']:>11.0f}")
+              f"{r['compiled_vs_python']:>9.0f} {r['compiled_vs_solve_ivp']:>11.0f}   "
+              f"({r['sim_s_per_cpu_s']['compiled']:.0f} per CPU s)")
+    print(f"load average {result['load_average_1min']:.1f} on {os.cpu_count()} cores")
     if "compile" in result:
         c = result["compile"]
         print(f"kernels: {c['cold_cache_s']:.1f} s to compile (empty cache), "

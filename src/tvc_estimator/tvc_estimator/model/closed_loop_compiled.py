@@ -242,17 +242,7 @@ def run_loop(cp, cs, q, elements, stuck, A, B, masses, counts, disc, x, r, draws
     ``out.shape[1]`` samples; ``out`` rows in ``TRACE_SIGNALS`` order. Returns 0, or 1 where
     the Python path raises."""
     n = out.shape[1]
-    # work arrays (made by the caller: the kernels run without numba's runtime, so nothing
-    # is allocated or reference-counted in the loop)
-    nx = x.size
-    m = work[0:pc.N_M]
-    c = work[pc.N_M:pc.N_M + cc.N_OUT]
-    o = pc.N_M + cc.N_OUT
-    u = work[o:o + B.shape[1]]
-    x_new = work[o + B.shape[1]:o + B.shape[1] + nx]
-    o += B.shape[1] + nx
-    z = work[o:o + nx + 1]
-    z_new = work[o + nx + 1:o + 2 * nx + 2]
+    m, c, u, x_new, z, z_new = work
     if not pc.measure(q, elements, x, r, draws, fhist, hammers, active, m):
         return 1
     kind = int(d[D_KIND])
@@ -323,6 +313,11 @@ def run(sim: PlantSimulator, ctrl: Controller, drive, profile, n: int, truth: bo
     if sp is None:
         return None
     cp, cs = cc.pack_controller(ctrl)
+    nx = len(plant["x"])
+    # the loop's work arrays, made here: the kernels run without numba's runtime (nothing
+    # allocated or reference-counted in the loop), each its own contiguous array
+    work = (np.zeros(pc.N_M), np.zeros(cc.N_OUT), np.zeros(plant["B"].shape[1]), np.zeros(nx),
+            np.zeros(nx + 1), np.zeros(nx + 1))
     out = np.empty((10, n))
     n_true = len(sim.true_signals())
     tr = np.empty((n_true if truth else 0, n))
@@ -331,8 +326,7 @@ def run(sim: PlantSimulator, ctrl: Controller, drive, profile, n: int, truth: bo
                       plant["r"], plant["draws"], plant["vhist"], plant["fhist"],
                       plant["hammers"], plant["hammer_active"], dr["d"], dr["ds"],
                       dr["dcounts"], dr["ddisc"], dr["dcl"], dr["fast"], dr["fA"], dr["fb"],
-                      dr["fMz"], dr["fMi"], dr["fbound"], *sp, out, tr, bool(truth),
-                      np.zeros(pc.N_M + cc.N_OUT + plant["B"].shape[1] + 3 * len(plant["x"]) + 2))
+                      dr["fMz"], dr["fMi"], dr["fbound"], *sp, out, tr, bool(truth), work)
     if status != 0:
         return None
     return out, (tr if truth else None)
