@@ -94,13 +94,13 @@ def pack_controller(ctrl: Controller) -> Tuple[np.ndarray, np.ndarray]:
 # the laws
 # ------------------------------------------------------------------------------------
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def clip(x, lo, hi):
     """:func:`tvc_controller.laws.clip` for non-NaN arguments."""
     return hi if x > hi else lo if x < lo else x
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _pid_reset(p, s, measurement, reference, integral):
     s[S_PID_INT] = integral
     s[S_PID_EPREV] = reference - measurement
@@ -125,7 +125,7 @@ def controller_reset(p, s):
     s[S_LAST_IC] = 0.0
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def pi_step(p, base, s, sbase, reference, measurement):
     """:meth:`PICurrent.step` with the law's parameters at ``p[base:]`` and its state
     (integral, last error) at ``s[sbase:]``. Returns ``(voltage, ok)``; ``ok`` False where the
@@ -160,13 +160,13 @@ def pi_step(p, base, s, sbase, reference, measurement):
     return out, True
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def analog_unclamped(k_pi, integral, reference, current):
     """:meth:`AnalogPICurrent.unclamped_voltage`: ``k_pi (I_c - I) + x_i``."""
     return k_pi * (reference - current) + integral
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def analog_integrate_clamped(k_pi, k_ii, lim, rail, integral, reference, current, h):
     """:meth:`AnalogPICurrent.integrate_clamped`: the integrator after ``h`` s clamped."""
     e = reference - current
@@ -176,7 +176,7 @@ def analog_integrate_clamped(k_pi, k_ii, lim, rail, integral, reference, current
     return integral
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _off(s, out):
     out[O_VOLTAGE] = 0.0
     out[O_CURRENT_COMMAND] = 0.0
@@ -185,7 +185,7 @@ def _off(s, out):
     out[O_DRIVE] = 0.0
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _enter(p, s, mode, pos, cur, force, pend, dff_on):
     prev = s[S_MODE]
     if mode == POSITION:
@@ -219,7 +219,7 @@ def _enter(p, s, mode, pos, cur, force, pend, dff_on):
     return True
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def controller_step(p, s, pos, cur, force, pend, sp_mode, sp_pos, sp_cur, sp_dff, sp_hold,
                     out):
     """:meth:`Controller.step` on the inputs (resolver position, the current the loop sees,

@@ -297,3 +297,23 @@ def test_trace_signals_order():
                                        Profile.from_spec(STEP), 200, False)
     assert rows.shape == (len(TRACE_SIGNALS), 200)
     assert rows[TRACE_SIGNALS.index("position_command")][-1] == pytest.approx(2e-3)
+
+
+def test_stale_loop_cache_is_dropped(tmp_path):
+    """The loop's numba cache goes when the kernel modules it was compiled against change
+    (numba itself checks only the loop's own file), and stays while they do not."""
+    mine = ["closed_loop_compiled.run_loop-240.py311.nbi",
+            "closed_loop_compiled.run_loop-240.py311.1.nbc"]
+    other = "compiled.plant_step-400.py311.nbi"
+    for name in mine + [other]:
+        (tmp_path / name).write_bytes(b"x")
+    digest = closed_loop_compiled.kernels_digest()
+    assert closed_loop_compiled.drop_stale_cache(str(tmp_path), digest)     # no stamp yet
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == sorted([other, "closed_loop_compiled.kernels"])
+    (tmp_path / mine[0]).write_bytes(b"x")                      # compiled against `digest`
+    assert not closed_loop_compiled.drop_stale_cache(str(tmp_path), digest)
+    assert (tmp_path / mine[0]).exists()
+    assert closed_loop_compiled.drop_stale_cache(str(tmp_path), "another digest")
+    assert not (tmp_path / mine[0]).exists()
+    assert not closed_loop_compiled.drop_stale_cache(None, digest)

@@ -162,13 +162,13 @@ def pack_plant(sim: PlantSimulator, n_samples: int) -> Optional[Dict[str, np.nda
 # the pieces of a sub-step
 # ------------------------------------------------------------------------------------
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def quantise(value, step):
     """:func:`tvc_plant_sim.simulator.quantise` (finite ``value`` where ``step`` > 0)."""
     return step * math.floor(value / step + 0.5) if step > 0 else value
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def hammer_force(hammers, active, t):
     """:meth:`PlantSimulator.hammer_force`: the sum of the scheduled half sines at ``t``."""
     total = 0.0
@@ -182,7 +182,7 @@ def hammer_force(hammers, active, t):
     return total
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def hammer_in(hammers, active, t0, t1):
     """:meth:`PlantSimulator._hammer_in`: whether a blow acts anywhere in ``[t0, t1]``."""
     for j in range(hammers.shape[0]):
@@ -191,7 +191,7 @@ def hammer_in(hammers, active, t0, t1):
     return False
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _dead_zone(x, half):
     if x > half:
         return x - half
@@ -200,7 +200,7 @@ def _dead_zone(x, half):
     return 0.0
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _transmitted(elements, e, x):
     a = int(elements[e, 1])
     b = int(elements[e, 2])
@@ -211,12 +211,12 @@ def _transmitted(elements, e, x):
     return elements[e, 3] * _dead_zone(d, elements[e, 5]) + elements[e, 4] * dv
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _level(force, direction, asym):
     return force * (1.0 + math.copysign(asym, direction)) if asym != 0.0 else force
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def element_forces(elements, stuck, x, u, A, B, masses):
     """Every element's forces into ``u[2:]`` (zeroed first), in order (friction last: its
     stick test sees everything else), as the elements' ``forces()`` do."""
@@ -275,7 +275,7 @@ def element_forces(elements, stuck, x, u, A, B, masses):
             u[2 + a] -= elements[e, 3] * abs(x[2 * a + 1])
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def after_substep(elements, stuck, x0, x1):
     """The elements' ``after_substep``: a stuck body's velocity, or one that changed sign
     while sliding, is held at zero."""
@@ -286,7 +286,7 @@ def after_substep(elements, stuck, x0, x1):
                 x1[i] = 0.0
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def advance(M, v, x, u, x_new):
     """``x_new = Ad x + Bd u`` with ``M[v] = [Ad | Bd]``."""
     n = x.size
@@ -300,14 +300,14 @@ def advance(M, v, x, u, x_new):
         x_new[i] = ax + bu
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def substep_variant(q, x):
     """0 away from the hard stop, 1 near it (beyond 90 % of its limit)."""
     b = int(q[Q_STOP_BODY])
     return 1 if b >= 0 and abs(x[2 * b]) > 0.9 * q[Q_STOP_LIMIT] else 0
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def true_load_force(q, elements, x):
     """:meth:`PlantSimulator.true_load_force`."""
     if q[Q_SPRING] == 0.0:
@@ -326,14 +326,14 @@ def true_load_force(q, elements, x):
     return force
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def _draw(r, draws):
     k = int(r[R_DRAW])
     r[R_DRAW] = k + 1
     return draws[k]
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def measure(q, elements, x, r, draws, fhist, hammers, active, m):
     """:meth:`PlantSimulator._measure` at ``r[R_T]`` into ``m`` (``M_*``); False where the
     Python path raises (a non-finite value to quantise)."""
@@ -400,7 +400,7 @@ def measure(q, elements, x, r, draws, fhist, hammers, active, m):
     return ok
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def measured_voltage(q, r, draws, voltage):
     """:meth:`PlantSimulator.measured_voltage`; NaN where the Python path raises."""
     v = voltage + q[Q_V_OFF]
@@ -411,7 +411,7 @@ def measured_voltage(q, r, draws, voltage):
     return quantise(v, q[Q_V_RES])
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def delayed(q, r, vhist, value):
     """The actuation delay's queue: ``value`` in, the one ``actuation_delay`` ago out (0
     before)."""
@@ -423,7 +423,7 @@ def delayed(q, r, vhist, value):
     return vhist[j - nd] if j >= nd else 0.0
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def hammer_input(q, hammers, active, t):
     """The hammer's force at the actuator's arm at ``t`` (eq. 10): 0 without a pendulum."""
     if q[Q_PEND] < 0:
@@ -431,7 +431,7 @@ def hammer_input(q, hammers, active, t):
     return hammer_force(hammers, active, t) * q[Q_D2] / q[Q_D1]
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def finish_period(q, elements, x, r, draws, fhist, hammers, active, m):
     """The end of a period: step count and time on, blows that are over dropped, the
     sensors read into ``m``."""
@@ -443,7 +443,7 @@ def finish_period(q, elements, x, r, draws, fhist, hammers, active, m):
     return measure(q, elements, x, r, draws, fhist, hammers, active, m)
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")
 def plant_step(q, elements, stuck, A, B, masses, counts, disc, x, r, draws, vhist, fhist,
                hammers, active, voltage, u, x_new, m):
     """:meth:`PlantSimulator.step`: ``voltage`` applied over one period, the sensors at its

@@ -74,6 +74,27 @@ def zoh_discretise(A: np.ndarray, B: np.ndarray, h: float) -> Tuple[np.ndarray, 
     return E[:n, :n], E[:n, n:]
 
 
+#: Discretisations shared by every simulator of the same linear part and sub-step (a
+#: re-simulation of the same model, the diagnosis's many, pays the matrix exponential once).
+_SHARED_ZOH: Dict[Tuple, Tuple[np.ndarray, np.ndarray]] = {}
+_SHARED_ZOH_MAX = 256
+
+
+def shared_zoh(A: np.ndarray, B: np.ndarray, h: float) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`zoh_discretise`, remembered for the same ``A``, ``B`` and ``h`` (read-only
+    arrays: they are shared)."""
+    key = (A.shape, B.shape, A.tobytes(), B.tobytes(), float(h))
+    hit = _SHARED_ZOH.get(key)
+    if hit is None:
+        if len(_SHARED_ZOH) >= _SHARED_ZOH_MAX:
+            _SHARED_ZOH.clear()
+        hit = tuple(np.array(m) for m in zoh_discretise(A, B, h))
+        for m in hit:
+            m.flags.writeable = False
+        _SHARED_ZOH[key] = hit
+    return hit
+
+
 class HammerPulse:
     """A half-sine impulse-hammer force, as a real hammer's contact pulse [N]."""
 
@@ -291,7 +312,7 @@ class PlantSimulator:
         key = ("analog", n, drive.k_pi, drive.k_ii)
         if key not in self._disc:
             A_c, B_c = drive.closed_loop_matrices(self._A, self._B, self.structure.current_index)
-            self._disc[key] = zoh_discretise(A_c, B_c, self.period / n)
+            self._disc[key] = shared_zoh(A_c, B_c, self.period / n)
         return key, self._disc[key]
 
     def _hammer_in(self, t0: float, t1: float) -> bool:
@@ -403,7 +424,7 @@ class PlantSimulator:
 
     def _discretisation(self, n: int) -> Tuple[np.ndarray, np.ndarray]:
         if n not in self._disc:
-            self._disc[n] = zoh_discretise(self._A, self._B, self.period / n)
+            self._disc[n] = shared_zoh(self._A, self._B, self.period / n)
         return self._disc[n]
 
     def _check_discretisation(self) -> None:

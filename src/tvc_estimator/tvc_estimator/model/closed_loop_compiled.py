@@ -14,7 +14,9 @@ only (:meth:`Profile.setpoint` takes the sample time and nothing else).
 
 from __future__ import annotations
 
+import hashlib
 import math
+from pathlib import Path
 from typing import Dict, Optional, Tuple
 
 import numpy as np
@@ -142,7 +144,6 @@ def drive_step(q, elements, stuck, A, B, masses, counts, x, r, draws, vhist, fhi
     n = dcounts[variant]
     per_update = 0 if continuous else n // int(d[D_DIV])
     h = q[pc.Q_PERIOD] / n
-    ci = int(q[pc.Q_CI])
     nx = x.size
     t = r[pc.R_T]
     if continuous and fast[0] != 0.0 and not pc.hammer_in(hammers, active, t,
@@ -173,6 +174,19 @@ def drive_step(q, elements, stuck, A, B, masses, counts, x, r, draws, vhist, fhi
                 x[i] = z_new[i]
             r[pc.R_VOLTAGE] = v_sum / n
             return pc.finish_period(q, elements, x, r, draws, fhist, hammers, active, m)
+    return _drive_substeps(q, elements, stuck, A, B, masses, x, r, draws, fhist, hammers,
+                           active, d, ds, ddisc, dcl, ic, continuous, variant, n, per_update,
+                           h, u, x_new, z, z_new, m)
+
+
+@njit(cache=True, _nrt=False)
+def _drive_substeps(q, elements, stuck, A, B, masses, x, r, draws, fhist, hammers, active,
+                    d, ds, ddisc, dcl, ic, continuous, variant, n, per_update, h, u, x_new, z,
+                    z_new, m):
+    """:meth:`PlantSimulator.step_drive`'s sub-steps (the drive's law with the plant)."""
+    ci = int(q[pc.Q_CI])
+    nx = x.size
+    t = r[pc.R_T]
     for j in range(u.size):
         u[j] = 0.0
     plant_lim = q[pc.Q_VLIM]
@@ -269,21 +283,21 @@ def run_loop(cp, cs, q, elements, stuck, A, B, masses, counts, disc, x, r, draws
         if want_truth:
             _truth(q, elements, x, k, truth)
         if k + 1 < n:
-            if kind == NO_DRIVE:
-                ok = pc.plant_step(q, elements, stuck, A, B, masses, counts, disc, x, r,
-                                   draws, vhist, fhist, hammers, active, c[cc.O_VOLTAGE], u,
-                                   x_new, m)
-            elif c[cc.O_DRIVE] != 0.0:
+            if kind != NO_DRIVE and c[cc.O_DRIVE] != 0.0:
                 ok = drive_step(q, elements, stuck, A, B, masses, counts, x, r, draws, vhist,
                                 fhist, hammers, active, d, ds, dcounts, ddisc, dcl, fast, fA,
                                 fb, fMz, fMi, fbound, c[cc.O_CURRENT_COMMAND], u, x_new, z,
                                 z_new, m)
             else:
-                # off or a fault: the drive disabled (its law reset), 0 V
-                ds[0] = 0.0
-                ds[1] = 0.0
+                v = c[cc.O_VOLTAGE]
+                if kind != NO_DRIVE:
+                    # off or a fault: the drive disabled (its law reset), 0 V
+                    ds[0] = 0.0
+                    ds[1] = 0.0
+                    v = 0.0
+                # one call site: the plant's step is compiled into this loop once
                 ok = pc.plant_step(q, elements, stuck, A, B, masses, counts, disc, x, r,
-                                   draws, vhist, fhist, hammers, active, 0.0, u, x_new, m)
+                                   draws, vhist, fhist, hammers, active, v, u, x_new, m)
             if not ok:
                 return 1
         if kind != NO_DRIVE:
@@ -330,3 +344,39 @@ def run(sim: PlantSimulator, ctrl: Controller, drive, profile, n: int, truth: bo
     if status != 0:
         return None
     return out, (tr if truth else None)
+
+
+def kernels_digest() -> str:
+    """A digest of the plant's and the controller's kernel modules (their source)."""
+    return hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in (pc, cc))
+                          ).hexdigest()
+
+
+def drop_stale_cache(cache_dir: Optional[str], digest: str) -> bool:
+    """Drop this module's cached kernels in ``cache_dir`` unless they were compiled against
+    the kernel modules of ``digest``; True if dropped.
+
+    numba stamps a cached function with its own source file only, and a cached loop holds
+    the kernels it calls as they were when it was compiled: when the plant's or the
+    controller's kernels change and this file does not (an edit, a rebuild that copies only
+    what changed), the cached loop would run the old ones. So the cache carries the digest
+    of both kernel modules (:func:`kernels_digest`) beside it."""
+    if not cache_dir:
+        return False
+    stamp = Path(cache_dir) / f"{__name__.rsplit('.', 1)[-1]}.kernels"
+    try:
+        if stamp.read_text() == digest:
+            return False
+    except OSError:
+        pass
+    try:
+        for f in Path(cache_dir).glob(f"{stamp.stem}.*.nb[ic]"):
+            f.unlink(missing_ok=True)
+        stamp.write_text(digest)
+    except OSError:
+        pass      # a cache we cannot write is not used either
+    return True
+
+
+drop_stale_cache(getattr(getattr(run_loop, "_cache", None), "_cache_path", None),
+                 kernels_digest())
