@@ -317,3 +317,13 @@ def test_stale_loop_cache_is_dropped(tmp_path):
     assert closed_loop_compiled.drop_stale_cache(str(tmp_path), "another digest")
     assert not (tmp_path / mine[0]).exists()
     assert not closed_loop_compiled.drop_stale_cache(None, digest)
+
+
+def test_warm_up_runs_the_compiled_loop_unless_pure_python(monkeypatch):
+    calls = _spy(monkeypatch)
+    monkeypatch.delenv(closed_loop.PURE_PYTHON_ENV, raising=False)
+    closed_loop.warm_up()
+    assert calls == [True]
+    monkeypatch.setenv(closed_loop.PURE_PYTHON_ENV, "1")
+    closed_loop.warm_up()
+    assert calls == [True]

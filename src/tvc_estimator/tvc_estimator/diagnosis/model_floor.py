@@ -27,6 +27,7 @@ from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.prepared import prepare, smooth_velocity
 from tvc_estimator.diagnosis.resimulate import resimulate
+from tvc_estimator.model.closed_loop import warm_up
 
 #: Below this many control steps in all, the re-simulations run in this process (a worker
 #: pool's start costs more than it saves).
@@ -46,6 +47,7 @@ def closed_loop(ctx: Context, plant, ctrl) -> Dict[str, Trace]:
     steps = sum(float(pr.t[-1]) / ctrl.period for pr in ctx.preps)
     jobs = min(int(ctx.jobs), len(work))
     if jobs > 1 and steps >= PARALLEL_MIN_STEPS:
+        warm_up()     # the workers inherit the compiled kernels
         with ProcessPoolExecutor(jobs, mp_context=get_context("fork")) as ex:
             sims = list(ex.map(_resimulate, work))
     else:

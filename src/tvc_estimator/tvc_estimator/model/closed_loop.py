@@ -25,7 +25,7 @@ import numpy as np
 
 from tvc_common.trace import TRACE_SIGNALS, HammerBlow, Trace
 from tvc_controller.controller import Controller, ControllerInputs, Mode, Setpoint
-from tvc_controller.parameters import ControllerParameters
+from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
 from tvc_estimator.model import closed_loop_compiled
 from tvc_plant_sim.parameters import PlantParameters
@@ -105,6 +105,15 @@ def pure_python() -> bool:
     """Whether ``TVC_PURE_PYTHON`` asks for the Python cores (debugging: every step in
     plain Python, the nodes' own ``step()`` functions) instead of the compiled loop."""
     return os.environ.get(PURE_PYTHON_ENV, "").strip() not in ("", "0")
+
+
+def warm_up() -> None:
+    """Compile the compiled loop's kernels now (or load them from numba's cache), unless
+    ``TVC_PURE_PYTHON``: a process about to fork workers calls this first, so that they
+    inherit the kernels instead of each compiling its own (a minute each, cold)."""
+    if not pure_python():
+        simulate(PlantParameters(), ControllerParameters.from_mapping(paper_controller_values()),
+                 None, 0.0)
 
 
 def _run_python(sim: PlantSimulator, ctrl: Controller, drive, profile: Optional[Profile],
