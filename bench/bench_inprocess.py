@@ -3,7 +3,8 @@
 
 Reported as ratios against a reference measured in the same run: a bare loop of the same
 number of zero-order-hold matrix-vector steps (``x = Ad @ x + Bd @ u``), the floor any Python
-stepper of this plant pays. Not a test: it asserts nothing about speed.
+stepper of this plant pays. The loop is the compiled one (``TVC_PURE_PYTHON=1``: the Python
+cores); its kernels are loaded before the timing. Not a test: it asserts nothing about speed.
 
     source scripts/env.sh                      # the built workspace on the path
     python bench/bench_inprocess.py            # prints one JSON line
@@ -16,7 +17,7 @@ import numpy as np
 
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
-from tvc_estimator.model.closed_loop import simulate
+from tvc_estimator.model.closed_loop import simulate, warm_up
 from tvc_plant_sim.linear_model import linear_plant
 from tvc_plant_sim.parameters import PlantParameters
 from tvc_plant_sim.simulator import zoh_discretise
@@ -39,6 +40,7 @@ def main() -> int:
     prof = Profile.from_spec({"kind": "sine", "mode": "position", "amplitude": 1e-3,
                               "frequency": 5.0})
     n = int(round(duration / ctrl.period))
+    warm_up()
     ref = bare_loop(n, ctrl.period)
     out = {"duration_sim_s": duration, "steps": n, "bare_zoh_loop_wall_s": ref}
     cases = {"linear": PlantParameters(),
