@@ -446,3 +446,35 @@ def profile_values(profile: Profile, t: np.ndarray) -> np.ndarray:
     out = np.empty(len(t))
     _profile_values(KIND_CODES[kind], f, seg, np.asarray(t, dtype=float), out)
     return out
+
+
+@njit(cache=True, _nrt=False)
+def _run_on_inputs(p, s, pos, cur, force, pend, sp_mode, sp_pos, sp_cur, sp_dff, sp_hold,
+                   c, out):
+    for k in range(pos.size):
+        if controller_step(p, s, pos[k], cur[k], force[k], pend[k], sp_mode[k], sp_pos[k],
+                           sp_cur[k], sp_dff[k], sp_hold[k], c) != 0:
+            return ABORT
+        out[0, k] = c[O_CURRENT_COMMAND]
+        out[1, k] = c[O_VOLTAGE]
+    return 0
+
+
+def run_on_inputs(ctrl: Controller, pos: np.ndarray, cur: np.ndarray, force: np.ndarray,
+                  pend: np.ndarray, setpoints) -> "np.ndarray | None":
+    """A fresh ``ctrl`` stepped on recorded inputs (resolver position, the current its loop
+    sees, load force, string pot: one sample per control instant) and setpoints (arrays:
+    mode code, position, current, DFF switch, hold gain): rows current command and voltage
+    [A, V]; None where :meth:`Controller.step` would raise (the caller then runs it, which
+    says why). The diagnosis's controller relation re-runs the controller this way."""
+    p, s = pack_controller(ctrl)
+    arrays = [np.ascontiguousarray(a, dtype=float) for a in (pos, cur, force, pend)]
+    mode, sp_pos, sp_cur, sp_dff, sp_hold = setpoints
+    out = np.empty((2, arrays[0].size))
+    c = np.zeros(N_OUT)
+    status = _run_on_inputs(p, s, *arrays, np.ascontiguousarray(mode, dtype=np.int64),
+                            np.ascontiguousarray(sp_pos, dtype=float),
+                            np.ascontiguousarray(sp_cur, dtype=float),
+                            np.ascontiguousarray(sp_dff, dtype=np.int64),
+                            np.ascontiguousarray(sp_hold, dtype=float), c, out)
+    return None if status else out

@@ -156,3 +156,14 @@ def test_an_unresolved_blow_enters_the_pendulum_smoother_with_its_whole_impulse(
     slow = SimpleNamespace(t=t, T=T, n=len(t),
                            inputs=SimpleNamespace(hammer=[HammerBlow(t0, 4500.0, 0.02)]))
     assert hammer_interval_means(slow) is None
+
+
+def test_the_compiled_controller_rerun_is_the_controllers_own(null_logged_slow, monkeypatch):
+    """The controller relation's re-run (compiled kernels) gives what stepping the
+    Controller gives (TVC_PURE_PYTHON=1), on every recording, at the control period."""
+    plant, ctrl, _, slow = null_logged_slow
+    ctx = _context(slow, plant, ctrl, 0.3, "blocks")
+    compiled = [controller_prediction(pr, ctrl) for pr in ctx.preps]
+    monkeypatch.setenv("TVC_PURE_PYTHON", "1")
+    for pr, got in zip(ctx.preps, compiled):
+        np.testing.assert_allclose(got, controller_prediction(pr, ctrl), rtol=0, atol=1e-9)

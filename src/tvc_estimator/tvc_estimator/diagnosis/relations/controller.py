@@ -11,9 +11,12 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from tvc_controller.compiled import run_on_inputs
 from tvc_controller.controller import Controller, ControllerInputs
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
 from tvc_estimator.diagnosis.signal_tools import between_noise, control_grid, departure_events
+from tvc_estimator.model.closed_loop import pure_python
+from tvc_estimator.model.closed_loop_compiled import setpoint_arrays
 
 
 def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
@@ -47,6 +50,15 @@ def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]]
 
 
 def _rerun(ctrl, prof, t, x1, current, Ft, x2) -> np.ndarray:
+    """The current command of a fresh controller stepped on the inputs at times ``t``:
+    compiled (:func:`tvc_controller.compiled.run_on_inputs`) unless ``TVC_PURE_PYTHON`` is
+    set or it declines, else :meth:`Controller.step` by step."""
+    if not pure_python():
+        sp = setpoint_arrays(prof, np.asarray(t, dtype=float))
+        if sp is not None:
+            out = run_on_inputs(Controller(ctrl), x1, current, Ft, x2, sp)
+            if out is not None:
+                return out[0]
     c = Controller(ctrl)
     out = np.empty(len(t))
     for k in range(len(t)):
