@@ -415,12 +415,23 @@ def test_recover_streams_a_4_gib_file_in_bounded_memory(tmp_path):
             "rc = main([sys.argv[1]])\n"
             "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
             "sys.exit(rc)\n")
-    p = subprocess.run([sys.executable, "-c", code, str(bag)], capture_output=True, text=True,
-                       timeout=120, env={**os.environ})
-    assert p.returncode == 0, p.stderr
-    assert "recovered" in p.stdout and "invalid record opcode 0x00" in p.stdout
-    rss_kb = int(p.stdout.split("maxrss_kb")[1].split()[0])
-    assert rss_kb < 400_000, rss_kb       # the old scan read the whole 4 GiB file
+
+    def peak_kb(path):
+        p = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True,
+                           text=True, timeout=120, env={**os.environ})
+        assert p.returncode == 0, p.stderr
+        assert "recovered" in p.stdout
+        return p.stdout, int(p.stdout.split("maxrss_kb")[1].split()[0])
+
+    # the reference: the same recovery of the same chunks without the 4 GiB after them
+    small = tmp_path / "small"
+    small.mkdir()
+    (small / "small.mcap").write_bytes(data[:c[2]])
+    _, ref_kb = peak_kb(small)
+    out, rss_kb = peak_kb(bag)
+    assert "invalid record opcode 0x00" in out
+    # the old scan read the whole 4 GiB file: its peak was 4 GiB over the reference's
+    assert rss_kb < ref_kb + 150_000, (rss_kb, ref_kb)
     assert read_bag(bag).signals["actuator_position"][0].size > 0
     shutil.rmtree(tmp_path / "huge.broken")
 
