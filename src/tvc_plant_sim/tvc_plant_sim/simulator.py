@@ -123,6 +123,27 @@ def current_fold_back(x_new: np.ndarray, v: float, b_v: np.ndarray, ci: int,
     return x_new + b_v * (v_f - v), v_f
 
 
+#: Discretisations shared by every simulator of the same linear part and sub-step (a
+#: re-simulation of the same model, the diagnosis's many, pays the matrix exponential once).
+_SHARED_ZOH: Dict[Tuple, Tuple[np.ndarray, np.ndarray]] = {}
+_SHARED_ZOH_MAX = 256
+
+
+def shared_zoh(A: np.ndarray, B: np.ndarray, h: float) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`zoh_discretise`, remembered for the same ``A``, ``B`` and ``h`` (read-only
+    arrays: they are shared)."""
+    key = (A.shape, B.shape, A.tobytes(), B.tobytes(), float(h))
+    hit = _SHARED_ZOH.get(key)
+    if hit is None:
+        if len(_SHARED_ZOH) >= _SHARED_ZOH_MAX:
+            _SHARED_ZOH.clear()
+        hit = tuple(np.array(m) for m in zoh_discretise(A, B, h))
+        for m in hit:
+            m.flags.writeable = False
+        _SHARED_ZOH[key] = hit
+    return hit
+
+
 class HammerPulse:
     """A half-sine impulse-hammer force, as a real hammer's contact pulse [N]."""
 
@@ -295,11 +316,7 @@ class PlantSimulator:
             per_update = n // div
         Ad, Bd = self._discretisation(n)
         if continuous:
-            key = ("analog", n, drive.k_pi, drive.k_ii)
-            if key not in self._disc:
-                A_c, B_c = drive.closed_loop_matrices(self._A, self._B, s.current_index)
-                self._disc[key] = zoh_discretise(A_c, B_c, self.period / n)
-            Ac_d, Bc_d = self._disc[key]
+            key, (Ac_d, Bc_d) = self._analog_discretisation(drive, n)
         h = self.period / n
         ci = s.current_index
         if continuous and not self.elements and not self._hammer_in(self.t, self.t + self.period):
@@ -360,6 +377,16 @@ class PlantSimulator:
         self.last = self._measure(self.t)
         return self.last
 
+    def _analog_discretisation(self, drive, n: int):
+        """``(key, (Ac_d, Bc_d))``: the zero-order hold of the plant with the analog loop
+        closed around it (:meth:`AnalogPICurrent.closed_loop_matrices`) at ``n`` sub-steps
+        a period (cached under ``key``)."""
+        key = ("analog", n, drive.k_pi, drive.k_ii)
+        if key not in self._disc:
+            A_c, B_c = drive.closed_loop_matrices(self._A, self._B, self.structure.current_index)
+            self._disc[key] = shared_zoh(A_c, B_c, self.period / n)
+        return key, self._disc[key]
+
     def _hammer_in(self, t0: float, t1: float) -> bool:
         """Whether a scheduled blow acts anywhere in ``[t0, t1]``."""
         return any(hp.t0 < t1 and hp.t0 + hp.duration > t0 for hp in self._hammers)
@@ -370,6 +397,30 @@ class PlantSimulator:
         start voltage and end integrator checked against the clamps by precomputed
         matrices, as the sub-step loop checks them), in two matrix products instead of
         ``n`` rounds. None where a clamp or the rail is reached: the sub-steps decide then."""
+        A_n, b_n, M_z, M_i, bound, z, i_rows = self._analog_period_matrices(drive, n, key)
+        z[:-1] = self.x
+        z[-1] = drive.integral
+        w = M_z @ z + M_i * ic
+        if not (np.abs(w) <= bound).all():
+            return None
+        if i_rows is not None and not (np.abs(i_rows[0] @ z + i_rows[1] * ic)
+                                       <= self.params.drive_current_limit).all():
+            return None
+        z_new = A_n @ z + b_n * ic
+        drive.set_integral(float(z_new[-1]))
+        self.x = z_new[:-1]
+        self._voltage = float(w[:n].sum()) / n
+        self.step_index += 1
+        self.t = self.step_index * self.period
+        self._hammers = [hp for hp in self._hammers if hp.t0 + hp.duration > self.t]
+        self.last = self._measure(self.t)
+        return self.last
+
+    def _analog_period_matrices(self, drive, n: int, key):
+        """The matrices of :meth:`_analog_period` (cached): ``(A_n, b_n, M_z, M_i, bound,
+        z, i_rows)``, the state and integrator after ``n`` exact sub-steps and the rows that
+        give each sub-step's start voltage and end integrator, with their bounds, and the
+        rows of each sub-step's end current (None without a drive current limit)."""
         fkey = ("analog-period", drive.voltage_limit, drive.integrator_rail) + key
         fast = self._disc.get(fkey)
         if fast is None:
@@ -401,24 +452,7 @@ class PlantSimulator:
                           np.array([bk[k][ci] for k in range(1, n + 1)]))
             fast = (Ak[n], bk[n], M_z, M_i, bound, np.zeros(m), i_rows)
             self._disc[fkey] = fast
-        A_n, b_n, M_z, M_i, bound, z, i_rows = fast
-        z[:-1] = self.x
-        z[-1] = drive.integral
-        w = M_z @ z + M_i * ic
-        if not (np.abs(w) <= bound).all():
-            return None
-        if i_rows is not None and not (np.abs(i_rows[0] @ z + i_rows[1] * ic)
-                                       <= self.params.drive_current_limit).all():
-            return None
-        z_new = A_n @ z + b_n * ic
-        drive.set_integral(float(z_new[-1]))
-        self.x = z_new[:-1]
-        self._voltage = float(w[:n].sum()) / n
-        self.step_index += 1
-        self.t = self.step_index * self.period
-        self._hammers = [hp for hp in self._hammers if hp.t0 + hp.duration > self.t]
-        self.last = self._measure(self.t)
-        return self.last
+        return fast
 
     # ------------------------------------------------------------------ truth
     def true_load_force(self, x: Optional[np.ndarray] = None) -> float:
@@ -472,7 +506,7 @@ class PlantSimulator:
 
     def _discretisation(self, n: int) -> Tuple[np.ndarray, np.ndarray]:
         if n not in self._disc:
-            self._disc[n] = zoh_discretise(self._A, self._B, self.period / n)
+            self._disc[n] = shared_zoh(self._A, self._B, self.period / n)
         return self._disc[n]
 
     def _check_discretisation(self) -> None:
