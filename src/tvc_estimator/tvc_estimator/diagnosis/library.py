@@ -23,7 +23,7 @@ unmodeled_mode         pendulum            frequency_hz, damping_ratio (mass_rat
                                                                                      sweeps
 gravity_spring         pendulum            k2_N_per_m                                large amp.
 nonlinear_stiffness    transmission        k3_N_per_m3 (+ spring_rate)               large force
-force_offset           transmission, mech. offset_N                                  everywhere
+force_offset           transmission, mech. offset_N (+ spring_rate)                  everywhere
 =====================  ==================  ========================================  ===========
 
 Fit-space parameters are plant-field values (so the fitted model *is* a parameters file);
@@ -166,6 +166,11 @@ CANDIDATES: Tuple[Candidate, ...] = (
               ("transmission", "actuator_mechanics", "pendulum"), ("load_force",),
               ("rest", "steady_velocity", "large_amplitude", "small_amplitude"),
               (Param("force_offset", "N", -2e4, 2e4),),
+              # the linear update ran without the offset: where the spring's deflection has
+              # a mean (braced, a step), k absorbed part of it; re-estimated with it, or the
+              # leftover k error passes for a hardening spring (the reference rig's force
+              # offsets of 22 and 65 N each came with a false k3)
+              (Param("spring_rate", "N/m", 1e5, 1e9),),
               description="constant load-cell offset"),
     Candidate("mount_backlash", "", "transmission", ("transmission",), ("load_force",),
               ("small_amplitude", "velocity_reversal", "free_ring_down"),
