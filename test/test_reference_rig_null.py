@@ -83,7 +83,10 @@ def test_a_null_from_the_reference_rig_is_consistent_and_estimated_within_interv
     assert contract["effects"] == []
     # not even a significant effect held back by the fit gate
     assert result.diagnosis.diagnostics.get("below_fit_gate", []) == []
-    assert not run_errors, run_errors
+    # the one run the suite has no experiment for is refused in one line, naming the way
+    # out; nothing else is
+    assert [e for e in run_errors if "experiment 'step' not recognised" not in e] == [], \
+        run_errors
     for estimate, label in COMPARED.items():
         lo, hi = params[estimate]["ci95"]
         assert lo <= truth[label] <= hi, (estimate, params[estimate], truth[label])

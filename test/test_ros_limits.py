@@ -106,7 +106,9 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
                 pub_clock.publish(encode_clock(10**15))
                 sent["commands"] += 2
                 sent["clock"] += 1
-            if stamp >= 200 * period_ns and not sent["future"]:
+            # early in the run: a test process on a loaded machine may see few of its
+            # samples before the lockstep has finished them
+            if stamp >= 20 * period_ns and not sent["future"]:
                 own = FrameEncoders(frame_id(raw))       # the run's id, copied
                 future = 100 * 10**9
                 pub_x1.publish(own.resolver(100, 0, 0.04, 0.0))
