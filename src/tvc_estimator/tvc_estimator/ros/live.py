@@ -32,6 +32,7 @@ from tvc_common.trace import HammerBlow, Trace
 from tvc_controller.parameters import ControllerParameters
 from tvc_estimator.experiments.protocols import Protocol
 from tvc_estimator.recording.reader import load_recording
+from tvc_estimator.recording.recover import RecoverError, recover
 from tvc_estimator.ros.runner import run_lockstep
 from tvc_plant_sim.parameters import PlantParameters
 
@@ -65,6 +66,12 @@ def _mark_interrupted(bag: str) -> Optional[str]:
     if os.path.exists(marked):
         shutil.rmtree(marked)
     os.replace(bag, marked)
+    try:
+        # a recorder stopped before it closed the file leaves a bag without its summary:
+        # made readable in place (tvc-bag-recover's recovery), the original kept beside it
+        recover(marked)
+    except RecoverError:
+        pass                # said when the bag is read
     return marked
 
 
