@@ -44,6 +44,32 @@ def pytest_collection_modifyitems(config, items):
                                     "marked @pytest.mark.ros")
 
 
+def _as_read(name, samples, desc):
+    """What the reader makes of a reference-rig recording (``bench.reference_rig``'s
+    samples and description): each signal at the stamps it was logged at."""
+    import numpy as np
+
+    from tvc_estimator.recording.bag import Recording
+    from tvc_estimator.recording.reader import trace_from_recording
+    t = np.asarray(samples["t"], dtype=float)
+    signals = {}
+    for k, v in samples.items():
+        v = np.asarray(v)
+        if k == "t" or v.dtype.kind != "f":
+            continue
+        ok = np.isfinite(v)
+        if ok.any():
+            signals[k] = (t[ok], v[ok])
+    return trace_from_recording(Recording(name, dict(desc), signals))
+
+
+@pytest.fixture
+def as_read():
+    """:func:`_as_read`: a reference-rig recording as the bag reader reads it, without the
+    bag file (writing and reading it is most of such a test's time)."""
+    return _as_read
+
+
 @pytest.fixture(scope="session")
 def ros_workspace() -> Dict[str, str]:
     """The environment with the built workspace; fails if it is not built or out of date."""

@@ -13,36 +13,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from bench.reference_rig.campaign import STEPPED_SINE_FREQUENCIES, SUITE_NAMES, make_campaign
 from tvc_estimator.experiments.campaign import NEEDS, Run, UnusableRun, check_run, load_names
 from tvc_estimator.experiments.recognise import SKIP, match_name
-from tvc_estimator.recording.bag import Recording
-from tvc_estimator.recording.reader import trace_from_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 ONLY = ("triangle_5mms", "free_swing", "braced", "sweep", "stepped_sine_dff_off",
         "ring_down", "step")
 
 
-def as_read(name, samples, desc):
-    """What the reader makes of a recording: each signal at the stamps it was logged at."""
-    t = np.asarray(samples["t"], dtype=float)
-    signals = {}
-    for k, v in samples.items():
-        v = np.asarray(v)
-        if k == "t" or v.dtype.kind != "f":
-            continue
-        ok = np.isfinite(v)
-        if ok.any():
-            signals[k] = (t[ok], v[ok])
-    return trace_from_recording(Recording(name, dict(desc), signals))
-
-
 @pytest.mark.slow
-def test_reference_rig_recordings_recognised_from_what_they_hold():
+def test_reference_rig_recordings_recognised_from_what_they_hold(as_read):
     camp = make_campaign(3, None, only=ONLY, names="foreign")
     truth = camp.labels["recordings"]
     assert sorted(truth) == sorted(ONLY)

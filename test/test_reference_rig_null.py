@@ -27,25 +27,9 @@ from bench.reference_rig.sensors import SensorSpec
 from tvc_estimator.diagnosis.relations.controller import controller_prediction
 from tvc_estimator.diagnosis.report import _context
 from tvc_estimator.model.paper_params import load_models
-from tvc_estimator.recording.bag import Recording
-from tvc_estimator.recording.reader import trace_from_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 1
-
-
-def as_read(name, samples, desc):
-    """What the reader makes of a recording: each signal at the stamps it was logged at."""
-    t = np.asarray(samples["t"], dtype=float)
-    signals = {}
-    for k, v in samples.items():
-        v = np.asarray(v)
-        if k == "t" or v.dtype.kind != "f":
-            continue
-        ok = np.isfinite(v)
-        if ok.any():
-            signals[k] = (t[ok], v[ok])
-    return trace_from_recording(Recording(name, dict(desc), signals))
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +81,7 @@ def test_a_null_from_the_reference_rig_is_consistent_and_estimated_within_interv
 
 
 @pytest.mark.slow
-def test_the_noise_between_1khz_samples_of_a_5khz_loop_is_predicted(tmp_path):
+def test_the_noise_between_1khz_samples_of_a_5khz_loop_is_predicted(tmp_path, as_read):
     """The controller re-run on a 1 kHz log of the 5 kHz loop misses the sensor noise the
     controller saw between logged samples; the DFF washout passes it. The noise the
     diagnosis expects there (drawn with its correlation) matches what the recording

@@ -247,28 +247,12 @@ def decode_joint_state(raw: Raw, joint: str) -> Tuple[int, float, float]:
 def decode_joint_state_arrays(raw: Raw) -> Tuple[int, List[str], Tuple[float, ...],
                                                  Tuple[float, ...]]:
     """(stamp ns, names, positions, velocities) of a sensor_msgs/JointState (its efforts
-    are not read). Raises :class:`struct.error` or :class:`IndexError` on a truncated
-    message."""
-    e, stamp, off = _header(raw)
-    off += (-off) % 4
-    (count,) = struct.unpack_from(e + "I", raw, 4 + off)
-    off += 4
-    names = []
-    for _ in range(count):
-        off += (-off) % 4
-        (n,) = struct.unpack_from(e + "I", raw, 4 + off)
-        names.append(str(raw[4 + off + 4: 4 + off + 3 + n], "utf-8", "replace"))
-        off += 4 + n
-    arrays = []
-    for _ in range(2):                  # position, velocity
-        off += (-off) % 4
-        (n,) = struct.unpack_from(e + "I", raw, 4 + off)
-        off += 4
-        if n:
-            off += (-off) % 8
-        arrays.append(struct.unpack_from(f"{e}{n}d", raw, 4 + off))
-        off += 8 * n
-    return stamp, names, arrays[0], arrays[1]
+    are not read), from :func:`joint_state_layout`. Raises :class:`struct.error` or
+    :class:`IndexError` on a truncated message."""
+    names, pos, vel, _ = joint_state_layout(raw)
+    e = _endian(raw)
+    return (stamp_ns(raw), names, tuple(struct.unpack_from(e + "d", raw, o)[0] for o in pos),
+            tuple(struct.unpack_from(e + "d", raw, o)[0] for o in vel))
 
 
 def joint_state_layout(raw: Raw) -> Tuple[List[str], List[int], List[int],
