@@ -230,16 +230,30 @@ def test_the_mcap_stream_reads_what_rosbags_reads(tmp_path, monkeypatch):
     assert fast.info == slow.info
 
 
-def test_an_mcap_the_stream_cannot_read_whole_is_read_by_rosbags(tmp_path, monkeypatch):
-    """A file the stream does not take (here: it does not know the magic) is read by the
-    general reader, whole: the recording is the same."""
+@pytest.mark.parametrize("how", ["magic", "unchunked"])
+def test_an_mcap_the_stream_cannot_read_whole_is_read_by_rosbags(tmp_path, monkeypatch, how):
+    """A file the stream does not take (one whose magic it does not know; one with records
+    outside chunks, which the spec allows and which would otherwise read as an empty
+    recording) is left to the general reader, whole: the recording is the same."""
+    import struct
+
     from tvc_estimator.recording import mcap_stream
     write_bag(tmp_path / "bag", _samples(500))
     expected = read_bag(tmp_path / "bag")
     mcap = next((tmp_path / "bag").glob("*.mcap"))
-    monkeypatch.setattr(mcap_stream, "MAGIC", b"not-mcap")
+    if how == "magic":
+        monkeypatch.setattr(mcap_stream, "MAGIC", b"not-mcap")
+        probe = mcap
+    else:
+        channel = struct.pack("<HH", 1, 1) + struct.pack("<I", 3) + b"/tv" + \
+            struct.pack("<I", 3) + b"cdr" + struct.pack("<I", 0)
+        probe = tmp_path / "unchunked.mcap"
+        probe.write_bytes(mcap_stream.MAGIC + struct.pack("<BQ", mcap_stream.OP_CHANNEL,
+                                                          len(channel)) + channel
+                          + struct.pack("<BQ", mcap_stream.OP_DATA_END, 4) + b"\0" * 4
+                          + mcap_stream.MAGIC)
     with pytest.raises(mcap_stream.Unsupported):
-        list(mcap_stream.iter_messages(mcap, {"/tvc/resolver"}))
+        list(mcap_stream.iter_batches(probe, {"/tvc/resolver"}))
     got = read_bag(tmp_path / "bag")            # falls back to rosbags
     np.testing.assert_array_equal(got.signals["motor_current"][1],
                                   expected.signals["motor_current"][1])

@@ -10,7 +10,8 @@ where their bytes sit), which :func:`~tvc_estimator.recording.bag.recording_from
 decodes in one array operation when the topic's messages share a layout.
 
 What it does not handle it says (:class:`Unsupported`: a file without its closing magic,
-chunks out of log-time order, an unknown compression, a record cut short), and the caller
+records outside chunks, chunks out of log-time order, an unknown compression, a record cut
+short), and the caller
 reads the file with rosbags instead, so a bag either reads through here whole or not at all.
 
 Format: https://mcap.dev/spec (records: opcode u8, length u64, body; little endian).
@@ -73,6 +74,10 @@ def _chunks(fh: BinaryIO, size: int) -> List[Tuple[int, int, int, int]]:
             raise Unsupported(f"a record at byte {off} runs past the end of the file")
         if op == OP_DATA_END:
             break
+        if op in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
+            # an unchunked file (the spec allows it): read whole by the general reader,
+            # never as an empty recording
+            raise Unsupported("records outside chunks")
         if op == OP_CHUNK:
             start, end, _, _ = _CHUNK.unpack(fh.read(_CHUNK.size))
             if start < prev_end:
@@ -167,13 +172,6 @@ def iter_batches(path: Path, topics: Set[str]) -> Iterator[Batch]:
                 a = a[order]
                 topic, name = channels[ch]
                 yield Batch(topic, _msgtype(name, topic), a[:, 0], records, a[:, 1], a[:, 2])
-
-
-def iter_messages(path: Path, topics: Set[str]) -> Iterator[Tuple[str, str, int, memoryview]]:
-    """The messages on ``topics`` in the MCAP file ``path``, one by one (``RawMessage``),
-    chunk after chunk, each topic's in log-time order (:func:`iter_batches`)."""
-    for batch in iter_batches(path, topics):
-        yield from batch.messages()
 
 
 def _msgtype(name: Optional[str], topic: str) -> str:
