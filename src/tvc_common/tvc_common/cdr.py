@@ -160,15 +160,21 @@ def frame_id_is(raw: Raw, expected: bytes) -> bool:
     return n == len(expected) + 1 and raw[16:16 + n - 1] == expected
 
 
-def frame_id(raw: Raw) -> Optional[str]:
-    """The ``header.frame_id`` of a stamped CDR message, None if it cannot be read."""
+def _string_at(raw: Raw, off: int) -> Optional[str]:
+    """The CDR string whose length sits at byte ``off`` of ``raw`` (without its NUL), None
+    if it cannot be read."""
     try:
-        (n,) = struct.unpack_from(_endian(raw) + "I", raw, 12)
-        if n < 1 or 16 + n > len(raw):
+        (n,) = struct.unpack_from(_endian(raw) + "I", raw, off)
+        if n < 1 or off + 4 + n > len(raw):
             return None
-        return bytes(raw[16:16 + n - 1]).decode("utf-8")
+        return bytes(raw[off + 4:off + 3 + n]).decode("utf-8")
     except (struct.error, IndexError, UnicodeDecodeError):
         return None
+
+
+def frame_id(raw: Raw) -> Optional[str]:
+    """The ``header.frame_id`` of a stamped CDR message, None if it cannot be read."""
+    return _string_at(raw, 12)
 
 
 def encode_vector3_stamped(stamp: int, x: float, y: float = 0.0, z: float = 0.0) -> bytes:
@@ -309,13 +315,7 @@ def decode_first_vector(raw: Raw) -> Tuple[int, float, float, float]:
 
 def decode_string(raw: Raw) -> Optional[str]:
     """The text of a std_msgs/String, or None if ``raw`` is not one."""
-    try:
-        (n,) = struct.unpack_from(_endian(raw) + "I", raw, 4)
-        if n < 1 or 8 + n > len(raw):
-            return None
-        return bytes(raw[8:8 + n - 1]).decode("utf-8")
-    except (struct.error, IndexError, UnicodeDecodeError):
-        return None
+    return _string_at(raw, 4)
 
 
 def string_json(raw: Raw) -> Any:
