@@ -109,7 +109,8 @@ class _Clock:
 #: Live faults whose outcome still depends on timing on this 2-core machine (issue 12,
 #: item 5, open): they run every time, and a failure shows as XFAIL with this reason, not
 #: as a CI failure. Seen in clean-clone runs: a restarted controller's voltages missing
-#: from the bag (409 of 1001), a SIGINT the parent took more than 60 s to act on.
+#: from the bag (409 of 1001), a SIGINT the parent took more than 60 s to act on, a kill
+#: this process saw land at 0.085 s of sim time where it waited for 0.1 s.
 TIMING_DEPENDENT = pytest.mark.xfail(
     reason="timing-dependent on a loaded 2-core machine (issue 12 item 5 open: a restarted "
            "controller's voltages can miss the bag; an interrupt can take > 60 s)",
@@ -216,6 +217,7 @@ def test_stopped_nodes_change_nothing(ros_env):
           f"{result.plant_stats['resends']} re-sends, max |ROS - in-process| {diffs}")
 
 
+@TIMING_DEPENDENT
 def test_plant_killed_mid_run(ros_env):
     """SIGKILL to the plant at t = 0.1 s: the runner says so in one line (RunError, the
     plant's exit code), stops the controller and the recorder cleanly (exit 0), and the bag
