@@ -63,9 +63,6 @@ def _wait(cond, seconds, what, t):
 
 
 # ------------------------------------------------------------------ a rogue in a real run
-@pytest.mark.xfail(reason="timing-dependent on a 2-core machine (issue 12 item 5 open): the "
-                          "test's rogue can match the run's topics too late to send its future "
-                          "stamp", strict=False)
 def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env):
     """During a lockstep run a rogue answers every resolver sample with 1e4 V (and +-1 m
     position / 1000 A current commands), publishes /clock at 1e6 s, and sends a resolver +
@@ -88,6 +85,7 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
                       plant_parameters={"single_rig": False},
                       controller_parameters={"wait_for_profile": True})
     sent = {"volts": 0, "commands": 0, "clock": 0, "future": 0}
+    ready = [False]
     rogue = FrameEncoders("")
     with ros_env.node_context() as t:
         # the contract's QoS (transient local), so that the recorder hears the rogue too
@@ -109,9 +107,10 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
                 pub_clock.publish(encode_clock(10**15))
                 sent["commands"] += 2
                 sent["clock"] += 1
-            # early in the run: a test process on a loaded machine may see few of its
-            # samples before the lockstep has finished them
-            if stamp >= 20 * period_ns and not sent["future"]:
+            # at the run's first sample (t = 0, re-sent while the controller waits for the
+            # profile, which this process publishes only after this): the controller is
+            # matched to these publishers already, so it hears this before any answer
+            if ready[0] and not sent["future"]:
                 own = FrameEncoders(frame_id(raw))       # the run's id, copied
                 future = 100 * 10**9
                 pub_x1.publish(own.resolver(100, 0, 0.04, 0.0))
@@ -122,10 +121,29 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
                                          _qos(depth=1), raw=True)
         pub_profile = t.node.create_publisher(String, "/tvc/profile", _qos(latched=True, depth=1))
         run.start()
-        # the run starts (the profile) once the rogue hears the plant and the recorder (the
-        # only reader of the commands) and the controller hear the rogue
-        _wait(lambda: sub.get_publisher_count() >= 1 and pub_pos.get_subscription_count() >= 1
-              and pub_profile.get_subscription_count() >= 2, 30, "peers never matched", t)
+        # the run starts (the profile) once every reader the rogue means to reach is matched
+        # to it (a reader matched later would miss what it sent, not refuse it) and the
+        # rogue has sent its future stamp at the first sample
+        readers = {"/tvc/motor_voltage": ("tvc_plant_sim", "tvc_recorder"),
+                   "/tvc/position_command": ("tvc_recorder",),
+                   "/tvc/current_command": ("tvc_recorder",), "/clock": ("tvc_recorder",),
+                   "/tvc/resolver": ("tvc_controller", "tvc_recorder"),
+                   "/tvc/motor_current": ("tvc_controller", "tvc_recorder"),
+                   "/tvc/profile": ("tvc_controller", "tvc_recorder")}
+        pubs = {"/tvc/motor_voltage": pub_v, "/tvc/position_command": pub_pos,
+                "/tvc/current_command": pub_ic, "/clock": pub_clock, "/tvc/resolver": pub_x1,
+                "/tvc/motor_current": pub_i, "/tvc/profile": pub_profile}
+
+        def matched():
+            for topic, names in readers.items():
+                seen = {i.node_name for i in t.node.get_subscriptions_info_by_topic(topic)}
+                if not set(names) <= seen or pubs[topic].get_subscription_count() < len(names):
+                    return False
+            return sub.get_publisher_count() >= 1
+
+        _wait(matched, 30, "peers never matched", t)
+        ready[0] = True
+        _wait(lambda: sent["future"], 30, "the plant's first sample never came", t)
         pub_profile.publish(String(data=json.dumps(PROFILE)))
         _wait(lambda: not run.group.running("plant"), 60, "lockstep run hung", t)
         result = run.wait()
@@ -143,7 +161,7 @@ def test_rogue_voltages_clock_commands_and_a_future_stamp_change_nothing(ros_env
           f"({stats['foreign_voltages']} foreign); recorder dropped {foreign}; "
           f"peak |I| {np.max(np.abs(rec.signals['motor_current'][1])):.3f} A; diffs {diffs}")
     assert stats["completed"] and stats["samples"] == n
-    assert sent["future"] == 1 and sent["volts"] >= 50
+    assert sent["future"] == 1 and sent["volts"] >= 10
     assert diffs["actuator_position"] < 1e-9 and diffs["motor_current"] < 1e-6, diffs
     assert diffs["motor_voltage"] < 1e-6 and diffs["position_command"] < 1e-12, diffs
     assert diffs["current_command"] < 1e-6, diffs

@@ -21,6 +21,10 @@ The profile (``/tvc/profile``, latched JSON, or parameter ``profile``) is evalua
 ``t = k * period`` with ``k = stamp / period``, the same float the in-process loop uses, so a
 ROS run reproduces :func:`tvc_estimator.model.closed_loop.simulate` exactly. Before any profile the
 setpoint is "hold position 0" (``wait_for_profile: true`` holds the answers back instead).
+With ``wait_for_recorder: true`` (the runner sets it when a bag is recorded) no sample is
+answered before the recorder's subscriptions to the four outputs are matched: a controller
+started (or restarted) after the recorder would otherwise publish answers the bag never sees;
+the plant re-sends the sample meanwhile, so nothing steps unrecorded.
 A profile whose setpoints leave the stroke (position) or current limit is refused with one
 line; the core still clips every setpoint and limits rate, current and voltage, so nothing a
 publisher sends can bypass them. Non-finite setpoints are refused by the core (fault, last
@@ -148,6 +152,8 @@ NODE_PARAMETERS: Dict[str, Tuple[Any, str, bool]] = {
     "real_time": (False, "real-time mode: samples may be skipped, wall watchdog active", True),
     "profile": ("", "command profile as JSON (same as /tvc/profile); empty: none", False),
     "wait_for_profile": (False, "answer no sample before a profile is set", False),
+    "wait_for_recorder": (False, "answer no sample before the recorder's subscriptions to "
+                                 "the outputs are matched (a bag is recorded)", True),
     # the plant's sim time (/clock); rclpy's own parameter, with this node's default
     "use_sim_time": (True, "take the node's time from /clock (the plant's sim time)", False),
     "run_id": ("", "the run's identity (the plant's header.frame_id): only samples carrying "
@@ -402,6 +408,8 @@ class ControllerNode(Node):
         self._watchdog_tripped = False
         self._waiting_logged = False
         self._incomplete_logged = -math.inf
+        self._readers_matched = False
+        self._readers_logged = False
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> None:
@@ -624,6 +632,8 @@ class ControllerNode(Node):
                 self._waiting_logged = True
                 self.get_logger().info("waiting for a profile before answering")
             return
+        if not self._readers_matched and not self._readers_ready():
+            return
         k, rem = divmod(stamp, self.period_ns)
         fault = ""
         if rem:
@@ -672,6 +682,20 @@ class ControllerNode(Node):
         for old in [x for x in self._samples if x <= stamp]:
             del self._samples[old]
         self._publish_state(out, dff_on and out.mode is Mode.POSITION, t)
+
+    def _readers_ready(self) -> bool:
+        """Whether the outputs' readers are matched (``wait_for_recorder``): the plant's on
+        the voltage, the recorder's on all four; once true, never asked again."""
+        if self.get_parameter("wait_for_recorder").value:
+            for pub in self._outputs:
+                if pub.get_subscription_count() < (2 if pub is self._pub_voltage else 1):
+                    if not self._readers_logged:
+                        self._readers_logged = True
+                        self.get_logger().info("waiting for the recorder to subscribe before "
+                                               "answering")
+                    return False
+        self._readers_matched = True
+        return True
 
     def _publish_state(self, out: ControllerOutput, dff: bool, t: float) -> None:
         state = (out.mode.value, bool(dff), out.fault)

@@ -33,6 +33,7 @@ import fcntl
 import os
 import signal
 import subprocess
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Set, Union
@@ -351,20 +352,30 @@ class ProcessGroup:
 
     def stop(self, label: str, grace: float = 10.0) -> Optional[int]:
         """SIGINT, then SIGTERM, then SIGKILL (each after ``grace`` s); the return code."""
-        proc = self.procs.get(label)
-        if proc is None:
+        if label not in self.procs:
             return None
+        return self.stop_together([label], grace)[label]
+
+    def stop_together(self, labels: Sequence[str], grace: float = 10.0
+                      ) -> Dict[str, Optional[int]]:
+        """:meth:`stop` for several processes at once, each escalation step on one deadline
+        for all (an interrupted run ends in at most grace + 8 s, not that per process);
+        label -> return code (None if it was never started)."""
+        procs = [self.procs[label] for label in labels if label in self.procs]
         for sig, wait in ((signal.SIGINT, grace), (signal.SIGTERM, 3.0), (signal.SIGKILL, 5.0)):
-            if proc.popen.poll() is not None:
+            live = [p for p in procs if p.popen.poll() is None]
+            if not live:
                 break
-            self._signal(proc, sig)
-            try:
-                proc.popen.wait(timeout=wait)
-            except subprocess.TimeoutExpired:
-                continue
+            for proc in live:
+                self._signal(proc, sig)
+            deadline = time.monotonic() + wait
+            for proc in live:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
         # (signals go only to a group whose leader is still unreaped: its id cannot have
         # been reused by an unrelated process)
-        return proc.popen.poll()
+        return {label: (self.procs[label].popen.poll() if label in self.procs else None)
+                for label in labels}
 
     def kill_all(self) -> None:
         """SIGKILL every process group of the run, then reap each (up to 5 s apiece)."""
@@ -376,9 +387,7 @@ class ProcessGroup:
 
     def close(self, grace: float = 3.0) -> None:
         """End every process still running (SIGINT first), then clean shared memory."""
-        for label in list(self.procs):
-            if self.running(label):
-                self.stop(label, grace)
+        self.stop_together([label for label in self.procs if self.running(label)], grace)
         self.shm_removed += clean_fastdds_shm(self._shm_before)
 
     def __enter__(self) -> "ProcessGroup":

@@ -203,7 +203,8 @@ class LockstepRun:
                  "wait_for_recorder": self.bag is not None, "real_time": self.real_time,
                  "start_timeout": min(60.0, self.timeout)}
         plant.update(self.plant_parameters)
-        controller = {"real_time": self.real_time, "run_id": self.run_id}
+        controller = {"real_time": self.real_time, "run_id": self.run_id,
+                      "wait_for_recorder": self.bag is not None}
         if self.profile is not None:
             controller["profile"] = self.profile
         controller.update(self.controller_parameters)
