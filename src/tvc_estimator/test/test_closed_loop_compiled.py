@@ -27,6 +27,7 @@ RTOL = 1e-9
 CTRL = ControllerParameters.from_mapping(paper_controller_values())
 SINE = {"kind": "sine", "mode": "position", "amplitude": 1e-3, "frequency": 8.0}
 STEP = {"kind": "step", "mode": "position", "amplitude": 2e-3, "t_start": 0.01}
+BIG_STEP = {"kind": "step", "mode": "position", "amplitude": 0.01, "t_start": 0.001}
 ALL_ELEMENTS = dict(gear_backlash=20e-6, mount_backlash=50e-6, nonlinear_stiffness=1e12,
                     hard_stop=1.5e-3, coulomb_friction=300.0, static_friction=400.0,
                     friction_asymmetry=0.2, coulomb_asymmetry=0.1)
@@ -116,6 +117,25 @@ CASES = {
     "current_ramp_in_drive": ({}, dict(current_loop="analog"), {
         "kind": "ramp", "mode": "current", "rate": 20.0, "limit": 1.5, "duration": 0.08},
         (), 0.1),
+    # the drive's current limit (simulator.current_fold_back) acting: a step that asks for
+    # more current than the drive gives, with the voltage from the controller, an analog
+    # loop (its one-step period with no element, and its sub-steps), a digital one
+    "drive_current_limit": (dict(drive_current_limit=5.0), {}, BIG_STEP, (), 0.03),
+    "drive_current_limit_elements": (dict(ALL_ELEMENTS, drive_current_limit=5.0), {},
+                                     BIG_STEP, (), 0.03),
+    "drive_current_limit_analog": (dict(drive_current_limit=4.0),
+                                   dict(current_loop="analog"), BIG_STEP, (), 0.03),
+    # no element: the analog loop's one-step period, declined on the sub-steps where the
+    # current would pass the limit (an integral gain high enough to overshoot it)
+    "drive_current_limit_analog_one_step_period": (
+        dict(drive_current_limit=4.0, hard_stop=math.inf),
+        dict(current_loop="analog", k_ii=10.0 * CTRL.k_ii), BIG_STEP, (), 0.03),
+    "drive_current_limit_analog_elements": (dict(ALL_ELEMENTS, drive_current_limit=4.0),
+                                            dict(current_loop="analog"), BIG_STEP, (), 0.03),
+    "drive_current_limit_digital": (dict(ALL_ELEMENTS, drive_current_limit=4.0),
+                                    dict(current_loop_rate=12000.0), BIG_STEP, (), 0.03),
+    "drive_current_limit_not_reached": (dict(drive_current_limit=35.0),
+                                        dict(current_loop="analog"), SINE, (), 0.05),
 }
 
 
@@ -255,17 +275,24 @@ def test_unknown_profile_falls_back_to_python(monkeypatch):
     assert np.ptp(got.signals["actuator_position"]) > 0
 
 
-def test_a_drive_current_limit_runs_the_python_path(monkeypatch):
-    """The drive's current fold-back lives in the Python plant only: a finite
-    ``drive_current_limit`` is not compiled, and the limit acts (a step asking for more)."""
+@pytest.mark.parametrize("case", ["drive_current_limit", "drive_current_limit_analog",
+                                  "drive_current_limit_analog_one_step_period",
+                                  "drive_current_limit_digital"])
+def test_the_drive_current_limit_acts_compiled(monkeypatch, case):
+    """The compiled loop runs a finite ``drive_current_limit`` and the limit acts: the
+    current stays within it (2 %: the sensor's end-of-period sample) and is driven toward it
+    (an analog loop regulating the clipped command approaches it more slowly), where the
+    same step without the limit draws more than twice as much."""
+    plant_fields, ctrl_fields, spec, hammer, duration = CASES[case]
     calls = _spy(monkeypatch)
-    spec = {"kind": "step", "amplitude": 0.01, "t_start": 0.001}
-    fields = {"drive_current_limit": 5.0}
-    got = _simulate(monkeypatch, False, fields, {}, spec, (), 0.02)
-    assert calls == [False]
-    assert np.max(np.abs(got.signals["motor_current"])) <= 5.0 + 0.5
-    free = _simulate(monkeypatch, False, {}, {}, spec, (), 0.02)
-    assert np.max(np.abs(free.signals["motor_current"])) > 10.0
+    got = _simulate(monkeypatch, False, plant_fields, ctrl_fields, spec, hammer, duration)
+    free = {k: v for k, v in plant_fields.items() if k != "drive_current_limit"}
+    unlimited = _simulate(monkeypatch, False, free, ctrl_fields, spec, hammer, duration)
+    assert calls == [True, True]
+    limit = plant_fields["drive_current_limit"]
+    peak = float(np.max(np.abs(got.signals["motor_current"])))
+    assert limit * 0.5 <= peak <= limit * 1.02, peak
+    assert np.max(np.abs(unlimited.signals["motor_current"])) > 2.0 * limit
 
 
 def test_unknown_element_is_not_compiled():

@@ -38,8 +38,8 @@ BACKLASH, CUBIC, HARD_STOP, STICK_SLIP, ASYMMETRIC_VISCOUS = 1, 2, 3, 4, 5
  Q_SPRING_B, Q_SPRING_K, Q_SPRING_C, Q_MOUNT, Q_CUBIC, Q_RES_OFF, Q_CUR_NOISE, Q_CUR_OFF,
  Q_CUR_RES, Q_CUR_IN_LOOP, Q_POS_NOISE, Q_POS_OFF, Q_POS_RES, Q_LOAD_NOISE, Q_FORCE_OFF,
  Q_LOAD_RES, Q_RES_NOISE, Q_RES_QUANTUM, Q_HAM_NOISE, Q_HAM_OFF, Q_HAM_RES, Q_V_NOISE,
- Q_V_OFF, Q_V_RES, Q_N_VDELAY, Q_N_SDELAY, Q_STOP_BODY, Q_STOP_LIMIT) = range(38)
-N_Q = 38
+ Q_V_OFF, Q_V_RES, Q_N_VDELAY, Q_N_SDELAY, Q_STOP_BODY, Q_STOP_LIMIT, Q_ILIM) = range(39)
+N_Q = 39
 # plant state besides x ---------------------------------------------------------------
 R_T, R_STEP, R_VOLTAGE, R_DRAW, R_N_MEAS = range(5)
 N_R = 5
@@ -111,12 +111,10 @@ def pack_plant(sim: PlantSimulator, n_samples: int) -> Optional[Dict[str, np.nda
     if table is None:
         return None
     p, s = sim.params, sim.structure
-    if math.isfinite(p.drive_current_limit):
-        # the drive's current fold-back (simulator.current_fold_back) is the Python path's
-        return None
     q = np.zeros(N_Q)
     q[Q_PERIOD] = sim.period
     q[Q_VLIM] = p.voltage_limit
+    q[Q_ILIM] = p.drive_current_limit       # inf: no fold-back ever (|I| > inf is false)
     q[Q_D1], q[Q_D2] = p.d1, p.d2
     q[Q_PEND] = -1 if s.pendulum_body is None else s.pendulum_body
     q[Q_SCREW], q[Q_MOTOR], q[Q_CI] = s.screw_body, s.motor_body, s.current_index
@@ -447,6 +445,24 @@ def finish_period(q, elements, x, r, draws, fhist, hammers, active, m):
 
 
 @njit(cache=True, _nrt=False, inline="always")
+def current_fold_back(M, variant, x_new, v, ci, current_limit, voltage_limit):
+    """:func:`tvc_plant_sim.simulator.current_fold_back` in place on ``x_new`` (``M[variant]``
+    = ``[Ad | Bd]``, the voltage's column the first of ``Bd``): the voltage applied, and
+    whether the limit acted."""
+    i = x_new[ci]
+    if not abs(i) > current_limit:
+        return v, False
+    n = x_new.size
+    target = math.copysign(current_limit, i)
+    w = v + (target - i) / M[variant, ci, n]
+    w = w if w < voltage_limit else voltage_limit
+    v_f = w if w > -voltage_limit else -voltage_limit
+    for j in range(n):
+        x_new[j] = x_new[j] + M[variant, j, n] * (v_f - v)
+    return v_f, True
+
+
+@njit(cache=True, _nrt=False, inline="always")
 def plant_step(q, elements, stuck, A, B, masses, counts, disc, x, r, draws, vhist, fhist,
                hammers, active, voltage, u, x_new, m):
     """:meth:`PlantSimulator.step`: ``voltage`` applied over one period, the sensors at its
@@ -466,12 +482,20 @@ def plant_step(q, elements, stuck, A, B, masses, counts, disc, x, r, draws, vhis
         u[j] = 0.0
     u[0] = v
     t = r[R_T]
+    ci = int(q[Q_CI])
+    v_sum = 0.0
+    folded = False
     for k in range(n):
         t_mid = t + (k + 0.5) * h
         u[1] = hammer_input(q, hammers, active, t_mid)
         element_forces(elements, stuck, x, u, A, B, masses)
         advance(disc, variant, x, u, x_new)
+        v_k, acted = current_fold_back(disc, variant, x_new, v, ci, q[Q_ILIM], lim)
+        folded = folded or acted
+        v_sum += v_k
         after_substep(elements, stuck, x, x_new)
         for i in range(x.size):
             x[i] = x_new[i]
+    if folded:
+        r[R_VOLTAGE] = v_sum / n
     return finish_period(q, elements, x, r, draws, fhist, hammers, active, m)

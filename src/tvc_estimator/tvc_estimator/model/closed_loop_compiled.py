@@ -57,7 +57,7 @@ def pack_drive(sim: PlantSimulator, drive) -> Optional[Dict[str, np.ndarray]]:
     out = {"d": d, "dcounts": np.zeros(2, dtype=np.int64), "ddisc": empty, "dcl": empty,
            "fast": np.zeros(1), "fA": np.zeros((1, 1)), "fb": np.zeros(1),
            "fMz": np.zeros((1, 1)), "fMi": np.zeros(1), "fbound": np.zeros(1),
-           "ds": np.zeros(2)}
+           "fIz": np.zeros((0, 1)), "fIi": np.zeros(0), "ds": np.zeros(2)}
     if drive is None:
         return out
     counts = pc.substep_counts(sim)
@@ -81,10 +81,14 @@ def pack_drive(sim: PlantSimulator, drive) -> Optional[Dict[str, np.ndarray]]:
         out["ds"][0] = drive.integral
         if not sim.elements:
             # no element: one sub-step count, and the one-step period where no clamp is hit
-            A_n, b_n, M_z, M_i, bound, _, _ = sim._analog_period_matrices(
+            A_n, b_n, M_z, M_i, bound, _, i_rows = sim._analog_period_matrices(
                 drive, int(dcounts[0]), keys[0])
             out.update(fast=np.ones(1), fA=A_n.copy(), fb=b_n.copy(), fMz=M_z.copy(),
                        fMi=M_i.copy(), fbound=bound.copy())
+            if i_rows is not None:
+                # the drive's current limit: each sub-step's end current, checked as there
+                out.update(fIz=np.ascontiguousarray(i_rows[0]),
+                           fIi=np.ascontiguousarray(i_rows[1]))
     elif type(drive) is PICurrent:
         d[D_KIND] = DIGITAL
         d[D_DIV] = int(round(sim.period / float(drive.period)))
@@ -134,10 +138,14 @@ def setpoint_arrays(profile, t: np.ndarray) -> Optional[Tuple[np.ndarray, ...]]:
 @njit(cache=True, _nrt=False)
 def drive_step(q, elements, stuck, A, B, masses, counts, x, r, draws, vhist, fhist,
                hammers, active, d, ds, dcounts, ddisc, dcl, fast, fA, fb, fMz, fMi, fbound,
-               current_command, u, x_new, z, z_new, m):
+               fIz, fIi, current_command, u, x_new, z, z_new, m):
     """:meth:`PlantSimulator.step_drive`: one period with the drive regulating
     ``current_command``; False where the Python path raises."""
+    # simulator.drive_input: garbage gives 0 A, no more than the drive's own current limit
+    ilim = q[pc.Q_ILIM]
     ic = current_command if math.isfinite(current_command) else 0.0
+    ic = ic if ic < ilim else ilim
+    ic = ic if ic > -ilim else -ilim
     ic = pc.delayed(q, r, vhist, ic)
     continuous = int(d[D_KIND]) == ANALOG
     variant = pc.substep_variant(q, x)
@@ -164,6 +172,14 @@ def drive_step(q, elements, stuck, A, B, masses, counts, x, r, draws, vhist, fhi
             if i < n:
                 v_sum += w
         if within:
+            for i in range(fIz.shape[0]):
+                w = 0.0
+                for j in range(nx + 1):
+                    w += fIz[i, j] * z[j]
+                if not abs(w + fIi[i] * ic) <= ilim:
+                    within = False
+                    break
+        if within:
             for i in range(nx + 1):
                 acc = 0.0
                 for j in range(nx + 1):
@@ -185,6 +201,7 @@ def _drive_substeps(q, elements, stuck, A, B, masses, x, r, draws, fhist, hammer
                     z_new, m):
     """:meth:`PlantSimulator.step_drive`'s sub-steps (the drive's law with the plant)."""
     ci = int(q[pc.Q_CI])
+    ilim = q[pc.Q_ILIM]
     nx = x.size
     t = r[pc.R_T]
     for j in range(u.size):
@@ -219,14 +236,21 @@ def _drive_substeps(q, elements, stuck, A, B, masses, x, r, draws, fhist, hammer
             u[0] = ic
             pc.advance(dcl, variant, z, u, z_new)
             u[0] = u0
-            for i in range(nx):
-                x_new[i] = z_new[i]
-            ds[0] = cc.clip(z_new[nx], -d[D_RAIL], d[D_RAIL])
-        else:
+            if abs(z_new[ci]) <= ilim:
+                for i in range(nx):
+                    x_new[i] = z_new[i]
+                ds[0] = cc.clip(z_new[nx], -d[D_RAIL], d[D_RAIL])
+            else:
+                # the drive's current limit overrides its loop on this sub-step: open loop
+                # at the loop's voltage, folded back below
+                linear = False
+        if not linear:
             pc.advance(ddisc, variant, x, u, x_new)
             if continuous:
                 ds[0] = cc.analog_integrate_clamped(d[D_KPI], d[D_KII], d[D_LIM], d[D_RAIL],
                                                     ds[0], ic, x[ci], h)
+            v_k, _ = pc.current_fold_back(ddisc, variant, x_new, u[0], ci, ilim, plant_lim)
+            u[0] = v_k
         pc.after_substep(elements, stuck, x, x_new)
         for i in range(x.size):
             x[i] = x_new[i]
@@ -251,7 +275,7 @@ def _truth(q, elements, x, k, truth):
 @njit(cache=True, _nrt=False)
 def run_loop(cp, cs, q, elements, stuck, A, B, masses, counts, disc, x, r, draws, vhist,
              fhist, hammers, active, d, ds, dcounts, ddisc, dcl, fast, fA, fb, fMz, fMi,
-             fbound, sp_mode, sp_pos, sp_cur, sp_dff, sp_hold, out, truth, want_truth, work):
+             fbound, fIz, fIi, sp_mode, sp_pos, sp_cur, sp_dff, sp_hold, out, truth, want_truth, work):
     """The closed loop of :func:`tvc_estimator.model.closed_loop.simulate` over
     ``out.shape[1]`` samples; ``out`` rows in ``TRACE_SIGNALS`` order. Returns 0, or 1 where
     the Python path raises."""
@@ -286,8 +310,8 @@ def run_loop(cp, cs, q, elements, stuck, A, B, masses, counts, disc, x, r, draws
             if kind != NO_DRIVE and c[cc.O_DRIVE] != 0.0:
                 ok = drive_step(q, elements, stuck, A, B, masses, counts, x, r, draws, vhist,
                                 fhist, hammers, active, d, ds, dcounts, ddisc, dcl, fast, fA,
-                                fb, fMz, fMi, fbound, c[cc.O_CURRENT_COMMAND], u, x_new, z,
-                                z_new, m)
+                                fb, fMz, fMi, fbound, fIz, fIi, c[cc.O_CURRENT_COMMAND], u,
+                                x_new, z, z_new, m)
             else:
                 v = c[cc.O_VOLTAGE]
                 if kind != NO_DRIVE:
@@ -340,7 +364,8 @@ def run(sim: PlantSimulator, ctrl: Controller, drive, profile, n: int, truth: bo
                       plant["r"], plant["draws"], plant["vhist"], plant["fhist"],
                       plant["hammers"], plant["hammer_active"], dr["d"], dr["ds"],
                       dr["dcounts"], dr["ddisc"], dr["dcl"], dr["fast"], dr["fA"], dr["fb"],
-                      dr["fMz"], dr["fMi"], dr["fbound"], *sp, out, tr, bool(truth), work)
+                      dr["fMz"], dr["fMi"], dr["fbound"], dr["fIz"], dr["fIi"], *sp, out, tr,
+                      bool(truth), work)
     if status != 0:
         return None
     return out, (tr if truth else None)
