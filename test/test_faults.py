@@ -169,7 +169,9 @@ def test_controller_killed_and_restarted(ros_env):
     rec = read_bag(result.bag)
     _whole_bag(rec, len(ref.t), killed_controller=True)
     diffs = _equal_to_reference(rec, ref, upto=int(k_kill) - 1)
-    assert max(diffs.values()) == 0.0, diffs
+    # the plant node steps the Python core, the in-process reference the compiled one: the
+    # same arithmetic to round-off (test_closed_loop_compiled.py)
+    assert max(diffs.values()) < 1e-9, diffs
     print(f"\ncontroller killed at sample {k_kill}: plant moved {moved} ns in 0.6 s, "
           f"{stats['resends']} re-sends, run completed ({stats['samples']} samples), "
           f"identical to in-process up to the kill: {diffs}")
