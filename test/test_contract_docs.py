@@ -1,5 +1,6 @@
 """The topic tables of README.md and docs/topics.md against the contract (tvc_common.contract):
-every topic, type, QoS profile, signal, field and unit, both ways."""
+every topic (the run's, TOPICS, and the nodes' status topic, STATUS_TOPICS), type, QoS profile,
+signal, field and unit, both ways."""
 
 from __future__ import annotations
 
@@ -9,7 +10,13 @@ from typing import Dict, List
 
 import pytest
 
-from tvc_common.contract import DEFAULT_MAPPING, QOS_PROFILES, SIGNAL_UNITS, TOPICS
+from tvc_common.contract import (
+    DEFAULT_MAPPING,
+    QOS_PROFILES,
+    SIGNAL_UNITS,
+    STATUS_TOPICS,
+    TOPICS,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = {"README.md": ROOT / "README.md", "docs/topics.md": ROOT / "docs" / "topics.md"}
@@ -49,11 +56,11 @@ def doc_rows(request):
 
 
 def test_every_contract_topic_has_one_row_and_no_other(doc_rows):
-    assert set(doc_rows) == set(TOPICS)
+    assert set(doc_rows) == set(TOPICS) | set(STATUS_TOPICS)
 
 
 def test_types_and_qos_are_the_contracts(doc_rows):
-    for topic, spec in TOPICS.items():
+    for topic, spec in {**TOPICS, **STATUS_TOPICS}.items():
         row = doc_rows[topic]
         assert row["type"] == spec.msgtype.replace("/msg/", "/"), topic
         assert row["QoS"].split()[0] == spec.qos, topic

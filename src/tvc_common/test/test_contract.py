@@ -89,3 +89,15 @@ def test_the_nodes_readers_are_volatile_and_the_writers_transient_local():
     for spec in contract.TOPICS.values():
         if spec.qos == "lockstep":
             assert contract.QOS_PROFILES[spec.qos][1], spec
+
+
+def test_the_status_topic_is_the_ros_conventions_and_not_run_data():
+    """/diagnostics: DiagnosticArray, reliable and volatile like diagnostic_updater's; kept out
+    of TOPICS, the run's topics that the recorder, the estimator and replay take."""
+    spec = contract.STATUS_TOPICS[contract.DIAGNOSTICS_TOPIC]
+    assert spec.topic == contract.DIAGNOSTICS_TOPIC == "/diagnostics"
+    assert spec.msgtype == "diagnostic_msgs/msg/DiagnosticArray"
+    reliable, transient_local, depth = contract.QOS_PROFILES[spec.qos]
+    assert reliable and not transient_local and depth >= 2
+    assert not set(contract.STATUS_TOPICS) & set(contract.TOPICS)
+    assert contract.DIAGNOSTICS_TOPIC not in {t for t, _ in contract.SIGNAL_TOPICS.values()}

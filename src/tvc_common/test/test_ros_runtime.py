@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 
 import pytest
 
 rclpy = pytest.importorskip("rclpy", reason="needs rclpy (ROS 2 wheels)")
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor  # noqa: E402
 from rclpy.exceptions import InvalidParameterValueException  # noqa: E402
 from rclpy.executors import ExternalShutdownException  # noqa: E402
@@ -18,7 +20,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy  # noqa
 from rclpy.task import Future  # noqa: E402
 
 from tvc_common import ros_runtime  # noqa: E402
-from tvc_common.contract import TOPICS  # noqa: E402
+from tvc_common.contract import DIAGNOSTICS_TOPIC, STATUS_TOPICS, TOPICS  # noqa: E402
+from tvc_common.diagnostic_status import Level, status  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
@@ -43,7 +46,8 @@ def _node(context, overrides):
 
 @pytest.mark.parametrize("profile, reliable, transient_local, depth", [
     ("lockstep", True, True, 10000), ("latched", True, True, 1), ("state", True, True, 100),
-    ("event", True, False, 100), ("node_reader", True, False, 1000)])
+    ("event", True, False, 100), ("node_reader", True, False, 1000),
+    ("status", True, False, 10)])
 def test_contract_qos_is_the_contracts_profile(profile, reliable, transient_local, depth):
     qos = ros_runtime.contract_qos(profile)
     assert qos.history == HistoryPolicy.KEEP_LAST and qos.depth == depth
@@ -52,6 +56,27 @@ def test_contract_qos_is_the_contracts_profile(profile, reliable, transient_loca
     assert qos.durability == (DurabilityPolicy.TRANSIENT_LOCAL if transient_local
                               else DurabilityPolicy.VOLATILE)
     assert ros_runtime.contract_qos(profile, depth=7).depth == 7
+
+
+def test_statuses_become_a_diagnostic_array():
+    statuses = [status("tvc_plant_sim", "drive limits", Level.WARN, "clipped", "tvc-1",
+                       {"voltage_clipped_periods": 3, "voltage_limit_V": 160.0}),
+                status("tvc_plant_sim", "commands", Level.ERROR, "stalled", "tvc-1", {})]
+    msg = ros_runtime.diagnostic_array(statuses, stamp_ns=12_250_000_000)
+    assert isinstance(msg, DiagnosticArray)
+    assert ros_runtime.message_class(STATUS_TOPICS[DIAGNOSTICS_TOPIC].msgtype) is DiagnosticArray
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 250_000_000)
+    first, second = msg.status
+    assert first.level == DiagnosticStatus.WARN and second.level == DiagnosticStatus.ERROR
+    assert (first.name, first.message, first.hardware_id) == (
+        "tvc_plant_sim: drive limits", "clipped", "tvc-1")
+    assert [(kv.key, kv.value) for kv in first.values] == [
+        ("voltage_clipped_periods", "3"), ("voltage_limit_V", "160")]
+    assert list(second.values) == []
+    # default stamp: wall time now
+    t = time.time()
+    msg = ros_runtime.diagnostic_array([])
+    assert abs(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 - t) < 5.0
 
 
 def test_every_topic_has_a_message_class_and_a_profile():

@@ -15,6 +15,7 @@ __all__ = [
     "TopicSpec", "TOPICS", "QOS_PROFILES", "DEFAULT_MAPPING", "SIGNAL_TOPICS", "SIGNAL_UNITS",
     "EVENT_TOPICS", "DESCRIPTION_TOPIC", "CLOCK_TOPIC", "PROFILE_TOPIC", "CONTROLLER_STATE_TOPIC",
     "HAMMER_REQUEST_TOPIC", "RIG_CONFIG_TOPIC", "DESCRIPTION_KEY", "RECORDER_KEY",
+    "DIAGNOSTICS_TOPIC", "STATUS_TOPICS",
 ]
 
 
@@ -25,8 +26,9 @@ class TopicSpec:
     ``qos`` names a profile: ``lockstep`` (reliable, transient-local, keep last 10000: the
     per-step samples), ``latched`` (reliable, transient-local, keep last 1: profile and run
     description), ``state`` (reliable, transient-local, keep last 100: controller state on
-    change), ``event`` (reliable, volatile, keep last 100: requests). ``QOS_PROFILES`` also
-    names the readers' profile that differs from the writers': ``node_reader``.
+    change), ``event`` (reliable, volatile, keep last 100: requests), ``status`` (reliable,
+    volatile, keep last 10: ``/diagnostics``). ``QOS_PROFILES`` also names the readers'
+    profile that differs from the writers': ``node_reader``.
     """
 
     topic: str
@@ -65,6 +67,9 @@ QOS_PROFILES: Dict[str, Tuple[bool, bool, int]] = {
     "latched": (True, True, 1),
     "state": (True, True, 100),
     "event": (True, False, 100),
+    # /diagnostics: what diagnostic_updater uses (reliable, volatile); a few reports deep, so
+    # the periodic one and the end-of-run one just after it both reach a slow reader
+    "status": (True, False, 10),
     # the plant's voltage reader and the controller's sensor readers: volatile, so a
     # restarted node is never fed old samples from the writers' history
     "node_reader": (True, False, 1000),
@@ -103,6 +108,16 @@ PROFILE_TOPIC = "/tvc/profile"
 CONTROLLER_STATE_TOPIC = "/tvc/controller_state"
 HAMMER_REQUEST_TOPIC = "/tvc/hammer_request"
 RIG_CONFIG_TOPIC = "/tvc/rig_config"
+#: The nodes' health reports (diagnostic_msgs/DiagnosticArray, the ROS convention read by
+#: rqt_robot_monitor, diagnostic_aggregator and Foxglove; :mod:`tvc_common.diagnostic_status`).
+#: Not run data, so not in TOPICS, which is what the recorder records, the estimator and replay
+#: take and the domain check watches: the reports are stamped in wall time, carry no sample
+#: and no run id, and any ROS node on the domain may publish on /diagnostics.
+DIAGNOSTICS_TOPIC = "/diagnostics"
+STATUS_TOPICS: Dict[str, TopicSpec] = {DIAGNOSTICS_TOPIC: TopicSpec(
+    DIAGNOSTICS_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", True, "status",
+    "tvc_plant_sim, tvc_controller")}
+
 #: metadata.yaml custom_data keys
 DESCRIPTION_KEY = "tvc_description"
 RECORDER_KEY = "tvc_recorder"

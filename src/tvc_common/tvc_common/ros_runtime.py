@@ -1,7 +1,8 @@
 """What every node of the suite needs from rclpy, in one place: the topic contract as rclpy
 objects (message classes by type name, the contract's QoS profiles as ``QoSProfile``), the
 node's parameters declared from its overrides, the executor and the spin, the stop flag that
-lets a node flush before it exits, and the one-line error.
+lets a node flush before it exits, the one-line error, and the ``/diagnostics`` message of a
+node's statuses.
 
 Imports rclpy: nodes only. The pure cores never import this module.
 """
@@ -10,9 +11,11 @@ from __future__ import annotations
 
 import importlib
 import signal
-from typing import Any, Callable, Collection, Dict, List, Optional
+import time
+from typing import Any, Callable, Collection, Dict, Iterable, List, Optional
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.context import Context
@@ -23,6 +26,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.task import Future
 
 from tvc_common.contract import QOS_PROFILES
+from tvc_common.diagnostic_status import Status
 
 #: Parameters rclpy declares on every node itself (its time source, its type description
 #: service), whether they were given or not.
@@ -38,6 +42,21 @@ def message_class(msgtype: str):
     """``"sensor_msgs/msg/JointState"`` -> the rclpy message class."""
     pkg, _, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+def diagnostic_array(statuses: Iterable[Status],
+                     stamp_ns: Optional[int] = None) -> DiagnosticArray:
+    """``statuses`` (:mod:`tvc_common.diagnostic_status`) as the ``/diagnostics`` message,
+    ``header.stamp`` = ``stamp_ns`` (default: wall time now, as ``diagnostic_updater``
+    stamps it)."""
+    msg = DiagnosticArray()
+    sec, nsec = divmod(time.time_ns() if stamp_ns is None else int(stamp_ns), 1_000_000_000)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nsec
+    msg.status = [DiagnosticStatus(level=bytes([int(s.level)]), name=s.name,
+                                   message=s.message, hardware_id=s.hardware_id,
+                                   values=[KeyValue(key=k, value=v) for k, v in s.values])
+                  for s in statuses]
+    return msg
 
 
 def contract_qos(profile: str, depth: Optional[int] = None) -> QoSProfile:
