@@ -84,9 +84,10 @@ def test_life_cycle_steps_can_be_repeated(make):
     timers = len(list(node.timers))
     node.deactivate()
     assert len(list(node.subscriptions)) == subscriptions - 3
-    assert len(list(node.timers)) == timers - 1
+    assert len(list(node.timers)) == timers - 2         # the poll and the diagnostics
     node.cleanup()
-    assert len(list(node.publishers)) == publishers - 6 and node.sim is None
+    # the contract topics and /diagnostics
+    assert len(list(node.publishers)) == publishers - 7 and node.sim is None
     node.configure()
     node.activate()
     assert (len(list(node.publishers)), len(list(node.subscriptions)),

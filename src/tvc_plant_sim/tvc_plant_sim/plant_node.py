@@ -64,6 +64,10 @@ acknowledgements and ``stats_file``; ``shutdown`` (or SIGINT/SIGTERM) exits with
 run's code. SIGINT/SIGTERM end the run: the node waits until
 what it published is acknowledged, writes ``stats_file`` and exits 0 (a second signal: 130).
 
+Diagnostics: ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``) every wall second and
+once at the end of the run, statuses ``tvc_plant_sim: drive limits`` and ``tvc_plant_sim:
+commands`` (:mod:`tvc_plant_sim.diagnostics`, which says what each level means).
+
 The sensor messages are published as serialized CDR (:mod:`tvc_common.cdr`: the same bytes as
 the typed messages, about 3x cheaper in Python); the voltage is decoded the same way.
 """
@@ -97,11 +101,14 @@ from std_msgs.msg import String
 from tvc_common.cdr import FrameEncoders, decode_first_vector, encode_clock, frame_id, frame_id_is
 from tvc_common.contract import (
     CLOCK_TOPIC,
+    DIAGNOSTICS_TOPIC,
     HAMMER_REQUEST_TOPIC,
     RIG_CONFIG_TOPIC,
     SIGNAL_TOPICS,
+    STATUS_TOPICS,
     TOPICS,
 )
+from tvc_common.diagnostic_status import REPORT_PERIOD, Status
 from tvc_common.errors import InvalidParameter, StartupError
 from tvc_common.lifecycle import managed_variant, wants_lifecycle
 from tvc_common.output import write_json
@@ -109,6 +116,7 @@ from tvc_common.ros_runtime import (
     StopFlag,
     contract_qos,
     declare_with_descriptor,
+    diagnostic_array,
     given_parameters,
     make_executor,
     message_class,
@@ -117,6 +125,7 @@ from tvc_common.ros_runtime import (
     unknown_parameters,
     wall_timer,
 )
+from tvc_plant_sim.diagnostics import DriveLimitCounter, PlantSnapshot, plant_statuses
 from tvc_plant_sim.node_parameters import (
     NODE_PARAMETERS,
     PLANT_FIELDS,
@@ -154,6 +163,7 @@ class PlantNode(Node):
         self._inputs: List[Any] = []
         self._poll_timer = None
         self._tick_timer = None
+        self._diagnostics_timer = None
         self.sim: Optional[PlantSimulator] = None
         if autostart:
             self.configure()
@@ -229,8 +239,12 @@ class PlantNode(Node):
         self._pub_current = publisher(MOTOR_CURRENT)
         self._pub_hammer = publisher(HAMMER)
         self._pub_clock = publisher(CLOCK_TOPIC)
+        self._pub_diagnostics = self.create_publisher(
+            message_class(STATUS_TOPICS[DIAGNOSTICS_TOPIC].msgtype), DIAGNOSTICS_TOPIC,
+            contract_qos(STATUS_TOPICS[DIAGNOSTICS_TOPIC].qos))
         self._outputs = [self._pub_resolver, self._pub_string_pot, self._pub_load_cell,
-                         self._pub_current, self._pub_hammer, self._pub_clock]
+                         self._pub_current, self._pub_hammer, self._pub_clock,
+                         self._pub_diagnostics]
         self._sub_voltage = subscription(MOTOR_VOLTAGE, self._on_voltage,
                                          contract_qos("node_reader"), raw=True)
         self._inputs = [
@@ -242,15 +256,16 @@ class PlantNode(Node):
         ]
         self._t_activated = time.monotonic()
         self._poll_timer = wall_timer(self, POLL_PERIOD, self.poll)
+        self._diagnostics_timer = wall_timer(self, REPORT_PERIOD, self.report_diagnostics)
 
     def deactivate(self) -> None:
         """Stop stepping and reading (lifecycle: on_deactivate): the timers and the
         subscriptions go; the publishers stay, so what they sent can still be acknowledged
         (:meth:`flush`)."""
-        for timer in (self._poll_timer, self._tick_timer):
+        for timer in (self._poll_timer, self._tick_timer, self._diagnostics_timer):
             if timer is not None:
                 self.destroy_timer(timer)
-        self._poll_timer = self._tick_timer = None
+        self._poll_timer = self._tick_timer = self._diagnostics_timer = None
         for sub in self._inputs:
             self.destroy_subscription(sub)
         self._inputs = []
@@ -298,6 +313,8 @@ class PlantNode(Node):
         self.foreign_voltages = 0        # not carrying this run's id (counted in ignored too)
         self.missed_answers = 0          # real time: ticks without the current sample's answer
         self.zero_holds = 0              # real time: ticks given 0 V (answer too old or none)
+        self.limits = DriveLimitCounter()   # voltage clips, hard-stop contacts (diagnostics)
+        self._diagnostics_before: Optional[PlantSnapshot] = None
         self._foreign_logged = False
         self._v_stamp = -1
         self._v_latest = 0.0
@@ -538,6 +555,7 @@ class PlantNode(Node):
             return
         self._apply_pending()
         self._m = self.sim.step(voltage)
+        self.limits.observe(voltage, self.sim)
         self._k = self._m.step
         self._publish(self._m)
 
@@ -618,6 +636,7 @@ class PlantNode(Node):
                 self.get_logger().info(f"t={self.sim.t:.4f} s: motor voltage back")
         self._apply_pending()
         self._m = self.sim.step(v)
+        self.limits.observe(v, self.sim)
         self._k = self._m.step
         self._publish(self._m)
         if self._k == 2000 and self.zero_holds > 200:
@@ -705,8 +724,38 @@ class PlantNode(Node):
                 "rejected_commands": self.sim.rejected_commands if self.sim else 0,
                 "current_limited_substeps": self.sim.current_limited if self.sim else 0,
                 "missed_answers": self.missed_answers, "zero_holds": self.zero_holds,
+                "voltage_clipped_periods": self.limits.voltage_clipped_periods,
+                "hard_stop_contacts": self.limits.hard_stop_contacts,
                 "t_end": self._m.t, "period": self.period, "real_time": self.real_time,
                 "completed": bool(self.done and self.exit_code == 0)}
+
+    def diagnostics(self, final: bool = False) -> List[Status]:
+        """The statuses of a report (:mod:`tvc_plant_sim.diagnostics`): leveled by what
+        happened since the previous report, or over the whole run if ``final``."""
+        p = self.plant_params
+        waiting = self.started and not self.done and not self.real_time
+        now = PlantSnapshot(
+            real_time=self.real_time, started=self.started, done=self.done,
+            sim_time_s=self._m.t, voltage_limit_V=p.voltage_limit,
+            drive_current_limit_A=p.drive_current_limit, hard_stop_m=p.hard_stop,
+            resend_timeout_s=float(self.get_parameter("resend_timeout").value),
+            answer_wait_s=time.monotonic() - self._t_published if waiting else 0.0,
+            voltage_clipped_periods=self.limits.voltage_clipped_periods,
+            current_limited_substeps=self.sim.current_limited,
+            hard_stop_contacts=self.limits.hard_stop_contacts,
+            hard_stop_contact_samples=self.limits.hard_stop_contact_samples,
+            nonfinite_command_periods=self.sim.rejected_commands,
+            resent_samples=self.resends, ignored_voltage_messages=self.ignored_voltages,
+            foreign_voltage_messages=self.foreign_voltages,
+            missed_answer_periods=self.missed_answers, zero_voltage_periods=self.zero_holds)
+        before, self._diagnostics_before = self._diagnostics_before, now
+        return plant_statuses(now, None if final else before, NODE_NAME, self.run_id)
+
+    def report_diagnostics(self, final: bool = False) -> None:
+        """Publish :meth:`diagnostics` on ``/diagnostics`` (the report timer; the end of the
+        run with ``final``)."""
+        if self.sim is not None and self._outputs:
+            self._pub_diagnostics.publish(diagnostic_array(self.diagnostics(final)))
 
     def flush(self, timeout: float = 5.0) -> bool:
         """Wait until every published message is acknowledged (or ``timeout`` wall s)."""
@@ -733,6 +782,7 @@ class PlantNode(Node):
         acknowledged, write ``stats_file``; returns the exit code."""
         if not self.done:
             self._t_end = time.monotonic()
+        self.report_diagnostics(final=True)
         t_flush = time.monotonic()
         if not self.flush():
             self.get_logger().warning("not every message was acknowledged before exit")
