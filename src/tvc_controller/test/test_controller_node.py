@@ -87,9 +87,10 @@ def test_life_cycle_steps_can_be_repeated(make):
     counts = (len(list(node.publishers)), len(list(node.subscriptions)), len(list(node.timers)))
     node.deactivate()
     assert len(list(node.subscriptions)) == counts[1] - 5
-    assert len(list(node.timers)) == counts[2] - 1
+    assert len(list(node.timers)) == counts[2] - 2       # the poll and the diagnostics
     node.cleanup()
-    assert len(list(node.publishers)) == counts[0] - 4 and node.controller is None
+    # the contract topics and /diagnostics
+    assert len(list(node.publishers)) == counts[0] - 5 and node.controller is None
     node.configure()
     node.activate()
     assert (len(list(node.publishers)), len(list(node.subscriptions)),

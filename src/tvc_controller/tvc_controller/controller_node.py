@@ -50,6 +50,11 @@ validated the same way and take effect at the next sample with the controller re
 ``period`` (read-only: it is the stamp grid). A parameter the node does not have is refused with
 one line too. ``use_sim_time`` is true unless given.
 
+Diagnostics: ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``) every wall second and once
+when the node stops, statuses ``tvc_controller: watchdog``, ``tvc_controller: limits`` and
+``tvc_controller: inputs`` (:mod:`tvc_controller.diagnostics`, which says what each level
+means).
+
 Life cycle: :meth:`ControllerNode.configure` (parameters, controller core, profile),
 :meth:`~ControllerNode.activate` (publishers, subscriptions, the watchdog timer),
 :meth:`~ControllerNode.deactivate`, :meth:`~ControllerNode.cleanup`; the constructor configures
@@ -68,7 +73,7 @@ import struct
 import sys
 import time
 from collections import OrderedDict
-from dataclasses import MISSING, fields
+from dataclasses import MISSING, fields, replace
 from typing import Any, Dict, List, Optional, Tuple
 
 import rclpy
@@ -97,13 +102,22 @@ from tvc_common.cdr import (
     frame_id_is,
 )
 from tvc_common.config import config_file
-from tvc_common.contract import CONTROLLER_STATE_TOPIC, PROFILE_TOPIC, SIGNAL_TOPICS, TOPICS
+from tvc_common.contract import (
+    CONTROLLER_STATE_TOPIC,
+    DIAGNOSTICS_TOPIC,
+    PROFILE_TOPIC,
+    SIGNAL_TOPICS,
+    STATUS_TOPICS,
+    TOPICS,
+)
+from tvc_common.diagnostic_status import REPORT_PERIOD, Status
 from tvc_common.errors import StartupError
 from tvc_common.lifecycle import managed_variant, wants_lifecycle
 from tvc_common.ros_runtime import (
     StopFlag,
     contract_qos,
     declare_with_descriptor,
+    diagnostic_array,
     given_parameters,
     make_executor,
     message_class,
@@ -119,6 +133,7 @@ from tvc_controller.controller import (
     Mode,
     Setpoint,
 )
+from tvc_controller.diagnostics import ControllerCounters, ControllerSnapshot, controller_statuses
 from tvc_controller.parameters import (
     BOOLEAN_PARAMETERS,
     PARAMETER_CHOICES,
@@ -219,6 +234,7 @@ class ControllerNode(Node):
         self._outputs: List[Any] = []
         self._inputs: List[Any] = []
         self._poll_timer = None
+        self._diagnostics_timer = None
         self.controller: Optional[Controller] = None
         if autostart:
             self.configure()
@@ -269,6 +285,8 @@ class ControllerNode(Node):
         self.answered = 0
         self.resent = 0
         self.stale = 0
+        self.counts = ControllerCounters()   # saturations, faults, missed samples (diagnostics)
+        self._diagnostics_before: Optional[ControllerSnapshot] = None
         self.finished = Future()          # done on a stop request (what main spins for)
         self._stop_requested = False
         self._parameters_callback = self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -293,8 +311,11 @@ class ControllerNode(Node):
         self._pub_position = publisher(POSITION_COMMAND)
         self._pub_current = publisher(CURRENT_COMMAND)
         self._pub_state = publisher(CONTROLLER_STATE_TOPIC)
+        self._pub_diagnostics = self.create_publisher(
+            message_class(STATUS_TOPICS[DIAGNOSTICS_TOPIC].msgtype), DIAGNOSTICS_TOPIC,
+            contract_qos(STATUS_TOPICS[DIAGNOSTICS_TOPIC].qos))
         self._outputs = [self._pub_voltage, self._pub_position, self._pub_current,
-                         self._pub_state]
+                         self._pub_state, self._pub_diagnostics]
         self._inputs = [
             sensor(RESOLVER, self._on_resolver),
             sensor(MOTOR_CURRENT, self._on_current),
@@ -305,13 +326,15 @@ class ControllerNode(Node):
         ]
         # also what lets SIGINT/SIGTERM be seen while no sample arrives (StopFlag)
         self._poll_timer = wall_timer(self, POLL_PERIOD, self.poll)
+        self._diagnostics_timer = wall_timer(self, REPORT_PERIOD, self.report_diagnostics)
 
     def deactivate(self) -> None:
         """Stop answering (lifecycle: on_deactivate): the timer and the subscriptions go;
         the publishers stay, so the answers sent can still be acknowledged (:meth:`flush`)."""
-        if self._poll_timer is not None:
-            self.destroy_timer(self._poll_timer)
-            self._poll_timer = None
+        for timer in (self._poll_timer, self._diagnostics_timer):
+            if timer is not None:
+                self.destroy_timer(timer)
+        self._poll_timer = self._diagnostics_timer = None
         for sub in self._inputs:
             self.destroy_subscription(sub)
         self._inputs = []
@@ -653,6 +676,7 @@ class ControllerNode(Node):
             out = self.controller.step(ControllerInputs(
                 actuator_position=s["x1"], motor_current=s["I"],
                 load_force=s.get("Ft", 0.0), pendulum_position=s.get("x2", math.nan)), sp)
+            self.counts.count_output(out, self.params)
         encode = self._encode
         v = encode(stamp, out.voltage)
         self._pub_voltage.publish(v)
@@ -663,7 +687,9 @@ class ControllerNode(Node):
             # is still answered normally, so no stray sample can stall the lockstep
             self._samples.pop(stamp, None)
             self._publish_state(out, False, t)
+            self.counts.period_fault_samples += 1
             return
+        self.counts.count_gap(stamp, self._last_answered, self.period_ns)
         self.answered += 1
         self._answers[stamp] = v
         while len(self._answers) > _CACHE:
@@ -697,12 +723,37 @@ class ControllerNode(Node):
             return
         if time.monotonic() - self._last_sample_wall > self.params.watchdog_timeout:
             self._watchdog_tripped = True
+            self.counts.watchdog_trips += 1
             self.controller.reset()
             stamp = self._last_answered
             self._pub_voltage.publish(self._encode(stamp, 0.0))
             fault = f"watchdog: no sensor samples for {self.params.watchdog_timeout:g} s"
             self._publish_state(ControllerOutput(0.0, 0.0, 0.0, 0.0, Mode.OFF, fault), False,
                                 stamp * 1e-9)
+
+    def diagnostics(self, final: bool = False) -> List[Status]:
+        """The statuses of a report (:mod:`tvc_controller.diagnostics`): leveled by what
+        happened since the previous report, or since the start if ``final``."""
+        p = self.params
+        last = self._last_answered
+        now = ControllerSnapshot(
+            real_time=self.real_time, sim_time_s=0.0 if last is None else last * 1e-9,
+            answered_samples=self.answered,
+            sample_age_s=time.monotonic() - self._last_sample_wall,
+            watchdog_timeout_s=p.watchdog_timeout, watchdog_tripped=self._watchdog_tripped,
+            stroke_limit_m=p.stroke_limit, current_limit_A=p.current_limit,
+            voltage_limit_V=p.voltage_limit, counters=replace(self.counts),
+            foreign_samples=self.foreign, out_of_window_samples=self.rejected_stamps,
+            stale_samples=self.stale, resent_answer_messages=self.resent)
+        before, self._diagnostics_before = self._diagnostics_before, now
+        return controller_statuses(now, None if final else before, NODE_NAME,
+                                   self.run_id or "")
+
+    def report_diagnostics(self, final: bool = False) -> None:
+        """Publish :meth:`diagnostics` on ``/diagnostics`` (the report timer; the end with
+        ``final``)."""
+        if self.controller is not None and self._outputs:
+            self._pub_diagnostics.publish(diagnostic_array(self.diagnostics(final)))
 
     def flush(self, timeout: float = 3.0) -> bool:
         """Wait until the published messages are acknowledged (or ``timeout`` wall s)."""
@@ -713,7 +764,9 @@ class ControllerNode(Node):
         return ok
 
     def end_run(self) -> None:
-        """After the spin: wait until the answers are acknowledged, log what was done."""
+        """After the spin: the final report, wait until the answers are acknowledged, log what
+        was done."""
+        self.report_diagnostics(final=True)
         self.flush()
         self.get_logger().info(f"stopping: {self.answered} samples answered, {self.resent} "
                                f"answers re-sent, {self.stale} stale samples ignored, "
