@@ -12,6 +12,8 @@ stamp at most ``stamp_window`` sim s ahead of the run's newest; ``/clock``, whic
 frame_id, must lie within ``stamp_window`` of it. Others are counted per topic (metadata
 ``custom_data`` ``foreign``), logged once and not written. Unstamped topics (profile,
 requests, controller state) are recorded from whoever sends them: they are the run's inputs.
+The nodes' ``/diagnostics`` (``tvc_common.contract.STATUS_TOPICS``) is not subscribed: health
+reports stamped in wall time, without a run id, from any node on the domain, not run data.
 
 Log time of a message = its ``header.stamp`` (``/clock``: its clock), i.e. sim time in ns;
 messages without a header (profile, requests, controller state) get the latest ``/clock``
