@@ -78,6 +78,7 @@ from bench.bench_diagnosis import diagnose_blind, print_table, score  # noqa: E4
 from bench.reference_rig.asbuilt import MODEL_FILE  # noqa: E402
 from bench.reference_rig.campaign import EFFECTS, PEAK_VOLTAGE  # noqa: E402
 from tvc_common.output import atomic_write_text, write_json  # noqa: E402
+from tvc_common.progress import Progress  # noqa: E402
 
 #: Where each hidden effect enters the rig (model.py, sensors.py): the contract's closed-loop
 #: signals and subsystem relations it changes. A kept effect should cut the held-out NRMSE
@@ -313,15 +314,15 @@ def markdown(res, rows, settings) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _progress(k, n, row):
+def _progress_line(k, n, row):
     lab = ",".join(f"{e['name']}={e['magnitude']:.3g}" for e in row["labels"]["effects"]) \
         or "null"
     con = row["contract"] or {}
     found = ",".join(e["name"] for e in con.get("effects", [])) or "-"
     error = "  ERROR " + row["error"].splitlines()[0] if row["error"] else ""
-    print(f"[{k + 1}/{n}] {row['case']} truth {lab:30s} found {found:40s} "
-          f"{con.get('verdict', 'error'):11s} {row['t_diagnose']:.0f} s "
-          f"{row.get('peak_mb') or 0:.0f} MB{error}", file=sys.stderr, flush=True)
+    return (f"[{k + 1}/{n}] {row['case']} truth {lab:30s} found {found:40s} "
+            f"{con.get('verdict', 'error'):11s} {row['t_diagnose']:.0f} s "
+            f"{row.get('peak_mb') or 0:.0f} MB{error}")
 
 
 def _parse(argv):
@@ -341,6 +342,9 @@ def _parse(argv):
                     help="comma list of recordings or experiments of the rig (its --only), or "
                          "'shows' (each effect's experiments); default all")
     ap.add_argument("--jobs", type=int, default=1, help="cases in parallel (processes)")
+    ap.add_argument("--quiet", action="store_true",
+                    help="no progress on stderr (one line per finished case; on a terminal "
+                         "also cases done, elapsed and time left)")
     ap.add_argument("--quick", action="store_true",
                     help="1 null + 2 effect cases on braced, ring_down, step")
     ap.add_argument("--json", default=None, help="write results and per-case rows here")
@@ -375,10 +379,14 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rows = []
     # a fresh process per case: the peak memory is that case's, as one tvc-diagnose run's
-    with mp.get_context("spawn").Pool(max(1, args.jobs), maxtasksperchild=1) as pool:
+    progress = Progress(len(items), label="cases", parallel=max(1, args.jobs),
+                        quiet=args.quiet)
+    with progress, mp.get_context("spawn").Pool(max(1, args.jobs),
+                                                maxtasksperchild=1) as pool:
         for k, row in enumerate(pool.imap_unordered(run_case, items)):
             rows.append(row)
-            _progress(k, len(items), row)
+            progress.log(_progress_line(k, len(items), row))
+            progress.done()
     rows.sort(key=lambda r: r["case"])
     return _report(rows, time.perf_counter() - t0, dict(vars(args)), args)
 

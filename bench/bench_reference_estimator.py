@@ -54,6 +54,7 @@ from scipy import stats  # noqa: E402
 
 from bench.reference_rig.asbuilt import MODEL_FILE  # noqa: E402
 from tvc_common.output import atomic_write_text, write_json  # noqa: E402
+from tvc_common.progress import Progress  # noqa: E402
 
 #: The estimator's parameter -> the label (``expected_estimates``) it estimates. The load
 #: cell's b2 is the attached one (the friction runs'), the decrement's the detached free
@@ -181,11 +182,11 @@ def markdown(res, rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _progress(k, n, row):
+def _progress_line(k, n, row):
     err = f"  ERROR {row['error']}" if row["error"] else ""
-    print(f"[{k + 1}/{n}] {row['case']} seed {row['seed']}: generate "
-          f"{row.get('t_generate', 0):.0f} s, estimate {row.get('t_estimate', 0):.0f} s, "
-          f"{len(row['params'])} estimates{err}", file=sys.stderr, flush=True)
+    return (f"[{k + 1}/{n}] {row['case']} seed {row['seed']}: generate "
+            f"{row.get('t_generate', 0):.0f} s, estimate {row.get('t_estimate', 0):.0f} s, "
+            f"{len(row['params'])} estimates{err}")
 
 
 def _parse(argv):
@@ -200,6 +201,9 @@ def _parse(argv):
     ap.add_argument("--seed", type=int, default=1, help="first campaign's seed (default 1); "
                                                         "campaign i has seed + i")
     ap.add_argument("--jobs", type=int, default=1, help="campaigns in parallel (processes)")
+    ap.add_argument("--quiet", action="store_true",
+                    help="no progress on stderr (one line per finished campaign; on a terminal "
+                         "also campaigns done, elapsed and time left)")
     ap.add_argument("--json", default=None, help="write the scores and per-campaign rows here")
     ap.add_argument("--markdown", default=None, help="write the table here (default: beside "
                     "--json, .md)")
@@ -260,11 +264,15 @@ def main(argv=None) -> int:
             return 2
     t0 = time.perf_counter()
     rows = []
-    with mp.get_context("spawn").Pool(max(1, args.jobs), maxtasksperchild=1) as pool:
+    progress = Progress(len(items), label="campaigns", parallel=max(1, args.jobs),
+                        quiet=args.quiet)
+    with progress, mp.get_context("spawn").Pool(max(1, args.jobs),
+                                                maxtasksperchild=1) as pool:
         for k, row in enumerate(pool.imap_unordered(reuse_case if reuse else run_case,
                                                     items)):
             rows.append(row)
-            _progress(k, len(items), row)
+            progress.log(_progress_line(k, len(items), row))
+            progress.done()
     rows.sort(key=lambda r: r["case"])
     return _report(rows, time.perf_counter() - t0, dict(vars(args)), args)
 

@@ -39,9 +39,9 @@ from tvc_estimator.model.report import model_report, summarise_report, write_rep
 from tvc_estimator.recording.configuration import configuration_line
 from tvc_estimator.ros.live import (
     RunInterrupted,
+    campaign_progress,
     interrupt_on_sigterm,
     run_protocols,
-    terminal_progress,
 )
 from tvc_plant_sim.parameters import PlantParameters
 
@@ -141,6 +141,9 @@ def _estimate_parser() -> argparse.ArgumentParser:
     parser.add_argument("--mapping", help="mapping YAML for recordings of another rig: its "
                                           "topics (signals:) and experiment names "
                                           "(experiments:, e.g. braced: spring_braced)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="with --live: no progress on stderr (shown only on a terminal: "
+                             "runs done, elapsed, time left)")
     return parser
 
 
@@ -237,8 +240,9 @@ def _live_runs(args, ctrl: ControllerParameters, rig: Optional[PlantParameters])
         raise UsageError(f"unknown experiment(s) {', '.join(unknown)}; "
                          f"choose from {', '.join(table)}")
     protos = [p for n in names for p in table[n]]
-    return run_protocols(protos, os.path.join(args.out, "bags"), rig, ctrl,
-                         composed=args.composed, progress=terminal_progress)
+    with campaign_progress(protos, quiet=args.quiet) as progress:
+        return run_protocols(protos, os.path.join(args.out, "bags"), rig, ctrl,
+                             composed=args.composed, progress=progress)
 
 
 # ------------------------------------------------------------------------------------------

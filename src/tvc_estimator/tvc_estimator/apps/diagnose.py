@@ -28,10 +28,11 @@ from tvc_common.output import (
     output_directory,
 )
 from tvc_common.params_file import load_params_file, write_params_file
+from tvc_common.progress import Progress
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.plots import plot
 from tvc_estimator.diagnosis.prepared import READ_OPTIONS
-from tvc_estimator.diagnosis.report import Diagnosis, diagnose, write_params
+from tvc_estimator.diagnosis.report import STAGE_SECONDS, Diagnosis, diagnose, write_params
 from tvc_estimator.diagnosis.rigid.axis_diagnosis import RigidDiagnosis, diagnose_axis
 from tvc_estimator.diagnosis.rigid.model import (
     MODEL_SECTION,
@@ -164,21 +165,37 @@ def with_data_faults(contract: Dict[str, Any], findings: Dict[str, List[Finding]
     return out
 
 
+#: Wall seconds to read one recording (measured like the diagnosis's STAGE_SECONDS): the
+#: reading's weight in the time left a progress display shows.
+READ_SECONDS = 0.1
+
+
+def pendulum_progress(paths: Sequence[str], quiet: bool = False) -> Progress:
+    """The progress of a pendulum-rig diagnosis on stderr (a terminal only): each recording
+    read, then each stage of the diagnosis (:data:`STAGE_SECONDS`), with the time left."""
+    n = len(paths)
+    return Progress(n + len(STAGE_SECONDS), label="diagnosis", quiet=quiet,
+                    work=n * (READ_SECONDS + sum(STAGE_SECONDS.values())))
+
+
 def read_pendulum_recordings(paths: Sequence[str], block: float,
                              preloaded: Optional[Dict[str, Trace]] = None,
-                             errors: Optional[List[str]] = None
+                             errors: Optional[List[str]] = None,
+                             progress: Optional[Progress] = None
                              ) -> Tuple[List[Tuple[str, Trace]], Dict[str, List[Finding]]]:
     """The recordings as the diagnosis reads them (named uniquely), and their data faults.
 
     A recording that cannot be read, has an ``error`` finding (too short, implausible
     scale) or is shorter than two held-out blocks is one line in ``errors`` and left out (the
     others go on); with ``errors`` None the first such raises
-    :class:`~tvc_common.errors.UnusableInput`."""
+    :class:`~tvc_common.errors.UnusableInput`. ``progress``: told of each recording read."""
     preloaded = {} if preloaded is None else preloaded
     recs: List[Tuple[str, Trace]] = []
     faults: Dict[str, List[Finding]] = {}
     names: set = set()
     for path in paths:
+        if progress is not None:
+            progress.start(f"read {path}", work=READ_SECONDS)
         try:
             tr, found = load_recording_checked(path, **READ_OPTIONS)
             preloaded.pop(path, None)
@@ -200,6 +217,9 @@ def read_pendulum_recordings(paths: Sequence[str], block: float,
                 raise
             errors.append(str(exc))
             continue
+        finally:
+            if progress is not None:
+                progress.done(f"read {path}")
         base = os.path.basename(os.path.normpath(path))
         name = _unique_name(base, base[:-4] if base.endswith(".npz") else base, names)
         recs.append((name, tr))
@@ -212,22 +232,23 @@ def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
                       block: float = 0.3, holdout: str = "blocks", max_effects: int = 3,
                       simulate_fit: bool = True, log: Log = None,
                       preloaded: Optional[Dict[str, Trace]] = None,
-                      jobs: int = 1, errors: Optional[List[str]] = None
-                      ) -> PendulumDiagnosis:
+                      jobs: int = 1, errors: Optional[List[str]] = None,
+                      progress: Optional[Progress] = None) -> PendulumDiagnosis:
     """Read the recordings (:func:`read_pendulum_recordings`; ``errors``: collect one line
     per recording left out instead of raising), load the model (``params``: a parameters
-    YAML with a plant section; None: the paper's) and diagnose.
+    YAML with a plant section; None: the paper's) and diagnose; ``progress``
+    (:func:`pendulum_progress`) is told of each recording read and each stage.
 
     Raises :class:`~tvc_common.errors.InvalidParameter` or
     :class:`~tvc_common.errors.UnusableInput` (one line) for input that cannot be used.
     """
     plant, ctrl, ctrl_values = load_models(params, require_plant=True)
-    recs, faults = read_pendulum_recordings(paths, block, preloaded, errors)
+    recs, faults = read_pendulum_recordings(paths, block, preloaded, errors, progress)
     if not recs:
         raise UnusableInput("no usable recording" + (" (each said why above)" if errors
                                                       else ""))
     diag = diagnose(recs, plant, ctrl, block=block, holdout=holdout, max_effects=max_effects,
-                    simulate_fit=simulate_fit, log=log, jobs=jobs)
+                    simulate_fit=simulate_fit, log=log, jobs=jobs, progress=progress)
     return PendulumDiagnosis(diag, recs, ctrl_values, params or "the paper's model", faults)
 
 
@@ -337,41 +358,61 @@ def diagnose_rigid(paths: Sequence[str], model: Optional[RigidModel], *,
                    mapping: Optional[str] = None, block: float = 1.0, max_effects: int = 3,
                    simulate_fit: bool = True, log: Log = None,
                    preloaded: Optional[Dict[str, Any]] = None,
-                   errors: Optional[List[str]] = None) -> List[RigidResult]:
+                   errors: Optional[List[str]] = None,
+                   progress: Optional[Progress] = None) -> List[RigidResult]:
     """Diagnose each rigid-axis recording (:mod:`tvc_estimator.diagnosis.rigid`) from
     ``model``, or, if None, from its own viscous-only IDIM-LS fit (M, Fv). A recording that
     cannot be used is one line in ``errors`` and the others go on; with ``errors`` None the
-    first raises ValueError (one line)."""
+    first raises ValueError (one line). ``progress``: told of each recording started and
+    done."""
     preloaded = {} if preloaded is None else preloaded
     results = []
     names: set = set()
     for path in paths:
-        base = os.path.basename(os.path.normpath(path))
-        stem = os.path.splitext(base)[0] if base.lower().endswith(
-            SOURCE_EXTENSIONS + (".npz",)) else base
+        if progress is not None:
+            progress.start(path)
         try:
-            trace = _read_rigid(path, mapping, preloaded)
-            rec = AxisRecording.from_trace(trace, source=path)
-        except ValueError as exc:
-            if errors is None:
-                raise
-            errors.append(str(exc))
-            continue
-        name = _unique_name(base, stem, names)
-        m = model if model is not None else (lambda p: RigidModel(M=p.M, Fv=p.Fv))(
-            idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0).params)
-        if log:
-            log(f"{name}: diagnosing from M = {m.M:.6g} kg, Fv = {m.Fv:.6g} N s/m, "
-                f"Fc = {m.Fc:.6g} N, offset = {m.offset:.6g} N")
-        diag = diagnose_axis(rec, m, name, block=block, max_effects=max_effects,
-                               simulate_fit=simulate_fit, log=log)
-        diag.diagnostics["subsystems"] = subsystem_coverage(sorted(trace.signals))
-        if log:
-            for row in diag.diagnostics["subsystems"]:
-                if not row["assessable"]:
-                    log(f"{name}: {row['subsystem']} not assessable: {row['why_not']}")
-        results.append(RigidResult(name, path, rec, m, diag))
+            result = _diagnose_rigid_one(path, model, mapping, block, max_effects,
+                                         simulate_fit, log, preloaded, names, errors)
+        finally:
+            if progress is not None:
+                progress.done(path)
+        if result is not None:
+            results.append(result)
     return results
+
+
+def _diagnose_rigid_one(path: str, model: Optional[RigidModel], mapping: Optional[str],
+                        block: float, max_effects: int, simulate_fit: bool, log: Log,
+                        preloaded: Dict[str, Any], names: set,
+                        errors: Optional[List[str]]) -> Optional[RigidResult]:
+    """One recording of :func:`diagnose_rigid`; None when it is left out (its line in
+    ``errors``)."""
+    base = os.path.basename(os.path.normpath(path))
+    stem = os.path.splitext(base)[0] if base.lower().endswith(
+        SOURCE_EXTENSIONS + (".npz",)) else base
+    try:
+        trace = _read_rigid(path, mapping, preloaded)
+        rec = AxisRecording.from_trace(trace, source=path)
+    except ValueError as exc:
+        if errors is None:
+            raise
+        errors.append(str(exc))
+        return None
+    name = _unique_name(base, stem, names)
+    m = model if model is not None else (lambda p: RigidModel(M=p.M, Fv=p.Fv))(
+        idim_ls(rec, IdimOptions(coulomb=False, offset=False), draws=0).params)
+    if log:
+        log(f"{name}: diagnosing from M = {m.M:.6g} kg, Fv = {m.Fv:.6g} N s/m, "
+            f"Fc = {m.Fc:.6g} N, offset = {m.offset:.6g} N")
+    diag = diagnose_axis(rec, m, name, block=block, max_effects=max_effects,
+                         simulate_fit=simulate_fit, log=log)
+    diag.diagnostics["subsystems"] = subsystem_coverage(sorted(trace.signals))
+    if log:
+        for row in diag.diagnostics["subsystems"]:
+            if not row["assessable"]:
+                log(f"{name}: {row['subsystem']} not assessable: {row['why_not']}")
+    return RigidResult(name, path, rec, m, diag)
 
 
 def rigid_contract(results: Sequence[RigidResult]) -> Dict[str, Any]:
@@ -457,7 +498,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-sim", action="store_true",
                     help="skip the closed-loop re-simulation (no NRMSE, no plots, and no "
                          "fit gate: every significant effect is kept)")
-    ap.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    ap.add_argument("--quiet", action="store_true",
+                    help="no progress on stderr (the diagnosis's lines, and on a terminal "
+                         "the stage under way, elapsed and time left)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                     help="worker processes for the closed-loop re-simulations (default: the "
                          "machine's cores; the result does not depend on it)")
@@ -469,28 +512,27 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _stderr_log(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
-
-
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """``tvc-diagnose``: locate and name the mismatch between a model and recordings; see
     ``tvc-diagnose --help``."""
     args = _parser().parse_args(argv)
-    log = None if args.quiet else _stderr_log
     # the rigid single-axis rig has its own diagnosis (tvc_estimator.diagnosis.rigid)
     preloaded: dict = {}
     if is_rigid_request(args.recordings, args.params, args.viscous_only, preloaded):
-        return _rigid_main(args, preloaded, log)
+        return _rigid_main(args, preloaded)
     block = 0.3 if args.block is None else args.block
     if not (block > 0):
         return fail(f"--block {block!r}: must be > 0 s")
     errors: List[str] = []
+    progress = pendulum_progress(args.recordings, quiet=args.quiet)
+    log = None if args.quiet else progress.log
     try:
-        result = diagnose_pendulum(args.recordings, args.params, block=block,
-                                   holdout=args.holdout, max_effects=args.max_effects,
-                                   simulate_fit=not args.no_sim, log=log, preloaded=preloaded,
-                                   jobs=max(1, args.jobs), errors=errors)
+        with progress:
+            result = diagnose_pendulum(args.recordings, args.params, block=block,
+                                       holdout=args.holdout, max_effects=args.max_effects,
+                                       simulate_fit=not args.no_sim, log=log,
+                                       preloaded=preloaded, jobs=max(1, args.jobs),
+                                       errors=errors, progress=progress)
     except (UnusableInput, InvalidParameter) as exc:
         for line in errors:         # the recordings left out, one line each
             print(f"error: {line}", file=sys.stderr)
@@ -542,7 +584,7 @@ def _log_events(effects: Sequence[Dict[str, Any]], log: Log) -> None:
         log(f"{e['name']}@{e['where']}: {len(events)} event(s) listed, the largest {where}")
 
 
-def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
+def _rigid_main(args, preloaded: Dict[str, Any]) -> int:
     """tvc-diagnose for rigid-axis recordings: the contract JSON, and with --out the
     before/after plot, params_fitted.yaml (a tvc_rigid_axis model file) and
     diagnostics.json. One line and exit 2 on unusable input."""
@@ -555,11 +597,15 @@ def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
         return fail("--holdout recordings: the rigid-axis diagnosis holds out blocks of each "
                     "recording (--block seconds); drop --holdout")
     errors: List[str] = []
+    progress = Progress(len(args.recordings), label="diagnosis", quiet=args.quiet)
+    log = None if args.quiet else progress.log
     try:
-        model = load_rigid_model(args.params, args.viscous_only)
-        results = diagnose_rigid(args.recordings, model, mapping=args.mapping, block=block,
-                                 max_effects=args.max_effects, simulate_fit=not args.no_sim,
-                                 log=log, preloaded=preloaded, errors=errors)
+        with progress:
+            model = load_rigid_model(args.params, args.viscous_only)
+            results = diagnose_rigid(args.recordings, model, mapping=args.mapping,
+                                     block=block, max_effects=args.max_effects,
+                                     simulate_fit=not args.no_sim, log=log,
+                                     preloaded=preloaded, errors=errors, progress=progress)
     except ValueError as exc:    # unusable input of every kind: one line
         return fail(str(exc))
     for line in errors:

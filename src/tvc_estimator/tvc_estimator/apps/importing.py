@@ -18,6 +18,7 @@ import numpy as np
 from tvc_common.errors import OutputError, fail
 from tvc_common.output import StagedOutput, atomic_write_bytes, atomic_write_text, json_safe
 from tvc_common.params_file import write_params_file
+from tvc_common.progress import Progress
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.rigid.model import MODEL_SECTION, RigidModel, model_to_mapping
 from tvc_estimator.model.rigid_axis import (
@@ -37,7 +38,7 @@ from tvc_estimator.model.rigid_axis import (
     velocity_estimate,
 )
 from tvc_estimator.recording.import_mapping import ImportFailed, load_mapping
-from tvc_estimator.recording.importer import import_files, trace_from_file
+from tvc_estimator.recording.importer import file_work, import_files, trace_from_file
 from tvc_estimator.recording.reader import load_recording
 from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
 
@@ -70,12 +71,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--out", default="out/bags/import",
                         help="output directory for the bags (default out/bags/import)")
     parser.add_argument("--force", action="store_true", help="replace existing bags")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress on stderr (shown only on a terminal: files done, "
+                             "elapsed, time left by their sizes)")
     args = parser.parse_args(argv)
     try:
         mapping = load_mapping(args.mapping)
     except ImportFailed as exc:
         return fail(str(exc))
-    results = import_files(args.files, mapping, args.out, overwrite=args.force)
+    with Progress(len(args.files), label="import", quiet=args.quiet,
+                  work=sum(file_work(f) for f in args.files)) as progress:
+        results = import_files(args.files, mapping, args.out, overwrite=args.force,
+                               progress=progress)
     bad = 0
     for r in results:
         if r.ok:

@@ -33,6 +33,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from tvc_common.errors import UnusableInput
 from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
+from tvc_common.progress import Progress
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.diagnostics import standard_diagnostics
@@ -88,17 +89,47 @@ class Diagnosis:
         return out
 
 
+#: The diagnosis's stages in order and their wall seconds per recording, measured (three
+#: reference-rig recordings, braced, ring_down and step, ``--jobs 1``, this 2-core machine;
+#: the selection is most of it): the weights of the time left a progress display shows.
+STAGE_SECONDS = {"prepare": 0.30, "linear update": 0.27, "model floors": 0.11,
+                 "localise": 0.05, "selection": 1.48, "fit gate": 0.05}
+
+
+class _Stages:
+    """``stage(name)``: the stage under way is done and ``name`` begins (None: the last is
+    done), on a :class:`~tvc_common.progress.Progress` (or nothing without one)."""
+
+    def __init__(self, progress: Optional[Progress], recordings: int):
+        self.progress = progress
+        self.recordings = max(1, recordings)
+        self.running: Optional[str] = None
+
+    def __call__(self, name: Optional[str]) -> None:
+        if self.progress is None:
+            return
+        if self.running is not None:
+            self.progress.done(self.running)
+        self.running = name
+        if name is not None:
+            self.progress.start(name, work=STAGE_SECONDS[name] * self.recordings)
+
+
 def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float = 0.3,
              holdout: str = "blocks", max_effects: int = 3,
              candidates: Sequence[Candidate] = CANDIDATES, simulate_fit: bool = True,
-             log: Optional[Callable[[str], None]] = None, jobs: int = 1) -> Diagnosis:
+             log: Optional[Callable[[str], None]] = None, jobs: int = 1,
+             progress: Optional[Progress] = None) -> Diagnosis:
     """Compare ``recordings`` with the model (``plant``, ``ctrl``); see the module docstring.
     ``jobs``: worker processes for the closed-loop re-simulations (the result is the same).
+    ``progress``: told of each stage (:data:`STAGE_SECONDS`) as it starts and ends.
 
     Raises :class:`tvc_common.errors.UnusableInput` for recordings that cannot be used.
     """
     say = log or (lambda s: None)
+    stage = _Stages(progress, len(recordings))
     t0 = time.perf_counter()
+    stage("prepare")
     ctx = _context(recordings, plant, ctrl, block, holdout, jobs)
     timings = {"prepare": time.perf_counter() - t0}
     say(f"{len(ctx.preps)} recordings, relations: {', '.join(ctx.available)}; noise: current "
@@ -106,6 +137,7 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
 
     # small shifts of the linear parameters first: re-estimated, not reported as physics
     t1 = time.perf_counter()
+    stage("linear update")
     lin = update_linear(ctx, plant, ctrl)
     start = lin.plant
     timings["linear_update"] = time.perf_counter() - t1
@@ -117,16 +149,19 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     # the model's own response under every recording's inputs: each relation's floor on
     # it joins the noise levels (and it is the fit gate's "before")
     t1 = time.perf_counter()
+    stage("model floors")
     start_sims = closed_loop(ctx, start, ctrl) if simulate_fit else None
     floors = relation_floors(ctx, start, ctrl, start_sims) if start_sims else {}
     timings["floors"] = time.perf_counter() - t1
 
     t1 = time.perf_counter()
+    stage("localise")
     located, summaries = localise(ctx, start, ctrl)
     timings["localise"] = time.perf_counter() - t1
     say(f"located {len(located)} windows")
 
     t1 = time.perf_counter()
+    stage("selection")
     sel = forward_select(ctx, start, ctrl, observable(candidates, ctx.period), max_effects,
                          log=say,
                          linked_from=plant if lin.shifted else None)
@@ -142,6 +177,7 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     # judges each effect against the model with the linear update (the update is not the
     # effect's); "before" is the model as given
     t1 = time.perf_counter()
+    stage("fit gate")
     gated = fit_and_gate(ctx, sel, start, ctrl, plant_after, ctrl_after, effects, shifted,
                          simulate_fit, before=start_sims)
     # what no candidate explains, judged on the model after against its own floors
@@ -167,6 +203,7 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     diagnostics["below_fit_gate"] = gated.below
     diagnostics["relation_floors"] = {k: round(v, 9) for k, v in floors.items()}
     diagnostics["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    stage(None)
     return Diagnosis(verdict, located, effects, gated.fit, sel, plant, gated.plant_after, ctrl,
                      gated.ctrl_after, diagnostics, gated.sims, timings)
 

@@ -62,6 +62,7 @@ import numpy as np
 
 from tvc_common.contract import SIGNAL_UNITS
 from tvc_common.errors import BagError
+from tvc_common.progress import Progress
 from tvc_common.trace import Trace
 from tvc_estimator.recording.bag import write_bag
 from tvc_estimator.recording.import_mapping import (
@@ -370,25 +371,40 @@ def import_file(path: PathLike, mapping: MappingLike,
                         signals=tuple(k for k in samples if k != "t"))
 
 
+def file_work(path: PathLike) -> float:
+    """How much work importing ``path`` is, for a progress display: its size in bytes (at
+    least 1; a file that cannot be read weighs 1)."""
+    try:
+        return float(max(1, os.path.getsize(path)))
+    except OSError:
+        return 1.0
+
+
 def import_files(paths: Sequence[PathLike],
                  mapping: MappingLike,
-                 out_dir: PathLike, overwrite: bool = False) -> List[ImportResult]:
+                 out_dir: PathLike, overwrite: bool = False,
+                 progress: Optional[Progress] = None) -> List[ImportResult]:
     """Import each file to ``out_dir/<file stem>``; a bad file is reported in its result and
-    the others go on. (A bad mapping raises :class:`ImportFailed` before any file.)"""
+    the others go on. (A bad mapping raises :class:`ImportFailed` before any file.)
+    ``progress``: told of each file started (weighing :func:`file_work`) and done."""
     m = load_mapping(mapping)
     results: List[ImportResult] = []
     used: Dict[str, str] = {}
     for p in paths:
         src = os.fspath(p)
         name = Path(src).stem or "bag"
+        if progress is not None:
+            progress.start(src, work=file_work(src))
         if name in used:
             results.append(ImportResult(source=src, error=(
                 f"{src}: output name {name!r} already used by {used[name]} in this batch; "
                 "rename one of the files or import them separately")))
-            continue
-        used[name] = src
-        try:
-            results.append(import_file(src, m, Path(out_dir) / name, overwrite))
-        except ImportFailed as exc:
-            results.append(ImportResult(source=src, error=str(exc)))
+        else:
+            used[name] = src
+            try:
+                results.append(import_file(src, m, Path(out_dir) / name, overwrite))
+            except ImportFailed as exc:
+                results.append(ImportResult(source=src, error=str(exc)))
+        if progress is not None:
+            progress.done(src)
     return results

@@ -21,13 +21,13 @@ import json
 import os
 import shutil
 import signal
-import sys
 import tempfile
 import time
-from typing import Callable, Dict, Iterator, List, Mapping, Optional, Sequence
+from typing import Dict, Iterator, List, Mapping, Optional, Sequence
 
 from tvc_common.errors import RunError
 from tvc_common.params_file import CONTROLLER_SECTION, PLANT_SECTION, write_params_file
+from tvc_common.progress import Progress
 from tvc_common.trace import HammerBlow, Trace
 from tvc_controller.parameters import ControllerParameters
 from tvc_estimator.experiments.protocols import Protocol
@@ -112,8 +112,11 @@ def run_protocol(protocol: Protocol, bag: str, plant: PlantParameters,
 
 def run_protocols(protocols: Sequence[Protocol], bag_dir: str, plant: PlantParameters,
                   ctrl: ControllerParameters, composed: bool = False,
-                  progress: Optional[Callable[[str], None]] = None) -> List[str]:
-    """Every protocol in turn, one bag each under ``bag_dir``; returns the bag paths."""
+                  progress: Optional[Progress] = None) -> List[str]:
+    """Every protocol in turn, one bag each under ``bag_dir``; returns the bag paths.
+
+    ``progress`` (:func:`campaign_progress`) shows the run under way, the runs done and the
+    time left on a terminal, and one line per finished run above it."""
     bags = []
     counts: Dict[str, int] = {}
     for p in protocols:
@@ -121,6 +124,8 @@ def run_protocols(protocols: Sequence[Protocol], bag_dir: str, plant: PlantParam
         counts[p.experiment] = i + 1
         bag = os.path.join(bag_dir, f"{p.experiment}_{i}")
         t0 = time.monotonic()
+        if progress is not None:
+            progress.start(f"{p.experiment} [{p.description}]", work=p.duration)
         try:
             run_protocol(p, bag, plant, ctrl, composed=composed)
         except KeyboardInterrupt:
@@ -131,13 +136,16 @@ def run_protocols(protocols: Sequence[Protocol], bag_dir: str, plant: PlantParam
                 f"interrupted during {p.experiment} ({p.description}): {where}; "
                 f"{len(bags)} complete bag(s) before it in {bag_dir}") from None
         if progress is not None:
-            progress(f"{p.experiment} [{p.description}]: {p.duration:.1f} sim s in "
-                     f"{time.monotonic() - t0:.1f} s -> {bag}")
+            progress.log(f"{p.experiment} [{p.description}]: {p.duration:.1f} sim s in "
+                         f"{time.monotonic() - t0:.1f} s -> {bag}", tty_only=True)
+            progress.done()
         bags.append(bag)
     return bags
 
 
-def terminal_progress(line: str) -> None:
-    """Progress on a terminal, quiet otherwise (batch use, CI logs)."""
-    if sys.stderr.isatty():
-        print(line, file=sys.stderr, flush=True)
+def campaign_progress(protocols: Sequence[Protocol], quiet: bool = False) -> Progress:
+    """The progress of a live campaign on stderr (a terminal only): runs done of all, time
+    elapsed and left, the time left weighed by each run's simulated duration (the lockstep's
+    wall time grows with it)."""
+    return Progress(len(protocols), label="live runs", quiet=quiet,
+                    work=sum(p.duration for p in protocols))
