@@ -66,11 +66,13 @@ from tvc_common.contract import (
     TOPICS,
 )
 from tvc_common.errors import BagError, BagReadError, BagWriteError
+from tvc_common.output import atomic_write_text
 from tvc_estimator.recording import mcap_stream
 
 __all__ = ["Recording", "BagWriter", "write_bag", "read_bag", "recording_from_messages",
            "wanted_topics", "typestore", "bag_custom_data", "BAGS_DIR", "INCOMPLETE_KEY",
-           "REASON_KEY", "LAST_STAMP_KEY", "STATE_SIGNALS"]
+           "REASON_KEY", "LAST_STAMP_KEY", "STATE_SIGNALS", "ROS_DISTRO", "METADATA_KEYS",
+           "rosbag2_metadata"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 #: One serialized message: (topic, message type, log time ns, CDR bytes).
@@ -118,6 +120,58 @@ def bag_custom_data(reader: Reader) -> Dict[str, str]:
 # ------------------------------------------------------------------------------------------
 # Writing
 # ------------------------------------------------------------------------------------------
+
+#: The ROS 2 distribution the bags are written for: its message types and type hashes
+#: (:func:`typestore`), and metadata.yaml's ``ros_distro``.
+ROS_DISTRO = "jazzy"
+
+#: metadata.yaml as rosbag2 Jazzy writes it (rosbag2_storage's yaml.hpp and qos.cpp, version
+#: 9): each mapping's keys in its order. rosbags writes the same fields, sorted, and
+#: ``ros_distro: rosbags``; :func:`rosbag2_metadata` puts them as Jazzy's ``ros2 bag record``
+#: does, so the file diffs cleanly against one of its bags.
+METADATA_KEYS = ("version", "storage_identifier", "duration", "starting_time",
+                 "message_count", "topics_with_message_count", "compression_format",
+                 "compression_mode", "relative_file_paths", "files", "custom_data",
+                 "ros_distro")
+_TOPIC_KEYS = ("topic_metadata", "message_count")
+_TOPIC_METADATA_KEYS = ("name", "type", "serialization_format", "offered_qos_profiles",
+                        "type_description_hash")
+_QOS_KEYS = ("history", "depth", "reliability", "durability", "deadline", "lifespan",
+             "liveliness", "liveliness_lease_duration", "avoid_ros_namespace_conventions")
+_TIME_KEYS = ("sec", "nsec")
+_FILE_KEYS = ("path", "starting_time", "duration", "message_count")
+
+
+def _ordered(mapping: Mapping[str, Any], keys: Sequence[str]) -> Dict[str, Any]:
+    """``mapping`` with ``keys`` first, in that order (any other key after, as it was)."""
+    out = {k: mapping[k] for k in keys if k in mapping}
+    out.update((k, v) for k, v in mapping.items() if k not in out)
+    return out
+
+
+def rosbag2_metadata(bag: PathLike) -> None:
+    """Rewrite the bag's metadata.yaml (as rosbags' writer left it) the way rosbag2 Jazzy
+    writes it: :data:`METADATA_KEYS` order in every mapping, ``ros_distro``
+    :data:`ROS_DISTRO`; the values are rosbags' (the same fields: counts, times, QoS
+    profiles with their policies by name, type description hashes). Written atomically."""
+    path = Path(bag) / "metadata.yaml"
+    doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    info = dict(doc["rosbag2_bagfile_information"])
+    info["ros_distro"] = ROS_DISTRO
+    topics = []
+    for entry in info.get("topics_with_message_count") or []:
+        meta = _ordered(entry["topic_metadata"], _TOPIC_METADATA_KEYS)
+        meta["offered_qos_profiles"] = [
+            {k: _ordered(v, _TIME_KEYS) if isinstance(v, dict) else v
+             for k, v in _ordered(q, _QOS_KEYS).items()}
+            for q in meta.get("offered_qos_profiles") or []]
+        topics.append(_ordered({**entry, "topic_metadata": meta}, _TOPIC_KEYS))
+    info["topics_with_message_count"] = topics
+    info["files"] = [_ordered(f, _FILE_KEYS) for f in info.get("files") or []]
+    text = yaml.safe_dump({"rosbag2_bagfile_information": _ordered(info, METADATA_KEYS)},
+                          sort_keys=False, default_flow_style=False, width=1 << 16)
+    atomic_write_text(str(path), text)
+
 
 
 class BagWriter:
@@ -228,6 +282,7 @@ class BagWriter:
             if self._info:
                 writer.set_custom_data(RECORDER_KEY, json.dumps(self._info, sort_keys=True))
             writer.close()
+            rosbag2_metadata(self.path)
         except Exception as exc:
             raise BagWriteError(self.path, f"cannot close bag ({exc})") from None
 

@@ -48,7 +48,13 @@ from rosbags.rosbag2.metadata import parse_qos
 
 from tvc_common.cdr import string_json
 from tvc_common.contract import DESCRIPTION_KEY, DESCRIPTION_TOPIC
-from tvc_estimator.recording.bag import INCOMPLETE_KEY, LAST_STAMP_KEY, REASON_KEY, typestore
+from tvc_estimator.recording.bag import (
+    INCOMPLETE_KEY,
+    LAST_STAMP_KEY,
+    REASON_KEY,
+    rosbag2_metadata,
+    typestore,
+)
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -489,6 +495,7 @@ class _Rewriter:
         for key, value in custom.items():
             self.writer.set_custom_data(key, value)
         self.writer.close()
+        rosbag2_metadata(self.out)          # as the recorder's bags: rosbag2 Jazzy's layout
 
     def abort(self) -> None:
         """Give up: the staging bag is removed (closed first, so no file stays open)."""
