@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 import yaml
 
+from tvc_common.progress import Progress
 from tvc_estimator.apps.importing import main as import_main
+from tvc_estimator.experiments.protocols import all_protocols
 from tvc_estimator.recording.importer import file_work, import_files
+from tvc_estimator.ros import live
 
 MAPPING = {"time": {"column": "t"},
            "signals": {"actuator_position": {"column": "x"}},
@@ -86,3 +89,25 @@ def test_tvc_import_progress_only_on_a_terminal(tmp_path, monkeypatch, capsys, t
         assert text.endswith("\r\x1b[K")             # cleared before the command's output
     else:
         assert text == ""
+
+
+def test_live_campaign_tells_progress_each_run_by_its_duration(tmp_path, monkeypatch):
+    protos = all_protocols()["friction"][:2] + all_protocols()["hammer"]
+    ran = []
+    monkeypatch.setattr(live, "run_protocol", lambda p, bag, *a, **k: ran.append(bag))
+    clock = [0.0]
+    err = FakeStderr(True)
+    progress = Progress(len(protos), label="live runs", stream=err, clock=lambda: clock[0],
+                        work=sum(live.run_work(p) for p in protos), refresh=None, width=500)
+    bags = live.run_protocols(protos, str(tmp_path), None, None, progress=progress)
+    assert bags == ran and len(bags) == 3
+    assert progress.done_items == 3
+    assert progress.done_work == pytest.approx(
+        sum(p.duration for p in protos) + 3 * live.RUN_OVERHEAD_SIM_S)
+    text = err.getvalue()
+    # each finished run's line above the status line, on a terminal
+    assert text.count(" sim s in ") == 3 and "hammer_0" in text
+    first = f"friction [{protos[0].description}]"
+    assert f"live runs: 0/3 done, 0 s elapsed, time left unknown ({first})" in text
+    quiet = live.campaign_progress(protos, quiet=True)
+    assert quiet.work_total == pytest.approx(progress.work_total)

@@ -125,7 +125,7 @@ def run_protocols(protocols: Sequence[Protocol], bag_dir: str, plant: PlantParam
         bag = os.path.join(bag_dir, f"{p.experiment}_{i}")
         t0 = time.monotonic()
         if progress is not None:
-            progress.start(f"{p.experiment} [{p.description}]", work=p.duration)
+            progress.start(f"{p.experiment} [{p.description}]", work=run_work(p))
         try:
             run_protocol(p, bag, plant, ctrl, composed=composed)
         except KeyboardInterrupt:
@@ -143,9 +143,21 @@ def run_protocols(protocols: Sequence[Protocol], bag_dir: str, plant: PlantParam
     return bags
 
 
+#: A run's start and stop (processes, discovery, bag close) in simulated seconds of the
+#: lockstep's wall time: fitted to three composed runs here (4.0, 2.6, 4.1 sim s in 22.7,
+#: 19.0, 29.6 s: about 5.4 s + 5.2 s per sim s), the weight every run has beyond its duration.
+RUN_OVERHEAD_SIM_S = 1.0
+
+
+def run_work(protocol: Protocol) -> float:
+    """A run's weight in the time left of :func:`campaign_progress`: its simulated seconds
+    and :data:`RUN_OVERHEAD_SIM_S`."""
+    return protocol.duration + RUN_OVERHEAD_SIM_S
+
+
 def campaign_progress(protocols: Sequence[Protocol], quiet: bool = False) -> Progress:
     """The progress of a live campaign on stderr (a terminal only): runs done of all, time
-    elapsed and left, the time left weighed by each run's simulated duration (the lockstep's
-    wall time grows with it)."""
+    elapsed and left, each run weighed by :func:`run_work` (the lockstep's wall time grows
+    with the simulated duration)."""
     return Progress(len(protocols), label="live runs", quiet=quiet,
-                    work=sum(p.duration for p in protocols))
+                    work=sum(run_work(p) for p in protocols))
