@@ -147,3 +147,19 @@ def test_ticker_redraws_a_long_item():
     time.sleep(0.2)
     p.close()
     assert stream.getvalue().count("\r") > before + 3
+
+
+def test_a_forked_child_draws_nothing_and_the_parent_goes_on():
+    import os
+    stream = FakeStream(True)
+    p = Progress(2, stream=stream, refresh=0.005, width=100)
+    p.start("a")
+    pid = os.fork()
+    if pid == 0:                      # the child: no status line of its own, no deadlock
+        os._exit(0 if not p.live else 3)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert p.live
+    p.done()
+    assert "1/2 done" in stream.getvalue()
+    p.close()

@@ -15,10 +15,12 @@ Pure Python (no rclpy); the clock and the stream are parameters, so a test drive
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 import threading
 import time
+import weakref
 from typing import Callable, Dict, Optional, TextIO
 
 __all__ = ["Progress", "format_duration"]
@@ -84,6 +86,7 @@ class Progress:
         self.live = not self.quiet and _is_tty(self.stream)
         self._stop = threading.Event()
         self._ticker: Optional[threading.Thread] = None
+        _ALL.add(self)
         if self.live and refresh:
             self._ticker = threading.Thread(target=self._tick, args=(float(refresh),),
                                             name="progress", daemon=True)
@@ -199,6 +202,34 @@ class Progress:
         while not self._stop.wait(every):
             with self._lock:
                 self._draw()
+
+
+#: every Progress of the process, for the fork hooks below
+_ALL: "weakref.WeakSet[Progress]" = weakref.WeakSet()
+
+
+def _before_fork() -> None:
+    # a worker forked (the diagnosis's process pool) while the redraw thread writes would
+    # inherit the stream's lock held by a thread it does not have: hold every Progress's
+    # lock (each write is made under it) across the fork
+    for p in list(_ALL):
+        p._lock.acquire()
+
+
+def _after_fork_in_parent() -> None:
+    for p in list(_ALL):
+        p._lock.release()
+
+
+def _after_fork_in_child() -> None:
+    for p in list(_ALL):
+        p.live = False          # the child draws nothing (it has no redraw thread either)
+        p._ticker = None
+        p._lock.release()
+
+
+os.register_at_fork(before=_before_fork, after_in_parent=_after_fork_in_parent,
+                    after_in_child=_after_fork_in_child)
 
 
 def _is_tty(stream: TextIO) -> bool:
