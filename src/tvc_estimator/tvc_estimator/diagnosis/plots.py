@@ -9,8 +9,9 @@ diagnosis runs without it), and the figure helpers get its ``pyplot`` from there
 from __future__ import annotations
 
 import io
+import math
 import os
-from typing import List, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -86,33 +87,96 @@ def _fit_figure(plt, diag: Diagnosis, name: str, tr: Trace, out_dir: str, block:
 
 
 def _relations_figure(plt, diag: Diagnosis, recordings, out_dir: str):
-    """relations.png: each relation's residual rms over its noise rms, before / after."""
-    rb = diag.diagnostics.get("relations_before", [])
-    ra = {(d["bag"], d["subsystem"]): d for d in diag.diagnostics.get("relations_after", [])}
-    if not rb:
+    """relations.png: each relation's residual rms over its noise rms, before / after, on a
+    linear axis (1 = the noise level: what a right model leaves)."""
+    rows = relation_ratios(diag.diagnostics)
+    if not rows:
         return None
-    fig, ax = plt.subplots(figsize=(10, 4))
-    labels, b_, a_ = [], [], []
-    for d in rb:
-        a = ra.get((d["bag"], d["subsystem"]))
-        if not d["noise_rms"] or a is None or a["rms"] is None:
-            continue
-        labels.append(f"{d['bag']}\n{d['subsystem'][:10]}")
-        b_.append(d["rms"] / d["noise_rms"])
-        a_.append(a["rms"] / d["noise_rms"])
-    x = np.arange(len(labels))
-    ax.bar(x - 0.2, b_, 0.4, label="before", color="tab:red")
-    ax.bar(x + 0.2, a_, 0.4, label="after", color="tab:blue")
-    ax.axhline(1.0, color="k", lw=0.8)
-    ax.set_yscale("log")
-    ax.set_xticks(x)
-    ax.set_xticklabels(labels, fontsize=6, rotation=90)
-    ax.set_ylabel("relation residual rms / noise rms")
-    ax.legend()
-    fig.tight_layout()
+    fig = grouped_bars(plt, [f"{sub}  {bag}" for bag, sub, _, _ in rows],
+                       [b for _, _, b, _ in rows], [a for _, _, _, a in rows],
+                       xlabel="relation residual rms / its noise rms (1 = noise level)",
+                       reference=1.0, title="Relations before and after the diagnosis")
     path = os.path.join(out_dir, "relations.png")
     _save_png(plt, fig, path)
     return path
+
+
+def relation_ratios(diagnostics) -> List[Tuple[str, str, float, float]]:
+    """(bag, subsystem, before, after) of each relation with a noise level: its residual
+    rms over its noise rms with the model before and after (after NaN where the relation
+    was not evaluated after), ordered by subsystem, then recording."""
+    ra = {(d["bag"], d["subsystem"]): d for d in diagnostics.get("relations_after", [])}
+    rows = []
+    for d in diagnostics.get("relations_before", []):
+        if not d.get("noise_rms") or d.get("rms") is None:
+            continue
+        a = ra.get((d["bag"], d["subsystem"]))
+        after = a["rms"] / d["noise_rms"] if a and a.get("rms") is not None else math.nan
+        rows.append((d["bag"], d["subsystem"], d["rms"] / d["noise_rms"], after))
+    order = {s: i for i, s in enumerate(dict.fromkeys(r[1] for r in rows))}
+    return sorted(rows, key=lambda r: order[r[1]])
+
+
+#: How before and after look in the bar charts and point plots: colour and fill (solid or
+#: hatched) or marker both differ, so the two are told apart in grey too.
+BEFORE = {"color": "tab:red", "marker": "x", "hatch": ""}
+AFTER = {"color": "tab:blue", "marker": "+", "hatch": "///"}
+#: A bar chart's axis ends a little above this multiple of its reference value when some
+#: bars are far above it (each such bar is cut there, its value written at its end), so
+#: the ratios near 1 stay readable on a linear axis.
+BAR_CAP = 4.0
+
+
+def grouped_bars(plt, labels: Sequence[str], before: Sequence[float],
+                 after: Sequence[float], *, xlabel: str, names=("before", "after"),
+                 reference: Optional[float] = None, title: str = ""):
+    """A horizontal grouped bar chart, one row per label: ``before`` (solid) and ``after``
+    (hatched) side by side, each value written at its bar's end, linear axis from 0, the
+    ``reference`` value (if any) as a vertical line. Bars far above ``BAR_CAP`` times the
+    reference are cut at the axis's end (their values written). Returns the figure."""
+    b = np.asarray(before, float)
+    a = np.asarray(after, float)
+    vals = np.concatenate([b[np.isfinite(b)], a[np.isfinite(a)]])
+    top = float(vals.max()) if vals.size else 1.0
+    cap = BAR_CAP * (reference or 1.0)
+    x_max = (min(top, cap) if top > 0 else 1.0) * 1.18
+    fig, ax = plt.subplots(figsize=(9, 1.2 + 0.36 * len(labels)))
+    y = np.arange(len(labels))[::-1].astype(float)
+    for vals_, dy, name, style in ((b, 0.2, names[0], BEFORE), (a, -0.2, names[1], AFTER)):
+        shown = np.where(np.isfinite(vals_), np.minimum(vals_, x_max), 0.0)
+        ax.barh(y + dy, shown, 0.4, color=style["color"] if not style["hatch"] else "white",
+                edgecolor=style["color"], hatch=style["hatch"], lw=1.0, label=name)
+        for yy, v, s in zip(y + dy, vals_, shown):
+            text = "-" if not np.isfinite(v) else f"{v:.3g}" + (" (cut)" if v > x_max else "")
+            ax.text(s + 0.01 * x_max, yy, text, va="center", fontsize=7)
+    if reference is not None:
+        ax.axvline(reference, color="k", lw=0.8, ls=":")
+    ax.set_xlim(0.0, x_max * 1.15)
+    ax.set_yticks(y)
+    ax.set_yticklabels(labels, fontsize=8)
+    ax.set_xlabel(xlabel)
+    ax.grid(axis="x", alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def grouped_bars_png(labels: Sequence[str], before: Sequence[float], after: Sequence[float],
+                     **kw) -> bytes:
+    """:func:`grouped_bars` as PNG bytes (the caller writes or embeds them)."""
+    # matplotlib is optional: imported only when a figure is asked for
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = grouped_bars(plt, labels, before, after, **kw)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    return buf.getvalue()
 
 
 def _restoring_force_figure(plt, diag: Diagnosis, recordings, out_dir: str):
@@ -147,11 +211,14 @@ def _ring_down_figure(plt, diag: Diagnosis, recordings, out_dir: str):
         return None
     fig, ax = plt.subplots(figsize=(6, 4))
     for row in rd:
-        for key, style in (("measured", "o"), ("before", "x"), ("after", "+")):
+        for key, style in (("measured", {"color": "k", "marker": "o"}), ("before", BEFORE),
+                           ("after", AFTER)):
             pts = row.get(key) or []
             if pts:
                 ax.semilogx([p["amplitude_N"] for p in pts],
-                            [p["frequency_hz"] for p in pts], style, ms=4,
+                            [p["frequency_hz"] for p in pts], ls="none", ms=5,
+                            marker=style["marker"], color=style["color"],
+                            mfc="none" if key == "measured" else style["color"],
                             label=f"{row['bag']} {key}")
     ax.set_xlabel("half-cycle amplitude of load force [N]")
     ax.set_ylabel("ring-down frequency [Hz]")

@@ -26,8 +26,8 @@ def _label(prefix: str, fit: RecordingFit, sig: str) -> str:
 def plot_png(fit: RecordingFit, baseline: Optional[RecordingFit] = None,
              title: str = "") -> bytes:
     """PNG bytes (the caller writes them): each signal measured (black) and simulated by the
-    model (blue) and, with ``baseline``, by the baseline (red), NRMSE and relative error in
-    the legend."""
+    model (blue) and, with ``baseline``, by the baseline (red dashed), NRMSE and relative
+    error in the legend."""
     # matplotlib is optional: imported only when a figure is asked for
     import matplotlib
 
@@ -44,7 +44,7 @@ def plot_png(fit: RecordingFit, baseline: Optional[RecordingFit] = None,
         k, unit = _SCALE.get(sig, (1.0, UNITS.get(sig, "")))
         a.plot(t, k * fit.measured[sig], "k", lw=0.7, label="measured")
         if baseline is not None and sig in baseline.signals:
-            a.plot(baseline.t, k * baseline.simulated[sig], color="tab:red", lw=0.6,
+            a.plot(baseline.t, k * baseline.simulated[sig], color="tab:red", ls="--", lw=0.6,
                    label=_label(f"baseline ({baseline.model})", baseline, sig))
         a.plot(t, k * fit.simulated[sig], color="tab:blue", lw=0.6,
                label=_label(f"model ({fit.model})", fit, sig))
@@ -56,7 +56,7 @@ def plot_png(fit: RecordingFit, baseline: Optional[RecordingFit] = None,
         a.axhline(0.0, color="k", lw=0.6)
         if baseline is not None and force in baseline.signals:
             a.plot(baseline.t, baseline.measured[force] - baseline.simulated[force],
-                   color="tab:red", lw=0.5, label="baseline")
+                   color="tab:red", ls="--", lw=0.5, label="baseline")
         a.plot(t, fit.measured[force] - fit.simulated[force], color="tab:blue", lw=0.5,
                label="model")
         a.set_ylabel(f"{force}\nmeasured − simulated\n[{UNITS.get(force, '')}]")

@@ -33,18 +33,19 @@ def plot_png(diag: RigidDiagnosis, rec: RA.AxisRecording, title: str = "") -> by
     ax[0].plot(t, rec.force, "k", lw=0.6, label="measured")
     if rec.q_ref is not None:
         ax[1].plot(t, 1e6 * (rec.q_ref - rec.q), "k", lw=0.6, label="measured")
-    for key, col in (("before", "tab:red"), ("after", "tab:blue")):
+    # before and after differ in colour and line style, so they are told apart in grey too
+    for key, col, ls in (("before", "tab:red", "-"), ("after", "tab:blue", "--")):
         if key in sims:
             fb = diag.fit[key]
-            ax[0].plot(t, sims[key].force, color=col, lw=0.5,
+            ax[0].plot(t, sims[key].force, color=col, ls=ls, lw=0.5,
                        label=f"{key}: NRMSE {fb.get('drive_force', float('nan')):.3g}")
-            ax[1].plot(t, 1e6 * (rec.q_ref - sims[key].q), color=col, lw=0.5,
+            ax[1].plot(t, 1e6 * (rec.q_ref - sims[key].q), color=col, ls=ls, lw=0.5,
                        label=f"{key}: NRMSE {fb.get('tracking_error', float('nan')):.3g}")
     rows = build_rows(rec, diag.diagnostics["relation"]["block_s"])
-    for key, mm, col in (("before", diag.model_before, "tab:red"),
-                         ("after", diag.model_after, "tab:blue")):
+    for key, mm, col, ls in (("before", diag.model_before, "tab:red", "-"),
+                             ("after", diag.model_after, "tab:blue", "--")):
         r = np.where(rows.valid, residual(rows, mm), np.nan)
-        ax[2].plot(rows.t, r, color=col, lw=0.7,
+        ax[2].plot(rows.t, r, color=col, ls=ls, lw=0.7,
                    label=f"{key}: relation NRMSE "
                          f"{diag.fit[key].get('drive_force_relation', float('nan')):.3g}")
     ax[0].set_ylabel("drive force [N]")
