@@ -109,14 +109,15 @@ def _pyplot():
 
 
 def plot_results(rep: EstimationReport, out: str, model: Optional[PlantParameters] = None,
-                 ctrl=None) -> List[str]:
-    """One PNG per experiment that has plottable details."""
+                 ctrl=None, prior: Optional[PlantParameters] = None) -> List[str]:
+    """One PNG per experiment that has plottable details; the closed-loop responses with the
+    estimated ``model`` and (if given) the ``prior`` it started from."""
     plt = _pyplot()
     paths: List[str] = []
     fr = next((r for r in rep.results.get("friction", []) if r.experiment.startswith("friction")),
               None)
     if fr is not None and "speed" in fr.details:
-        paths.append(_plot_friction(plt, fr, out))
+        paths.append(_plot_friction(plt, fr, out, model))
     for res in rep.results.get("resonance", []):
         if "f_hz" not in res.details:
             continue
@@ -125,16 +126,20 @@ def plot_results(rep: EstimationReport, out: str, model: Optional[PlantParameter
         d = res.details
         if "frequency_hz" not in d or "gain_re" not in d:
             continue
-        paths.append(_plot_verification(plt, res, i, out, model, ctrl))
+        paths.append(_plot_verification(plt, res, i, out, model, ctrl, prior))
     for res in rep.results.get("hammer", []):
-        rows = res.details.get("ringdowns") or []
+        d = res.details
+        # frequency_vs_amplitude gives the points as lists, ring_down one dict per impulse
+        rows = d.get("ringdowns") or [{"amplitude": a, "frequency_hz": f} for a, f in
+                                      zip(d.get("amplitude_N", []), d.get("frequency_hz", []))]
         if not rows:
             continue
         paths.append(_plot_hammer(plt, rows, out))
     return paths
 
 
-def _plot_friction(plt, fr: ExperimentResult, out: str) -> str:
+def _plot_friction(plt, fr: ExperimentResult, out: str,
+                   model: Optional[PlantParameters] = None) -> str:
     fig, ax = plt.subplots(figsize=(6, 4))
     v = np.asarray(fr.details["speed"])
     lvl = np.asarray(fr.details["friction_level"])
@@ -147,6 +152,11 @@ def _plot_friction(plt, fr: ExperimentResult, out: str) -> str:
                     label=key.replace("_", " "))
     ax.set_xlabel("velocity [mm/s]")
     ax.set_ylabel("friction current [A]")
+    if model is not None and fr.details.get("level_unit", "A") == "A" and model.N:
+        # the friction force the current overcomes (eq. 9: force = k_t I / N)
+        g = model.k_t / model.N
+        sec = ax.secondary_yaxis("right", functions=(lambda i: i * g, lambda f: f / g))
+        sec.set_ylabel("friction force k_t I / N [N]")
     ax.set_title("Current vs velocity (cf. paper Fig. 7)")
     ax.grid(alpha=0.3)
     ax.legend()
@@ -169,23 +179,30 @@ def _plot_resonance(plt, res: ExperimentResult, out: str) -> str:
 
 
 def _plot_verification(plt, res: ExperimentResult, i: int, out: str,
-                       model: Optional[PlantParameters], ctrl) -> str:
+                       model: Optional[PlantParameters], ctrl,
+                       prior: Optional[PlantParameters] = None) -> str:
     d = res.details
     f = np.asarray(d["frequency_hz"])
     H = np.asarray(d["gain_re"]) + 1j * np.asarray(d["gain_im"])
     fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(6, 5))
-    a1.semilogx(f, 20 * np.log10(np.abs(H)), "o", label="measured x2/xc")
-    a2.semilogx(f, np.degrees(np.unwrap(np.angle(H))), "o")
-    if model is not None and ctrl is not None:
+    a1.semilogx(f, 20 * np.log10(np.abs(H)), "ko", mfc="none", label="measured x2/xc")
+    a2.semilogx(f, np.degrees(np.unwrap(np.angle(H))), "ko", mfc="none")
+    dff = bool((res.details.get("profile") or {}).get("dff", i == 1))
+    if ctrl is not None:
         ff = np.logspace(np.log10(f.min()), np.log10(f.max()), 300)
-        dff = bool((res.details.get("profile") or {}).get("dff", i == 1))
-        Hm = sampled_response(model, ctrl, ff, "pendulum_position", dff=dff)
-        a1.semilogx(ff, 20 * np.log10(np.abs(Hm)), label="estimated model")
-        a2.semilogx(ff, np.degrees(np.unwrap(np.angle(Hm))))
+        # before (the prior) and after (the estimate): colour and line style both differ
+        for m, style, label in ((prior, "r--", "prior model (before)"),
+                                (model, "b-", "estimated model (after)")):
+            if m is None:
+                continue
+            Hm = sampled_response(m, ctrl, ff, "pendulum_position", dff=dff)
+            a1.semilogx(ff, 20 * np.log10(np.abs(Hm)), style, label=label)
+            a2.semilogx(ff, np.degrees(np.unwrap(np.angle(Hm))), style)
     a1.set_ylabel("magnitude [dB]")
     a2.set_ylabel("phase [deg]")
     a2.set_xlabel("frequency [Hz]")
-    a1.set_title(f"Closed-loop response, run {i} (cf. paper Fig. 8, 11)")
+    a1.set_title(f"Closed-loop response {'with' if dff else 'without'} DFF, run {i} "
+                 f"(cf. paper Fig. {11 if dff else 8})")
     a1.legend()
     for a in (a1, a2):
         a.grid(alpha=0.3, which="both")
@@ -196,7 +213,7 @@ def _plot_hammer(plt, rows: List[Dict[str, Any]], out: str) -> str:
     fig, ax = plt.subplots(figsize=(6, 4))
     amp = [r.get("amplitude", np.nan) for r in rows]
     freq = [r.get("frequency_hz", np.nan) for r in rows]
-    ax.semilogx(amp, freq, "o-")
+    ax.semilogx(amp, freq, "o")       # points: the blows come in no order of amplitude
     ax.set_xlabel("ring-down amplitude [N]")
     ax.set_ylabel("ring frequency [Hz]")
     ax.set_title("Ring-down frequency vs amplitude (cf. paper Fig. 9)")
@@ -227,4 +244,4 @@ def write_outputs(campaign: Campaign, out: str, ctrl) -> List[str]:
                                ("m1", "m2", "b1", "b2", "spring_rate")}}
     summary_path = os.path.join(out, "summary.json")
     write_json(summary_path, summary)
-    return [params_path, summary_path] + plot_results(rep, out, updated, ctrl)
+    return [params_path, summary_path] + plot_results(rep, out, updated, ctrl, prior)
