@@ -19,4 +19,11 @@ mkdir -p log
 ( . .venv/bin/activate && colcon --log-base log build --base-paths src \
     --event-handlers console_direct- > log/colcon-build.txt 2>&1 ) || {
   mkdir -p log; echo "setup: colcon build failed; see log/colcon-build.txt" >&2; exit 1; }
+# the report-page test opens report.html in a headless browser: Debian's chromium
+if ! command -v chromium >/dev/null 2>&1; then
+  { DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
+    || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
+  } >log/apt-chromium.txt 2>&1 || echo "setup: apt-get install chromium failed (see" \
+    "log/apt-chromium.txt); the report-page test needs it" >&2
+fi
 echo "setup: ok (venv .venv, workspace install/); activate with: source scripts/env.sh"

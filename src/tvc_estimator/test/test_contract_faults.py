@@ -211,7 +211,7 @@ def test_a_rerun_whose_summary_cannot_be_written_keeps_the_old_set(files, tmp_pa
     rc, _, _ = _run(cli.estimate_main, [files["good"], "--out", out], capsys)
     assert rc == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    assert set(before) == {"params.yaml", "summary.json"}
+    assert set(before) == {"params.yaml", "summary.json", "report.html"}
 
     def disk_full(path, obj):
         raise OSError(28, "No space left on device", path)

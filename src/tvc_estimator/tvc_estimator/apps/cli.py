@@ -17,6 +17,12 @@ from tvc_common.errors import InvalidParameter, OutputError, RecordingError, fai
 from tvc_common.output import StagedOutput, json_safe, output_directory
 from tvc_controller.parameters import ControllerParameters
 from tvc_estimator.apps import demo
+from tvc_estimator.apps.report_page import (
+    command_line,
+    estimate_page,
+    read_figures,
+    write_page,
+)
 from tvc_estimator.experiments.campaign import (
     Campaign,
     estimate_campaign,
@@ -107,7 +113,8 @@ def _estimate_parser() -> argparse.ArgumentParser:
                     "traces), the paper's way: masses from design data, friction from the "
                     "triangle runs, its split from the decrement or the load cell, the spring "
                     "rate braced or from the resonance (eq. 16, with eq. 20 beside). Writes "
-                    "params.yaml (loads into the plant sim), summary.json and plots. Each "
+                    "params.yaml (loads into the plant sim), summary.json, plots and "
+                    "report.html (the run on one self-contained page). Each "
                     "recording says which experiment and configuration it was taken as and "
                     "why: named in its description, mapped by the mapping file's "
                     "experiments: section (another rig's names), or recognised from what it "
@@ -197,9 +204,17 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     unusable = unusable_results(campaign.report) + unit_suspects(campaign)
     for line in unusable:
         print(f"error: {line}", file=sys.stderr)
+    errors = [*unreadable, *flagged.errors, *campaign.report.errors, *unusable]
     try:
         with StagedOutput(args.out) as stage:
-            written = [stage.final(p) for p in write_outputs(campaign, stage.dir, ctrl)]
+            paths = write_outputs(campaign, stage.dir, ctrl)
+            # the page shows what summary.json holds, read back from the file written
+            with open(os.path.join(stage.dir, "summary.json"), encoding="utf-8") as fh:
+                summary = json.load(fh)
+            paths.append(write_page(stage.dir, estimate_page(
+                summary, read_figures(paths), errors,
+                command_line("tvc-estimate", argv))))
+            written = [stage.final(p) for p in paths]
             stage.commit()
     except OSError as exc:     # OutputError too: nothing of the set was written
         return fail(_not_written(args.out, exc))
@@ -209,7 +224,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         print("\n".join(flagged.warnings))
     print("\n".join(campaign_lines(campaign)))
     print("wrote " + ", ".join(written))
-    return 1 if (unreadable or flagged.errors or campaign.report.errors or unusable) else 0
+    return 1 if errors else 0
 
 
 def campaign_lines(campaign: Campaign) -> List[str]:

@@ -29,6 +29,13 @@ from tvc_common.output import (
 )
 from tvc_common.params_file import load_params_file, write_params_file
 from tvc_common.trace import Trace
+from tvc_estimator.apps.report_page import (
+    FigureFile,
+    command_line,
+    diagnosis_page,
+    read_figures,
+    write_page,
+)
 from tvc_estimator.diagnosis.plots import plot
 from tvc_estimator.diagnosis.prepared import READ_OPTIONS
 from tvc_estimator.diagnosis.report import Diagnosis, diagnose, write_params
@@ -59,10 +66,10 @@ example:
   of its description, or the recorded setpoints when it has no profile). Held-out data are
   contiguous blocks (--block seconds, alternating) or whole recordings
   (--holdout recordings). --out DIR writes fit_<bag>.png, relations.png,
-  restoring_force.png, ring_down.png, frequency_response.png, params_fitted.yaml and
-  diagnostics.json (whiteness, cross-correlation with the inputs, spectra, ring-down
-  frequency against amplitude, frequency responses, the selection's trials, the fit gate
-  and the effects below it).
+  restoring_force.png, ring_down.png, frequency_response.png, params_fitted.yaml,
+  report.html (the run on one self-contained page) and diagnostics.json (whiteness,
+  cross-correlation with the inputs, spectra, ring-down frequency against amplitude,
+  frequency responses, the selection's trials, the fit gate and the effects below it).
 
 rigid single-axis rig (EMPS; detected from the recording: a .mat through the EMPS mapping,
 or a bag whose description has drive_gain_N_per_V and a cascaded_p_pv controller):
@@ -74,8 +81,8 @@ or a bag whose description has drive_gain_N_per_V and a cascaded_p_pv controller
   The model file is a ROS 2 parameters YAML with a tvc_rigid_axis section (M, Fv, Fc,
   offset; optional Fv_neg, Fc_neg, static_friction, delay_s, voltage_limit_V);
   --viscous-only fits M, Fv to the recording instead. Held-out blocks default to 1 s.
-  --out DIR writes fit_<bag>.png, params_fitted.yaml (runs again with --params) and
-  diagnostics.json.
+  --out DIR writes fit_<bag>.png, params_fitted.yaml (runs again with --params),
+  report.html and diagnostics.json.
 """
 
 Log = Optional[Callable[[str], None]]
@@ -233,18 +240,25 @@ def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
 
 def write_pendulum_diagnosis(result: PendulumDiagnosis, json_path: str,
                              out: Optional[str] = None, block: float = 0.3,
-                             plots: bool = True) -> None:
-    """The contract JSON; with ``out``, params_fitted.yaml, diagnostics.json and (``plots``)
-    the plots there, all or nothing (staged, then moved in; the JSON last). Raises
+                             plots: bool = True, errors: Sequence[str] = (),
+                             command: str = "") -> None:
+    """The contract JSON; with ``out``, params_fitted.yaml, diagnostics.json, (``plots``)
+    the plots and report.html (the page; ``errors``: the recordings left out, ``command``:
+    as typed) there, all or nothing (staged, then moved in; the JSON last). Raises
     OSError."""
     if out:
         with StagedOutput(out) as stage:
             write_params(os.path.join(stage.dir, "params_fitted.yaml"), result.diagnosis,
                          result.controller_values, source=result.model_source)
+            diagnostics = result.diagnostics()
             atomic_write_text(os.path.join(stage.dir, "diagnostics.json"),
-                              json.dumps(result.diagnostics(), indent=1) + "\n")
-            if plots:
-                plot(result.diagnosis, result.recordings, stage.dir, block)
+                              json.dumps(diagnostics, indent=1) + "\n")
+            figures = (read_figures(plot(result.diagnosis, result.recordings, stage.dir,
+                                         block)) if plots else [])
+            spans = {name: (float(tr.t[0]), float(tr.t[-1])) for name, tr in result.recordings}
+            write_page(stage.dir, diagnosis_page(result.contract(), spans, figures,
+                                                 diagnostics, result.model_source, errors,
+                                                 command))
             _check_json_path(json_path)
             stage.commit()
     atomic_write_text(json_path, json.dumps(result.contract(), indent=2) + "\n")
@@ -394,13 +408,20 @@ def rigid_contract(results: Sequence[RigidResult]) -> Dict[str, Any]:
 
 def write_rigid_diagnosis(results: Sequence[RigidResult], json_path: str,
                           out: Optional[str] = None, model_source: Optional[str] = None,
-                          plots: bool = True) -> None:
+                          plots: bool = True, errors: Sequence[str] = (),
+                          command: str = "") -> None:
     """The contract JSON; with ``out``, params_fitted.yaml (a tvc_rigid_axis model file, from
-    the first recording), diagnostics.json and (``plots``) fit_<name>.png there. Raises
-    OSError."""
+    the first recording), diagnostics.json, (``plots``) fit_<name>.png and report.html
+    there. Raises OSError."""
     if out:
         with StagedOutput(out) as stage:
-            _write_rigid_set(results, stage.dir, model_source, plots)
+            figures = _write_rigid_set(results, stage.dir, model_source, plots)
+            spans = {r.name: (float(r.recording.t[0]), float(r.recording.t[-1]))
+                     for r in results}
+            write_page(stage.dir, diagnosis_page(
+                json_safe(rigid_contract(results)), spans, figures,
+                model_source=model_source or "a viscous-only fit (M, Fv) of each recording",
+                errors=errors, command=command))
             _check_json_path(json_path)
             stage.commit()
     atomic_write_text(json_path, json.dumps(json_safe(rigid_contract(results)), indent=2)
@@ -408,7 +429,7 @@ def write_rigid_diagnosis(results: Sequence[RigidResult], json_path: str,
 
 
 def _write_rigid_set(results: Sequence[RigidResult], out: str, model_source: Optional[str],
-                     plots: bool) -> None:
+                     plots: bool) -> List[FigureFile]:
     first = results[0]
     diag = first.diagnosis
     effects = ", ".join(e["name"] for e in diag.effects) or "none"
@@ -424,10 +445,12 @@ def _write_rigid_set(results: Sequence[RigidResult], out: str, model_source: Opt
     atomic_write_text(os.path.join(out, "diagnostics.json"),
                       json.dumps(json_safe({r.name: r.diagnosis.diagnostics for r in results}),
                                  indent=1) + "\n")
+    figures = []
     if plots:
         for r in results:
-            atomic_write_bytes(os.path.join(out, f"fit_{r.name}.png"),
-                               plot_png(r.diagnosis, r.recording))
+            figures.append((f"fit_{r.name}.png", plot_png(r.diagnosis, r.recording)))
+            atomic_write_bytes(os.path.join(out, figures[-1][0]), figures[-1][1])
+    return figures
 
 
 # ------------------------------------------------------------------------------------------
@@ -449,7 +472,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--params", help="model parameters YAML (ROS 2 params format); "
                                      "default: the paper's linear model")
     ap.add_argument("--json", required=True, help="write the contract JSON here")
-    ap.add_argument("--out", help="directory for plots, params_fitted.yaml, diagnostics.json")
+    ap.add_argument("--out", help="directory for plots, params_fitted.yaml, diagnostics.json, "
+                                  "report.html")
     ap.add_argument("--block", type=float, default=None,
                     help="held-out block length [s] (default 0.3; rigid axis 1.0)")
     ap.add_argument("--holdout", choices=("blocks", "recordings"), default="blocks")
@@ -481,7 +505,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     # the rigid single-axis rig has its own diagnosis (tvc_estimator.diagnosis.rigid)
     preloaded: dict = {}
     if is_rigid_request(args.recordings, args.params, args.viscous_only, preloaded):
-        return _rigid_main(args, preloaded, log)
+        return _rigid_main(args, preloaded, log, argv)
     block = 0.3 if args.block is None else args.block
     if not (block > 0):
         return fail(f"--block {block!r}: must be > 0 s")
@@ -498,7 +522,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for line in errors:
         print(f"error: {line}", file=sys.stderr)
     try:
-        write_pendulum_diagnosis(result, args.json, args.out, block, plots=not args.no_sim)
+        write_pendulum_diagnosis(result, args.json, args.out, block, plots=not args.no_sim,
+                                 errors=errors, command=command_line("tvc-diagnose", argv))
     except OSError as exc:
         return fail(_not_written(args, exc))
     if log:
@@ -542,7 +567,8 @@ def _log_events(effects: Sequence[Dict[str, Any]], log: Log) -> None:
         log(f"{e['name']}@{e['where']}: {len(events)} event(s) listed, the largest {where}")
 
 
-def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
+def _rigid_main(args, preloaded: Dict[str, Any], log: Log,
+                argv: Optional[Sequence[str]] = None) -> int:
     """tvc-diagnose for rigid-axis recordings: the contract JSON, and with --out the
     before/after plot, params_fitted.yaml (a tvc_rigid_axis model file) and
     diagnostics.json. One line and exit 2 on unusable input."""
@@ -568,7 +594,8 @@ def _rigid_main(args, preloaded: Dict[str, Any], log: Log) -> int:
         return 2
     try:
         write_rigid_diagnosis(results, args.json, args.out, args.params,
-                              plots=not args.no_sim)
+                              plots=not args.no_sim, errors=errors,
+                              command=command_line("tvc-diagnose", argv))
     except OSError as exc:
         return fail(_not_written(args, exc))
     if log:

@@ -15,10 +15,17 @@ import sys
 from typing import Any, Dict, List, Optional, Sequence
 
 from tvc_common.errors import InvalidParameter, OutputError, UnusableInput, fail
-from tvc_common.output import atomic_write_bytes, atomic_write_text, json_safe, output_directory
+from tvc_common.output import (
+    StagedOutput,
+    atomic_write_bytes,
+    atomic_write_text,
+    json_safe,
+    output_directory,
+)
 from tvc_common.params_file import PLANT_SECTION, RIGID_AXIS_SECTION, load_params_file
 from tvc_common.trace import Trace
-from tvc_estimator.apps.diagnose import _unique_name
+from tvc_estimator.apps.diagnose import _not_written, _unique_name
+from tvc_estimator.apps.report_page import command_line, validate_page, write_page
 from tvc_estimator.diagnosis.prepared import READ_OPTIONS
 from tvc_estimator.diagnosis.rigid.model import model_from_mapping
 from tvc_estimator.diagnosis.validate import RecordingFit, ValidationModel, validate
@@ -45,7 +52,9 @@ examples:
   recorded reference and controller. Per signal: NRMSE = rms(meas - sim) / rms(meas - mean)
   and the relative error 100 ||meas - sim|| / ||meas|| in % (the EMPS benchmark's measure of
   the force); on the rigid axis also the benchmark's inverse-model force error. --out DIR
-  writes validate_<recording>.png (measured against simulated; with --baseline, both models).
+  writes validate_<recording>.png (measured against simulated; with --baseline, both models)
+  and report.html (the fit per signal and the figures on one self-contained page), all or
+  nothing.
 """
 
 
@@ -65,9 +74,11 @@ def _parser() -> argparse.ArgumentParser:
                     help="a second model file, shown beside the first (before / after)")
     ap.add_argument("--mapping", help="importer mapping for .mat/.csv files (default for .mat: "
                                       "the EMPS mapping); for bags, a topic mapping")
-    ap.add_argument("--out", help="directory for validate_<recording>.png")
+    ap.add_argument("--out", help="directory for validate_<recording>.png and report.html")
     ap.add_argument("--json", help="write the fits here (JSON)")
     ap.add_argument("--no-plots", action="store_true", help="no figures, even with --out")
+    ap.add_argument("--no-report", action="store_true",
+                    help="no report.html, even with --out")
     return ap
 
 
@@ -135,17 +146,30 @@ def fit_lines(fit: RecordingFit, baseline: Optional[RecordingFit] = None,
     return lines
 
 
-def _plot(out: str, name: str, fit: RecordingFit, baseline: Optional[RecordingFit]
-          ) -> Optional[str]:
+def _plot(fit: RecordingFit, baseline: Optional[RecordingFit]) -> Optional[bytes]:
     try:
-        png = plot_png(fit, baseline)
+        return plot_png(fit, baseline)
     except ImportError:
         print("note: matplotlib is not installed; no figures", file=sys.stderr)
         return None
+
+
+def _figure_path(out: str, name: str) -> str:
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
-    path = os.path.join(out, f"validate_{safe}.png")
-    atomic_write_bytes(path, png)
-    return path
+    return os.path.join(out, f"validate_{safe}.png")
+
+
+def write_validation(out: str, doc: Dict[str, Any], figures: Dict[str, bytes],
+                     report: bool = True, command: str = "") -> List[str]:
+    """validate_<recording>.png of each of ``figures`` (recording name -> PNG) and (with
+    ``report``) report.html of ``doc`` (the JSON's content) in ``out``, all or nothing
+    (staged, then moved in); returns the paths. Raises OSError."""
+    with StagedOutput(out) as stage:
+        for name, png in figures.items():
+            atomic_write_bytes(_figure_path(stage.dir, name), png)
+        if report:
+            write_page(stage.dir, validate_page(doc, figures, command))
+        return stage.commit()
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -160,6 +184,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     results: Dict[str, Any] = {}
     failed: List[str] = []
     written: List[str] = []
+    figures: Dict[str, bytes] = {}
     names: set = set()
     plots = bool(args.out) and not args.no_plots
     try:
@@ -194,12 +219,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if bfit is not None:
             results[name]["baseline"] = bfit.to_json()
         if plots:
-            png = _plot(args.out, name, fit, bfit)
+            png = _plot(fit, bfit)
             if png:
-                written.append(png)
+                figures[name] = png
+    doc = {"model": args.params, "baseline": args.baseline, "recordings": results,
+           "failed": failed}
+    if args.out and (figures or not args.no_report):
+        try:
+            written += write_validation(args.out, json_safe(doc), figures,
+                                        report=not args.no_report,
+                                        command=command_line("tvc-validate", argv))
+        except OSError as exc:      # OutputError too: nothing of the set was written
+            return fail(_not_written(args, exc))
     if args.json:
-        doc = {"model": args.params, "baseline": args.baseline, "recordings": results,
-               "failed": failed}
         try:
             atomic_write_text(args.json, json.dumps(json_safe(doc), indent=2) + "\n")
         except OSError as exc:
