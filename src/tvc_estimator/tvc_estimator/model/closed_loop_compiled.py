@@ -275,7 +275,8 @@ def _truth(q, elements, x, k, truth):
 @njit(cache=True, _nrt=False)
 def run_loop(cp, cs, q, elements, stuck, A, B, masses, counts, disc, x, r, draws, vhist,
              fhist, hammers, active, d, ds, dcounts, ddisc, dcl, fast, fA, fb, fMz, fMi,
-             fbound, fIz, fIi, sp_mode, sp_pos, sp_cur, sp_dff, sp_hold, out, truth, want_truth, work):
+             fbound, fIz, fIi, sp_mode, sp_pos, sp_cur, sp_dff, sp_hold, out, truth,
+             want_truth, work):
     """The closed loop of :func:`tvc_estimator.model.closed_loop.simulate` over
     ``out.shape[1]`` samples; ``out`` rows in ``TRACE_SIGNALS`` order. Returns 0, or 1 where
     the Python path raises."""
