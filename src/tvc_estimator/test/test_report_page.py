@@ -366,3 +366,23 @@ def test_a_page_that_cannot_be_written_leaves_nothing_of_the_set(tmp_path, monke
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "nothing was changed" in err[0], err
     assert list(out.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_diagnosis_without_plots(chromium, recordings, tmp_path):
+    """``tvc-diagnose --no-plots`` (issue 13 item 3): no figure is drawn or written, the
+    contract and the model file are still written, and the page renders with its tables and
+    timeline (the NRMSE chart, drawn for the page, is its one image)."""
+    out = tmp_path / "out"
+    sweep = next(p for p in recordings["diagnose"] if p.name == "sweep.npz")
+    rc = diagnose_main(["--json", str(tmp_path / "diag.json"), "--out", str(out), "--quiet",
+                        "--jobs", "1", "--no-plots", str(sweep)])
+    assert rc == 0
+    assert not list(out.glob("*.png"))
+    assert {"params_fitted.yaml", "diagnostics.json", "report.html"} <= {
+        p.name for p in out.iterdir()}
+    contract = json.loads((tmp_path / "diag.json").read_text())
+    assert contract["fit"]["before"], "no NRMSE: the re-simulation did not run"
+    r = render(chromium, out / "report.html", tmp_path)
+    assert_rendered(r, images=1, svgs=1)
+    table_with(r, "signal", "NRMSE before", "NRMSE after")

@@ -522,6 +522,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-sim", action="store_true",
                     help="skip the closed-loop re-simulation (no NRMSE, no plots, and no "
                          "fit gate: every significant effect is kept)")
+    ap.add_argument("--no-plots", action="store_true",
+                    help="with --out: write no figures (the JSON, the model file, "
+                         "diagnostics.json and report.html, without its figures, still)")
     ap.add_argument("--quiet", action="store_true",
                     help="no progress on stderr (the diagnosis's lines, and on a terminal "
                          "the stage under way, elapsed and time left)")
@@ -564,7 +567,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for line in errors:
         print(f"error: {line}", file=sys.stderr)
     try:
-        write_pendulum_diagnosis(result, args.json, args.out, block, plots=not args.no_sim,
+        write_pendulum_diagnosis(result, args.json, args.out, block,
+                                 plots=not (args.no_sim or args.no_plots),
                                  errors=errors, command=command_line("tvc-diagnose", argv))
     except OSError as exc:
         return fail(_not_written(args, exc))
@@ -640,7 +644,7 @@ def _rigid_main(args, preloaded: Dict[str, Any],
         return 2
     try:
         write_rigid_diagnosis(results, args.json, args.out, args.params,
-                              plots=not args.no_sim, errors=errors,
+                              plots=not (args.no_sim or args.no_plots), errors=errors,
                               command=command_line("tvc-diagnose", argv))
     except OSError as exc:
         return fail(_not_written(args, exc))
