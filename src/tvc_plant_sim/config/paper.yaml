@@ -63,10 +63,13 @@ tvc_plant_sim:
     voltage_noise: 0.0
     voltage_offset: 0.0
     voltage_resolution: 0.0
+    voltage_measured: commanded
+    voltage_delay: 0.0
     hammer_noise: 0.0
     hammer_offset: 0.0
     hammer_resolution: 0.0
     sensor_delay: 0.0
+    resolver_log_delay: 0.0
     substeps: 0
 tvc_controller:
   ros__parameters:

@@ -14,7 +14,13 @@ from typing import Any, Dict, List, Mapping, Tuple
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
 from tvc_common.errors import StartupError
-from tvc_plant_sim.parameters import ATTACHMENTS, DRIVE_HARDWARE_LIMITS, RIGS, PlantParameters
+from tvc_plant_sim.parameters import (
+    ATTACHMENTS,
+    DRIVE_HARDWARE_LIMITS,
+    RIGS,
+    VOLTAGE_MEASURED,
+    PlantParameters,
+)
 
 __all__ = [
     "PLANT_RANGES", "PLANT_INT_RANGES", "PLANT_OTHER_DOCS", "NODE_PARAMETERS", "NODE_RANGES",
@@ -83,6 +89,10 @@ PLANT_RANGES: Dict[str, Tuple[float, float, str, str]] = {
     "hammer_offset": (-INF, INF, "N", "hammer force transducer offset"),
     "hammer_resolution": (0.0, INF, "N", "hammer force quantisation step (0: ideal)"),
     "sensor_delay": (0.0, INF, "s", "transport delay on the load cell"),
+    "voltage_delay": (0.0, INF, "s", "transport delay of the logged voltage, measured after "
+                                     "the drive (in-process runs)"),
+    "resolver_log_delay": (0.0, INF, "s", "transport delay of the logged resolver channel "
+                                          "only (in-process runs)"),
 }
 PLANT_INT_RANGES: Dict[str, Tuple[int, int, str]] = {
     "seed": (0, 2**31 - 1, "sensor-noise generator seed"),
@@ -95,6 +105,8 @@ PLANT_OTHER_DOCS: Dict[str, str] = {
     "gravity_spring": "add the pendulum's gravity spring k2, eq. (12)",
     "current_offset_in_loop": "the controller sees the current offset too (false: the logged "
                               "channel only; in-process runs)",
+    "voltage_measured": "where the logged voltage is measured: " + " | ".join(VOLTAGE_MEASURED)
+                        + " (after_drive: in-process runs)",
 }
 
 #: The node's own parameters: name -> (default, description, read_only).

@@ -30,8 +30,13 @@ SENSOR_FIELDS = {
     "voltage": ("voltage_noise", "voltage_offset", "voltage_resolution"),
     "hammer": ("hammer_noise", "hammer_offset", "hammer_resolution"),
 }
-
-
+#: Where the logged voltage channel is measured (``voltage_measured``): ``commanded``, the
+#: controller's voltage command (so far); ``after_drive``, at the motor terminals - after the
+#: drive's voltage clip, its actuation delay and its current fold-back - and then delayed by
+#: ``voltage_delay``. With the current loop in the drive there is no voltage command: the
+#: logged voltage is the drive's whatever this says (``voltage_delay`` still acts with
+#: ``after_drive``).
+VOLTAGE_MEASURED = ("commanded", "after_drive")
 
 
 #: The simulated drive's hardware limits (the values a real drive has; :mod:`tvc_common.paper`
@@ -161,10 +166,16 @@ class PlantParameters:
     voltage_noise: float = 0.0           # logged motor voltage, rms [V]
     voltage_offset: float = 0.0          # [V]
     voltage_resolution: float = 0.0      # [V]
+    voltage_measured: str = "commanded"  # where the logged voltage is (VOLTAGE_MEASURED)
+    voltage_delay: float = 0.0           # transport delay of the logged voltage, after_drive
+    #                                      only [s]
     hammer_noise: float = 0.0            # hammer's force transducer, rms [N]
     hammer_offset: float = 0.0           # [N]
     hammer_resolution: float = 0.0       # [N]
     sensor_delay: float = 0.0            # transport delay on the load cell [s]
+    resolver_log_delay: float = 0.0      # transport delay of the logged resolver channel [s]
+    #                                      (the logged channel only: the controller reads
+    #                                      the resolver undelayed)
     # --- integration ---
     substeps: int = 0                    # 0: chosen from the stiffest active element
 
@@ -219,7 +230,8 @@ class PlantParameters:
                   "current_noise", "load_noise", "position_noise", "sensor_delay",
                   "hard_stop_damping", "brace_damping", "b2_detached", "resolver_noise",
                   "current_resolution", "load_resolution", "position_resolution",
-                  "voltage_noise", "voltage_resolution", "hammer_noise", "hammer_resolution")
+                  "voltage_noise", "voltage_resolution", "hammer_noise", "hammer_resolution",
+                  "voltage_delay", "resolver_log_delay")
         for name in positive + nonneg:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
@@ -257,6 +269,14 @@ class PlantParameters:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value):
                 raise InvalidParameter(f"{name}={value!r}: must be a finite number (SI units)")
+        if self.voltage_measured not in VOLTAGE_MEASURED:
+            raise InvalidParameter(f"voltage_measured={self.voltage_measured!r}: must be one "
+                                   f"of {', '.join(VOLTAGE_MEASURED)}"
+                                   f"{close_match(self.voltage_measured, VOLTAGE_MEASURED)}")
+        if self.voltage_delay > 0 and self.voltage_measured != "after_drive":
+            raise InvalidParameter(f"voltage_delay={self.voltage_delay!r}: a delay of the "
+                                   "voltage measured after the drive; set voltage_measured: "
+                                   "after_drive, or the delay to 0")
         if not isinstance(self.current_offset_in_loop, bool):
             raise InvalidParameter(
                 f"current_offset_in_loop={self.current_offset_in_loop!r}: must be true or false")

@@ -177,6 +177,15 @@ class PlantNode(Node):
             raise StartupError("current_offset_in_loop=false: the node publishes one current "
                                "channel, read by the controller too; set it true (or run "
                                "in-process)")
+        logged_only = [f"{k}={getattr(self.plant_params, k)!r}" for k, off in
+                       (("voltage_measured", "commanded"), ("voltage_delay", 0.0),
+                        ("resolver_log_delay", 0.0)) if getattr(self.plant_params, k) != off]
+        if logged_only:
+            # the recorder logs what the controller reads: the controller's voltage command,
+            # the resolver as published
+            raise StartupError(f"{', '.join(logged_only)}: describes a logged channel apart "
+                               "from the loop's, which the nodes do not have; leave it at "
+                               "its default (or run in-process)")
         self.period = float(self.get_parameter("period").value)
         self.period_ns = int(round(self.period * 1e9))
         if not (self.period > 0 and math.isfinite(self.period)) or \
