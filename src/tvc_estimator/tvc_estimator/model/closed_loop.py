@@ -9,6 +9,12 @@ controller's current command is held over ``[t_k, t_k+1)`` instead and the plant
 the drive's loop (:meth:`tvc_plant_sim.simulator.PlantSimulator.step_drive`); the logged
 voltage is then the drive's mean over the period.
 
+The trace is what the logger records (:func:`logged_channels`): the voltage channel where the
+model file's ``voltage_measured`` says - the controller's command, or ``after_drive`` the
+drive's applied voltage over the period (clipped, delayed, folded back), delayed by
+``voltage_delay`` - and the resolver channel delayed by ``resolver_log_delay``; the
+controller reads the resolver undelayed.
+
 :func:`simulate` runs the same loop compiled (:mod:`~tvc_estimator.model.closed_loop_compiled`,
 the same arithmetic on the same simulator and controller, to round-off) wherever it can, and
 the Python loop where it cannot (an element or profile the kernels do not know, a value the
@@ -94,11 +100,36 @@ def simulate(plant: PlantParameters, controller: ControllerParameters,
             extra = {f"true_{k}": v for k, v in zip(sim.true_signals(), true_rows)}
     else:
         out, extra = _run_python(sim, ctrl, drive, profile, n, truth)
+    logged_channels(out, plant, period)
     out.update(extra)
     desc = {"plant": plant.to_mapping(), "controller": controller.to_mapping(),
             "profile": profile.spec if profile is not None else None,
             "hammer": [blow.__dict__ for blow in hammer], "source": "in-process"}
     return Trace(t=t, signals=out, description=desc)
+
+
+def logged_channels(signals: Dict[str, np.ndarray], plant: PlantParameters,
+                    period: float) -> None:
+    """The channels of ``signals`` that the logger records later than the loop reads them,
+    delayed in place by whole control periods (the first sample held before it): the
+    resolver (``resolver_log_delay``) and the voltage measured after the drive
+    (``voltage_delay``)."""
+    for name, delay in (("actuator_position", plant.resolver_log_delay),
+                        ("motor_voltage", plant.voltage_delay)):
+        a = signals.get(name)
+        if a is not None:
+            a[:] = log_delayed(a, int(round(delay / period)))
+
+
+def log_delayed(a: np.ndarray, k: int, first: Optional[float] = None) -> np.ndarray:
+    """``a`` delayed by ``k`` samples, as a channel logged ``k`` samples late records it:
+    ``first`` before it (default: its first value held, the rig at rest); ``a`` itself for
+    ``k`` <= 0."""
+    a = np.asarray(a)
+    if k <= 0 or not len(a):
+        return a
+    head = np.full(min(k, len(a)), a[0] if first is None else first, dtype=a.dtype)
+    return np.r_[head, a[:-k] if k < len(a) else a[:0]]
 
 
 def pure_python() -> bool:
@@ -126,6 +157,7 @@ def _run_python(sim: PlantSimulator, ctrl: Controller, drive, profile: Optional[
         extra = {f"true_{k}": np.empty(n) for k in sim.true_signals()}
     hold = Setpoint(mode=Mode.POSITION, position=0.0)
     m = sim.last
+    after = closed_loop_compiled.voltage_after_drive(sim.params, drive)
     for k in range(n):
         sp = profile.setpoint(m.t) if profile is not None else hold
         c = ctrl.step(inputs_from(m), sp)
@@ -138,7 +170,7 @@ def _run_python(sim: PlantSimulator, ctrl: Controller, drive, profile: Optional[
         out["position_command"][k] = c.position_command
         out["current_command"][k] = c.current_command
         out["dff_term"][k] = c.dff_term
-        if drive is None:
+        if not after:
             out["motor_voltage"][k] = sim.measured_voltage(c.voltage)
         if truth:
             for name, value in sim.true_signals().items():
@@ -151,7 +183,7 @@ def _run_python(sim: PlantSimulator, ctrl: Controller, drive, profile: Optional[
             else:                       # off or a fault: the drive is disabled, 0 V
                 drive.reset()
                 m = sim.step(0.0)
-        if drive is not None:
+        if after:
             # the drive's voltage over [t_k, t_k+1), as logged; the last sample repeats it
             v = m.motor_voltage if k + 1 < n else out["motor_voltage"][k - 1] if k else 0.0
             out["motor_voltage"][k] = sim.measured_voltage(v) if k + 1 < n else v

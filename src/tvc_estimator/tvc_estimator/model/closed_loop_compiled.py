@@ -36,6 +36,13 @@ D_KIND, D_KPI, D_KII, D_LIM, D_RAIL, D_SUBSTEPS, D_DIV = range(7)
 D_PI = 7
 
 
+def voltage_after_drive(plant, drive) -> bool:
+    """Whether the logged voltage is the drive's applied one: the model file says so
+    (``voltage_measured: after_drive``), or the current loop is in the drive (no voltage
+    command to log). The Python loop and this one ask here."""
+    return drive is not None or plant.voltage_measured == "after_drive"
+
+
 def _drive_counts(counts: np.ndarray, drive, period: float) -> Optional[np.ndarray]:
     """The sub-step counts :meth:`PlantSimulator.step_drive` takes for the plant's own
     ``counts``; None where it refuses the drive's period."""
@@ -251,9 +258,11 @@ def _truth(q, elements, x, k, truth):
 @njit(cache=True, _nrt=False)
 def run_loop(cp, cs, q, elements, stuck, A, B, masses, counts, disc, x, r, draws, vhist,
              fhist, hammers, active, d, ds, dcounts, ddisc, dcl, fast, fA, fb, fMz, fMi,
-             fbound, sp_mode, sp_pos, sp_cur, sp_dff, sp_hold, out, truth, want_truth, work):
+             fbound, sp_mode, sp_pos, sp_cur, sp_dff, sp_hold, out, truth, want_truth, work,
+             after):
     """The closed loop of :func:`tvc_estimator.model.closed_loop.simulate` over
-    ``out.shape[1]`` samples; ``out`` rows in ``TRACE_SIGNALS`` order. Returns 0, or 1 where
+    ``out.shape[1]`` samples; ``out`` rows in ``TRACE_SIGNALS`` order; ``after``: the logged
+    voltage is the drive's applied one (:func:`voltage_after_drive`). Returns 0, or 1 where
     the Python path raises."""
     n = out.shape[1]
     m, c, u, x_new, z, z_new = work
@@ -275,7 +284,7 @@ def run_loop(cp, cs, q, elements, stuck, A, B, masses, counts, disc, x, r, draws
         out[6, k] = c[cc.O_POSITION_COMMAND]
         out[7, k] = c[cc.O_CURRENT_COMMAND]
         out[8, k] = c[cc.O_DFF]
-        if kind == NO_DRIVE:
+        if not after:
             v = pc.measured_voltage(q, r, draws, c[cc.O_VOLTAGE])
             if math.isnan(v):
                 return 1
@@ -300,7 +309,7 @@ def run_loop(cp, cs, q, elements, stuck, A, B, masses, counts, disc, x, r, draws
                                    draws, vhist, fhist, hammers, active, v, u, x_new, m)
             if not ok:
                 return 1
-        if kind != NO_DRIVE:
+        if after:
             if k + 1 < n:
                 v = pc.measured_voltage(q, r, draws, m[pc.M_V])
                 if math.isnan(v):
@@ -340,7 +349,8 @@ def run(sim: PlantSimulator, ctrl: Controller, drive, profile, n: int, truth: bo
                       plant["r"], plant["draws"], plant["vhist"], plant["fhist"],
                       plant["hammers"], plant["hammer_active"], dr["d"], dr["ds"],
                       dr["dcounts"], dr["ddisc"], dr["dcl"], dr["fast"], dr["fA"], dr["fb"],
-                      dr["fMz"], dr["fMi"], dr["fbound"], *sp, out, tr, bool(truth), work)
+                      dr["fMz"], dr["fMi"], dr["fbound"], *sp, out, tr, bool(truth), work,
+                      voltage_after_drive(sim.params, drive))
     if status != 0:
         return None
     return out, (tr if truth else None)
