@@ -4,8 +4,10 @@ levels, and every relation of every recording under a model, normalised by its n
 The fit (:mod:`.fit`), the selection (:mod:`.select`) and the localisation
 (:mod:`.localise`) read relations only through a :class:`Context`: it evaluates the
 relations of a model on each recording (with the model's rig overrides and the
-current-sensor offset re-estimated as a nuisance), caches what is costly (the controller
-re-run, the offset, the noise a mode shapes), and cuts them into held-in and held-out parts.
+current-sensor offset re-estimated as a nuisance, and each recording as the model file's
+sensor chain says the loop saw it: :func:`~tvc_estimator.diagnosis.prepared.undelayed`),
+caches what is costly (the controller re-run, the offset, the noise a mode shapes), and cuts
+them into held-in and held-out parts.
 """
 
 from __future__ import annotations
@@ -16,8 +18,21 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from tvc_estimator.diagnosis.noise import diff2_sigma, diff4_sigma, estimate_noise
-from tvc_estimator.diagnosis.prepared import SUBSYSTEMS, Prepared, Relation, smooth_velocity
-from tvc_estimator.diagnosis.relations.controller import controller_prediction, controller_relation
+from tvc_estimator.diagnosis.prepared import (
+    SUBSYSTEMS,
+    Prepared,
+    Relation,
+    end_mask,
+    smooth_velocity,
+    undelayed,
+)
+from tvc_estimator.diagnosis.relations.controller import (
+    Rerun,
+    controller_relation,
+    controller_rerun,
+    voltage_channel,
+    voltage_channel_prediction,
+)
 from tvc_estimator.diagnosis.relations.electrics import electrics, electrics_prediction
 from tvc_estimator.diagnosis.relations.mechanics import derived_velocity_noise_variance, mechanics
 from tvc_estimator.diagnosis.relations.pendulum import (
@@ -31,6 +46,9 @@ from tvc_estimator.diagnosis.resimulate import block_masks, rig_plant
 #: The controller relation's noise on recordings at the control period: an exact relation,
 #: so 1 mA is a real difference.
 CONTROLLER_EXACT_NOISE = 1e-3
+#: The voltage channel's relation (``sensors``) is exact too, up to the channel's own noise
+#: and resolution: at least this [V].
+VOLTAGE_EXACT_NOISE = 1e-3
 
 
 class Context:
@@ -55,7 +73,7 @@ class Context:
         self.block = block
         self.holdout = holdout
         self.period = self.preps[0].T
-        self._ctrl_cache: Dict[Tuple[int, Tuple], np.ndarray] = {}
+        self._ctrl_cache: Dict[Tuple, Rerun] = {}
         self._offset_cache: Dict[Tuple, float] = {}
         self._noise_cache: Dict[Tuple, float] = {}
         for pr in self.preps:
@@ -74,6 +92,9 @@ class Context:
         #: recordings logged at the control period
         self.controller_exact = all(pr.at_control_rate for pr in self.preps)
         self.sigma["controller"] = CONTROLLER_EXACT_NOISE
+        #: the voltage channel's own noise rms [V] (model file and recorded resolution)
+        self.voltage_noise = voltage_channel_noise(plant, self.preps)
+        self.sigma["sensors"] = self.voltage_noise
         #: (recording, relation) -> noise rms where it depends on the recording
         self.sigma_recording: Dict[Tuple[int, str], float] = {}
         self.inter_sample_noise(ctrl)
@@ -115,26 +136,36 @@ class Context:
         * motor electrics: the drive applied commands between the logged ones, with the
           noise the logged voltage shows sample to sample: the current predicted with such
           noise added between samples, against the plain prediction, on top of the
-          current sensor's own noise.
+          current sensor's own noise;
+        * the voltage channel (``sensors``): the model's voltage for the same noisy re-run
+          against the plain one's, on top of the channel's own noise.
 
-        Nothing is set on recordings at the control period (both relations are then exact
+        Nothing is set on recordings at the control period (the relations are then exact
         up to the sensor noise)."""
         between = (self.position_noise, self.noise.current, self.noise.load,
                    self.noise.pendulum_position)
         for i, pr in enumerate(self.preps):
             if pr.at_control_rate:
                 continue
+            p = rig_plant(self.plant, pr.inputs.rig)
+            view = undelayed(pr, p)
+            if pr.Ic is not None or "sensors" in self.available:
+                base = self.controller_rerun(i, ctrl)
+                noisy = controller_rerun(view, ctrl, between, seed=i,
+                                         loop_current_offset=loop_offset(p))
             if pr.Ic is not None:
-                base = self.controller_prediction(i, ctrl)
-                noisy = controller_prediction(pr, ctrl, between, seed=i)
-                d = (noisy - base)[pr.skip:]
+                d = (noisy.current_command - base.current_command)[base.k][pr.skip:]
                 self.sigma_recording[(i, "controller")] = max(
                     math.sqrt(float(d @ d) / max(d.size, 1)), CONTROLLER_EXACT_NOISE)
+            if pr.V is not None and "sensors" in self.available:
+                d = (voltage_channel_prediction(view, p, noisy)
+                     - voltage_channel_prediction(view, p, base))[pr.skip:]
+                self.sigma_recording[(i, "sensors")] = math.sqrt(
+                    self.voltage_noise ** 2 + float(d @ d) / max(d.size, 1))
             if pr.V is not None:
-                p = rig_plant(self.plant, pr.inputs.rig)
                 sv = diff2_sigma(pr.V)
-                d = (electrics_prediction(pr, p, 0.0, sv, seed=i)
-                     - electrics_prediction(pr, p, 0.0))[pr.skip:]
+                d = (electrics_prediction(view, p, 0.0, sv, seed=i)
+                     - electrics_prediction(view, p, 0.0))[pr.skip:]
                 self.sigma_recording[(i, "motor_electrics")] = math.sqrt(
                     self.sigma["motor_electrics"] ** 2 + float(d @ d) / max(d.size, 1))
 
@@ -160,23 +191,26 @@ class Context:
                 have.add("pendulum")
             if pr.Ic is not None:
                 have.add("controller")
+            if pr.V is not None and not self.ctrl.current_loop_in_drive:
+                have.add("sensors")
         return [s for s in SUBSYSTEMS if s in have]
 
     # ---------------------------------------------------------------- relations
     def current_offset(self, plant) -> float:
         """Current-sensor dc offset (a nuisance): mean electrics residual, held-in."""
         key = (plant.R, plant.L, plant.k_b, plant.N, plant.voltage_limit,
-               plant.actuation_delay)
+               plant.actuation_delay, plant.voltage_measured, plant.voltage_delay,
+               plant.voltage_offset, plant.resolver_log_delay)
         if key in self._offset_cache:
             return self._offset_cache[key]
         num, cnt = 0.0, 0
         for i, pr in enumerate(self.preps):
             p = rig_plant(plant, pr.inputs.rig)
-            rel = electrics(pr, p, 0.0)
+            rel = electrics(undelayed(pr, p), p, 0.0)
             if rel is None:
                 continue
             m_in, _ = self.masks(i, rel.t)
-            sel = rel.valid & m_in
+            sel = rel.valid & m_in & ~end_mask(len(rel.valid), pr)
             num += float(np.sum(rel.r[sel]))
             cnt += int(sel.sum())
         off = num / cnt if cnt else 0.0
@@ -188,32 +222,51 @@ class Context:
         for key in [k for k in self._ctrl_cache if k[0] == i]:
             del self._ctrl_cache[key]
 
-    def controller_prediction(self, i: int, ctrl) -> Optional[np.ndarray]:
-        """The controller re-run on recording ``i`` (cached per controller parameters)."""
-        key = (i, tuple(sorted(ctrl.to_mapping().items())))
+    def controller_rerun(self, i: int, ctrl, plant=None) -> Rerun:
+        """The controller re-run on recording ``i`` as the loop saw it under ``plant``'s
+        sensor chain (default: the model diagnosed) - its resolver undelayed, its current
+        less the offset the loop did not see - cached per controller parameters and chain."""
+        p = rig_plant(self.plant if plant is None else plant, self.preps[i].inputs.rig)
+        view = undelayed(self.preps[i], p)
+        off = loop_offset(p)
+        key = (i, p.resolver_log_delay, off, tuple(sorted(ctrl.to_mapping().items())))
         if key not in self._ctrl_cache:
-            self._ctrl_cache[key] = controller_prediction(self.preps[i], ctrl)
+            self._ctrl_cache[key] = controller_rerun(view, ctrl, loop_current_offset=off)
         return self._ctrl_cache[key]
+
+    def controller_prediction(self, i: int, ctrl, plant=None) -> Optional[np.ndarray]:
+        """The re-run's current command at recording ``i``'s samples
+        (:meth:`controller_rerun`); None without a recorded current command."""
+        if self.preps[i].Ic is None:
+            return None
+        run = self.controller_rerun(i, ctrl, plant)
+        return run.current_command[run.k]
 
     def relation(self, i: int, subsystem: str, plant, ctrl, offset: float
                  ) -> Optional[Relation]:
         """Relation ``subsystem`` of recording ``i`` under ``plant`` (with the recording's rig
         overrides), ``ctrl`` and the current-sensor ``offset``; None where it has no data."""
-        pr = self.preps[i]
-        p = rig_plant(plant, pr.inputs.rig)
+        p = rig_plant(plant, self.preps[i].inputs.rig)
+        pr = undelayed(self.preps[i], p)
         if subsystem == "motor_electrics":
-            return electrics(pr, p, offset)
-        if subsystem == "actuator_mechanics":
-            return mechanics(pr, p, offset)
-        if subsystem == "transmission":
-            return transmission(pr, p)
-        if subsystem == "pendulum":
-            return pendulum(pr, p)
-        if subsystem == "controller":
-            if pr.Ic is None:
-                return None
-            return controller_relation(pr, ctrl, self.controller_prediction(i, ctrl))
-        raise KeyError(subsystem)
+            rel = electrics(pr, p, offset)
+        elif subsystem == "actuator_mechanics":
+            rel = mechanics(pr, p, offset)
+        elif subsystem == "transmission":
+            rel = transmission(pr, p)
+        elif subsystem == "pendulum":
+            rel = pendulum(pr, p)
+        elif subsystem == "controller":
+            rel = None if pr.Ic is None else controller_relation(
+                pr, ctrl, self.controller_prediction(i, ctrl, plant))
+        elif subsystem == "sensors":
+            rel = None if pr.V is None or ctrl.current_loop_in_drive else voltage_channel(
+                pr, p, ctrl, self.controller_rerun(i, ctrl, plant))
+        else:
+            raise KeyError(subsystem)
+        if rel is not None:
+            rel.valid = rel.valid & ~end_mask(len(rel.valid), pr)
+        return rel
 
     def relations(self, plant, ctrl, subsystems: Sequence[str]
                   ) -> Dict[str, List[Tuple[int, Relation]]]:
@@ -255,7 +308,7 @@ class Context:
         """The measured quantity a relation's residual is compared with, in its unit: the
         load-cell force (transmission, pendulum: the force that drives it), the motor
         current (electrics, A), its force k_t I / N (actuator mechanics), the current
-        command (controller)."""
+        command (controller), the logged voltage (sensors: the voltage channel)."""
         pr = self.preps[i]
         if subsystem in ("transmission", "pendulum"):
             return pr.Ft
@@ -265,6 +318,8 @@ class Context:
             return pr.plant.k_t / pr.plant.N * pr.current
         if subsystem == "controller":
             return pr.Ic
+        if subsystem == "sensors":
+            return pr.V
         return None
 
     def relation_nrmse(self, plant, ctrl, subsystems: Sequence[str], part: str = "out"
@@ -347,6 +402,22 @@ class Context:
         return out
 
 
+def loop_offset(p) -> float:
+    """The part of the current sensor's offset [A] the controller's loop did not see: the
+    model file's ``current_offset`` when ``current_offset_in_loop`` is false, else 0."""
+    return 0.0 if p.current_offset_in_loop else float(p.current_offset)
+
+
+def voltage_channel_noise(plant, preps: Sequence[Prepared]) -> float:
+    """The logged voltage channel's own noise rms [V]: the model file's datasheet
+    (``voltage_noise``, quantisation ``voltage_resolution``) or the resolution the recordings
+    show (:func:`recorded_step`), whichever is coarser; at least ``VOLTAGE_EXACT_NOISE``."""
+    q = max(float(plant.voltage_resolution),
+            recorded_step([pr.V for pr in preps if pr.V is not None]))
+    return max(math.sqrt(float(plant.voltage_noise) ** 2 + q * q / 12.0),
+               VOLTAGE_EXACT_NOISE)
+
+
 def position_noise(plant, preps: Sequence[Prepared], step: float) -> float:
     """The actuator position's noise rms [m]: from the model file's resolver datasheet
     (quantisation ``screw_lead / 2^resolver_bits`` and ``resolver_noise``) where it gives
@@ -393,19 +464,24 @@ def choose_velocity(preps: Sequence[Prepared], position_noise: float) -> List[st
 
 
 def resolver_step(preps: Sequence[Prepared]) -> float:
-    """The actuator position's resolution [m] as recorded: its smallest non-zero step (the
-    model need not know its sensor's resolution; the recording shows it). 0 when the
-    position is not visibly quantised (its steps vary more than 1 % around the smallest)."""
+    """The actuator position's resolution [m] as recorded (:func:`recorded_step`)."""
+    return recorded_step([pr.x1 for pr in preps])
+
+
+def recorded_step(channels: Sequence[np.ndarray]) -> float:
+    """A channel's resolution as recorded (one array per recording): its smallest non-zero
+    step (the model need not know its sensor's resolution; the recording shows it). 0 when
+    it is not visibly quantised (its steps vary more than 1 % around the smallest)."""
     steps = []
-    for pr in preps:
-        d = np.abs(np.diff(pr.x1))
+    for a in channels:
+        d = np.abs(np.diff(a))
         d = d[d > 0]
         if d.size:
             steps.append(float(np.min(d)))
     if not steps:
         return 0.0
     q = min(steps)
-    d = np.abs(np.diff(preps[0].x1))
+    d = np.abs(np.diff(channels[0]))
     d = d[d > 0]
     # quantised: every step a whole multiple of q
     k = d / q

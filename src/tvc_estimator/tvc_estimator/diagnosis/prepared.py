@@ -6,10 +6,16 @@ motor current present and finite) and aligns what the relations need into a
 recorded), the recorded inputs, and the model with the recording's rig overrides. Every
 relation (:mod:`tvc_estimator.diagnosis.relations`) returns a :class:`Relation`: its residual
 on its own time base, in its physical unit.
+
+Each sensor's chain is the model file's (its plant section's datasheet): the voltage the drive
+applied is read from the logged voltage channel where the file says it is measured
+(:func:`applied_voltage`), and a resolver channel the file says is logged late is advanced
+by its delay before any relation reads it (:func:`undelayed`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Optional
 
@@ -19,6 +25,7 @@ from scipy.signal import savgol_filter
 from tvc_common.errors import UnusableInput
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.resimulate import RecordedInputs, recorded_inputs, rig_plant
+from tvc_estimator.diagnosis.signal_tools import shift_back, shift_forward
 
 #: How the diagnosis reads a recording (:func:`tvc_estimator.recording.reader.load_recording`):
 #: on the control-period grid, where the controller re-run sees the stamps the nodes saw, with
@@ -30,6 +37,10 @@ SUBSYSTEMS = ("motor_electrics", "actuator_mechanics", "transmission", "pendulum
               "controller")
 
 SKIP = 0.02           # s, start-up transient left out of every relation
+#: s at the end left out of every relation, whatever the model: room for a logged channel
+#: advanced by its delay (:func:`undelayed`; the candidate's bound), so that models with
+#: and without the delay compare the same samples
+TAIL = 0.005
 
 
 @dataclass
@@ -71,6 +82,11 @@ class Prepared:
     at_control_rate: bool = True
     #: the model's control period [s] (set by the fitting context; None: the sample period)
     control_period: Optional[float] = None
+
+    #: samples at the end no relation compares (``TAIL``, or the model file's resolver
+    #: delay if longer): a logged channel advanced by its delay (:func:`undelayed`) holds
+    #: its last value there
+    tail: int = 0
 
     @property
     def x2_transmission(self) -> Optional[np.ndarray]:
@@ -145,5 +161,52 @@ def prepare(trace: Trace, plant, name: str = "recording") -> Prepared:
                     V=finite(sig.get("motor_voltage")), Ic=finite(sig.get("current_command")),
                     x2=finite(sig.get("pendulum_position")), Ft=finite(sig.get("load_force")),
                     Fh=fh, inputs=inputs, plant=p, velocity_measured=measured,
-                    skip=int(round(SKIP / T)))
+                    skip=int(round(SKIP / T)),
+                    tail=max(int(round(TAIL / T)), int(round(p.resolver_log_delay / T))))
 
+
+
+def applied_voltage(V: np.ndarray, p, T: float) -> np.ndarray:
+    """The voltage the drive applied over each sample period [V], from the logged voltage
+    channel ``V`` (sampled every ``T`` s) where the model file ``p`` says it is measured
+    (``voltage_measured``): the controller's command (``commanded``) clipped at the drive's
+    ``voltage_limit`` and delayed by its ``actuation_delay``; or the drive's own output
+    (``after_drive``) advanced by the channel's ``voltage_delay`` (its last samples held).
+    Either way less the channel's ``voltage_offset``."""
+    V = np.asarray(V, dtype=float) - p.voltage_offset
+    if p.voltage_measured == "after_drive":
+        return shift_forward(V, int(round(p.voltage_delay / T)))
+    V = np.clip(V, -p.voltage_limit, p.voltage_limit)
+    return shift_back(V, int(round(p.actuation_delay / T)))
+
+
+def undelayed(pr: Prepared, p) -> Prepared:
+    """``pr`` as the loop saw it under the model ``p``: its resolver channel (and a velocity
+    derived from it) advanced by ``resolver_log_delay`` (the logged channel's transport
+    delay), the last samples held (``pr.tail`` leaves them out of every relation); ``pr``
+    itself without a delay. The view is kept on ``pr`` (a relation may cache by its identity) and
+    follows the fields set on ``pr`` after it was made."""
+    n = int(round(p.resolver_log_delay / pr.T))
+    if n <= 0:
+        return pr
+    views = pr.__dict__.setdefault("_undelayed", {})
+    source = (pr.x1, pr.v1, pr.velocity_measured)
+    got = views.get(n)
+    if got is None or any(a is not b for a, b in zip(got[0], source)):
+        v1 = pr.v1 if pr.velocity_measured else shift_forward(pr.v1, n)
+        view = dataclasses.replace(pr, x1=shift_forward(pr.x1, n), v1=v1)
+        views[n] = got = (source, view)
+    view = got[1]
+    for f in ("x2_smoothed", "mech_noise", "gap_hysteresis", "at_control_rate",
+              "control_period", "skip", "tail"):
+        setattr(view, f, getattr(pr, f))
+    return view
+
+
+def end_mask(n: int, pr: Prepared) -> np.ndarray:
+    """The last samples of a relation ``n`` long that no relation compares (``pr.tail``, one
+    more for a relation on intervals)."""
+    out = np.zeros(n, dtype=bool)
+    if pr.tail > 0:
+        out[max(0, n - pr.tail - 1):] = True
+    return out

@@ -263,7 +263,8 @@ def leftover_structure(ctx: Context, plant, ctrl, subsystems: Optional[Sequence[
                 sel = rel.valid & m_out
                 big = float(np.max(np.abs(rel.r[sel]))) if sel.any() else 0.0
                 if big > 1e-3:
-                    how = how_it_differs(ctx.preps[i], ctx.controller_prediction(i, ctrl), sel)
+                    how = how_it_differs(ctx.preps[i],
+                                         ctx.controller_prediction(i, ctrl, plant), sel)
                     out.append({"subsystem": s, "bag": ctx.preps[i].name, "z": math.inf,
                                 "excess": big, "detail": f"current command differs by up to "
                                                          f"{big:.3g} A; the recorded command "
@@ -286,7 +287,7 @@ def leftover_structure(ctx: Context, plant, ctrl, subsystems: Optional[Sequence[
                           f"{math.sqrt(sig2):.3g}")
                 if s == "controller":
                     detail += "; the recorded command is " + how_it_differs(
-                        ctx.preps[i], ctx.controller_prediction(i, ctrl), sel)
+                        ctx.preps[i], ctx.controller_prediction(i, ctrl, plant), sel)
                 out.append({"subsystem": s, "bag": ctx.preps[i].name, "z": z,
                             "excess": excess, "detail": detail})
     return out

@@ -1,12 +1,26 @@
-"""The controller relation: the recorded current command against the controller re-run.
+"""The controller relations: the recorded controller outputs against the controller re-run.
 
 The controller model (:class:`tvc_controller.controller.Controller`) is re-run on the
-recorded sensors and setpoints; on the right model the relation is exact (the same law on
-the same inputs), so any difference is real (a current-command clamp, say). Residual in A.
+recorded sensors and setpoints (:func:`controller_rerun`). Two relations read it:
+
+* **controller**: the recorded current command against the re-run's (:func:`controller_
+  relation`). On the right model the relation is exact (the same law on the same inputs),
+  so any difference is real (a current-command clamp, say). Residual in A.
+* **sensors** (the voltage channel): the logged motor voltage against what the model file's
+  voltage channel gives for the re-run's voltage command (:func:`voltage_channel`) - the
+  command itself (``voltage_measured: commanded``), or (``after_drive``) the drive's output
+  for it, clipped and delayed by the plant core's own :func:`~tvc_plant_sim.simulator.
+  drive_input`, folded back by its :func:`~tvc_plant_sim.simulator.current_fold_back`, and
+  delayed by ``voltage_delay``. Exact up to the channel's own noise and resolution, so a
+  voltage logged elsewhere in the chain than the file says shows where the two differ: at
+  the clip. Only with the current loop in the controller (a drive's loop has no voltage
+  command to start from). Residual in V.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
@@ -15,56 +29,139 @@ from tvc_controller.compiled import run_on_inputs
 from tvc_controller.controller import Controller, ControllerInputs
 from tvc_estimator.diagnosis.prepared import Prepared, Relation
 from tvc_estimator.diagnosis.signal_tools import between_noise, control_grid, departure_events
-from tvc_estimator.model.closed_loop import pure_python
+from tvc_estimator.model.closed_loop import log_delayed, pure_python
 from tvc_estimator.model.closed_loop_compiled import setpoint_arrays
+from tvc_plant_sim.simulator import drive_input
 
 
-def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
-                          seed: int = 0) -> Optional[np.ndarray]:
-    """The controller model re-run on the recorded sensors and setpoints: current command.
+@dataclass
+class Rerun:
+    """The controller re-run on a recording: its current command [A] and voltage [V] at
+    each control instant ``t`` [s], and the index ``k`` of each sample's control instant
+    (the last at or before it)."""
+
+    t: np.ndarray
+    current_command: np.ndarray
+    voltage: np.ndarray
+    k: np.ndarray
+
+
+def controller_rerun(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
+                     seed: int = 0, loop_current_offset: float = 0.0) -> Rerun:
+    """The controller model re-run on the recorded sensors and setpoints.
 
     On a recording logged at the control period the re-run sees exactly the samples the
     controller saw. Logged at another rate, the controller runs at its own period on the
-    sensors interpolated between logged samples, and its command is read where the
-    recording has its samples (the last control instant at or before each).
+    sensors interpolated between logged samples; its outputs are read where the recording
+    has its samples (``Rerun.k``).
 
     ``between`` = (actuator position, motor current, load force, pendulum position) noise
     rms adds seeded white noise less its interpolation from the logged instants
     (:func:`~tvc_estimator.diagnosis.signal_tools.between_noise`): what the real controller
     saw between logged samples and the log did not (the relation's expected noise,
-    :meth:`~tvc_estimator.diagnosis.context.Context.inter_sample_noise`)."""
-    if pr.Ic is None:
-        return None
+    :meth:`~tvc_estimator.diagnosis.context.Context.inter_sample_noise`).
+    ``loop_current_offset`` [A] is taken off the logged current: the part of its offset the
+    controller's loop did not see (the model file's ``current_offset_in_loop: false``)."""
     Ft = pr.Ft if pr.Ft is not None else np.zeros(pr.n)
     x2 = pr.x2 if pr.x2 is not None else np.full(pr.n, np.nan)
+    current = pr.current - loop_current_offset
     T = float(ctrl.period)
     if abs(pr.T - T) <= 1e-6 * T:
-        return _rerun(ctrl, pr.inputs.profile, pr.t, pr.x1, pr.current, Ft, x2)
+        ic, v = _rerun(ctrl, pr.inputs.profile, pr.t, pr.x1, current, Ft, x2)
+        return Rerun(pr.t, ic, v, np.arange(pr.n))
     tc, k = control_grid(pr.t, T)
-    on = [np.interp(tc, pr.t, a) for a in (pr.x1, pr.current, Ft, x2)]
+    on = [np.interp(tc, pr.t, a) for a in (pr.x1, current, Ft, x2)]
     if between is not None:
         rng = np.random.default_rng(seed)
         on = [a + s * between_noise(pr.t, tc, k, rng) for a, s in zip(on, between)]
-    out = _rerun(ctrl, pr.inputs.profile, tc, *on)
-    return out[k]
+    ic, v = _rerun(ctrl, pr.inputs.profile, tc, *on)
+    return Rerun(tc, ic, v, k)
 
 
-def _rerun(ctrl, prof, t, x1, current, Ft, x2) -> np.ndarray:
-    """The current command of a fresh controller stepped on the inputs at times ``t``:
-    compiled (:func:`tvc_controller.compiled.run_on_inputs`) unless ``TVC_PURE_PYTHON`` is
-    set or it declines, else :meth:`Controller.step` by step."""
+def controller_prediction(pr: Prepared, ctrl, between: Optional[Sequence[float]] = None,
+                          seed: int = 0) -> Optional[np.ndarray]:
+    """The current command of the controller re-run (:func:`controller_rerun`) at the
+    recording's samples; None without a recorded current command."""
+    if pr.Ic is None:
+        return None
+    run = controller_rerun(pr, ctrl, between, seed)
+    return run.current_command[run.k]
+
+
+def _rerun(ctrl, prof, t, x1, current, Ft, x2):
+    """(current command, voltage) of a fresh controller stepped on the inputs at times
+    ``t``: compiled (:func:`tvc_controller.compiled.run_on_inputs`) unless
+    ``TVC_PURE_PYTHON`` is set or it declines, else :meth:`Controller.step` by step."""
     if not pure_python():
         sp = setpoint_arrays(prof, np.asarray(t, dtype=float))
         if sp is not None:
             out = run_on_inputs(Controller(ctrl), x1, current, Ft, x2, sp)
             if out is not None:
-                return out[0]
+                return out[0], out[1]
     c = Controller(ctrl)
-    out = np.empty(len(t))
+    ic, v = np.empty(len(t)), np.empty(len(t))
     for k in range(len(t)):
         sensors = ControllerInputs(float(x1[k]), float(current[k]), float(Ft[k]), float(x2[k]))
-        out[k] = c.step(sensors, prof.setpoint(float(t[k]))).current_command
+        o = c.step(sensors, prof.setpoint(float(t[k])))
+        ic[k], v[k] = o.current_command, o.voltage
+    return ic, v
+
+
+def drive_output(run: Rerun, p) -> np.ndarray:
+    """The voltage the model's drive applies for the re-run's commands, per control period
+    [V]: the plant core's clip (:func:`~tvc_plant_sim.simulator.drive_input`) and its
+    actuation delay (whole control periods, 0 V first as its queue)."""
+    Tc = float(run.t[1] - run.t[0]) if len(run.t) > 1 else 1.0
+    v = np.array([drive_input(float(c), p.voltage_limit)[0] for c in run.voltage])
+    return log_delayed(v, int(round(p.actuation_delay / Tc)), 0.0)
+
+
+#: Where the measured current is this near the drive's current limit, the drive may fold
+#: its voltage back (:func:`~tvc_plant_sim.simulator.current_fold_back`): on its own state,
+#: sub-step by sub-step, which the log does not show (the current sensor's noise alone puts
+#: a prediction volts off), so the voltage channel is not compared there.
+FOLD_BACK_MARGIN = 0.95
+
+
+def fold_back_possible(pr: Prepared, p) -> np.ndarray:
+    """Samples whose period may end at the drive's current limit: the measured current
+    (as logged: the same samples whatever the model's other values) within
+    ``FOLD_BACK_MARGIN`` of ``drive_current_limit`` at the sample or the next."""
+    out = np.zeros(pr.n, dtype=bool)
+    if math.isfinite(p.drive_current_limit):
+        near = np.abs(pr.current) >= FOLD_BACK_MARGIN * p.drive_current_limit
+        out = near | np.r_[near[1:], False]
     return out
+
+
+def voltage_channel_prediction(pr: Prepared, p, run: Rerun) -> np.ndarray:
+    """The logged voltage as the model file's voltage channel gives it for the re-run, at
+    the samples [V]: the command (``commanded``) or the drive's output for it
+    (:func:`drive_output`) delayed by ``voltage_delay`` (``after_drive``), plus the
+    channel's offset."""
+    if p.voltage_measured == "after_drive":
+        Tc = float(run.t[1] - run.t[0]) if len(run.t) > 1 else pr.T
+        v = log_delayed(drive_output(run, p), int(round(p.voltage_delay / Tc)))
+    else:
+        v = run.voltage
+    return v[run.k] + p.voltage_offset
+
+
+def voltage_channel(pr: Prepared, p, ctrl, run: Optional[Rerun]) -> Optional[Relation]:
+    """The voltage channel's relation (subsystem ``sensors``): logged motor voltage less the
+    model's (:func:`voltage_channel_prediction`), not compared where the drive may fold back
+    (``after_drive``: :func:`fold_back_possible`); None without a logged voltage or a
+    re-run, or with the current loop in the drive."""
+    if pr.V is None or run is None or ctrl.current_loop_in_drive:
+        return None
+    r = pr.V - voltage_channel_prediction(pr, p, run)
+    valid = np.ones(pr.n, dtype=bool)
+    valid[:pr.skip] = False
+    if p.voltage_measured == "after_drive":
+        valid[:int(round(p.voltage_delay / pr.T))] = False
+        valid &= ~fold_back_possible(pr, p)
+    valid &= ~unobserved_steps(pr)
+    return Relation("sensors", "motor_voltage", pr.t, r, valid, "V")
 
 
 #: After a recorded command steps between two samples logged slower than the control
@@ -90,7 +187,8 @@ def unobserved_steps(pr: Prepared) -> np.ndarray:
 def controller_relation(pr: Prepared, ctrl, pred: Optional[np.ndarray] = None
                         ) -> Optional[Relation]:
     """The controller relation: recorded current command less the controller model's
-    (``pred``, or re-run here); None without a recorded current command."""
+    (``pred``, or re-run here: :func:`controller_prediction`); None without a recorded
+    current command."""
     if pr.Ic is None:
         return None
     if pred is None:

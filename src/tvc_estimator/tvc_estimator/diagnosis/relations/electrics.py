@@ -1,10 +1,12 @@
-"""The motor electrics relation: the motor current against the recorded voltage command.
+"""The motor electrics relation: the motor current against the recorded voltage.
 
 ``L I' = V - R I - k_b v1 / N`` (the simulator's own discretisation: exact for a first-order
 response with the voltage held over a period; on a recording logged at another rate than
 the control period, simulated at the control period on the commands reconstructed between
-samples), the voltage clipped at the amplifier's limit
-and delayed by the actuation delay. With gear play the motor's velocity is not the screw's:
+samples), ``V`` the voltage the drive applied as the model file's voltage channel gives it
+(:func:`~tvc_estimator.diagnosis.prepared.applied_voltage`: a command clipped at the
+amplifier's limit and delayed by the actuation delay, or the drive's output measured after
+it, advanced by the channel's delay). With gear play the motor's velocity is not the screw's:
 the back emf then comes from the gear-backlash motor model
 (:func:`~tvc_estimator.diagnosis.relations.gear_play.gear_motor_model`). Residual in A.
 """
@@ -18,15 +20,16 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.signal import lfilter
 
-from tvc_estimator.diagnosis.prepared import Prepared, Relation
+from tvc_estimator.diagnosis.prepared import Prepared, Relation, applied_voltage
 from tvc_estimator.diagnosis.relations.gear_play import gear_motor_model
-from tvc_estimator.diagnosis.signal_tools import between_noise, control_grid, shift_back
+from tvc_estimator.diagnosis.signal_tools import between_noise, control_grid
 
 
 def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0,
                          between: float = 0.0, seed: int = 0) -> np.ndarray:
-    """Motor current predicted from the recorded voltage command: clip at the amplifier's
-    limit, delay by the actuation delay, first-order electrics with back emf of v1.
+    """Motor current predicted from the recorded voltage: the voltage the drive applied
+    (:func:`~tvc_estimator.diagnosis.prepared.applied_voltage`), first-order electrics with
+    back emf of v1.
 
     Logged at the control period, the voltage is held over each sample (the drive's own
     zero-order hold, exact). Logged at another rate, the drive's commands between samples
@@ -41,8 +44,7 @@ def electrics_prediction(pr: Prepared, p, current_offset: float = 0.0,
     if not pr.at_control_rate and pr.control_period:
         return _at_control_rate(pr, p, current_offset, float(pr.control_period), between,
                                 seed)
-    V = np.clip(pr.V, -p.voltage_limit, p.voltage_limit)
-    V = shift_back(V, int(round(p.actuation_delay / pr.T)))
+    V = applied_voltage(pr.V, p, pr.T)
     a = math.exp(-p.R * pr.T / p.L)
     vbar = 0.5 * (pr.v1[:-1] + pr.v1[1:])
     u = (1.0 - a) / p.R * (V[:-1] - p.k_b / p.N * vbar)
@@ -59,8 +61,7 @@ def _at_control_rate(pr: Prepared, p, current_offset: float, Tc: float, between:
     V = CubicSpline(t, pr.V)(tc)
     if between > 0:
         V = V + between * between_noise(t, tc, k, np.random.default_rng(seed), cubic=True)
-    V = np.clip(V, -p.voltage_limit, p.voltage_limit)
-    V = shift_back(V, int(round(p.actuation_delay / Tc)))
+    V = applied_voltage(V, p, Tc)
     v1 = CubicSpline(t, pr.v1)(tc)
     a = math.exp(-p.R * Tc / p.L)
     u = (1.0 - a) / p.R * (V[:-1] - p.k_b / p.N * 0.5 * (v1[:-1] + v1[1:]))

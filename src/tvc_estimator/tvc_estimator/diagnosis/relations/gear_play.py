@@ -16,9 +16,9 @@ from typing import Dict, List, Tuple
 import numpy as np
 from scipy.signal import lfilter
 
-from tvc_estimator.diagnosis.prepared import Prepared
+from tvc_estimator.diagnosis.prepared import Prepared, applied_voltage
 from tvc_estimator.diagnosis.relations.transmission import true_load_force
-from tvc_estimator.diagnosis.signal_tools import moving_average, shift_back
+from tvc_estimator.diagnosis.signal_tools import moving_average
 
 IMPACT_STEPS = 8        # intervals an impact lasts before the contact counts as settled
 GAP_SMOOTH = 5          # intervals: smoothing of the screw acceleration (contact test)
@@ -43,7 +43,7 @@ class _GearInputs:
     fc: float                # Coulomb friction on the motor [N]
     h: float                 # half the play [m]
     hyst: float              # contact-force hysteresis [N]
-    V: List[float]           # applied voltage (clipped, delayed)
+    V: List[float]           # applied voltage (prepared.applied_voltage)
     vs: List[float]          # screw velocity at the samples
     a_raw: List[float]       # screw acceleration
     Ft: List[float]          # mean load force over the interval
@@ -61,9 +61,7 @@ def _gear_inputs(pr: Prepared, p, width: float) -> _GearInputs:
     kbN = p.k_b / p.N
     a = math.exp(-p.R * T / p.L)
     c = (1.0 - a) / p.R
-    V = np.clip(pr.V, -p.voltage_limit, p.voltage_limit) if pr.V is not None else \
-        np.zeros(pr.n)
-    V = shift_back(V, int(round(p.actuation_delay / T)))
+    V = applied_voltage(pr.V, p, T) if pr.V is not None else np.zeros(pr.n)
     a_s = np.diff(pr.v1) / T
     a_s = moving_average(a_s, GAP_SMOOTH)
     Ft = true_load_force(pr, p) if (pr.Ft is not None and pr.attached) else np.zeros(pr.n)
@@ -108,7 +106,7 @@ def gear_motor_model(pr: Prepared, p, width: float, current_offset: float = 0.0
                      ) -> Tuple[np.ndarray, np.ndarray]:
     """Motor current and motor velocity with play of ``width`` between motor and screw.
 
-    A hybrid model driven by the recorded voltage command and the measured screw motion
+    A hybrid model driven by the recorded voltage and the measured screw motion
     (the resolver is on the screw): the motor's electrics ``L I' = V - R I - k_b v_m / N``
     are integrated throughout; in contact the motor moves with the screw (``v_m = v1``); the
     contact opens when the force the motor would pass to the screw,
@@ -123,7 +121,8 @@ def gear_motor_model(pr: Prepared, p, width: float, current_offset: float = 0.0
     the step itself.
     """
     key = (id(pr), width, p.R, p.L, p.k_b, p.N, p.k_t, p.b1, p.m1, p.gear_motor_fraction,
-           p.voltage_limit, p.actuation_delay, p.coulomb_friction, current_offset)
+           p.voltage_limit, p.actuation_delay, p.voltage_measured, p.voltage_delay,
+           p.voltage_offset, p.coulomb_friction, current_offset)
     if key in _GEAR_CACHE:
         return _GEAR_CACHE[key]
     if len(_GEAR_CACHE) > 64:
