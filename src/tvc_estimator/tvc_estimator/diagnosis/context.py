@@ -42,6 +42,7 @@ from tvc_estimator.diagnosis.relations.pendulum import (
 )
 from tvc_estimator.diagnosis.relations.transmission import transmission
 from tvc_estimator.diagnosis.resimulate import block_masks, rig_plant
+from tvc_estimator.diagnosis.signal_tools import shift_forward
 
 #: The controller relation's noise on recordings at the control period: an exact relation,
 #: so 1 mA is a real difference.
@@ -439,8 +440,10 @@ VELOCITY_DEPARTURE = 3.0
 def choose_velocity(preps: Sequence[Prepared], position_noise: float) -> List[str]:
     """Per recording, the velocity the relations read: the recorded one, unless it departs
     from the derivative of the recorded position by more than ``VELOCITY_DEPARTURE`` times
-    that derivative's own noise (then ``Prepared.v1`` is replaced by the derivative);
-    one line each saying which and why."""
+    that derivative's own noise (then ``Prepared.v1`` is replaced by the derivative) - and
+    unless the derivative advanced by a few samples (up to ``Prepared.tail``) matches it:
+    then the position is the late channel (a resolver logged late, which a model's
+    ``resolver_log_delay`` undoes), not the velocity. One line each saying which and why."""
     notes = []
     for pr in preps:
         if not pr.velocity_measured:
@@ -449,9 +452,24 @@ def choose_velocity(preps: Sequence[Prepared], position_noise: float) -> List[st
         derived = smooth_velocity(pr.x1, pr.T)
         w = np.random.default_rng(2).standard_normal(4001) * max(position_noise, 1e-30)
         own = float(np.std(smooth_velocity(w, pr.T)[50:-50]))
-        e = (pr.v1 - derived)[pr.skip:len(pr.v1) - pr.skip]
-        dep = float(np.sqrt(np.mean(e * e))) if e.size else 0.0
-        if dep > VELOCITY_DEPARTURE * max(own, 1e-12):
+        span = slice(pr.skip, len(pr.v1) - max(pr.skip, pr.tail + 1))
+
+        def departure(lag: int) -> float:
+            e = (pr.v1 - shift_forward(derived, lag))[span]
+            return float(np.sqrt(np.mean(e * e))) if e.size else 0.0
+
+        dep = departure(0)
+        limit = VELOCITY_DEPARTURE * max(own, 1e-12)
+        late = 0
+        if dep > limit and pr.tail > 0:
+            deps = [departure(k) for k in range(1, pr.tail + 1)]
+            best = int(np.argmin(deps))
+            late = best + 1 if deps[best] <= limit else 0
+        if late:
+            notes.append(f"{pr.name}: recorded velocity; the actuator position's derivative "
+                         f"lags it by {late * pr.T * 1e3:.3g} ms (the resolver channel "
+                         "logged late)")
+        elif dep > limit:
             pr.v1 = derived
             pr.velocity_measured = False
             notes.append(f"{pr.name}: velocity from the actuator position; the recorded "

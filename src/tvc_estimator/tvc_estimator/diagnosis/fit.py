@@ -36,7 +36,7 @@ from scipy.stats import t as student
 from tvc_estimator.diagnosis.context import Context
 from tvc_estimator.diagnosis.fit_space import active_params, apply_params, from_u, to_u, u_scale
 from tvc_estimator.diagnosis.intervals import interval, width_systematic, with_systematic
-from tvc_estimator.diagnosis.library import Candidate, Param, contract_parameters
+from tvc_estimator.diagnosis.library import DELAY_FIELDS, Candidate, Param, contract_parameters
 from tvc_estimator.diagnosis.relations.electrics import electrics_prediction
 from tvc_estimator.diagnosis.relations.mechanics import mechanics_terms
 from tvc_estimator.diagnosis.relations.pendulum import (
@@ -542,8 +542,7 @@ def contract_with_ci(fr: FitResult, cand: Candidate) -> Dict[str, Dict[str, Any]
                   "damping_ratio": "mode_damping", "mass_ratio": "mode_mass_ratio",
                   "k2_N_per_m": "gravity_spring_rate", "k3_N_per_m3": "nonlinear_stiffness",
                   "offset_N": "force_offset",
-                  "delay_s": "actuation_delay" if cand.variant == "actuation"
-                  else "sensor_delay"}.get(name)
+                  "delay_s": DELAY_FIELDS.get(cand.variant)}.get(name)
         if name == "static_N":
             ci = fr.extra.get("static_ci")
             if ci is not None and not ci[0] <= value <= ci[1]:

@@ -19,6 +19,8 @@ saturation (voltage)   motor_electrics     voltage_limit_V                      
 saturation (current)   controller          current_limit_A                           near limits
 time_delay (actuation) motor_electrics     delay_s                                   transients
 time_delay (load cell) transmission, mech. delay_s                                   transients
+time_delay (resolver)  controller, sensors, delay_s                                   motion
+                       transmission
 unmodeled_mode         pendulum            frequency_hz, damping_ratio (mass_ratio)  hammer,
                                                                                      sweeps
 gravity_spring         pendulum            k2_N_per_m                                large amp.
@@ -37,6 +39,8 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+from tvc_estimator.diagnosis.prepared import TAIL
 
 
 @dataclass(frozen=True)
@@ -143,8 +147,7 @@ def contract_parameters(cand: Candidate, plant, ctrl, breakaway_seen: bool = Fal
             return {"voltage_limit_V": (p.voltage_limit, "V")}
         return {"current_limit_A": (ctrl.current_limit, "A")}
     if n == "time_delay":
-        return {"delay_s": (p.actuation_delay if cand.variant == "actuation"
-                            else p.sensor_delay, "s")}
+        return {"delay_s": (getattr(p, DELAY_FIELDS[cand.variant]), "s")}
     if n == "unmodeled_mode":
         return {"frequency_hz": (p.mode_frequency, "Hz"),
                 "damping_ratio": (p.mode_damping, "1"),
@@ -159,6 +162,13 @@ def contract_parameters(cand: Candidate, plant, ctrl, breakaway_seen: bool = Fal
 
 
 INF = float("inf")
+
+#: The plant field of each ``time_delay`` variant: the drive's (on the applied voltage), the
+#: load cell's (in the loop) and the logged resolver channel's (the logged channel only).
+DELAY_FIELDS = {"actuation": "actuation_delay", "load_force": "sensor_delay",
+                "actuator_position": "resolver_log_delay"}
+#: Delays of a logged channel that the relations undo by advancing it: at most ``TAIL``
+LOGGED_DELAYS = ("resolver_log_delay",)
 
 #: Every candidate the diagnosis tries, in the order ties are broken.
 CANDIDATES: Tuple[Candidate, ...] = (
@@ -187,6 +197,16 @@ CANDIDATES: Tuple[Candidate, ...] = (
               ("free_ring_down", "large_amplitude"),
               (Param("sensor_delay", "s", 1, 60, "integer"),),
               description="load-cell transport delay, whole control periods"),
+    # the resolver's logged channel late, the loop's reading not: every relation that reads
+    # the position sees it (the controller re-run, the voltage channel, the spring's
+    # deflection; the mechanics and electrics through a velocity derived from it), up to a
+    # few periods of a logger's transport lag
+    Candidate("time_delay", "actuator_position", "actuator_position",
+              ("controller", "sensors", "transmission", "actuator_mechanics",
+               "motor_electrics"), ("actuator_position", "current_command"),
+              ("large_amplitude", "steady_velocity", "velocity_reversal"),
+              (Param("resolver_log_delay", "s", 1, 20, "integer"),),
+              description="transport delay of the logged resolver channel, whole periods"),
     Candidate("time_delay", "actuation", "actuation", ("motor_electrics",),
               ("actuator_position", "load_force"),
               ("large_amplitude", "near_limits", "free_ring_down"),
@@ -241,12 +261,17 @@ OBSERVED_SHARE = 0.4
 def observable(cands: Sequence[Candidate], period: float) -> List[Candidate]:
     """The candidates with their frequency parameters limited to what a recording sampled at
     ``period`` [s] observes (a mode above ``OBSERVED_SHARE`` of the sampling rate cannot be
-    seen in it, so it is not searched there)."""
+    seen in it, so it is not searched there), and a logged channel's delay to the end every
+    relation leaves out (:data:`~tvc_estimator.diagnosis.prepared.TAIL`)."""
     top = OBSERVED_SHARE / period
+    longest = max(1, int(round(TAIL / period)))
     out = []
     for c in cands:
         params = tuple(Param(p.field, p.unit, p.lo, min(p.hi, top), p.kind, p.on)
-                       if p.unit == "Hz" and p.hi > top else p for p in c.params)
+                       if p.unit == "Hz" and p.hi > top else
+                       Param(p.field, p.unit, p.lo, longest, p.kind, p.on)
+                       if p.field in LOGGED_DELAYS and p.hi > longest else p
+                       for p in c.params)
         if any(p.unit == "Hz" and p.hi <= p.lo for p in params):
             continue
         out.append(dataclasses.replace(c, params=params) if params != c.params else c)
