@@ -6,13 +6,15 @@ closed loop spreads it everywhere).
 subsystem           relation (SI, the simulator's own discretisation)           signal
 ==================  ==========================================================  =================
 motor_electrics     I measured vs. L I' = V - R I - k_b v1/N driven by the      motor_current
-                    recorded voltage command (voltage limit, actuation delay)
+                    applied voltage the model file's voltage channel gives
 actuator_mechanics  m1 v1' = k_t I/N - b1 v1 - F_t - friction, motor force vs.  motor_current
                     load-cell force (friction, gear backlash)
 transmission        F_t = k (x1 - x2) (+ play, k3, offset, load-cell delay)     load_force
 pendulum            m2 x2'' = F_t + F_h d2/d1 - b2 x2' - k2 x2 (- mode)         pendulum_position
 controller          recorded current command vs. the controller model re-run    current_command
                     on the recorded sensors (current-command saturation)
+sensors             logged voltage vs. the file's voltage channel for the       motor_voltage
+                    re-run's command (commanded, or after the drive's clip)
 ==================  ==========================================================  =================
 
 A relation's residual is white sensor noise when the model is right; its expected noise
@@ -30,5 +32,6 @@ electrics     the motor electrics relation (through the gear model when there is
 mechanics     the actuator force balance: friction, stick, play, the stand-in noise
 pendulum      the pendulum balance with a mode on the force side; its analytic noise
 smoother      the string pot fused with the pendulum's dynamics (RTS smoother)
-controller    the controller re-run on the recorded sensors
+controller    the controller re-run on the recorded sensors: the current command and the
+              voltage channel
 """
