@@ -713,7 +713,9 @@ class ControllerNode(Node):
         """Whether the outputs' readers are matched (``wait_for_recorder``): the plant's on
         the voltage, the recorder's on all four; once true, never asked again."""
         if self.get_parameter("wait_for_recorder").value:
-            for pub in self._outputs:
+            # the run's outputs, which the recorder records (not /diagnostics)
+            for pub in (self._pub_voltage, self._pub_position, self._pub_current,
+                        self._pub_state):
                 if pub.get_subscription_count() < (2 if pub is self._pub_voltage else 1):
                     if not self._readers_logged:
                         self._readers_logged = True
