@@ -99,6 +99,18 @@ class _Clock:
         _wait(lambda: self.latest() >= sim_s * 1e9, seconds, f"/clock never reached {sim_s} s",
               self.t)
 
+    def settle(self, quiet=0.3, limit=15.0):
+        """Spin until no new /clock stamp has come for ``quiet`` wall s (what was in flight
+        has arrived, however loaded the machine), at most ``limit`` s."""
+        end = time.monotonic() + limit
+        last, since = self.latest(), time.monotonic()
+        while time.monotonic() < end:
+            self.t.spin_for(0.05)
+            if self.latest() != last:
+                last, since = self.latest(), time.monotonic()
+            elif time.monotonic() - since >= quiet:
+                return
+
     def advance_during(self, seconds):
         """Sim ns the clock moved during ``seconds`` of wall time."""
         before = self.latest()
@@ -156,7 +168,7 @@ def test_controller_killed_and_restarted(ros_env):
         clock.wait_for(AT)
         _signal(run, "controller", signal.SIGKILL)
         assert ros_env.group.wait("controller", 10) == -signal.SIGKILL
-        t.spin_for(0.3)            # the samples already in flight
+        clock.settle()             # the samples already in flight
         k_kill = clock.latest() // PERIOD_NS
         moved = clock.advance_during(0.6)
         assert moved <= PERIOD_NS, f"the plant stepped {moved} ns without a controller"
@@ -191,7 +203,7 @@ def test_stopped_nodes_change_nothing(ros_env):
             clock.wait_for(at)
             _signal(run, label, signal.SIGSTOP)
             try:
-                t.spin_for(0.2)        # what was in flight
+                clock.settle()         # what was in flight
                 moved[label] = clock.advance_during(0.5)
             finally:
                 _signal(run, label, signal.SIGCONT)

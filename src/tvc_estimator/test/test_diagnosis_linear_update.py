@@ -7,7 +7,8 @@ from __future__ import annotations
 import pytest
 
 from tvc_estimator.diagnosis import generator as G
-from tvc_estimator.diagnosis.report import diagnose
+from tvc_estimator.diagnosis.report import diagnose, final_linear_parameters
+from tvc_plant_sim.parameters import PlantParameters
 
 #: the model given to the diagnosis, relative to the rig that made the recordings
 OFF = {"b1": 1.05, "spring_rate": 0.96, "b2": 1.04}
@@ -46,3 +47,26 @@ def test_a_right_model_is_left_as_it_is():
     up = d.contract()["fit"]["updated_parameters"]
     assert up and not any(u["shifted"] for u in up.values()), up
     assert d.plant_after.b1 == plant.b1 and d.plant_after.spring_rate == plant.spring_rate
+
+
+def test_a_parameter_refit_with_a_kept_effect_reports_the_joint_fit():
+    """The linear update runs before any effect is looked for, so it can take up an effect
+    that acts like a linear term (b1 -> 47166 N s/m where 611 N of Coulomb friction was
+    concealed, on a reference-rig case whose b1 is 24472 N s/m); the joint fit with the
+    kept effect puts it back (26107). ``updated_parameters`` reports what the final model
+    holds, the joint interval, ``shifted`` against the model as given, and the effect."""
+    update = {"b1": {"from": 25218.0, "to": 47166.0, "estimate": 47166.0, "unit": "N s/m",
+                     "ci95": [45101.0, 49231.0], "shifted": True},
+              "spring_rate": {"from": 8.406e6, "to": 8.277e6, "estimate": 8.277e6,
+                              "unit": "N/m", "ci95": [8.18e6, 8.37e6], "shifted": True}}
+    final = PlantParameters().with_(b1=26107.0, spring_rate=8.277e6)
+    refit = {"b1": {"from": 47166.0, "to": 26107.0, "ci95": [24000.0, 28000.0]}}
+    got = final_linear_parameters(update, final, refit, {"b1": ["coulomb_friction"]})
+    assert got["b1"] == {"from": 25218.0, "to": 26107.0, "estimate": 26107.0,
+                         "unit": "N s/m", "ci95": [24000.0, 28000.0], "shifted": False,
+                         "refit_with": ["coulomb_friction"]}
+    assert got["spring_rate"] == update["spring_rate"]       # not re-fitted: as updated
+    # the joint interval excluding the model's value: shifted
+    refit["b1"]["ci95"] = [26000.0, 26200.0]
+    assert final_linear_parameters(update, final, refit, {})["b1"]["shifted"] is True
+    assert update["b1"]["to"] == 47166.0                      # the input is not changed

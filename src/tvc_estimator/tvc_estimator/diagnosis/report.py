@@ -17,7 +17,7 @@ Contract (``Diagnosis.contract()``)::
                   "evidence"}],
      "fit": {"before": {SIGNAL: nrmse}, "after": {SIGNAL: nrmse}, "held_out": true,
              "updated_parameters": {FIELD: {"from", "to", "estimate", "unit", "ci95",
-                                            "shifted"}}}}
+                                            "shifted"[, "refit_with"]}}}}
 
 plus ``diagnostics`` (whiteness, cross-correlation with the inputs, residual spectra peaks,
 ring-down frequency against amplitude, the selection's trials, the fit gate:
@@ -185,7 +185,10 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     if simulate_fit and after_sims and after_sims is not start_sims:
         floors = relation_floors(ctx, gated.plant_after, gated.ctrl_after, after_sims)
     effects += _unexplained(ctx, sel, gated.plant_after, gated.ctrl_after, summaries)
-    gated.fit["updated_parameters"] = lin.parameters
+    gated.fit["updated_parameters"] = final_linear_parameters(
+        lin.parameters, gated.plant_after, shifted,
+        {p.field: [c.name for c in sel.kept if p in c.linked]
+         for c in sel.kept for p in c.linked})
     if lin.shifted and simulate_fit:
         gated.fit["linear_update"] = dict(gated.fit["before"])
         gated.sims["before"] = closed_loop(ctx, plant, ctrl)
@@ -303,6 +306,32 @@ def _evidence(ctx: Context, sel: Selection, cand: Candidate, located: List[Locat
         bags = sorted({b for b, _ in where})
         parts.append(f"located in {', '.join(regimes)} windows of {', '.join(bags)}")
     return "; ".join(parts) if parts else "kept by held-out selection"
+
+
+def final_linear_parameters(updated: Dict[str, Dict[str, Any]], plant_final,
+                            refit: Dict[str, Dict[str, Any]],
+                            linked_by: Dict[str, List[str]]) -> Dict[str, Dict[str, Any]]:
+    """``fit.updated_parameters`` as the final model has them. The linear update runs before
+    any effect is looked for, so an effect that acts like a linear term (Coulomb friction
+    on a slow triangle looks like extra viscous damping) is first taken up by it; a kept
+    effect whose candidate links that parameter re-fits it jointly (``refit``, from
+    :func:`_revert_unshifted`). Such a parameter reports the joint fit's value and interval,
+    ``shifted`` judged against the model as given, and ``refit_with`` the effects; the
+    others are the linear update's."""
+    out = {}
+    for name, entry in updated.items():
+        entry = dict(entry)
+        final = float(getattr(plant_final, name))
+        joint = refit.get(name)
+        if joint is not None and final == joint["to"]:
+            lo, hi = joint["ci95"]
+            entry.update(to=final, estimate=final, ci95=[lo, hi],
+                         shifted=not (lo <= entry["from"] <= hi),
+                         refit_with=sorted(set(linked_by.get(name, []))))
+        elif final != entry["to"]:
+            entry["to"] = final          # what the final model holds, whatever set it
+        out[name] = entry
+    return out
 
 
 def _revert_unshifted(sel: Selection, plant_before, ctrl_before):

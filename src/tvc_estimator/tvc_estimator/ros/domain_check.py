@@ -34,14 +34,17 @@ __all__ = ["FOREIGN_EXIT", "foreign_participants", "main"]
 FOREIGN_EXIT = 3
 #: wall seconds between two looks at the graph
 POLL = 0.05
-#: wall seconds to keep looking after a first find: a node's name arrives after its
+#: wall seconds to keep looking after a first named find: a node's name arrives after its
 #: participant and endpoints (rmw's discovery info topic), so the report can name it
 SETTLE = 0.3
+#: what rmw gives as an endpoint's node before the discovery info has named it
+UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
 
 
 def foreign_participants(seconds: float) -> Dict[str, Any]:
     """The other nodes of the domain and the endpoints on the contract's topics, seen within
-    ``seconds`` (returns at the first find)."""
+    ``seconds`` (returns :data:`SETTLE` s after the first find whose nodes are named, else
+    at ``seconds`` with what was seen, unnamed endpoints included)."""
     context = rclpy.Context()
     rclpy.init(context=context)
     name = f"tvc_domain_check_{os.getpid()}"
@@ -63,7 +66,10 @@ def foreign_participants(seconds: float) -> Dict[str, Any]:
                                      node.get_subscriptions_info_by_topic(topic)))
                 for info in infos)
             now = time.monotonic()
-            if settled is None and (found["nodes"] or found["endpoints"]):
+            # settle once the finds have names: on a loaded machine the discovery info
+            # topic that names a node can come seconds after its endpoints
+            named = found["nodes"] and not any(UNKNOWN_NODE in e for e in found["endpoints"])
+            if settled is None and named:
                 settled = now + SETTLE
             if now >= deadline or (settled is not None and now >= settled):
                 found["seconds"] = round(now - deadline + seconds, 3)
