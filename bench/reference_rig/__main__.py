@@ -1,6 +1,7 @@
 """Command line: write one campaign of the reference rig as bags, the truth apart.
 
     python -m bench.reference_rig --out DIR --seed N [--effect NAME [--magnitude X]] [--null]
+        [--jobs N | --scheduler tcp://HOST:PORT]
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 from tvc_common.output import write_json
+from tvc_common.progress import Progress
 from tvc_estimator.recording.bag import write_bag
 
 from .asbuilt import MODEL_FILE, write_model_file
@@ -31,6 +33,9 @@ examples:
   python -m bench.reference_rig --out out/refrig/blind_3 --seed 3       (effect drawn, or none)
   python -m bench.reference_rig --out out/refrig/q --seed 4 --null --names suite \\
       --topic-rate /tvc/string_pot=500 --jitter 20e-6 --current-loop digital
+  python -m bench.reference_rig --out out/refrig/c_5 --seed 5 --null --jobs 2
+  python -m bench.reference_rig --out out/refrig/d_5 --seed 5 --null \\
+      --scheduler tcp://127.0.0.1:8786     (a Dask cluster's workers; the same bags)
 
 Writes OUT/<recording>/ (one rosbag2 bag per recording, the topic contract of docs/topics.md),
 OUT/rig.json (the rig's build sheet: controller implementation, sensor datasheets, nominal
@@ -73,6 +78,10 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
                     help="only this recording or experiment (repeatable)")
     ap.add_argument("--jobs", type=int, default=1,
                     help="worker processes for the recordings (default 1; same data)")
+    ap.add_argument("--scheduler", metavar="ADDRESS",
+                    help="run the recordings on this Dask distributed scheduler's workers "
+                         "(tcp://host:port; they need this workspace on their PYTHONPATH; "
+                         "same data)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.null and args.effect:
@@ -125,21 +134,33 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         choices = [None] + sorted(EFFECTS)
         effect = choices[int(np.random.default_rng([args.seed, 7]).integers(len(choices)))]
 
+    plans = [p for p in campaign_plan(build=build)
+             if not args.only or p.name in args.only or p.experiment in args.only]
+    # on a terminal: recordings done, elapsed and time left (weighed by simulated seconds)
+    status = Progress(len(plans), label="recordings", work=sum(p.duration for p in plans),
+                      parallel=max(1, args.jobs), quiet=args.quiet)
+
     def progress(plan, samples, wall):
-        if not args.quiet:
-            print(f"  {plan.name:24s} {plan.duration:6.2f} s  {samples['t'].size:6d} stamps  "
-                  f"{wall:6.1f} s wall", flush=True)
+        status.log(f"  {plan.name:24s} {plan.duration:6.2f} s  {samples['t'].size:6d} stamps  "
+                   f"{wall:6.1f} s wall", file=sys.stdout)
 
     if not args.quiet:
         n = len(campaign_plan(build=build))
         print(f"reference rig, seed {args.seed}: {n} recordings -> {args.out}", flush=True)
     t0 = time.perf_counter()
     try:
-        result = make_campaign(args.seed, effect, args.magnitude, spread=args.spread,
-                               names=args.names, build=build, spec=spec, substeps=substeps,
-                               only=args.only, progress=progress, jobs=args.jobs)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        with status:
+            result = make_campaign(args.seed, effect, args.magnitude, spread=args.spread,
+                                   names=args.names, build=build, spec=spec,
+                                   substeps=substeps, only=args.only, progress=progress,
+                                   jobs=args.jobs, scheduler=args.scheduler, status=status,
+                                   keep_going=True)
+    except ValueError as exc:      # tvc_common.batch.BatchError too: no scheduler, no worker
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    if result.failed and not result.recordings:
+        for name, line in result.failed.items():
+            print(f"error: recording {name}: {line}", file=sys.stderr)
         return 2
     sim_wall = time.perf_counter() - t0
     os.makedirs(out, exist_ok=True)
@@ -161,7 +182,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"{len(result.recordings)} bags, {dur:.1f} s of recordings, "
               f"{_size(out) / 1e6:.1f} MB in {args.out}; labels {labels_path}; "
               f"{sim_wall:.1f} s simulating, {wall:.1f} s in all")
-    return 0
+    # a recording that failed: the others are written, the campaign is not whole
+    for name, line in result.failed.items():
+        print(f"error: recording {name}: {line} (the other recordings are written)",
+              file=sys.stderr)
+    return 1 if result.failed else 0
 
 
 if __name__ == "__main__":

@@ -28,13 +28,14 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from tvc_common import paper
+from tvc_common.batch import Failed, failures, run_batch
+from tvc_common.progress import Progress
 
 from .commands import Blow, Hold, LogChirp, Step, SteppedSine, Triangle
 from .controller import ControllerBuild, Gains
@@ -214,6 +215,7 @@ class CampaignResult:
     recordings: List[Tuple[str, Dict[str, np.ndarray], Dict[str, Any]]]
     labels: Dict[str, Any]
     runs: Dict[str, Any]          # name -> LoopRun (loop-rate truth; not written; jobs=1 only)
+    failed: Dict[str, str] = field(default_factory=dict)   # name -> one line (keep_going)
 
 
 def run_recording(plan: RecordingPlan, rig: RigParameters, gains: Gains, build: ControllerBuild,
@@ -239,13 +241,14 @@ def run_recording(plan: RecordingPlan, rig: RigParameters, gains: Gains, build: 
     return run, samples
 
 
-def _record(plan: RecordingPlan, rig: RigParameters, gains: Gains, build: ControllerBuild,
-            spec: SensorSpec, truth: SensorTruth, seed_seq: np.random.SeedSequence,
-            substeps: int):
-    """:func:`run_recording` in a worker process: (samples, peak voltage, CPU-wall s)."""
+def _record(item):
+    """:func:`run_recording` as one item of the campaign's batch (here, in a worker process
+    or on a cluster): (samples, peak voltage, wall s, the LoopRun when asked for)."""
+    plan, rig, gains, build, spec, truth, seed_seq, substeps, keep_run = item
     t0 = time.perf_counter()
     run, samples = run_recording(plan, rig, gains, build, spec, truth, seed_seq, substeps)
-    return samples, float(np.max(np.abs(run.voltage))), time.perf_counter() - t0
+    return (samples, float(np.max(np.abs(run.voltage))), time.perf_counter() - t0,
+            run if keep_run else None)
 
 
 def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[float] = None,
@@ -253,13 +256,20 @@ def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[f
                   build: ControllerBuild = ControllerBuild(), spec: SensorSpec = SensorSpec(),
                   gains: Gains = Gains(), substeps: int = MIN_SUBSTEPS,
                   only: Optional[Sequence[str]] = None, progress: Optional[Callable] = None,
-                  jobs: int = 1) -> CampaignResult:
+                  jobs: int = 1, scheduler: Optional[str] = None,
+                  status: Optional[Progress] = None, keep_going: bool = False
+                  ) -> CampaignResult:
     """Simulate a campaign; ``effect=None`` is a null rig (no hidden effect).
 
     ``magnitude`` None draws it log-uniformly in the effect's range. ``only`` keeps the
     recordings it names (by recording name or experiment name). The draws do not depend on
-    ``only`` or ``jobs``: a recording is the same whether simulated alone or in its campaign,
-    in this process or in one of ``jobs`` worker processes.
+    ``only``, ``jobs`` or ``scheduler``: a recording is the same whether simulated alone or
+    in its campaign, in this process, in one of ``jobs`` worker processes or on a Dask
+    cluster (:func:`tvc_common.batch.run_batch`; every recording has its own seed).
+    ``progress(plan, samples, wall)`` is called as each recording finishes, ``status`` (a
+    :class:`~tvc_common.progress.Progress` of the recordings) told of each. A recording
+    that fails raises its error once the others have run, or with ``keep_going`` is left
+    out and named in ``failed``.
     """
     if names not in ("foreign", "suite"):
         raise ValueError("names must be 'foreign' or 'suite'")
@@ -291,21 +301,30 @@ def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[f
                                  "suite_experiment": SUITE_NAMES[plan.experiment],
                                  "attachment": plan.attachment, "dff": plan.dff,
                                  "duration": plan.duration, "peak_voltage": peak}
-        if progress:
-            progress(plan, samples, wall)
 
-    if jobs > 1:
-        with ProcessPoolExecutor(max_workers=int(jobs)) as pool:
-            futures = [pool.submit(_record, plan, rig, gains, build, spec, truth, rs, substeps)
-                       for plan, rs in plans]
-            for (plan, _), fut in zip(plans, futures):
-                keep(plan, *fut.result())
-    else:
-        for plan, rs in plans:
-            t0 = time.perf_counter()
-            run, samples = run_recording(plan, rig, gains, build, spec, truth, rs, substeps)
+    # one batch item per recording; its LoopRun (loop-rate truth, large) comes back only
+    # when the batch runs here
+    serial = int(jobs) <= 1 and not scheduler
+    items = [(plan, rig, gains, build, spec, truth, rs, substeps, serial) for plan, rs in plans]
+
+    def finished(i, res):
+        if progress and not isinstance(res, Failed):
+            progress(plans[i][0], res[0], res[2])
+
+    # fork: the workers inherit the imported rig (the campaign's draws are in the items)
+    results = run_batch(_record, items, jobs=jobs, scheduler=scheduler, progress=status,
+                        names=[p.name for p, _ in plans], work=[p.duration for p, _ in plans],
+                        on_result=finished, start="fork")
+    failed = failures(results)
+    if failed and not keep_going:
+        failed[0].reraise()
+    for (plan, _), res in zip(plans, results):
+        if isinstance(res, Failed):
+            continue
+        samples, peak, wall, run = res
+        if run is not None:
             runs[plan.name] = run
-            keep(plan, samples, float(np.max(np.abs(run.voltage))), time.perf_counter() - t0)
+        keep(plan, samples, peak, wall)
     nominal = RigParameters()
     labels = {
         "seed": int(seed), "source": "bench.reference_rig", "names": names,
@@ -322,7 +341,8 @@ def make_campaign(seed: int, effect: Optional[str] = None, magnitude: Optional[f
                         "step_s": build.period / substeps},
         "recordings": rec_labels,
     }
-    return CampaignResult(recordings, labels, runs)
+    return CampaignResult(recordings, labels, runs,
+                          {r.name: r.error for r in failed})
 
 
 def rig_sheet(build: ControllerBuild, spec: SensorSpec, gains: Gains) -> Dict[str, Any]:
