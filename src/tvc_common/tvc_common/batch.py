@@ -37,7 +37,7 @@ from typing import Any, Callable, List, Optional, Sequence, Tuple
 from tvc_common.errors import UnusableInput
 from tvc_common.progress import Progress
 
-__all__ = ["BatchError", "Failed", "failures", "run_batch"]
+__all__ = ["BatchError", "Failed", "check_scheduler", "failures", "run_batch"]
 
 #: Wall seconds to reach a scheduler, and then to wait for its first worker.
 CONNECT_TIMEOUT = 20.0
@@ -210,6 +210,21 @@ def _client(address: str):
     return client
 
 
+def check_scheduler(address: str) -> int:
+    """Connect to the Dask scheduler at ``address`` and return its workers' threads (the
+    items that run at once there); :class:`BatchError` when it cannot be used."""
+    client = _client(address)
+    try:
+        return _threads(client)
+    finally:
+        client.close()
+
+
+def _threads(client) -> int:
+    workers = client.scheduler_info().get("workers", {}).values()
+    return max(1, sum(int(w.get("nthreads", 1)) for w in workers))
+
+
 def _on_cluster(address: str, fn, items, names, progress, finish) -> None:
     """The items as tasks of a Dask cluster; a task lost with its worker fails its item."""
     from distributed import as_completed as dask_completed
@@ -217,9 +232,7 @@ def _on_cluster(address: str, fn, items, names, progress, finish) -> None:
     client = _client(address)
     try:
         if progress is not None:
-            info = client.scheduler_info()
-            progress.parallel = max(1, sum(int(w.get("nthreads", 1))
-                                           for w in info.get("workers", {}).values()))
+            progress.parallel = _threads(client)
         # pure=False: the same item twice is two runs; the keys are this batch's own
         batch = uuid.uuid4().hex[:12]
         futures = {client.submit(_call, fn, item, key=f"tvc-batch-{batch}-{i}",

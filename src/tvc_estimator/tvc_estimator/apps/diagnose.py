@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
+from tvc_common.batch import BatchError, check_scheduler
 from tvc_common.errors import InvalidParameter, OutputError, UnusableInput, fail
 from tvc_common.output import (
     StagedOutput,
@@ -71,6 +72,10 @@ example:
   report.html (the run on one self-contained page) and diagnostics.json (whiteness,
   cross-correlation with the inputs, spectra, ring-down frequency against amplitude,
   frequency responses, the selection's trials, the fit gate and the effects below it).
+
+  The re-simulations run in --jobs local processes, or on a Dask cluster's workers
+  (started with this workspace on their PYTHONPATH: source scripts/env.sh):
+  tvc-diagnose --scheduler tcp://127.0.0.1:8786 --json out/diag.json bags/hammer_run/
 
 rigid single-axis rig (EMPS; detected from the recording: a .mat through the EMPS mapping,
 or a bag whose description has drive_gain_N_per_V and a cascaded_p_pv controller):
@@ -240,11 +245,13 @@ def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
                       simulate_fit: bool = True, log: Log = None,
                       preloaded: Optional[Dict[str, Trace]] = None,
                       jobs: int = 1, errors: Optional[List[str]] = None,
-                      progress: Optional[Progress] = None) -> PendulumDiagnosis:
+                      progress: Optional[Progress] = None,
+                      scheduler: Optional[str] = None) -> PendulumDiagnosis:
     """Read the recordings (:func:`read_pendulum_recordings`; ``errors``: collect one line
     per recording left out instead of raising), load the model (``params``: a parameters
     YAML with a plant section; None: the paper's) and diagnose; ``progress``
-    (:func:`pendulum_progress`) is told of each recording read and each stage.
+    (:func:`pendulum_progress`) is told of each recording read and each stage; ``jobs``
+    worker processes or the Dask ``scheduler`` (an address) run the re-simulations.
 
     Raises :class:`~tvc_common.errors.InvalidParameter` or
     :class:`~tvc_common.errors.UnusableInput` (one line) for input that cannot be used.
@@ -255,7 +262,8 @@ def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
         raise UnusableInput("no usable recording" + (" (each said why above)" if errors
                                                       else ""))
     diag = diagnose(recs, plant, ctrl, block=block, holdout=holdout, max_effects=max_effects,
-                    simulate_fit=simulate_fit, log=log, jobs=jobs, progress=progress)
+                    simulate_fit=simulate_fit, log=log, jobs=jobs, progress=progress,
+                    scheduler=scheduler)
     return PendulumDiagnosis(diag, recs, ctrl_values, params or "the paper's model", faults)
 
 
@@ -531,6 +539,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                     help="worker processes for the closed-loop re-simulations (default: the "
                          "machine's cores; the result does not depend on it)")
+    ap.add_argument("--scheduler", metavar="ADDRESS",
+                    help="run the re-simulations on this Dask distributed scheduler's workers "
+                         "instead (tcp://host:port; they need this workspace on their "
+                         "PYTHONPATH; the same result)")
     ap.add_argument("--viscous-only", action="store_true",
                     help="rigid axis: start from M, Fv fitted by IDIM-LS to the recording "
                          "(viscous friction only) instead of --params")
@@ -551,15 +563,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if not (block > 0):
         return fail(f"--block {block!r}: must be > 0 s")
     errors: List[str] = []
+    if args.scheduler:
+        try:
+            threads = check_scheduler(args.scheduler)
+        except BatchError as exc:
+            return fail(str(exc))
     progress = pendulum_progress(args.recordings, quiet=args.quiet)
     log = None if args.quiet else progress.log
+    if log and args.scheduler:
+        log(f"re-simulations on the Dask cluster at {args.scheduler} ({threads} worker "
+            "threads)")
     try:
         with progress:
             result = diagnose_pendulum(args.recordings, args.params, block=block,
                                        holdout=args.holdout, max_effects=args.max_effects,
                                        simulate_fit=not args.no_sim, log=log,
                                        preloaded=preloaded, jobs=max(1, args.jobs),
-                                       errors=errors, progress=progress)
+                                       errors=errors, progress=progress,
+                                       scheduler=args.scheduler)
     except (UnusableInput, InvalidParameter) as exc:
         for line in errors:         # the recordings left out, one line each
             print(f"error: {line}", file=sys.stderr)

@@ -62,14 +62,16 @@ class Context:
     block : held-out block length [s]; blocks alternate held-in / held-out per recording.
     holdout : ``"blocks"`` (default) or ``"recordings"`` (every second recording held out).
     jobs : worker processes for the closed-loop re-simulations (1: this process).
+    scheduler : a Dask distributed scheduler's address for them instead (None: local).
     """
 
     def __init__(self, preps: Sequence[Prepared], plant, ctrl, block: float = 0.3,
-                 holdout: str = "blocks", jobs: int = 1):
+                 holdout: str = "blocks", jobs: int = 1, scheduler: Optional[str] = None):
         self.preps = list(preps)
-        #: worker processes for the closed-loop re-simulations
-        #: (:func:`~tvc_estimator.diagnosis.fit_gate.closed_loop`)
+        #: worker processes for the closed-loop re-simulations, or the Dask scheduler's
+        #: address (:func:`~tvc_estimator.diagnosis.model_floor.closed_loop`)
         self.jobs = max(1, int(jobs))
+        self.scheduler = scheduler
         self.plant, self.ctrl = plant, ctrl
         self.block = block
         self.holdout = holdout

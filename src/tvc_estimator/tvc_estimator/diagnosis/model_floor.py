@@ -16,12 +16,11 @@ the fit gate's "before" (:func:`~.fit_gate.fit_and_gate`): nothing is simulated 
 from __future__ import annotations
 
 import math
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from typing import Dict
 
 import numpy as np
 
+from tvc_common.batch import failures, run_batch
 from tvc_common.errors import UnusableInput
 from tvc_common.trace import Trace
 from tvc_estimator.diagnosis.context import Context
@@ -30,7 +29,7 @@ from tvc_estimator.diagnosis.resimulate import resimulate
 from tvc_estimator.model.closed_loop import warm_up
 
 #: Below this many control steps in all, the re-simulations run in this process (a worker
-#: pool's start costs more than it saves).
+#: pool's start, or a cluster's round trip, costs more than it saves).
 PARALLEL_MIN_STEPS = 50_000
 
 
@@ -40,16 +39,20 @@ def _resimulate(args) -> Trace:
 
 def closed_loop(ctx: Context, plant, ctrl) -> Dict[str, Trace]:
     """Every recording re-simulated by ``plant``/``ctrl`` under its recorded inputs (the
-    current-sensor offset estimated for that model); in ``ctx.jobs`` worker processes, one
-    recording each, when there is enough to do (the same seeded, deterministic runs)."""
+    current-sensor offset estimated for that model); in ``ctx.jobs`` worker processes or on
+    the Dask cluster of ``ctx.scheduler`` (:func:`tvc_common.batch.run_batch`), one
+    recording each, when there is enough to do (the same deterministic runs). A run that
+    fails raises its error, once the others have finished."""
     off = ctx.current_offset(plant)
     work = [(plant, ctrl, pr.trace, off, pr.inputs) for pr in ctx.preps]
     steps = sum(float(pr.t[-1]) / ctrl.period for pr in ctx.preps)
     jobs = min(int(ctx.jobs), len(work))
-    if jobs > 1 and steps >= PARALLEL_MIN_STEPS:
-        warm_up()     # the workers inherit the compiled kernels
-        with ProcessPoolExecutor(jobs, mp_context=get_context("fork")) as ex:
-            sims = list(ex.map(_resimulate, work))
+    if (jobs > 1 or ctx.scheduler) and steps >= PARALLEL_MIN_STEPS:
+        if not ctx.scheduler:
+            warm_up()     # the forked workers inherit the compiled kernels
+        sims = run_batch(_resimulate, work, jobs=jobs, scheduler=ctx.scheduler, start="fork")
+        for failed in failures(sims)[:1]:
+            failed.reraise()
     else:
         sims = [_resimulate(w) for w in work]
     return {pr.name: sim for pr, sim in zip(ctx.preps, sims)}

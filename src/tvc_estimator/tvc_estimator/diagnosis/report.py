@@ -119,9 +119,11 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
              holdout: str = "blocks", max_effects: int = 3,
              candidates: Sequence[Candidate] = CANDIDATES, simulate_fit: bool = True,
              log: Optional[Callable[[str], None]] = None, jobs: int = 1,
-             progress: Optional[Progress] = None) -> Diagnosis:
+             progress: Optional[Progress] = None, scheduler: Optional[str] = None
+             ) -> Diagnosis:
     """Compare ``recordings`` with the model (``plant``, ``ctrl``); see the module docstring.
-    ``jobs``: worker processes for the closed-loop re-simulations (the result is the same).
+    ``jobs``: worker processes for the closed-loop re-simulations, ``scheduler``: a Dask
+    scheduler's address for them instead (the result is the same).
     ``progress``: told of each stage (:data:`STAGE_SECONDS`) as it starts and ends.
 
     Raises :class:`tvc_common.errors.UnusableInput` for recordings that cannot be used.
@@ -130,7 +132,7 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     stage = _Stages(progress, len(recordings))
     t0 = time.perf_counter()
     stage("prepare")
-    ctx = _context(recordings, plant, ctrl, block, holdout, jobs)
+    ctx = _context(recordings, plant, ctrl, block, holdout, jobs, scheduler)
     timings = {"prepare": time.perf_counter() - t0}
     say(f"{len(ctx.preps)} recordings, relations: {', '.join(ctx.available)}; noise: current "
         f"{ctx.noise.current:.3g} A, load {ctx.noise.load:.3g} N")
@@ -218,7 +220,7 @@ MIN_SAMPLE_RATE = 400.0
 
 
 def _context(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float,
-             holdout: str, jobs: int = 1) -> Context:
+             holdout: str, jobs: int = 1, scheduler: Optional[str] = None) -> Context:
     """The recordings prepared (one sample period, any multiple or fraction of the model's
     control period) and their fitting context."""
     if not recordings:
@@ -234,7 +236,8 @@ def _context(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float,
         raise UnusableInput(f"recordings are sampled at {rate:g} Hz; the diagnosis needs "
                             f"{MIN_SAMPLE_RATE:g} Hz or more (the pendulum's resonance and "
                             "the motor electrics are not observable below): log at 1 kHz")
-    return Context(preps, plant, ctrl, block=block, holdout=holdout, jobs=jobs)
+    return Context(preps, plant, ctrl, block=block, holdout=holdout, jobs=jobs,
+                   scheduler=scheduler)
 
 
 def _unexplained(ctx: Context, sel: Selection, plant_after, ctrl_after,
