@@ -45,6 +45,10 @@ A cheaper one on three recordings::
         --json out/bench_ref.json
 
 ``--rescore OUT.json`` scores the stored cases again (no diagnosis).
+``--scheduler tcp://HOST:PORT`` runs the cases on a Dask cluster's workers instead of
+``--jobs`` local processes (:mod:`tvc_common.batch`; workers started with this workspace and
+the repository root on their PYTHONPATH): the same contracts (each case has its own seed);
+the peak memory is then the worker's so far, not the case's alone.
 ``--quick``: 1 null and 2 effect cases on braced, ring_down and step (unless --recordings).
 ``--recordings shows``: each effect case on the experiments it shows in (:data:`SHOWS_IN`),
 nulls on all of those of the plan's effects.
@@ -55,7 +59,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing as mp
 import os
 import resource
 import shutil
@@ -77,6 +80,7 @@ import numpy as np  # noqa: E402
 from bench.bench_diagnosis import diagnose_blind, print_table, score  # noqa: E402
 from bench.reference_rig.asbuilt import MODEL_FILE  # noqa: E402
 from bench.reference_rig.campaign import EFFECTS, PEAK_VOLTAGE  # noqa: E402
+from tvc_common.batch import Failed, run_batch  # noqa: E402
 from tvc_common.output import atomic_write_text, write_json  # noqa: E402
 from tvc_common.progress import Progress  # noqa: E402
 
@@ -342,6 +346,9 @@ def _parse(argv):
                     help="comma list of recordings or experiments of the rig (its --only), or "
                          "'shows' (each effect's experiments); default all")
     ap.add_argument("--jobs", type=int, default=1, help="cases in parallel (processes)")
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run the cases on this Dask distributed scheduler's workers "
+                         "(tcp://host:port) instead of --jobs local processes")
     ap.add_argument("--quiet", action="store_true",
                     help="no progress on stderr (one line per finished case; on a terminal "
                          "also cases done, elapsed and time left)")
@@ -377,17 +384,31 @@ def main(argv=None) -> int:
     for it in items:
         it["keep"] = keep
     t0 = time.perf_counter()
-    rows = []
-    # a fresh process per case: the peak memory is that case's, as one tvc-diagnose run's
     progress = Progress(len(items), label="cases", parallel=max(1, args.jobs),
                         quiet=args.quiet)
-    with progress, mp.get_context("spawn").Pool(max(1, args.jobs),
-                                                maxtasksperchild=1) as pool:
-        for k, row in enumerate(pool.imap_unordered(run_case, items)):
-            rows.append(row)
-            progress.log(_progress_line(k, len(items), row))
-            progress.done()
-    rows.sort(key=lambda r: r["case"])
+    # by this module's name, not __main__'s: what a worker (spawned or a cluster's) imports
+    import bench.bench_reference_diagnosis as this
+    finished = []
+
+    def row_of(i, r):
+        if isinstance(r, Failed):   # the worker died under it: a row with its error
+            it = items[i]
+            return {"case": it["case"], "seed": it["seed"], "only": it["only"],
+                    "contract": None, "error": f"worker: {r.error}", "t_diagnose": 0.0,
+                    "trials": [], "gate": {}, "below_gate": [],
+                    "labels": {"effects": [], "verdict": "error"}}
+        return r
+
+    def log(i, r):
+        progress.log(_progress_line(len(finished), len(items), row_of(i, r)))
+        finished.append(i)
+
+    # a fresh process per case: the peak memory is that case's, as one tvc-diagnose run's
+    with progress:
+        rows = [row_of(i, r) for i, r in enumerate(run_batch(
+            this.run_case, items, jobs=args.jobs, scheduler=args.scheduler,
+            progress=progress, names=[it["case"] for it in items], on_result=log,
+            fresh=True))]
     return _report(rows, time.perf_counter() - t0, dict(vars(args)), args)
 
 

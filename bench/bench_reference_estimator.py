@@ -24,6 +24,10 @@ Run (20 campaigns, two at a time)::
     .venv/bin/python bench/bench_reference_estimator.py --campaigns 20 --jobs 2 \\
         --json out/bench_ref_est.json
 
+``--scheduler tcp://HOST:PORT`` runs the campaigns on a Dask cluster's workers instead
+(:mod:`tvc_common.batch`; started with this workspace and the repository root on their
+PYTHONPATH): the same rows, each campaign seeded by its own seed.
+
 ``--rescore A.json [B.json ...]`` scores the stored rows again, pooled (no generation, no
 estimation). ``--keep DIR`` keeps the campaigns; ``--reuse DIR`` estimates kept campaigns again
 (after a change to the estimator) without generating them.
@@ -33,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import shutil
 import subprocess
@@ -53,6 +56,7 @@ import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from bench.reference_rig.asbuilt import MODEL_FILE  # noqa: E402
+from tvc_common.batch import Failed, run_batch  # noqa: E402
 from tvc_common.output import atomic_write_text, write_json  # noqa: E402
 from tvc_common.progress import Progress  # noqa: E402
 
@@ -201,6 +205,9 @@ def _parse(argv):
     ap.add_argument("--seed", type=int, default=1, help="first campaign's seed (default 1); "
                                                         "campaign i has seed + i")
     ap.add_argument("--jobs", type=int, default=1, help="campaigns in parallel (processes)")
+    ap.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run the campaigns on this Dask distributed scheduler's workers "
+                         "(tcp://host:port) instead of --jobs local processes")
     ap.add_argument("--quiet", action="store_true",
                     help="no progress on stderr (one line per finished campaign; on a terminal "
                          "also campaigns done, elapsed and time left)")
@@ -263,17 +270,28 @@ def main(argv=None) -> int:
                   "with --keep)", file=sys.stderr)
             return 2
     t0 = time.perf_counter()
-    rows = []
     progress = Progress(len(items), label="campaigns", parallel=max(1, args.jobs),
                         quiet=args.quiet)
-    with progress, mp.get_context("spawn").Pool(max(1, args.jobs),
-                                                maxtasksperchild=1) as pool:
-        for k, row in enumerate(pool.imap_unordered(reuse_case if reuse else run_case,
-                                                    items)):
-            rows.append(row)
-            progress.log(_progress_line(k, len(items), row))
-            progress.done()
-    rows.sort(key=lambda r: r["case"])
+    # by this module's name, not __main__'s: what a worker (spawned or a cluster's) imports
+    import bench.bench_reference_estimator as this
+    finished = []
+
+    def row_of(i, r):
+        if isinstance(r, Failed):   # the worker died under it: a row with its error
+            return {"case": items[i]["case"], "seed": items[i]["seed"], "params": {},
+                    "run_errors": [], "labels": {}, "error": f"worker: {r.error}"}
+        return r
+
+    def log(i, r):
+        progress.log(_progress_line(len(finished), len(items), row_of(i, r)))
+        finished.append(i)
+
+    # a fresh process per campaign (as a user's run of the tools)
+    with progress:
+        rows = [row_of(i, r) for i, r in enumerate(run_batch(
+            this.reuse_case if reuse else this.run_case, items, jobs=args.jobs,
+            scheduler=args.scheduler, progress=progress, names=[it["case"] for it in items],
+            on_result=log, fresh=True))]
     return _report(rows, time.perf_counter() - t0, dict(vars(args)), args)
 
 

@@ -134,6 +134,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         choices = [None] + sorted(EFFECTS)
         effect = choices[int(np.random.default_rng([args.seed, 7]).integers(len(choices)))]
 
+    if not args.quiet:
+        n = len(campaign_plan(build=build))
+        print(f"reference rig, seed {args.seed}: {n} recordings -> {args.out}", flush=True)
     plans = [p for p in campaign_plan(build=build)
              if not args.only or p.name in args.only or p.experiment in args.only]
     # on a terminal: recordings done, elapsed and time left (weighed by simulated seconds)
@@ -144,9 +147,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         status.log(f"  {plan.name:24s} {plan.duration:6.2f} s  {samples['t'].size:6d} stamps  "
                    f"{wall:6.1f} s wall", file=sys.stdout)
 
-    if not args.quiet:
-        n = len(campaign_plan(build=build))
-        print(f"reference rig, seed {args.seed}: {n} recordings -> {args.out}", flush=True)
     t0 = time.perf_counter()
     try:
         with status:

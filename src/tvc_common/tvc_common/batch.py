@@ -126,7 +126,7 @@ def run_batch(fn: Callable[[Any], Any], items: Sequence[Any], *, jobs: int = 1,
     start : how local workers start, ``"spawn"`` (a fresh interpreter) or ``"fork"`` (a copy
         of this process: compiled kernels and imports inherited, cheap to start).
     fresh : a new local process per item, even with ``jobs=1`` (an item's peak memory is its
-        own); needs ``start="spawn"``.
+        own); needs ``start="spawn"``. Local only: a cluster's workers live on.
 
     Returns
     -------
