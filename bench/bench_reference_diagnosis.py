@@ -80,7 +80,7 @@ import numpy as np  # noqa: E402
 from bench.bench_diagnosis import diagnose_blind, print_table, score  # noqa: E402
 from bench.reference_rig.asbuilt import MODEL_FILE  # noqa: E402
 from bench.reference_rig.campaign import EFFECTS, PEAK_VOLTAGE  # noqa: E402
-from tvc_common.batch import Failed, run_batch  # noqa: E402
+from tvc_common.batch import BatchError, Failed, run_batch  # noqa: E402
 from tvc_common.output import atomic_write_text, write_json  # noqa: E402
 from tvc_common.progress import Progress  # noqa: E402
 
@@ -404,11 +404,15 @@ def main(argv=None) -> int:
         finished.append(i)
 
     # a fresh process per case: the peak memory is that case's, as one tvc-diagnose run's
-    with progress:
-        rows = [row_of(i, r) for i, r in enumerate(run_batch(
-            this.run_case, items, jobs=args.jobs, scheduler=args.scheduler,
-            progress=progress, names=[it["case"] for it in items], on_result=log,
-            fresh=True))]
+    try:
+        with progress:
+            rows = [row_of(i, r) for i, r in enumerate(run_batch(
+                this.run_case, items, jobs=args.jobs, scheduler=args.scheduler,
+                progress=progress, names=[it["case"] for it in items], on_result=log,
+                fresh=True))]
+    except BatchError as exc:    # no scheduler there, or no worker: nothing ran
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return _report(rows, time.perf_counter() - t0, dict(vars(args)), args)
 
 

@@ -56,7 +56,7 @@ import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from bench.reference_rig.asbuilt import MODEL_FILE  # noqa: E402
-from tvc_common.batch import Failed, run_batch  # noqa: E402
+from tvc_common.batch import BatchError, Failed, run_batch  # noqa: E402
 from tvc_common.output import atomic_write_text, write_json  # noqa: E402
 from tvc_common.progress import Progress  # noqa: E402
 
@@ -287,11 +287,15 @@ def main(argv=None) -> int:
         finished.append(i)
 
     # a fresh process per campaign (as a user's run of the tools)
-    with progress:
-        rows = [row_of(i, r) for i, r in enumerate(run_batch(
-            this.reuse_case if reuse else this.run_case, items, jobs=args.jobs,
-            scheduler=args.scheduler, progress=progress, names=[it["case"] for it in items],
-            on_result=log, fresh=True))]
+    try:
+        with progress:
+            rows = [row_of(i, r) for i, r in enumerate(run_batch(
+                this.reuse_case if reuse else this.run_case, items, jobs=args.jobs,
+                scheduler=args.scheduler, progress=progress, names=[it["case"] for it in items],
+                on_result=log, fresh=True))]
+    except BatchError as exc:    # no scheduler there, or no worker: nothing ran
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return _report(rows, time.perf_counter() - t0, dict(vars(args)), args)
 
 
