@@ -45,12 +45,14 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    """Two worker processes on localhost, closed whatever the tests did."""
+def cluster(tmp_path_factory):
+    """Two worker processes on localhost, their scratch space the test's, closed whatever
+    the tests did."""
     if str(ROOT) not in sys.path:      # the workers get this process's sys.path (spawn)
         sys.path.insert(0, str(ROOT))
     lc = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      scheduler_port=0, dashboard_address=None, worker_dashboard_address=None)
+                      scheduler_port=0, dashboard_address=None, worker_dashboard_address=None,
+                      local_directory=str(tmp_path_factory.mktemp("dask_scratch")))
     try:
         yield lc
     finally:
