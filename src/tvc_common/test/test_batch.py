@@ -21,8 +21,9 @@ def seeded_work(item):
 
 
 def wait_for_later_item(item):
-    """Item 0 finishes only after item 1 has (its marker file exists): with two workers the
-    completion order is not the item order."""
+    """Item 0 finishes only after the batch has reported item 1's result (the caller's
+    ``on_result`` writes the marker file): with two workers the completion order is not the
+    item order, whatever the machine's load."""
     i, marker = item
     if i == 0:
         deadline = time.monotonic() + WAIT
@@ -30,9 +31,6 @@ def wait_for_later_item(item):
             if time.monotonic() > deadline:
                 raise TimeoutError("item 1 never finished")
             time.sleep(0.01)
-    elif i == 1:
-        with open(marker, "w") as fh:
-            fh.write("done")
     return i * 10
 
 
@@ -64,11 +62,16 @@ def pid(_):
 
 
 def test_results_in_item_order_whatever_order_they_finish(tmp_path):
-    marker = str(tmp_path / "one_done")
+    marker = tmp_path / "one_done"
     finished = []
-    items = [(i, marker) for i in range(4)]
-    out = run_batch(wait_for_later_item, items, jobs=2,
-                    on_result=lambda i, r: finished.append(i))
+
+    def reported(i, result):
+        finished.append(i)
+        if i == 1:
+            marker.write_text("done")
+
+    items = [(i, str(marker)) for i in range(4)]
+    out = run_batch(wait_for_later_item, items, jobs=2, on_result=reported)
     assert out == [0, 10, 20, 30]
     assert sorted(finished) == [0, 1, 2, 3]
     assert finished.index(1) < finished.index(0)     # item 1 finished first, reported first
