@@ -65,7 +65,19 @@ def test_overwrite_replaces_the_whole_file(tmp_path):
     ("- just\n- a list\n", "mapping of node names"),
     ("tvc_plant_sim: 3\n", "'tvc_plant_sim' has no ros__parameters"),
     ("tvc_plant_sim:\n  ros__parameters: [1]\n", "'tvc_plant_sim' has no ros__parameters"),
-], ids=["missing", "bad-yaml", "list", "section-not-mapping", "parameters-not-mapping"])
+    # the key misspelt: read as an empty section, the paper's values used without a word
+    ("tvc_plant_sim:\n  ros_parameters:\n    m1: 2400.0\n",
+     "section 'tvc_plant_sim': unknown key 'ros_parameters' (did you mean 'ros__parameters'?)"),
+    ("tvc_plant_sim:\n  ros__parameters:\n    m1: 2400.0\n  extra: 1\n",
+     "section 'tvc_plant_sim': unknown key 'extra'; a section holds only ros__parameters"),
+    # YAML keeps the last of a key given twice without a word
+    ("tvc_plant_sim:\n  ros__parameters:\n    m1: 2400.0\n    m1: 3000.0\n",
+     "at line 4: key 'm1' given twice (first at line 3); keep one"),
+    ("tvc_plant_sim:\n  ros__parameters: {}\ntvc_plant_sim: {}\n",
+     "at line 3: key 'tvc_plant_sim' given twice"),
+], ids=["missing", "bad-yaml", "list", "section-not-mapping", "parameters-not-mapping",
+        "parameters-key-typo", "extra-key-in-section", "duplicated-key",
+        "duplicated-section"])
 def test_bad_files_are_one_line_naming_the_file(tmp_path, content, needle):
     path = tmp_path / "bad.yaml"
     if content is not None:
@@ -74,3 +86,11 @@ def test_bad_files_are_one_line_naming_the_file(tmp_path, content, needle):
         load_params_file(str(path))
     msg = str(err.value)
     assert msg.startswith(str(path)) and needle in msg and "\n" not in msg, msg
+
+
+def test_a_merge_key_may_override(tmp_path):
+    """``<<`` is YAML's way to override on purpose: not a key given twice."""
+    path = tmp_path / "p.yaml"
+    path.write_text("tvc_plant_sim:\n  ros__parameters:\n    <<: {m1: 1.0, m2: 3.0}\n"
+                    "    m1: 2.0\n")
+    assert load_params_file(str(path)) == {PLANT_SECTION: {"m1": 2.0, "m2": 3.0}}

@@ -124,6 +124,14 @@ ESTIMATE_CASES = [
     ("params-nan-resistance", lambda f, t: [f["good"], "--params",
                                             _params(t, PLANT + "    R: .nan\n")], 2,
      "must be a finite number"),
+    ("params-string-mass", lambda f, t: [f["good"], "--params",
+                                         _params(t, PLANT + "    m1: \"2400\"\n")], 2,
+     "m1='2400' has the wrong type"),
+    ("params-parameters-key-typo", lambda f, t: [f["good"], "--params", _params(
+        t, "tvc_plant_sim:\n  ros_parameters:\n    m1: 2400.0\n")], 2,
+     "did you mean 'ros__parameters'"),
+    ("params-duplicated-key", lambda f, t: [f["good"], "--params", _params(
+        t, PLANT + "    m1: 2400.0\n    m1: 3000.0\n")], 2, "key 'm1' given twice"),
     ("params-null-mass", lambda f, t: [f["good"], "--params",
                                        _params(t, PLANT + "    m2: null\n")], 2,
      "m2=None has the wrong type"),

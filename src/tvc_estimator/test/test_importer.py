@@ -256,6 +256,18 @@ def test_bad_mappings_are_one_line(tmp_path):
     with pytest.raises(ImportFailed, match="scale must be a number"):
         load_mapping({"time": {"sample_rate": 1e3},
                       "signals": {"actuator_position": {"variable": "q", "scale": "mm"}}})
+    # YAML true is not a scale of 1, nor a quoted number a number
+    for scale in (True, "0.0254"):
+        with pytest.raises(ImportFailed, match="scale must be a number"):
+            load_mapping({"time": {"sample_rate": 1e3},
+                          "signals": {"actuator_position": {"variable": "q",
+                                                            "scale": scale}}})
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("time: {sample_rate: 1000}\nsignals:\n  actuator_position: {variable: q}\n"
+                     "  actuator_position: {variable: x}\n")
+    with pytest.raises(ImportFailed) as exc:
+        load_mapping(twice)
+    assert "key 'actuator_position' given twice" in _one_line(exc, twice)
     bad = tmp_path / "m.yaml"
     bad.write_text("signals: [unclosed\n")
     with pytest.raises(ImportFailed) as exc:

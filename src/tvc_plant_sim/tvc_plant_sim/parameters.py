@@ -309,8 +309,9 @@ class PlantParameters:
                 if isinstance(default, bool):
                     if not isinstance(value, bool):
                         raise TypeError
-                elif isinstance(value, bool) or value is None:
-                    raise TypeError        # YAML true is not 1 kg, nor null 0
+                elif isinstance(value, (bool, str)) or value is None:
+                    # YAML true is not 1 kg, nor null 0, nor "2400" (quoted: a string) a number
+                    raise TypeError
                 elif isinstance(default, int):
                     if float(value) != int(float(value)):
                         raise ValueError   # 12.7 bits is not 12 bits

@@ -33,6 +33,7 @@ import numpy as np
 import yaml
 
 from tvc_common.errors import RecordingError
+from tvc_common.params_file import safe_load_unique, yaml_problem
 from tvc_common.trace import Trace
 from tvc_estimator import __version__
 from tvc_estimator.experiments import (
@@ -605,11 +606,12 @@ def load_design_data(path: str) -> Dict[str, Any]:
     (one line naming the file) when it cannot be read or is not a mapping."""
     try:
         with open(path, encoding="utf-8") as fh:
-            design = yaml.safe_load(fh)
+            design = safe_load_unique(fh)
     except OSError as exc:
         raise ExperimentError(f"{path}: cannot read design data ({exc.strerror})") from None
-    except yaml.YAMLError:
-        raise ExperimentError(f"{path}: design data is not valid YAML") from None
+    except yaml.YAMLError as exc:
+        raise ExperimentError(f"{path}: design data is not valid YAML{yaml_problem(exc)}"
+                              ) from None
     if not isinstance(design, dict):
         raise ExperimentError(f"{path}: design data must be a mapping of names to values")
     return design

@@ -16,6 +16,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import yaml
 
 from tvc_common.contract import DEFAULT_MAPPING, SIGNAL_UNITS
+from tvc_common.params_file import safe_load_unique, yaml_problem
 from tvc_common.units import UnknownUnit, to_si
 
 __all__ = ["ImportFailed", "SignalSpec", "ImportMapping", "load_mapping", "si_factor",
@@ -74,6 +75,8 @@ class ImportMapping:
 
 def _num(value: Any, what: str, where: str) -> float:
     try:
+        if isinstance(value, (bool, str)):
+            raise TypeError      # YAML true is not 1.0, nor "0.0254" (quoted) a number
         out = float(value)
     except (TypeError, ValueError):
         raise ImportFailed(f"{where}: {what} must be a number, got {value!r}") from None
@@ -180,14 +183,13 @@ def _raw_mapping(mapping: Union[PathLike, Mapping[str, Any]]) -> Tuple[Dict[str,
     where = os.fspath(mapping)
     try:
         with open(where, encoding="utf-8") as fh:
-            raw = yaml.safe_load(fh)
+            raw = safe_load_unique(fh)
     except OSError as exc:
         raise ImportFailed(f"{where}: cannot read mapping file ({exc.strerror}); check "
                            "the --mapping path") from None
     except yaml.YAMLError as exc:
-        line = getattr(getattr(exc, "problem_mark", None), "line", None)
-        at = f" at line {line + 1}" if line is not None else ""
-        raise ImportFailed(f"{where}: mapping file is not valid YAML{at}") from None
+        raise ImportFailed(f"{where}: mapping file is not valid YAML{yaml_problem(exc)}"
+                           ) from None
     if not isinstance(raw, dict):
         raise ImportFailed(f"{where}: mapping file must be a mapping with 'signals' and "
                            "'time'")

@@ -27,6 +27,7 @@ import yaml
 
 from tvc_common.contract import DEFAULT_MAPPING
 from tvc_common.errors import BagError, RecordingError
+from tvc_common.params_file import safe_load_unique, yaml_problem
 from tvc_common.trace import TRACE_SIGNALS, Trace, load_trace
 from tvc_estimator.recording.bag import Recording, read_bag
 from tvc_estimator.recording.quality import Finding, check_recording, check_trace
@@ -40,11 +41,12 @@ GAP_POLICIES = ("nan", "hold")
 def _read_mapping_file(path: str) -> Dict[str, Any]:
     try:
         with open(path, encoding="utf-8") as fh:
-            raw = yaml.safe_load(fh) or {}
+            raw = safe_load_unique(fh) or {}
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read mapping file ({exc.strerror})") from None
-    except yaml.YAMLError:
-        raise RecordingError(f"{path}: mapping file is not valid YAML") from None
+    except yaml.YAMLError as exc:
+        raise RecordingError(f"{path}: mapping file is not valid YAML{yaml_problem(exc)}"
+                             ) from None
     if not isinstance(raw, dict):
         raise RecordingError(f"{path}: mapping file must be a mapping (signals:, "
                              "description:, experiments:)")
