@@ -15,6 +15,7 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
+from tvc_common.errors import ArgumentParser, finite_float, nonnegative_float, positive_float
 from tvc_common.output import write_json
 from tvc_common.progress import Progress
 from tvc_estimator.recording.bag import write_bag
@@ -47,7 +48,7 @@ Effects: """ + ", ".join(EFFECTS) + ". Experiments (this rig's names -> the suit
 
 
 def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(
+    ap = ArgumentParser(
         prog="python -m bench.reference_rig",
         description="Simulate one test campaign on an independent model of the paper's rig "
                     "(RK4 at >= 10x the 5 kHz loop, analog current loop, 1 kHz logging, "
@@ -57,20 +58,21 @@ def _parse(argv: Optional[Sequence[str]]) -> argparse.Namespace:
                     "be empty)")
     ap.add_argument("--seed", type=int, required=True, help="campaign seed (every draw)")
     ap.add_argument("--effect", choices=sorted(EFFECTS), help="hide this effect")
-    ap.add_argument("--magnitude", type=float, help="its magnitude (SI; default drawn "
+    ap.add_argument("--magnitude", type=finite_float, help="its magnitude (SI; default drawn "
                     "log-uniformly in the effect's range)")
     ap.add_argument("--null", action="store_true", help="no hidden effect (a null rig)")
     ap.add_argument("--labels", help="directory for labels.json (default OUT_labels)")
     ap.add_argument("--names", choices=("foreign", "suite"), default="foreign",
                     help="experiment names in the descriptions (default foreign)")
-    ap.add_argument("--spread", type=float, default=0.05,
+    ap.add_argument("--spread", type=nonnegative_float, default=0.05,
                     help="linear parameters uniform within +/- this share (default 0.05)")
     ap.add_argument("--current-loop", choices=("analog", "digital"), default="analog")
-    ap.add_argument("--loop-rate", type=float, default=5000.0, help="control rate [Hz]")
-    ap.add_argument("--log-rate", type=float, default=1000.0, help="logging rate [Hz]")
+    ap.add_argument("--loop-rate", type=positive_float, default=5000.0, help="control rate [Hz]")
+    ap.add_argument("--log-rate", type=positive_float, default=1000.0, help="logging rate [Hz]")
     ap.add_argument("--topic-rate", action="append", default=[], metavar="TOPIC=HZ",
                     help="logging rate of one topic (repeatable; 0 leaves it out)")
-    ap.add_argument("--jitter", type=float, default=0.0, help="logger stamp jitter, rms [s]")
+    ap.add_argument("--jitter", type=nonnegative_float, default=0.0,
+                    help="logger stamp jitter, rms [s]")
     ap.add_argument("--substeps", type=int, default=None,
                     help=f"RK4 steps per control period (>= {MIN_SUBSTEPS}; default 10, "
                          "20 with the digital current loop)")

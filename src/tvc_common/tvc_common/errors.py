@@ -6,9 +6,11 @@ test names the file at fault, whatever library raised underneath.
 
 from __future__ import annotations
 
+import argparse
+import math
 import os
 import sys
-from typing import Union
+from typing import NoReturn, Union
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -65,3 +67,46 @@ def fail(message: object, code: int = 2) -> int:
     input."""
     print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
     return code
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose usage errors are the contract's one line (``error:``
+    what, and where the help is), exit 2, instead of the usage block and the message."""
+
+    def error(self, message: str) -> NoReturn:
+        """One line on stderr, exit 2 (argparse's code for a bad command line)."""
+        self.exit(2, f"error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        # inf and nan parse as floats: each would reach the analysis (int(inf) raises, a nan
+        # compares False everywhere)
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number; give a number "
+                                         "such as 1.5")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """``type=`` of a float option: a finite number (argparse's ``float`` takes inf, nan)."""
+    return _number(text)
+
+
+def positive_float(text: str) -> float:
+    """``type=`` of a float option that must be finite and > 0 (a length, a rate)."""
+    value = _number(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    """``type=`` of a float option that must be finite and >= 0 (a noise, a spread)."""
+    value = _number(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value

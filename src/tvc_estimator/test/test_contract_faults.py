@@ -278,6 +278,65 @@ def test_bootstrap_with_too_few_blocks_is_refused():
     assert np.all(idim_ls(rec, draws=20, block_s=1.0).bootstrap > 0)
     with pytest.raises(AxisError, match="the spread needs 10; use --block-s"):
         idim_ls(rec, draws=20, block_s=1e6)
+    # inf gave an OverflowError traceback, nan "cannot convert float NaN to integer", one
+    # draw a nan std with numpy's warnings
+    for block_s in (np.inf, np.nan, 0.0):
+        with pytest.raises(AxisError, match="give a finite length > 0 s"):
+            idim_ls(rec, draws=20, block_s=block_s)
+    with pytest.raises(AxisError, match="one draw has no spread"):
+        idim_ls(rec, draws=1)
+    assert np.all(np.isnan(idim_ls(rec, draws=0, block_s=np.inf).bootstrap))   # no bootstrap
+
+
+#: Every float option of the suite's command lines: (the command's main, argv, what the one
+#: line must say). argparse's float takes inf and nan.
+FLOAT_OPTIONS = [
+    ("tvc-emps --block-s inf", "tvc_estimator.apps.importing:emps_main",
+     ["x.mat", "--block-s", "inf"], "argument --block-s: 'inf' is not a finite number"),
+    ("tvc-emps --block-s nan", "tvc_estimator.apps.importing:emps_main",
+     ["x.mat", "--block-s=nan"], "argument --block-s: 'nan' is not a finite number"),
+    ("tvc-emps --drive-gain inf", "tvc_estimator.apps.importing:emps_main",
+     ["x.mat", "--drive-gain", "inf"], "argument --drive-gain: 'inf' is not a finite"),
+    ("tvc-emps --force-constant nan", "tvc_estimator.apps.importing:emps_main",
+     ["x.mat", "--force-constant", "nan"], "argument --force-constant: 'nan' is not"),
+    ("tvc-diagnose --block inf", "tvc_estimator.apps.diagnose:main",
+     ["r.npz", "--json", "d.json", "--block", "inf"], "argument --block: 'inf' is not"),
+    ("tvc-diagnose --block -1", "tvc_estimator.apps.diagnose:main",
+     ["r.npz", "--json", "d.json", "--block=-1"], "argument --block: '-1' must be > 0"),
+    ("domain_check --seconds nan", "tvc_estimator.ros.domain_check:main",
+     ["--seconds", "nan"], "argument --seconds: 'nan' is not a finite number"),
+    ("generator --magnitude inf", "tvc_estimator.diagnosis.generator:main",
+     ["--out", "o", "--labels", "l.json", "--magnitude", "inf"],
+     "argument --magnitude: 'inf' is not a finite number"),
+    ("reference_rig --loop-rate inf", "bench.reference_rig.__main__:_parse",
+     ["--out", "o", "--seed", "1", "--loop-rate", "inf"], "argument --loop-rate: 'inf'"),
+    ("reference_rig --jitter -1", "bench.reference_rig.__main__:_parse",
+     ["--out", "o", "--seed", "1", "--jitter=-1"], "argument --jitter: '-1' must be >= 0"),
+]
+
+
+@pytest.mark.parametrize("name,entry,argv,needle", FLOAT_OPTIONS,
+                         ids=[c[0] for c in FLOAT_OPTIONS])
+def test_float_options_refuse_inf_and_nan_in_one_line(tmp_path, capsys, monkeypatch, name,
+                                                      entry, argv, needle):
+    import importlib
+    module, func = entry.split(":")
+    main = getattr(importlib.import_module(module), func)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert exc.value.code == 2 and out == ""
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], lines
+    assert lines[0].endswith("--help)") and not os.listdir(tmp_path)
+
+
+def test_one_bootstrap_draw_is_refused(capsys):
+    """--draws 1 printed a nan std and numpy's warnings, exit 0."""
+    from tvc_estimator.apps import importing
+    rc, out, err = _run(importing.emps_main, ["x.mat", "--draws", "1"], capsys)
+    _assert_one_line(rc, 2, err, "--draws 1: give 0 (no bootstrap) or 2 or more")
 
 
 # ---------------------------------------------------------------------------- tvc-diagnose

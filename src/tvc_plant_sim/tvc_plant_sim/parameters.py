@@ -309,7 +309,8 @@ class PlantParameters:
                 if isinstance(default, bool):
                     if not isinstance(value, bool):
                         raise TypeError
-                elif isinstance(value, (bool, str)) or value is None:
+                elif isinstance(value, bool) or value is None or (
+                        isinstance(value, str) and not isinstance(default, str)):
                     # YAML true is not 1 kg, nor null 0, nor "2400" (quoted: a string) a number
                     raise TypeError
                 elif isinstance(default, int):

@@ -13,7 +13,7 @@ import os
 import sys
 from typing import List, Optional, Sequence
 
-from tvc_common.errors import InvalidParameter, OutputError, RecordingError, fail
+from tvc_common.errors import ArgumentParser, InvalidParameter, OutputError, RecordingError, fail
 from tvc_common.output import StagedOutput, json_safe, output_directory
 from tvc_controller.parameters import ControllerParameters
 from tvc_estimator.apps import demo
@@ -63,7 +63,7 @@ class UsageError(ValueError):
 def model_report_main(argv: Optional[Sequence[str]] = None) -> int:
     """``tvc-model-report``: the paper's model results (resonance, bandwidth, resonant peak,
     margins); see ``tvc-model-report --help``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-model-report",
         description="Reproduce the paper's model results: resonance (eq. 15), closed-loop "
                     "bandwidth, resonant peak without and with DFF, stability margins, and "
@@ -107,7 +107,7 @@ def _not_written(out: str, exc: OSError) -> str:
 # ------------------------------------------------------------------------------------------
 
 def _estimate_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-estimate",
         description="Estimate the model's parameters from recorded experiments (bags or .npz "
                     "traces), the paper's way: masses from design data, friction from the "
@@ -267,7 +267,7 @@ def _live_runs(args, ctrl: ControllerParameters, rig: Optional[PlantParameters])
 def demo_main(argv: Optional[Sequence[str]] = None) -> int:
     """``tvc-demo``: the model report, then the closed-loop demonstration; see
     ``tvc-demo --help``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-demo",
         description="The main job: model report, then a demonstration of the closed loop "
                     "(position step, sine sweep, hammer impulse), each without and with a "

@@ -20,7 +20,14 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from tvc_common.batch import BatchError, check_scheduler
-from tvc_common.errors import InvalidParameter, OutputError, UnusableInput, fail
+from tvc_common.errors import (
+    ArgumentParser,
+    InvalidParameter,
+    OutputError,
+    UnusableInput,
+    fail,
+    positive_float,
+)
 from tvc_common.output import (
     StagedOutput,
     atomic_write_bytes,
@@ -507,7 +514,7 @@ def _write_rigid_set(results: Sequence[RigidResult], out: str, model_source: Opt
 # ------------------------------------------------------------------------------------------
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = ArgumentParser(
         prog="tvc-diagnose",
         description="Compare a simulation model (parameters YAML) with recordings: locate "
                     "the mismatch by subsystem, window, regime and band; name the physics "
@@ -523,7 +530,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", required=True, help="write the contract JSON here")
     ap.add_argument("--out", help="directory for plots, params_fitted.yaml, diagnostics.json, "
                                   "report.html")
-    ap.add_argument("--block", type=float, default=None,
+    ap.add_argument("--block", type=positive_float, default=None,
                     help="held-out block length [s] (default 0.3; rigid axis 1.0)")
     ap.add_argument("--holdout", choices=("blocks", "recordings"), default="blocks")
     ap.add_argument("--max-effects", type=int, default=3)

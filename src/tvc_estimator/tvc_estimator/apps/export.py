@@ -20,7 +20,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_common.errors import InvalidParameter, UnusableInput, fail
+from tvc_common.errors import ArgumentParser, InvalidParameter, UnusableInput, fail
 from tvc_common.params_file import (
     CONTROLLER_SECTION,
     PLANT_SECTION,
@@ -120,7 +120,7 @@ def _summary(s: LinearSystem) -> List[str]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = ArgumentParser(
         prog="tvc-export",
         description="Export a model file of the suite (tvc-estimate's params.yaml, "
                     "tvc-diagnose's params_fitted.yaml, the shipped config YAMLs, rigid-axis "

@@ -15,7 +15,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tvc_common.errors import OutputError, fail
+from tvc_common.errors import ArgumentParser, OutputError, fail, finite_float, positive_float
 from tvc_common.output import StagedOutput, atomic_write_bytes, atomic_write_text, json_safe
 from tvc_common.params_file import write_params_file
 from tvc_common.progress import Progress
@@ -49,7 +49,7 @@ from tvc_estimator.recording.sources import SOURCE_EXTENSIONS
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """``tvc-import``: data-acquisition files (CSV, .mat, TDMS) to bags in the topic contract;
     see ``tvc-import --help``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-import",
         description="Turn data-acquisition files (CSV, MATLAB .mat v5/v7/v7.3, LabVIEW TDMS) "
                     "into rosbag2 bags in the suite's topic contract, so tvc-estimate, "
@@ -331,7 +331,7 @@ def emps_plots(out: str, rec: AxisRecording, est: IdimResult, traces: Dict[str, 
 # ------------------------------------------------------------------------------------------
 
 def _emps_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-emps",
         description="The EMPS benchmark (or any rigid single-axis recording): estimate mass, "
                     "viscous and Coulomb friction and force offset by IDIM-LS (the benchmark's "
@@ -348,13 +348,14 @@ def _emps_parser() -> argparse.ArgumentParser:
     parser.add_argument("--mapping", help="importer mapping for a .mat/.csv (default for .mat: "
                                           "the EMPS mapping); for a bag, a recordings mapping")
     parser.add_argument("--out", default="out/emps", help="output directory (default out/emps)")
-    parser.add_argument("--drive-gain", type=float,
+    parser.add_argument("--drive-gain", type=finite_float,
                         help="N/V, if the recording's description has no drive_gain_N_per_V")
-    parser.add_argument("--force-constant", type=float,
+    parser.add_argument("--force-constant", type=finite_float,
                         help="N/A: drive force = motor_current x this, for a recording without "
                              "motor_voltage and drive gain (the suite's own rigid rig: k_t/N)")
-    parser.add_argument("--draws", type=int, default=500, help="bootstrap draws (default 500)")
-    parser.add_argument("--block-s", type=float, default=1.0,
+    parser.add_argument("--draws", type=int, default=500,
+                        help="bootstrap draws (default 500; 0: no bootstrap)")
+    parser.add_argument("--block-s", type=positive_float, default=1.0,
                         help="bootstrap block length in seconds of record (default 1.0)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     parser.add_argument("--no-published", action="store_true",
@@ -371,8 +372,9 @@ def emps_main(argv: Optional[Sequence[str]] = None) -> int:
     """``tvc-emps``: IDIM-LS of the EMPS benchmark (or any rigid single-axis recording); see
     ``tvc-emps --help``."""
     args = _emps_parser().parse_args(argv)
-    if args.draws < 0 or args.block_s <= 0:
-        return fail("--draws must be >= 0 and --block-s > 0")
+    if args.draws < 0 or args.draws == 1:
+        # one draw has no spread: its std is nan (with numpy's warnings), not an uncertainty
+        return fail(f"--draws {args.draws}: give 0 (no bootstrap) or 2 or more (default 500)")
     if not os.path.exists(args.recording):
         return fail(f"{args.recording}: no such file or directory; check the path", 1)
     try:

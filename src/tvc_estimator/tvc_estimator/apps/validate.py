@@ -14,7 +14,7 @@ import os
 import sys
 from typing import Any, Dict, List, Optional, Sequence
 
-from tvc_common.errors import InvalidParameter, OutputError, UnusableInput, fail
+from tvc_common.errors import ArgumentParser, InvalidParameter, OutputError, UnusableInput, fail
 from tvc_common.output import (
     StagedOutput,
     atomic_write_bytes,
@@ -59,7 +59,7 @@ examples:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = ArgumentParser(
         prog="tvc-validate",
         description="Validate a model on recordings it was not fitted to: simulate it under "
                     "each recording's inputs and print the fit per signal (NRMSE and the "

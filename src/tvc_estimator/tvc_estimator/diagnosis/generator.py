@@ -17,7 +17,6 @@ Command line::
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -27,6 +26,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from tvc_common.errors import ArgumentParser, finite_float
 from tvc_common.output import atomic_write_text
 from tvc_common.trace import HammerBlow, Trace, save_trace
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
@@ -278,7 +278,7 @@ def benchmark_plan(n_cases: int, seed: int) -> List[Dict[str, Any]]:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """``python -m tvc_estimator.diagnosis.generator``: write seeded benchmark cases and their
     labels; see its ``--help``."""
-    ap = argparse.ArgumentParser(prog="python -m tvc_estimator.diagnosis.generator",
+    ap = ArgumentParser(prog="python -m tvc_estimator.diagnosis.generator",
                                  description="Write seeded benchmark cases (recordings as .npz) "
                                              "and their labels in a separate JSON file.")
     ap.add_argument("--out", required=True, help="directory for case_XXX/ recordings")
@@ -286,7 +286,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--cases", type=int, default=12)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--effect", action="append", help="force this effect (repeatable)")
-    ap.add_argument("--magnitude", type=float, action="append")
+    ap.add_argument("--magnitude", type=finite_float, action="append")
     args = ap.parse_args(argv)
     labels = {}
     plan = benchmark_plan(args.cases, args.seed)

@@ -338,6 +338,12 @@ def idim_ls(rec: AxisRecording, options: IdimOptions = IdimOptions(), draws: int
     ``draws = 0`` skips the bootstrap. ``block_s`` is the bootstrap block length in seconds
     of record (converted to decimated rows).
     """
+    if draws < 0 or draws == 1:
+        raise AxisError(f"bootstrap draws {draws}: give 0 (no bootstrap) or 2 or more (one "
+                        "draw has no spread)")
+    if draws > 0 and not (math.isfinite(block_s) and block_s > 0):
+        raise AxisError(f"bootstrap blocks of {block_s!r} s: give a finite length > 0 s "
+                        "(--block-s)")
     dt = rec.dt
     W, y, names = idim_regressors(rec.q, rec.force, dt, options)
     theta = _lstsq(W, y)
@@ -349,7 +355,8 @@ def idim_ls(rec: AxisRecording, options: IdimOptions = IdimOptions(), draws: int
     sigma2 = float(r @ r) / dof
     cov = sigma2 * np.linalg.inv(W.T @ W)
     row_dt = dt * max(options.decimate, 1)
-    block = max(1, int(round(block_s / row_dt)))
+    # (without draws the length is only reported, and may be anything)
+    block = max(1, int(round(block_s / row_dt))) if math.isfinite(block_s) else 1
     if draws > 0 and len(y) < MIN_BOOTSTRAP_BLOCKS * block:
         # a record of a few blocks resamples the same rows every draw: a spread of ~0
         # that looks like certainty

@@ -48,6 +48,7 @@ from rosbags.rosbag2.metadata import parse_qos
 
 from tvc_common.cdr import string_json
 from tvc_common.contract import DESCRIPTION_KEY, DESCRIPTION_TOPIC
+from tvc_common.errors import ArgumentParser
 from tvc_estimator.recording.bag import (
     INCOMPLETE_KEY,
     LAST_STAMP_KEY,
@@ -644,7 +645,7 @@ exit status: 0 recovered (or nothing to do), 1 nothing recoverable, 2 bad input"
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """``tvc-bag-recover``: make a bag whose writer was killed readable again; see
     ``tvc-bag-recover --help``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-bag-recover",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Make a rosbag2 MCAP bag whose writer was killed readable up to its last "

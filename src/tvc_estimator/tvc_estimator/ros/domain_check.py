@@ -17,7 +17,6 @@ for a full look.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -27,6 +26,7 @@ from typing import Any, Dict, List, Optional
 import rclpy
 
 from tvc_common.contract import TOPICS
+from tvc_common.errors import ArgumentParser, positive_float
 
 __all__ = ["FOREIGN_EXIT", "foreign_participants", "main"]
 
@@ -82,13 +82,13 @@ def foreign_participants(seconds: float) -> Dict[str, Any]:
 
 def main(argv: Optional[List[str]] = None) -> int:
     """The command line; see the module docstring."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m tvc_estimator.ros.domain_check",
         description="List the ROS nodes and the contract's endpoints in this domain that are "
                     "not this check's own. Exit 0: none; 3: some; 2: rclpy failed.",
         epilog="example: ROS_DOMAIN_ID=42 ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST "
                "python -m tvc_estimator.ros.domain_check --seconds 1")
-    parser.add_argument("--seconds", type=float, default=1.0,
+    parser.add_argument("--seconds", type=positive_float, default=1.0,
                         help="how long to look at most (wall s; default 1)")
     args = parser.parse_args(argv)
     try:
