@@ -253,6 +253,87 @@ def test_warnings_flag_faulty_data_and_the_estimate_goes_on(files, tmp_path, cap
         assert "spring_rate" in summary["parameters"]
 
 
+@pytest.mark.slow
+def test_positions_in_inches_without_velocity_write_no_model(files, tmp_path, capsys):
+    """The braced run in inches, no velocity channel: exit 1 with the inch suspicion, but
+    params.yaml was written with k = 2.1e5 N/m and summary.json said nothing. The recording
+    is now refused by its scale (the load cell against the compression), as one in inches
+    with a velocity is: nothing is written (not even an empty --out)."""
+    out = tmp_path / "out"
+    rc, _, err = _run(cli.estimate_main, [files["inches_no_velocity"], "--out", out], capsys)
+    _assert_one_line(rc, 1, err, "0.0254x the model's spring_rate")
+    assert "inches_no_velocity.npz: load_force against the spring's compression" in err[0]
+    assert not out.exists()
+    # beside a good recording: the good one is estimated, the model has its spring rate
+    rc, _, err = _run(cli.estimate_main, [files["inches_no_velocity"], files["good"],
+                                          "--out", out], capsys)
+    assert rc == 1 and len(err) == 1 and "look like inches" in err[0], err
+    summary = json.loads((out / "summary.json").read_text())
+    assert abs(summary["model_after"]["spring_rate"] / 8.40609e6 - 1) < 0.01
+    assert summary["provenance"]["recording_findings"][0]["kind"] == "implausible_scale"
+
+
+def test_an_estimate_off_by_a_unit_factor_is_not_the_model(files, tmp_path):
+    """The estimate-level check, for what the recording check cannot see: an estimate off
+    the prior by 0.0254 is refused as a NOT USABLE result is (the prior's value stays in
+    params.yaml, the line in summary.json's errors, the estimate under refused_parameters),
+    not written as the model beside an exit 1."""
+    from tvc_common.params_file import load_params_file
+    from tvc_common.trace import load_trace
+    from tvc_estimator.experiments.campaign import Run, estimate_campaign
+    prior = PlantParameters()
+    run = Run(str(files["inches_no_velocity"]), load_trace(str(files["inches_no_velocity"])),
+              findings=[])                   # as if the recording check had passed it
+    camp = estimate_campaign([run], prior)
+    rep = camp.report
+    assert "spring_rate" not in rep.parameters and camp.updated.spring_rate == prior.spring_rate
+    k = rep.refused["spring_rate"]["value"]
+    assert abs(k / prior.spring_rate - 0.0254) < 0.001            # what inches give
+    assert len(rep.errors) == 1 and "0.0254x the prior's" in rep.errors[0]
+    assert "not used (the model keeps the prior's value)" in rep.errors[0]
+    paths = campaign_report.write_outputs(camp, str(tmp_path), C)
+    assert sorted(os.path.basename(p) for p in paths)[:2] == ["params.yaml", "summary.json"]
+    written = load_params_file(str(tmp_path / "params.yaml"))["tvc_plant_sim"]["spring_rate"]
+    assert written == prior.spring_rate
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["errors"] == rep.errors
+    assert summary["refused_parameters"]["spring_rate"]["reason"] == rep.errors[0]
+    assert summary["model_after"]["spring_rate"] == prior.spring_rate
+
+
+def test_the_positions_scale_against_the_spring():
+    """Without a velocity channel, a braced run's positions in inches or millimetres show in
+    the load cell against the compression; a detached run (no spring force) says nothing,
+    and a rig whose spring really is that soft passes with its own spring_rate."""
+    t = np.arange(0, 2.0, 2.5e-4)
+    k = 8.40609e6
+    x1 = 5e-5 * np.sin(np.pi * t)       # 0.05 mm: in millimetres still inside the stops
+    x2 = 1e-6 * np.sin(np.pi * t)
+    noise = np.random.default_rng(3).normal(0, 40.0, t.size)
+    braced = {"rig": {"attachment": "braced"}}
+
+    def trace(scale, with_x2=True, force=None, desc=braced):
+        sig = {"actuator_position": x1 * scale, "load_force":
+               k * (x1 - x2) + noise if force is None else force}
+        if with_x2:
+            sig["pendulum_position"] = x2 * scale
+        return Trace(t, sig, desc)
+
+    assert check_trace("m.npz", trace(1.0)) == []
+    for scale, unit in ((1 / 0.0254, "inches"), (1000.0, "millimetres")):
+        found = check_trace("r.npz", trace(scale))
+        assert [f.kind for f in found] == ["implausible_scale"], found
+        assert found[0].severity == "error" and f"look like {unit}" in found[0].message
+    # no pendulum position: x2 = 0 where the description says braced, nothing otherwise
+    assert [f.kind for f in check_trace("r.npz", trace(1 / 0.0254, with_x2=False))] == [
+        "implausible_scale"]
+    assert check_trace("r.npz", trace(1 / 0.0254, with_x2=False, desc={})) == []
+    assert check_trace("r.npz", trace(1 / 0.0254, force=noise)) == []   # detached: no spring
+    soft = 0.0254 * k * (x1 - x2) + 0.0254 * noise
+    assert check_trace("soft.npz", trace(1.0, force=soft)) != []
+    assert check_trace("soft.npz", trace(1.0, force=soft), spring_rate=0.0254 * k) == []
+
+
 def test_unusable_results_exit_non_zero():
     """A NOT USABLE result that nothing superseded makes the campaign fail; one another
     experiment replaced (the overdamped swing's b2 by the load cell's) does not."""
@@ -357,8 +438,11 @@ def test_tvc_diagnose_batch_reports_bad_files_and_goes_on(files, tmp_path, capsy
 
 @pytest.mark.parametrize("name,needle", [
     ("short", "0.0998 s long"), ("dropped", "the diagnosis needs one sample per control"),
-    ("duplicated", "duplicated sample time"), ("inches", "inches, not metres")],
-    ids=["0.1-s-not-consistent", "dropped-messages", "duplicated-times", "inches"])
+    ("duplicated", "duplicated sample time"), ("inches", "inches, not metres"),
+    # exit 0, `mismatch: asymmetric_friction@actuator_mechanics, unexplained@motor_electrics`
+    ("inches_no_velocity", "0.0254x the model's spring_rate")],
+    ids=["0.1-s-not-consistent", "dropped-messages", "duplicated-times", "inches",
+         "inches-no-velocity"])
 @pytest.mark.slow
 def test_tvc_diagnose_refuses_faulty_recordings(files, tmp_path, capsys, name, needle):
     js = tmp_path / "d.json"

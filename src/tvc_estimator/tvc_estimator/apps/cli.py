@@ -34,7 +34,6 @@ from tvc_estimator.experiments.campaign import (
 from tvc_estimator.experiments.campaign_report import (
     experiment_line,
     parameter_line,
-    unit_suspects,
     unusable_results,
     write_outputs,
 )
@@ -166,9 +165,30 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         rig = load_models(args.rig, require_plant=True)[0] if args.rig else None
         design = load_design_data(args.design) if args.design else None
         names = load_names(args.mapping)
-        output_directory(args.out)
+        created = not os.path.lexists(args.out)
+        output_directory(args.out)      # before the work: a bad --out is found at once
     except (InvalidParameter, ExperimentError, RecordingError, OutputError) as exc:
         return fail(str(exc))
+    try:
+        return _estimate(args, argv, prior, prior_text, ctrl, rig, design, names)
+    finally:
+        if created:
+            _remove_if_empty(args.out)
+
+
+def _remove_if_empty(out: str) -> None:
+    """Remove the --out directory this run made when nothing went into it (every input
+    refused): an empty directory reads as a run that wrote nothing by mistake."""
+    try:
+        os.rmdir(out)
+    except OSError:        # not empty (outputs, bags of --live), or gone
+        pass
+
+
+def _estimate(args, argv, prior: PlantParameters, prior_text: str,
+              ctrl: ControllerParameters, rig: Optional[PlantParameters], design,
+              names) -> int:
+    """:func:`estimate_main` after its arguments, models and --out are checked."""
     if not args.recordings and not args.live:
         return fail("give recordings (bags, .npz) or --live; see --help")
     recordings = list(args.recordings)
@@ -180,7 +200,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
             return fail(str(exc), 130)
         except Exception as exc:  # a failed run: one line, not a traceback
             return fail(f"live run failed: {' '.join(str(exc).split())}", 1)
-    runs, unreadable = load_runs(recordings, args.mapping)
+    runs, unreadable = load_runs(recordings, args.mapping, prior)
     for line in unreadable:
         print(f"error: {line}", file=sys.stderr)
     if not runs and not design:
@@ -204,7 +224,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     campaign.provenance["recording_findings"] = flagged.json
     for line in campaign.report.errors:
         print(f"error: {line}", file=sys.stderr)
-    unusable = unusable_results(campaign.report) + unit_suspects(campaign)
+    unusable = unusable_results(campaign.report)
     for line in unusable:
         print(f"error: {line}", file=sys.stderr)
     errors = [*unreadable, *flagged.errors, *campaign.report.errors, *unusable]

@@ -200,14 +200,16 @@ def pendulum_progress(paths: Sequence[str], quiet: bool = False) -> Progress:
 def read_pendulum_recordings(paths: Sequence[str], block: float,
                              preloaded: Optional[Dict[str, Trace]] = None,
                              errors: Optional[List[str]] = None,
-                             progress: Optional[Progress] = None
+                             progress: Optional[Progress] = None,
+                             spring_rate: Optional[float] = None
                              ) -> Tuple[List[Tuple[str, Trace]], Dict[str, List[Finding]]]:
     """The recordings as the diagnosis reads them (named uniquely), and their data faults.
 
     A recording that cannot be read, has an ``error`` finding (too short, implausible
-    scale) or is shorter than two held-out blocks is one line in ``errors`` and left out (the
-    others go on); with ``errors`` None the first such raises
-    :class:`~tvc_common.errors.UnusableInput`. ``progress``: told of each recording read."""
+    scale: ``spring_rate`` the model's, default the paper's) or is shorter than two held-out
+    blocks is one line in ``errors`` and left out (the others go on); with ``errors`` None the
+    first such raises :class:`~tvc_common.errors.UnusableInput`. ``progress``: told of each
+    recording read."""
     preloaded = {} if preloaded is None else preloaded
     recs: List[Tuple[str, Trace]] = []
     faults: Dict[str, List[Finding]] = {}
@@ -216,7 +218,7 @@ def read_pendulum_recordings(paths: Sequence[str], block: float,
         if progress is not None:
             progress.start(f"read {path}", work=READ_SECONDS)
         try:
-            tr, found = load_recording_checked(path, **READ_OPTIONS)
+            tr, found = load_recording_checked(path, **READ_OPTIONS, spring_rate=spring_rate)
             preloaded.pop(path, None)
             # an .npz's own time base with holes is off the grid the diagnosis needs (a
             # bag's stamps are read onto it, holes held, and stay data faults)
@@ -264,7 +266,8 @@ def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
     :class:`~tvc_common.errors.UnusableInput` (one line) for input that cannot be used.
     """
     plant, ctrl, ctrl_values = load_models(params, require_plant=True)
-    recs, faults = read_pendulum_recordings(paths, block, preloaded, errors, progress)
+    recs, faults = read_pendulum_recordings(paths, block, preloaded, errors, progress,
+                                            spring_rate=plant.spring_rate)
     if not recs:
         raise UnusableInput("no usable recording" + (" (each said why above)" if errors
                                                       else ""))

@@ -202,7 +202,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         try:
             trace = read_recording(path, args.mapping)
             if not path.lower().endswith(SOURCE_EXTENSIONS):
-                refused = [f for f in check_trace(path, trace, time_checks=False)
+                scale = ({"spring_rate": model.plant.spring_rate} if model.plant is not None
+                         else {})
+                refused = [f for f in check_trace(path, trace, time_checks=False, **scale)
                            if f.severity == "error"]
                 if refused:
                     raise UnusableInput(refused[0].message)

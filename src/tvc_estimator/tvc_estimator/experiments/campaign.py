@@ -54,7 +54,7 @@ from tvc_estimator.experiments.result import (
     to_jsonable,
 )
 from tvc_estimator.model import rigid_axis
-from tvc_estimator.recording.quality import Finding
+from tvc_estimator.recording.quality import Finding, unit_mixup
 from tvc_estimator.recording.reader import load_experiment_names, load_recording_checked
 from tvc_plant_sim.parameters import PlantParameters
 
@@ -290,12 +290,40 @@ class EstimationReport:
     errors: List[str] = field(default_factory=list)
     chain: List[str] = field(default_factory=list)
     runs: List[str] = field(default_factory=list)
+    #: estimates not used (off the prior by a unit factor: :data:`UNIT_CHECKED`), each as in
+    #: ``parameters`` with the ``reason``, which is also in ``errors``
+    refused: Dict[str, Dict[str, Any]] = field(default_factory=dict)
 
     def to_json(self) -> Dict[str, Any]:
         """The report as JSON-able data."""
         return {"parameters": self.parameters, "chain": self.chain, "errors": self.errors,
-                "runs": self.runs,
+                "refused_parameters": self.refused, "runs": self.runs,
                 "experiments": {k: [to_jsonable(r) for r in v] for k, v in self.results.items()}}
+
+
+#: Estimates compared with the prior for a unit mix-up (parameter -> the prior's field; None:
+#: b1 + b2).
+UNIT_CHECKED = {"spring_rate": "spring_rate", "spring_rate_eq16": "spring_rate",
+                "b1_plus_b2": None, "m1": "m1", "m2": "m2"}
+
+
+def unit_suspect(name: str, estimate: Dict[str, Any], prior: PlantParameters
+                 ) -> Optional[str]:
+    """The one line refusing an estimate off the prior by a unit factor (39.37, 0.0254, 1000,
+    0.001; :func:`~tvc_estimator.recording.quality.unit_mixup`), else None: a recording in
+    inches or millimetres read as metres gives such an estimate with every check passing."""
+    if name not in UNIT_CHECKED:
+        return None
+    fld = UNIT_CHECKED[name]
+    ref = prior.b1 + prior.b2 if fld is None else getattr(prior, fld)
+    value = estimate["value"]
+    unit = unit_mixup(value / ref) if ref else None
+    if unit is None:
+        return None
+    return (f"{name} = {value:.6g} {estimate['unit']} ({estimate['source']}) is "
+            f"{value / ref:.4g}x the prior's {ref:.6g}: a unit factor, so the recordings' "
+            f"positions look like {unit}, not metres; not used (the model keeps the prior's "
+            "value); give their scale to SI in the mapping file (signals: ... scale:)")
 
 
 def _pick(result: Optional[ExperimentResult], name: str) -> Optional[Any]:
@@ -347,9 +375,17 @@ class _Chain:
         self.params: Dict[str, Dict[str, Any]] = {}
 
     def keep(self, name: str, estimate: Any, source: str) -> None:
-        self.params[name] = {"value": estimate.value, "unit": estimate.unit,
-                             "std": estimate.std, "ci95": list(estimate.ci95),
-                             "source": source}
+        """Keep an estimate for the model and the steps after, unless it is off the prior by
+        a unit factor (:func:`unit_suspect`): then it is refused, as a NOT USABLE result is
+        (the prior's value stays; the line is in ``errors``, the estimate in ``refused``)."""
+        entry = {"value": estimate.value, "unit": estimate.unit, "std": estimate.std,
+                 "ci95": list(estimate.ci95), "source": source}
+        why = unit_suspect(name, entry, self.model)
+        if why is not None:
+            self.rep.refused[name] = {**entry, "reason": why}
+            self.rep.errors.append(why)
+            return
+        self.params[name] = entry
 
     def values(self) -> Dict[str, float]:
         return {k: v["value"] for k, v in self.params.items()}
@@ -452,7 +488,7 @@ class _Chain:
             k_r = _pick(res, "k_eq16")
             if k_r is not None:
                 self.keep("spring_rate_eq16", k_r, "resonance, eq. 16")
-                if "spring_rate" not in self.params:
+                if "spring_rate" not in self.params and "spring_rate_eq16" in self.params:
                     self.params["spring_rate"] = dict(self.params["spring_rate_eq16"])
             k_20 = _pick(res, "k_eq20")
             if k_20 is not None:
@@ -558,17 +594,19 @@ def provenance(sources: Sequence[str], params_text: str) -> Dict[str, Any]:
 # a campaign: recordings in, the estimated model out (what tvc-estimate and the demo run)
 # ------------------------------------------------------------------------------------------
 
-def load_runs(paths: Sequence[str], mapping_file: Optional[str] = None
-              ) -> Tuple[List[Run], List[str]]:
+def load_runs(paths: Sequence[str], mapping_file: Optional[str] = None,
+              prior: Optional[PlantParameters] = None) -> Tuple[List[Run], List[str]]:
     """Read each recording (:func:`~tvc_estimator.recording.reader.load_recording`): the runs,
     and one line per recording that cannot be read (the others are still used). The mapping
     file's experiment names are :func:`load_names`' (pass them to
-    :func:`estimate_parameters`)."""
+    :func:`estimate_parameters`). ``prior``: the model whose spring rate the positions' scale
+    is checked against (default the paper's)."""
     runs: List[Run] = []
     errors: List[str] = []
     for path in paths:
         try:
-            trace, findings = load_recording_checked(path, mapping_file)
+            trace, findings = load_recording_checked(
+                path, mapping_file, spring_rate=None if prior is None else prior.spring_rate)
         except RecordingError as exc:
             errors.append(str(exc))
             continue

@@ -22,7 +22,6 @@ from tvc_common.params_file import (
 from tvc_estimator.experiments.campaign import Campaign, EstimationReport
 from tvc_estimator.experiments.result import ExperimentResult
 from tvc_estimator.model.linear_closed_loop import sampled_response
-from tvc_estimator.recording.quality import unit_mixup
 from tvc_plant_sim.parameters import PlantParameters
 
 SCHEMA_VERSION = 1
@@ -62,31 +61,6 @@ def unusable_results(rep: EstimationReport) -> List[str]:
             if gives is not None and gives in rep.parameters:
                 continue
             out.append(experiment_line(name, r))
-    return out
-
-
-#: Estimates compared with the prior for a unit mix-up (parameter -> the prior's field).
-UNIT_CHECKED = {"spring_rate": "spring_rate", "spring_rate_eq16": "spring_rate",
-                "b1_plus_b2": None, "m1": "m1", "m2": "m2"}
-
-
-def unit_suspects(campaign: Campaign) -> List[str]:
-    """One line per estimate off the prior by a unit factor (39.37, 0.0254, 1000, 0.001;
-    :func:`~tvc_estimator.recording.quality.unit_mixup`): a recording in inches or
-    millimetres read as metres gives such an estimate with every check passing."""
-    out = []
-    prior = campaign.prior
-    for name, fld in UNIT_CHECKED.items():
-        p = campaign.report.parameters.get(name)
-        if p is None:
-            continue
-        ref = prior.b1 + prior.b2 if fld is None else getattr(prior, fld)
-        unit = unit_mixup(p["value"] / ref) if ref else None
-        if unit is not None:
-            out.append(f"{name} = {p['value']:.6g} {p['unit']} is {p['value'] / ref:.4g}x "
-                       f"the prior's {ref:.6g}: a unit factor, so the recordings' positions "
-                       f"look like {unit}, not metres; give their scale to SI in the mapping "
-                       "file (signals: ... scale:)")
     return out
 
 

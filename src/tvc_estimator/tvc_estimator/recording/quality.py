@@ -149,6 +149,52 @@ def _velocity_scale(source: str, t: np.ndarray, x: np.ndarray, v: np.ndarray
                     "scale to SI in the mapping file (signals: ... scale:)")]
 
 
+#: The least share of the load cell's variance the spring's compression must explain for
+#: their ratio to say anything about the positions' scale (the suite's simulated runs: braced
+#: 0.9997, hammer 0.96, verification 0.92, resonance and friction 0.5-0.8; detached, the load
+#: cell reads ~0 and the check says nothing; a reversal run, 0.07, neither).
+SPRING_R2 = 0.5
+
+
+def _spring_scale(source: str, trace: Trace, spring_rate: float) -> List[Finding]:
+    """The load cell against the spring's compression ``x1 - x2`` (the transmitted force,
+    ``Ft = k (x1 - x2)`` plus the spring path's damping): a slope 0.0254 or 0.001 times the
+    model's ``k`` is positions in inches or millimetres. The one scale check of a recording
+    without a velocity signal whose positions stay inside the stops (a braced run moves
+    0.5 mm: 0.02 "m" in inches); ``x2`` is 0 where the description says braced and no
+    pendulum position was recorded."""
+    sig = trace.signals
+    if "load_force" not in sig or "actuator_position" not in sig or not (
+            np.isfinite(spring_rate) and spring_rate > 0):
+        return []
+    x2 = sig.get("pendulum_position")
+    if x2 is None:
+        rig = trace.description.get("rig") if isinstance(trace.description, dict) else None
+        if not (isinstance(rig, dict) and rig.get("attachment") == "braced"):
+            return []
+        x2 = np.zeros(np.shape(sig["actuator_position"]))
+    d = np.asarray(sig["actuator_position"], dtype=float) - np.asarray(x2, dtype=float)
+    F = np.asarray(sig["load_force"], dtype=float)
+    ok = np.isfinite(d) & np.isfinite(F)
+    if ok.sum() < 10:
+        return []
+    d, F = d[ok] - np.mean(d[ok]), F[ok] - np.mean(F[ok])
+    if not (np.sum(d * d) > 0 and np.sum(F * F) > 0):
+        return []
+    k = float(np.sum(d * F) / np.sum(d * d))
+    if 1.0 - float(np.sum((F - k * d) ** 2) / np.sum(F * F)) < SPRING_R2:
+        return []
+    unit = unit_mixup(k / spring_rate)
+    if unit is None:
+        return []
+    return [Finding("implausible_scale", source, "actuator_position", "error",
+                    f"{source}: load_force against the spring's compression (actuator_position"
+                    f" - pendulum_position) gives {k:.4g} N/m, {k / spring_rate:.4g}x the "
+                    f"model's spring_rate {spring_rate:.6g} N/m: the positions look like "
+                    f"{unit}, not metres; give their scale to SI in the mapping file (signals: "
+                    "... scale:), or the rig's own spring_rate in --params if it is that")]
+
+
 def unit_mixup(ratio: float, tolerance: float = 0.1) -> Optional[str]:
     """The unit (``"inches"``, ``"millimetres"``) whose factor ``ratio`` is within
     ``tolerance`` of (either way round: the value in that unit, or its inverse), else None."""
@@ -162,12 +208,14 @@ def unit_mixup(ratio: float, tolerance: float = 0.1) -> Optional[str]:
 
 
 def check_trace(source: str, trace: Trace, *, hard_stop: float = paper.chosen("hard_stop"),
-                signals: Sequence[str] = (), time_checks: bool = True) -> List[Finding]:
+                spring_rate: float = paper.si("k"), signals: Sequence[str] = (),
+                time_checks: bool = True) -> List[Finding]:
     """The findings of a trace (``signals``: the ones to check; default all): gaps and
     duplicated times of ``t`` (unless ``time_checks`` is False: a bag's stamps are
     :func:`check_recording`'s), NaN stretches, too short, cut short against the described
     duration, positions beyond the rig's stops (a pendulum rig's: one with a pendulum or a
-    load cell), position against velocity."""
+    load cell), position against velocity, and failing both, the load cell against the
+    compression of a spring of ``spring_rate`` (the model's; default the paper's)."""
     t = np.asarray(trace.t, dtype=float)
     out: List[Finding] = []
     if t.size < 2:
@@ -197,6 +245,8 @@ def check_trace(source: str, trace: Trace, *, hard_stop: float = paper.chosen("h
     if "actuator_position" in trace.signals and "actuator_velocity" in trace.signals:
         out += _velocity_scale(source, t, np.asarray(trace.signals["actuator_position"]),
                                np.asarray(trace.signals["actuator_velocity"]))
+    if not any(f.kind == "implausible_scale" for f in out):     # one line per recording
+        out += _spring_scale(source, trace, spring_rate)
     out += _duration(source, float(t[-1] - t0), trace.description)
     return out
 

@@ -265,20 +265,24 @@ def load_recording(path: str, mapping_file: Optional[str] = None, *, time_base: 
 
 def load_recording_checked(path: str, mapping_file: Optional[str] = None, *,
                            time_base: str = "sensor", gaps: str = "nan",
-                           period: Optional[float] = None) -> Tuple[Trace, List[Finding]]:
+                           period: Optional[float] = None,
+                           spring_rate: Optional[float] = None
+                           ) -> Tuple[Trace, List[Finding]]:
     """The one reader: a bag directory, an ``.mcap`` file or an ``.npz`` trace -> :class:`Trace`.
 
     ``mapping_file`` maps a foreign bag's topics to the contract's signals (module docstring);
     ``time_base``, ``gaps`` and ``period`` are :func:`trace_from_recording`'s. An ``.npz``
     trace is returned as saved. Raises :class:`RecordingError` (one line, with the path) for
     anything unusable; returns the trace and its data faults
-    (:mod:`~tvc_estimator.recording.quality`: gaps, duplicated stamps, NaN, cut short, ...).
+    (:mod:`~tvc_estimator.recording.quality`: gaps, duplicated stamps, NaN, cut short, ...;
+    ``spring_rate``: the model's, for the positions' scale, default the paper's).
     """
+    scale = {} if spring_rate is None else {"spring_rate": spring_rate}
     if not os.path.exists(path):
         raise RecordingError(f"{path}: no such recording")
     if path.endswith(".npz"):
         trace = load_trace(path)
-        return trace, check_trace(path, trace)
+        return trace, check_trace(path, trace, **scale)
     if not (os.path.isdir(path) or path.endswith((".mcap", ".db3"))):
         raise RecordingError(f"{path}: unknown recording format (expected .npz or a rosbag2 "
                              "bag)")
@@ -289,4 +293,4 @@ def load_recording_checked(path: str, mapping_file: Optional[str] = None, *,
         raise RecordingError(str(exc)) from None
     trace = trace_from_recording(rec, scales, desc, time_base=time_base, gaps=gaps,
                                  period=period)
-    return trace, check_recording(rec) + check_trace(path, trace, time_checks=False)
+    return trace, check_recording(rec) + check_trace(path, trace, time_checks=False, **scale)
