@@ -16,11 +16,13 @@ import struct
 import subprocess
 import sys
 import tempfile
+import zlib
 
 import numpy as np
 import pytest
 
 from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.errors import BagError
 from tvc_common.trace import Trace, save_trace
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
@@ -549,6 +551,138 @@ def test_recover_does_not_take_a_chunk_that_does_not_decode(tmp_path):
     back = read_bag(bag)         # decodes: what was recovered is readable
     n = len(back.signals["actuator_position"][0])
     assert 0 < n < 4000
+
+
+def _first_message(data, chunk):
+    """(offset of the chunk's records, their length, offset and length of its first Message
+    record) of the Chunk record at ``chunk``."""
+    h = chunk + 9
+    (clen,) = struct.unpack_from("<I", data, h + 28)          # compression name (empty)
+    (rlen,) = struct.unpack_from("<Q", data, h + 32 + clen)
+    rs = r = h + 32 + clen + 8
+    while r < rs + rlen:
+        (ln,) = struct.unpack_from("<Q", data, r + 1)
+        if data[r] == 0x05:
+            return rs, rlen, r, ln
+        r += 9 + ln
+    raise AssertionError("no message in the chunk")
+
+
+def _complete_bag(tmp_path, name, edit):
+    """The complete bag of :func:`_bag` (metadata.yaml, summary: rosbags opens it) with its
+    .mcap bytes changed by ``edit(bytearray, chunk offsets)``."""
+    if not (tmp_path / "full").exists():
+        _bag(tmp_path)
+    data = (tmp_path / "full" / "full.mcap").read_bytes()
+    bag = tmp_path / name
+    shutil.copytree(tmp_path / "full", bag)
+    b = bytearray(data)
+    edit(b, _chunks(data))
+    (bag / "full.mcap").write_bytes(bytes(b))
+    return bag
+
+
+def _set_crc(b, chunk):
+    """Give the chunk the CRC of its records, as rosbag2's C++ writer does (rosbags' writes
+    none)."""
+    rs, rlen, _, _ = _first_message(b, chunk)
+    struct.pack_into("<I", b, chunk + 9 + 24, zlib.crc32(bytes(b[rs:rs + rlen])))
+
+
+def test_a_complete_bag_with_a_flipped_bit_is_recovered_not_called_readable(tmp_path):
+    """tvc-bag-recover said "readable as it is; nothing to recover" of a complete bag with a
+    flipped string length (tvc-estimate then: cannot decode) or a flipped data byte in a
+    chunk whose CRC is set (tvc-estimate used the corrupted value, exit 0). Both now show:
+    the reader refuses the bag in one line naming it, the chunk and tvc-bag-recover, and the
+    recovery leaves that chunk out and keeps the rest."""
+    def flip_length(b, c):
+        b[c[1] + 9 + 40 + 9 + 34 + 3] ^= 0x40
+
+    def flip_data(b, c):
+        for chunk in c:
+            _set_crc(b, chunk)
+        _, _, r, ln = _first_message(b, c[1])
+        b[r + 9 + ln - 3] ^= 0x01          # inside the message's last float64
+
+    for name, edit, needle in (("length", flip_length, "cannot decode"),
+                               ("data", flip_data, "fails its CRC")):
+        bag = _complete_bag(tmp_path, name, edit)
+        with pytest.raises(BagError) as err:
+            read_bag(bag)
+        line = str(err.value)
+        assert needle in line and f"tvc-bag-recover {bag}" in line and "\n" not in line
+        if name == "data":
+            assert f"the chunk at byte {_chunks((bag / 'full.mcap').read_bytes())[1]}" in line
+        rec = recover_mod.recover(str(bag))
+        assert rec is not None, f"{name}: called readable as it is"
+        assert "1 damaged chunk(s) left out" in rec.reason and needle.split()[-1] in rec.reason
+        back = read_bag(bag)                    # decodes, and is marked incomplete
+        assert back.info["incomplete"] is True
+        t, x = back.signals["actuator_position"]
+        assert 0 < t.size < 4000 and t[-1] == pytest.approx(3999 * 2.5e-4)   # the rest kept
+        gaps = [f for f in check_recording(back) if f.kind == "gap"]
+        assert gaps, "the chunk left out is a gap the reader flags"
+        assert (tmp_path / f"{name}.broken" / "full.mcap").exists()
+
+
+def test_a_complete_bag_with_correct_crcs_is_readable_as_it_is(tmp_path):
+    """The CRC check itself: every chunk's CRC set and right, nothing is refused."""
+    bag = _complete_bag(tmp_path, "crc", lambda b, c: [_set_crc(b, chunk) for chunk in c])
+    assert read_bag(bag).signals["actuator_position"][0].size == 4000
+    assert recover_mod.recover(str(bag)) is None
+
+
+def test_a_recovered_bag_is_trimmed_to_the_last_instant_all_its_signals_have(tmp_path):
+    """A cut inside a sample's messages left one topic a sample ahead (/tvc/resolver at
+    0.3545 s, the other nine at 0.35425 s): NaN in every other signal there, and tvc-estimate
+    refused the whole run for NaN. The reader trims it, and the cut-short line says so."""
+    from tvc_estimator.recording.reader import load_recording_checked
+    data = _bag(tmp_path)
+    c = _chunks(data)
+    bag = tmp_path / "cut"
+    bag.mkdir()
+    (bag / "cut.mcap").write_bytes(data[:c[2]])
+    assert recover_mod.recover(str(bag)) is not None
+    rec = read_bag(bag)
+    ends = {n: int(s[-1]) for n, s in rec.stamps_ns.items() if len(s)}
+    assert len(set(ends.values())) == 2, ends           # the case: a sample cut in two
+    for base in ("sensor", "grid"):
+        tr, found = load_recording_checked(str(bag), time_base=base)
+        last = {k: v[-1] for k, v in tr.signals.items() if np.isfinite(v).any()}
+        assert all(np.isfinite(v) for v in last.values()), (base, last)
+        assert not [f for f in found if f.kind == "nan"], found
+        cut = [f.message for f in found if f.kind == "cut_short"]
+        assert len(cut) == 1 and "trimmed to t = " in cut[0] and \
+            "the last instant all its signals have" in cut[0], cut
+        assert tr.t[-1] == pytest.approx((min(ends.values()) - min(
+            int(s[0]) for s in rec.stamps_ns.values() if len(s))) * 1e-9)
+
+
+def test_trim_only_a_sample_cut_in_two_of_a_recording_cut_short():
+    from tvc_estimator.recording.reader import trim_partial_end
+    ns = np.arange(100, dtype=np.int64) * 250_000
+
+    def rec(b_end, **info):
+        s = {"actuator_position": ns, "load_force": ns[:b_end]}
+        return Recording("r", signals={k: (v * 1e-9, np.zeros(v.size)) for k, v in s.items()},
+                         stamps_ns=dict(s), info=info)
+
+    r = rec(99, incomplete=True)
+    assert "1 later sample(s) of actuator_position dropped" in trim_partial_end(r)
+    assert r.stamps_ns["actuator_position"][-1] == ns[98]
+    assert trim_partial_end(rec(99)) == ""                        # whole, not described short
+    assert trim_partial_end(rec(99), {"duration": 1.0}) != ""      # 25 ms of the described 1 s
+    assert trim_partial_end(rec(50, incomplete=True)) == ""       # a sensor that stopped early
+
+
+def test_an_unrecovered_truncated_bag_points_to_tvc_bag_recover(tmp_path):
+    _bag(tmp_path)
+    mcap = tmp_path / "full" / "full.mcap"
+    mcap.write_bytes(mcap.read_bytes()[:-5000])       # metadata.yaml kept: the summary cut
+    with pytest.raises(BagError) as err:
+        read_bag(tmp_path / "full")
+    assert "cannot open bag" in str(err.value)
+    assert f"tvc-bag-recover {tmp_path / 'full'} makes it readable" in str(err.value)
 
 
 @pytest.mark.slow

@@ -856,6 +856,26 @@ def _metadata_from_custom(custom: Mapping[str, str]
     return description, info
 
 
+#: What to do with a bag that does not open or decode: tvc-bag-recover keeps what is whole.
+_RECOVER_HINT = ("tvc-bag-recover {bag} makes it readable with what is whole (the original "
+                 "kept as {bag}.broken)")
+
+
+def _has_mcap(path: Path) -> bool:
+    """Whether ``path`` is an .mcap file or a directory holding one (what tvc-bag-recover
+    takes)."""
+    return path.suffix == ".mcap" or (path.is_dir() and any(path.glob("*.mcap")))
+
+
+def _with_recover_hint(exc: BagReadError, path: Path) -> BagReadError:
+    """A message that does not decode (a flipped bit in a chunk without a CRC, a file cut in
+    a record): the same line, with what to do."""
+    if not exc.reason.startswith("cannot decode") or "tvc-bag-recover" in exc.reason:
+        return exc
+    return BagReadError(path, f"{exc.reason}: the bag is damaged; "
+                              f"{_RECOVER_HINT.format(bag=path)}")
+
+
 def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = None
              ) -> Recording:
     """Read a bag into a :class:`Recording`, message by message (never the whole file).
@@ -879,6 +899,11 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
                                           mapping, path=path, description=description)
             rec.info = {**rec.info, **info}
             return rec
+        except mcap_stream.Damaged as exc:
+            raise BagReadError(path, f"{exc}: the file is damaged (a flipped bit?); "
+                                     f"{_RECOVER_HINT.format(bag=path)}") from None
+        except BagReadError as exc:
+            raise _with_recover_hint(exc, path) from None
         except (mcap_stream.Unsupported, struct.error, IndexError, ValueError):
             pass                    # read by rosbags below, whole, and its errors said
         except OSError as exc:
@@ -887,7 +912,8 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
         reader = Reader(path)
         reader.open()
     except Exception as exc:
-        raise BagReadError(path, f"cannot open bag ({exc})") from None
+        hint = f"; {_RECOVER_HINT.format(bag=path)}" if _has_mcap(path) else ""
+        raise BagReadError(path, f"cannot open bag ({exc}){hint}") from None
     try:
         description, info = _metadata(reader)
         conns = [c for c in reader.connections if c.topic in wanted]
@@ -895,6 +921,8 @@ def read_bag(path: PathLike, mapping: Optional[Mapping[str, Tuple[str, str]]] = 
                     for conn, log_ns, raw in reader.messages(connections=conns))
         rec = recording_from_messages(messages, mapping, path=path, description=description)
         rec.info = {**rec.info, **info}       # what reading counted, and the metadata's
+    except BagReadError as exc:
+        raise _with_recover_hint(exc, path) from None
     except BagError:
         raise
     except Exception as exc:

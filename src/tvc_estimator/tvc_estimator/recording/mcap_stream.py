@@ -13,6 +13,8 @@ What it does not handle it says (:class:`Unsupported`: a file without its closin
 records outside chunks, chunks out of log-time order, an unknown compression, a record cut
 short), and the caller
 reads the file with rosbags instead, so a bag either reads through here whole or not at all.
+A chunk whose data fail the CRC its header carries (a flipped bit; rosbags does not check)
+is :class:`Damaged`: the caller refuses the bag rather than read it another way.
 
 Format: https://mcap.dev/spec (records: opcode u8, length u64, body; little endian).
 """
@@ -20,6 +22,7 @@ Format: https://mcap.dev/spec (records: opcode u8, length u64, body; little endi
 from __future__ import annotations
 
 import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Dict, Iterator, List, Optional, Set, Tuple
@@ -39,6 +42,11 @@ _CHUNK = struct.Struct("<QQQI")            # start, end, uncompressed size, crc
 
 class Unsupported(Exception):
     """This file needs the general reader (the reason is the message)."""
+
+
+class Damaged(Exception):
+    """A chunk's data are not what its header says (its CRC, its size): the file is damaged,
+    and no reader may take it as it is (the message says which chunk)."""
 
 
 def _string(buf, off: int) -> Tuple[str, int]:
@@ -129,13 +137,19 @@ def iter_batches(path: Path, topics: Set[str]) -> Iterator[Batch]:
         for body_off, length, _, _ in chunks:
             fh.seek(body_off)
             body = fh.read(length)
-            _, _, usize, _ = _CHUNK.unpack_from(body, 0)
+            _, _, usize, crc = _CHUNK.unpack_from(body, 0)
             off = _CHUNK.size
             kind, off = _string(body, off)
             (rlen,) = _U64.unpack_from(body, off)
             off += 8
             records = _decompress(kind, body[off:off + rlen], usize)
             del body
+            # the CRC of the uncompressed records, where the writer set one (0: none); zlib's
+            # crc32 runs at GB/s, a fraction of the decoding's time
+            if len(records) != usize or (crc and zlib.crc32(records) != crc):
+                what = "fails its CRC" if len(records) == usize else \
+                    f"holds {len(records)} bytes, its header says {usize}"
+                raise Damaged(f"the chunk at byte {body_off - 9} {what}")
             found: Dict[int, List[Tuple[int, int, int]]] = {}
             o, n = 0, len(records)
             while o + 9 <= n:

@@ -209,13 +209,15 @@ def unit_mixup(ratio: float, tolerance: float = 0.1) -> Optional[str]:
 
 def check_trace(source: str, trace: Trace, *, hard_stop: float = paper.chosen("hard_stop"),
                 spring_rate: float = paper.si("k"), signals: Sequence[str] = (),
-                time_checks: bool = True) -> List[Finding]:
+                time_checks: bool = True, trimmed: str = "") -> List[Finding]:
     """The findings of a trace (``signals``: the ones to check; default all): gaps and
     duplicated times of ``t`` (unless ``time_checks`` is False: a bag's stamps are
     :func:`check_recording`'s), NaN stretches, too short, cut short against the described
     duration, positions beyond the rig's stops (a pendulum rig's: one with a pendulum or a
     load cell), position against velocity, and failing both, the load cell against the
-    compression of a spring of ``spring_rate`` (the model's; default the paper's)."""
+    compression of a spring of ``spring_rate`` (the model's; default the paper's).
+    ``trimmed``: what the reader cut off the end (:func:`~tvc_estimator.recording.reader.
+    trim_partial_end`), said in the cut-short line."""
     t = np.asarray(trace.t, dtype=float)
     out: List[Finding] = []
     if t.size < 2:
@@ -247,11 +249,12 @@ def check_trace(source: str, trace: Trace, *, hard_stop: float = paper.chosen("h
                                np.asarray(trace.signals["actuator_velocity"]))
     if not any(f.kind == "implausible_scale" for f in out):     # one line per recording
         out += _spring_scale(source, trace, spring_rate)
-    out += _duration(source, float(t[-1] - t0), trace.description)
+    out += _duration(source, float(t[-1] - t0), trace.description, trimmed)
     return out
 
 
-def _duration(source: str, span: float, description: Dict[str, Any]) -> List[Finding]:
+def _duration(source: str, span: float, description: Dict[str, Any], trimmed: str = ""
+              ) -> List[Finding]:
     if span < MIN_DURATION_S:
         return [Finding("too_short", source, "", "error",
                         f"{source}: {span:.3g} s long; the shortest experiment needs "
@@ -263,14 +266,17 @@ def _duration(source: str, span: float, description: Dict[str, Any]) -> List[Fin
     if duration > 0 and span < 0.95 * duration - 1e-3:
         return [Finding("cut_short", source, "", "warning",
                         f"{source}: cut short: {span:.6g} s of the described {duration:.6g} s "
-                        f"({100 * span / duration:.0f} %)", span, duration)]
+                        f"({100 * span / duration:.0f} %)" + (f"; {trimmed}" if trimmed
+                                                              else ""), span, duration)]
     return []
 
 
-def check_recording(rec: Recording, t0_ns: Optional[int] = None) -> List[Finding]:
+def check_recording(rec: Recording, t0_ns: Optional[int] = None, trimmed: str = ""
+                    ) -> List[Finding]:
     """The findings a bag's stamps show before they become a trace: duplicated stamps
     (``rec.info["duplicates"]``: the first received kept), NaN samples dropped at reading
-    (``rec.info["nan_samples"]``), gaps per sensor signal, a recovered (incomplete) bag."""
+    (``rec.info["nan_samples"]``), gaps per sensor signal, a recovered (incomplete) bag
+    (``trimmed``: what the reader cut off its end, said in that line)."""
     out: List[Finding] = []
     src = rec.path
     stamps = [s for s in rec.stamps_ns.values() if len(s)]
@@ -300,7 +306,8 @@ def check_recording(rec: Recording, t0_ns: Optional[int] = None) -> List[Finding
     if rec.info.get("incomplete"):
         out.append(Finding("cut_short", src, "", "warning",
                            f"{src}: cut short (recovered: "
-                           f"{rec.info.get('incomplete_reason', 'incomplete')})"))
+                           f"{rec.info.get('incomplete_reason', 'incomplete')})"
+                           + (f"; {trimmed}" if trimmed else "")))
     return out
 
 

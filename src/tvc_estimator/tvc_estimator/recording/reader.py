@@ -256,6 +256,52 @@ def _signal_on_grid(rec: Recording, name: str, t0_ns: int, period_ns: int,
     return out
 
 
+def trim_partial_end(rec: Recording, description: Optional[Mapping[str, Any]] = None) -> str:
+    """Cut a recording that ended mid-sample back to the last instant every signal has.
+
+    A writer killed (or a recovery stopping) inside a sample's messages leaves one topic a
+    sample ahead of the others (/tvc/resolver at 0.3545 s, the other nine at 0.35425 s):
+    on a common time base that last sample is NaN in every other signal, and the whole
+    recording was refused for NaN. Only a recording recovered (``info["incomplete"]``) or cut
+    short of its described duration is trimmed, and only when the signals' ends lie within
+    ``GAP_FACTOR`` of the slowest signal's sample interval of each other (a sensor that
+    stopped long before the end is a data fault, which :mod:`~tvc_estimator.recording.
+    quality` reports, not a sample cut in two). Returns what was done (for the cut-short
+    warning), "" when nothing was dropped."""
+    desc = {**dict(description or {}), **(rec.description or {})}
+    try:
+        duration = float(desc.get("duration") or 0.0)
+    except (TypeError, ValueError):
+        duration = 0.0
+    names = [n for n, (t, v) in rec.signals.items()
+             if np.asarray(v).dtype.kind == "f" and len(t) >= 2 and n in rec.stamps_ns]
+    if len(names) < 2:
+        return ""
+    stamps = {n: np.asarray(rec.stamps_ns[n], dtype=np.int64) for n in names}
+    first = min(int(s[0]) for s in stamps.values())
+    end = max(int(s[-1]) for s in stamps.values())
+    cut_short = duration > 0 and (end - first) * 1e-9 < 0.95 * duration - 1e-3
+    if not (rec.info.get("incomplete") or cut_short):
+        return ""
+    common = min(int(s[-1]) for s in stamps.values())
+    slack = GAP_FACTOR * max(float(np.median(np.diff(s))) for s in stamps.values())
+    if end <= common or end - common > slack:
+        return ""
+    dropped, which = 0, []
+    for n in names:
+        keep = stamps[n] <= common
+        if keep.all():
+            continue
+        t, v = rec.signals[n]
+        rec.signals[n] = (t[keep], np.asarray(v)[keep])
+        rec.stamps_ns[n] = stamps[n][keep]
+        dropped += int((~keep).sum())
+        which.append(n)
+    return (f"trimmed to t = {(common - first) * 1e-9:.6g} s, the last instant all its "
+            f"signals have ({dropped} later sample(s) of {', '.join(which)} dropped: a "
+            "sample cut in the middle)")
+
+
 def load_recording(path: str, mapping_file: Optional[str] = None, *, time_base: str = "sensor",
                    gaps: str = "nan", period: Optional[float] = None) -> Trace:
     """:func:`load_recording_checked` without the findings (the one reader)."""
@@ -291,6 +337,9 @@ def load_recording_checked(path: str, mapping_file: Optional[str] = None, *,
         rec = read_bag(path, mapping)
     except BagError as exc:
         raise RecordingError(str(exc)) from None
+    trimmed = trim_partial_end(rec, desc)
     trace = trace_from_recording(rec, scales, desc, time_base=time_base, gaps=gaps,
                                  period=period)
-    return trace, check_recording(rec) + check_trace(path, trace, time_checks=False, **scale)
+    return trace, (check_recording(rec, trimmed=trimmed)
+                   + check_trace(path, trace, time_checks=False, **scale,
+                                 trimmed="" if rec.info.get("incomplete") else trimmed))

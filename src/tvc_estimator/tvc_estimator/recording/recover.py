@@ -11,8 +11,13 @@ Recovery, without the ``mcap`` package (pure Python, ``rosbags`` for the output)
 1. Scan the ``.mcap`` from its start, record by record (magic, then records of opcode (1 byte)
    + length (uint64 LE) + body): Schema (0x03), Channel (0x04) and Message (0x05) records at
    top level or inside Chunk records (0x06; uncompressed, zstd or lz4; CRC checked when
-   set). Stop at the first record that is truncated, has an invalid opcode, or whose chunk
-   cannot be decoded: everything before it is complete; a chunk is taken whole or not at all.
+   set, every message decoded). Stop at the first record that is truncated or has an invalid
+   opcode: everything before it is complete. A chunk is taken whole or not at all: one that
+   fails its CRC or holds a message that does not decode (a flipped bit) is left out and
+   the scan goes on after it (its length is intact), so a damaged chunk in the middle costs
+   that chunk (a gap the reader flags), not the rest of the recording.
+   A bag that opens as it is (metadata.yaml, summary) is scanned the same way first: only
+   when every chunk is whole is there nothing to recover.
 2. Re-write every readable message (raw CDR, same log time, same QoS) into a fresh bag at
    ``BAG.recovered`` with ``rosbags``' writer: its ``metadata.yaml`` counts what could be read
    and its ``custom_data`` says ``tvc_incomplete: "true"``, ``tvc_incomplete_reason``,
@@ -121,6 +126,8 @@ class ScanResult:
     last_ns: Optional[int] = None
     orphans: int = 0              # messages of a channel never defined (skipped)
     counts: Dict[str, int] = field(default_factory=dict)
+    #: the damaged chunks left out (one line each: where, why), the scan going on after each
+    skipped: List[str] = field(default_factory=list)
 
 
 class _Reader:
@@ -208,9 +215,10 @@ def _records(view: memoryview, base: int) -> Iterator[Tuple[int, int, memoryview
         pos = end
 
 
-def _chunk_records(offset: int, body: memoryview) -> List[Tuple[int, memoryview]]:
-    """(opcode, body) of every record of the Chunk at ``offset``: the chunk is taken whole
-    (decompressed, CRC checked, parsed) before any of it is passed on."""
+def _chunk_records(offset: int, body: memoryview) -> Tuple[List[Tuple[int, memoryview]], bool]:
+    """(opcode, body) of every record of the Chunk at ``offset``, and whether its CRC was
+    set (and matched): the chunk is taken whole (decompressed, CRC checked, parsed) before
+    any of it is passed on."""
     r = _Reader(body)
     try:
         _start, _end, usize, crc = _CHUNK.unpack(r.take(_CHUNK.size))
@@ -220,7 +228,7 @@ def _chunk_records(offset: int, body: memoryview) -> List[Tuple[int, memoryview]
             raise _Corrupt(f"chunk holds {len(inner)} bytes, its header says {usize}")
         if crc and zlib.crc32(inner) != crc:
             raise _Corrupt("chunk fails its CRC")
-        return [(iop, ibody) for _o, iop, ibody in _records(memoryview(inner), 0)]
+        return [(iop, ibody) for _o, iop, ibody in _records(memoryview(inner), 0)], bool(crc)
     except _Corrupt as exc:
         raise _Corrupt(f"chunk at byte {offset} is damaged: {exc.args[0]}", offset) from None
 
@@ -249,6 +257,9 @@ class _Scan:
         self.res = ScanResult(size=size)
         self.schemas: Dict[int, Schema] = {}
         self.channels: Dict[int, Channel] = {}
+        #: the record in hand is in a chunk whose CRC matched: its bytes are as written, and
+        #: decoding each message (slow) would find nothing more
+        self._crc_ok = False
 
     def handle(self, op: int, body: memoryview, in_chunk: bool,
                pending: List[Tuple[Channel, Schema, int, bytes]]) -> None:
@@ -277,7 +288,7 @@ class _Scan:
             return
         schema = self.schemas.get(ch.schema_id, Schema(0, "", "", b""))
         raw = bytes(body[_MSG.size:])
-        if self.check is not None:
+        if self.check is not None and not self._crc_ok:
             try:
                 self.check(ch, schema, raw)
             except Exception as exc:
@@ -340,15 +351,23 @@ class _Scan:
             pending: List[Tuple[Channel, Schema, int, bytes]] = []
             try:
                 if op == OP_CHUNK:
-                    for iop, ibody in _chunk_records(pos, body):
+                    records, self._crc_ok = _chunk_records(pos, body)
+                    for iop, ibody in records:
                         self.handle(iop, ibody, True, pending)
                 else:
+                    self._crc_ok = False
                     self.handle(op, body, False, pending)
             except _Corrupt as exc:
                 msg = exc.args[0]
                 if op != OP_CHUNK or not msg.startswith("chunk at byte"):
                     msg = f"{name} record at byte {pos}: {msg}"
-                return self._stop(msg, pos)
+                if op != OP_CHUNK:
+                    return self._stop(msg, pos)
+                # its length is intact (the record fits the file): the next record starts
+                # after it, and what follows is as good as what came before
+                res.skipped.append(msg)
+                pos += 9 + length
+                continue
             self.emit(pending)        # a chunk whole or not at all
             pos += 9 + length
 
@@ -564,7 +583,14 @@ def recover(arg: str) -> Optional[Recovery]:
     if (bag / "metadata.yaml").exists():
         why = _readable(bag)
         if why is None:
-            return None
+            # opens, but rosbags checks neither the CRCs nor that each message decodes
+            try:
+                check = scan_mcap_file(mcap, lambda *_: None, check=decodes)
+            except (OSError, _Corrupt) as exc:
+                raise RecoverError(f"{mcap}: cannot read ({exc}); the bag is left as it "
+                                   "was") from None
+            if check.complete and not check.skipped:
+                return None
     for p in (broken, staging):
         if os.path.lexists(p):
             raise RecoverError(f"{p} exists already (an earlier recovery?); move it away and "
@@ -590,12 +616,20 @@ def recover(arg: str) -> Optional[Recovery]:
             raise RecoverError(f"{mcap}: no complete message to recover (the data stops at "
                                f"byte {res.stop_offset} of {res.size}: "
                                f"{res.reason or 'empty'}); the bag is left as it was", code=1)
-        if res.complete:
+        if not res.complete:
+            reason = (f"writer stopped mid-recording: {res.reason}; data kept up to byte "
+                      f"{res.stop_offset} of {res.size}")
+        elif why is not None or not (bag / "metadata.yaml").exists():
             reason = f"metadata.yaml missing or unreadable ({why or 'not written'}); " \
                      "the recording was not closed"
         else:
-            reason = (f"writer stopped mid-recording: {res.reason}; data kept up to byte "
-                      f"{res.stop_offset} of {res.size}")
+            reason = "the rest is whole"        # closed, but a chunk damaged
+        if res.skipped:
+            reason = (f"{len(res.skipped)} damaged chunk(s) left out "
+                      f"({'; '.join(res.skipped)}); {reason}")
+        if res.orphans:
+            reason += (f"; {res.orphans} message(s) of channels defined in a damaged chunk "
+                       "left out")
         custom: Dict[str, str] = {str(k): str(v) for k, v in
                                   (old.get("custom_data") or {}).items()}
         if rewriter.description is not None and DESCRIPTION_KEY not in custom:
