@@ -90,8 +90,14 @@ def files(tmp_path_factory):
         t.t = t.t[keep]
         t.signals = {k: v[keep] for k, v in t.signals.items()}
 
+    def no_inputs(t):          # an import without the run's profile or its commands
+        t.description = {k: v for k, v in t.description.items() if k != "profile"}
+        for k in ("position_command", "current_command"):
+            del t.signals[k]
+
     variant("inches", inches)
     variant("inches_no_velocity", inches_no_velocity)
+    variant("no_inputs", no_inputs)
     variant("short", cut(400))                      # 0.1 s
     variant("cut_short", cut(12000))                # 3 s of the described 4 s
     variant("duplicated", duplicated)
@@ -436,6 +442,18 @@ def test_tvc_diagnose_batch_reports_bad_files_and_goes_on(files, tmp_path, capsy
     contract = json.loads(js.read_text())
     assert {w["bag"] for w in contract["located"]} <= {"braced"}
     assert (tmp_path / "diag" / "params_fitted.yaml").exists()
+
+
+def test_tvc_diagnose_names_a_recording_without_inputs_and_goes_on(files, tmp_path, capsys):
+    """"error: recording has no profile and no recorded position_command" named no recording
+    and stopped the whole batch in the re-simulation."""
+    js = tmp_path / "d.json"
+    rc, _, err = _run(diagnose.main, [files["no_inputs"], files["good"], "--json", js,
+                                      "--no-sim", "--quiet"], capsys)
+    assert rc == 1 and len(err) == 1, err
+    assert err[0].startswith(f"error: {files['no_inputs']}: no profile in its description "
+                             "and no recorded position_command"), err
+    assert {w["bag"] for w in json.loads(js.read_text())["located"]} <= {"braced"}
 
 
 @pytest.mark.parametrize("name,needle", [

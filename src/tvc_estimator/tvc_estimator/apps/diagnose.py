@@ -48,6 +48,7 @@ from tvc_estimator.apps.report_page import (
 from tvc_estimator.diagnosis.plots import plot
 from tvc_estimator.diagnosis.prepared import READ_OPTIONS
 from tvc_estimator.diagnosis.report import STAGE_SECONDS, Diagnosis, diagnose, write_params
+from tvc_estimator.diagnosis.resimulate import recorded_inputs
 from tvc_estimator.diagnosis.rigid.axis_diagnosis import RigidDiagnosis, diagnose_axis
 from tvc_estimator.diagnosis.rigid.model import (
     MODEL_SECTION,
@@ -227,6 +228,10 @@ def read_pendulum_recordings(paths: Sequence[str], block: float,
                        for f in found if f.severity == "error"
                        or (f.kind == "gap" and f.signal == "t")]
             span = float(tr.t[-1] - tr.t[0]) if len(tr.t) else 0.0
+            if not refused:
+                # nothing says what it was commanded: left out here, not the batch stopped
+                # in the re-simulation
+                recorded_inputs(tr, path)
             if not refused and span < 2 * block:
                 refused.append(f"{path}: {span:.3g} s long; the diagnosis holds out blocks of "
                                f"--block {block:g} s and needs two or more "

@@ -151,7 +151,7 @@ def prepare(trace: Trace, plant, name: str = "recording") -> Prepared:
     measured = v1 is not None
     if v1 is None:
         v1 = smooth_velocity(x1, T)
-    inputs = recorded_inputs(trace)
+    inputs = recorded_inputs(trace, name)
     p = rig_plant(plant, inputs.rig)
     fh = finite(sig.get("hammer_force"))
     if fh is None:

@@ -213,8 +213,9 @@ def hammer_from_signal(t: np.ndarray, fh: np.ndarray) -> List[HammerBlow]:
     return blows
 
 
-def recorded_inputs(trace: Trace) -> RecordedInputs:
-    """What the recording commanded: profile (or recorded setpoints), blows, rig, duration."""
+def recorded_inputs(trace: Trace, name: str = "recording") -> RecordedInputs:
+    """What the recording commanded: profile (or recorded setpoints), blows, rig, duration.
+    Raises :class:`UnusableInput` (one line naming ``name``) when nothing says what."""
     desc = trace.description or {}
     t = np.asarray(trace.t, dtype=float)
     duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
@@ -241,8 +242,11 @@ def recorded_inputs(trace: Trace) -> RecordedInputs:
                 mode = "position"
         values = xc if mode == "position" else ic
         if values is None:
-            raise UnusableInput("recording has no profile and no recorded "
-                                f"{'position' if mode == 'position' else 'current'}_command")
+            cmd = f"{'position' if mode == 'position' else 'current'}_command"
+            raise UnusableInput(f"{name}: no profile in its description and no recorded {cmd}"
+                                ", so nothing says what it was commanded; give the profile "
+                                "(the import mapping's description: profile:) or record "
+                                f"{cmd}")
         dff = desc.get("dff")
         profile = SampledSetpoints(t, values, mode,
                                    dff=dff if isinstance(dff, bool) else None)

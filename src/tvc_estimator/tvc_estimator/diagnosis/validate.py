@@ -163,7 +163,7 @@ def validate_pendulum(model: ValidationModel, trace: Trace, name: str) -> Record
     if abs(T - model.ctrl.period) > 1e-3 * model.ctrl.period:
         raise UnusableInput(f"{name}: sampled at {T:g} s but the model's control period is "
                             f"{model.ctrl.period:g} s; record at the control rate")
-    inputs = recorded_inputs(trace)
+    inputs = recorded_inputs(trace, name)
     # in current mode the current command is the recording's input, reproduced by any model
     outputs = [k for k in OUTPUT_SIGNALS
                if not (k == "current_command" and inputs.profile.mode is Mode.CURRENT)]
