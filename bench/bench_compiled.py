@@ -31,6 +31,7 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from tvc_common.errors import ArgumentParser, positive_float
 from tvc_controller.controller import Controller
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
@@ -119,14 +120,14 @@ def compile_times() -> dict:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="example: python bench/bench_compiled.py --duration 10")
-    ap.add_argument("--duration", type=float, default=10.0,
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0],
+                        formatter_class=argparse.RawDescriptionHelpFormatter,
+                        epilog="example: python bench/bench_compiled.py --duration 10")
+    ap.add_argument("--duration", type=positive_float, default=10.0,
                     help="sim seconds for the compiled loop (default 10)")
-    ap.add_argument("--python-duration", type=float, default=0.5,
+    ap.add_argument("--python-duration", type=positive_float, default=0.5,
                     help="sim seconds for the Python loop (default 0.5)")
-    ap.add_argument("--ivp-duration", type=float, default=0.1,
+    ap.add_argument("--ivp-duration", type=positive_float, default=0.1,
                     help="sim seconds for the solve_ivp loop (default 0.1)")
     ap.add_argument("--repeat", type=int, default=3, help="best of this many (default 3)")
     ap.add_argument("--no-compile-time", action="store_true",

@@ -34,7 +34,6 @@ The main job's sensors (a noisy string pot as well): ``--pot-noise 5e-6``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -50,6 +49,8 @@ for _pkg in ("tvc_plant_sim", "tvc_controller", "tvc_estimator"):
     sys.path.insert(0, os.path.join(ROOT, "src", _pkg))
 
 import numpy as np  # noqa: E402
+
+from tvc_common.errors import ArgumentParser, nonnegative_float  # noqa: E402
 
 #: contract parameters compared with the labels, per effect (relative error)
 COMPARED = {
@@ -374,14 +375,14 @@ def print_table(res, rows, wall, effects=None):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--per-effect", type=int, default=4, help="single-effect cases per effect")
     ap.add_argument("--nulls", type=int, default=6)
     ap.add_argument("--pairs", type=int, default=8)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="5 cases on the short suite")
-    ap.add_argument("--pot-noise", type=float, default=0.0, metavar="M",
+    ap.add_argument("--pot-noise", type=nonnegative_float, default=0.0, metavar="M",
                     help="string-pot noise rms [m] added to the sensors (the main job's "
                          "rig: 5e-6)")
     ap.add_argument("--json", default=None, help="write results (with per-case rows) here")

@@ -37,6 +37,8 @@ for _pkg in ("tvc_common", "tvc_plant_sim", "tvc_controller", "tvc_estimator"):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
+from tvc_common.errors import ArgumentParser, positive_float  # noqa: E402
+
 
 # --------------------------------------------------------------------------- ping-pong roles
 def _role(role: str, n: int, raw: bool) -> int:
@@ -147,11 +149,11 @@ def lockstep(duration: float, recorder: bool, work: str, composed: bool = False)
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--role", choices=("ping", "pong"), help=argparse.SUPPRESS)
     ap.add_argument("--raw", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--pings", type=int, default=5000, help="round trips per ping-pong run")
-    ap.add_argument("--duration", type=float, default=2.0, help="sim s per lockstep run")
+    ap.add_argument("--duration", type=positive_float, default=2.0, help="sim s per lockstep run")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each kind (best kept)")
     ap.add_argument("--recorder", action="store_true", help="also time runs with the recorder")
     args = ap.parse_args()
