@@ -16,11 +16,13 @@ import struct
 import subprocess
 import sys
 import tempfile
+import zlib
 
 import numpy as np
 import pytest
 
 from tvc_common.contract import DEFAULT_MAPPING
+from tvc_common.errors import BagError
 from tvc_common.trace import Trace, save_trace
 from tvc_controller.parameters import ControllerParameters, paper_controller_values
 from tvc_controller.profiles import Profile
@@ -88,8 +90,14 @@ def files(tmp_path_factory):
         t.t = t.t[keep]
         t.signals = {k: v[keep] for k, v in t.signals.items()}
 
+    def no_inputs(t):          # an import without the run's profile or its commands
+        t.description = {k: v for k, v in t.description.items() if k != "profile"}
+        for k in ("position_command", "current_command"):
+            del t.signals[k]
+
     variant("inches", inches)
     variant("inches_no_velocity", inches_no_velocity)
+    variant("no_inputs", no_inputs)
     variant("short", cut(400))                      # 0.1 s
     variant("cut_short", cut(12000))                # 3 s of the described 4 s
     variant("duplicated", duplicated)
@@ -124,6 +132,14 @@ ESTIMATE_CASES = [
     ("params-nan-resistance", lambda f, t: [f["good"], "--params",
                                             _params(t, PLANT + "    R: .nan\n")], 2,
      "must be a finite number"),
+    ("params-string-mass", lambda f, t: [f["good"], "--params",
+                                         _params(t, PLANT + "    m1: \"2400\"\n")], 2,
+     "m1='2400' has the wrong type"),
+    ("params-parameters-key-typo", lambda f, t: [f["good"], "--params", _params(
+        t, "tvc_plant_sim:\n  ros_parameters:\n    m1: 2400.0\n")], 2,
+     "did you mean 'ros__parameters'"),
+    ("params-duplicated-key", lambda f, t: [f["good"], "--params", _params(
+        t, PLANT + "    m1: 2400.0\n    m1: 3000.0\n")], 2, "key 'm1' given twice"),
     ("params-null-mass", lambda f, t: [f["good"], "--params",
                                        _params(t, PLANT + "    m2: null\n")], 2,
      "m2=None has the wrong type"),
@@ -245,6 +261,87 @@ def test_warnings_flag_faulty_data_and_the_estimate_goes_on(files, tmp_path, cap
         assert "spring_rate" in summary["parameters"]
 
 
+@pytest.mark.slow
+def test_positions_in_inches_without_velocity_write_no_model(files, tmp_path, capsys):
+    """The braced run in inches, no velocity channel: exit 1 with the inch suspicion, but
+    params.yaml was written with k = 2.1e5 N/m and summary.json said nothing. The recording
+    is now refused by its scale (the load cell against the compression), as one in inches
+    with a velocity is: nothing is written (not even an empty --out)."""
+    out = tmp_path / "out"
+    rc, _, err = _run(cli.estimate_main, [files["inches_no_velocity"], "--out", out], capsys)
+    _assert_one_line(rc, 1, err, "0.0254x the model's spring_rate")
+    assert "inches_no_velocity.npz: load_force against the spring's compression" in err[0]
+    assert not out.exists()
+    # beside a good recording: the good one is estimated, the model has its spring rate
+    rc, _, err = _run(cli.estimate_main, [files["inches_no_velocity"], files["good"],
+                                          "--out", out], capsys)
+    assert rc == 1 and len(err) == 1 and "look like inches" in err[0], err
+    summary = json.loads((out / "summary.json").read_text())
+    assert abs(summary["model_after"]["spring_rate"] / 8.40609e6 - 1) < 0.01
+    assert summary["provenance"]["recording_findings"][0]["kind"] == "implausible_scale"
+
+
+def test_an_estimate_off_by_a_unit_factor_is_not_the_model(files, tmp_path):
+    """The estimate-level check, for what the recording check cannot see: an estimate off
+    the prior by 0.0254 is refused as a NOT USABLE result is (the prior's value stays in
+    params.yaml, the line in summary.json's errors, the estimate under refused_parameters),
+    not written as the model beside an exit 1."""
+    from tvc_common.params_file import load_params_file
+    from tvc_common.trace import load_trace
+    from tvc_estimator.experiments.campaign import Run, estimate_campaign
+    prior = PlantParameters()
+    run = Run(str(files["inches_no_velocity"]), load_trace(str(files["inches_no_velocity"])),
+              findings=[])                   # as if the recording check had passed it
+    camp = estimate_campaign([run], prior)
+    rep = camp.report
+    assert "spring_rate" not in rep.parameters and camp.updated.spring_rate == prior.spring_rate
+    k = rep.refused["spring_rate"]["value"]
+    assert abs(k / prior.spring_rate - 0.0254) < 0.001            # what inches give
+    assert len(rep.errors) == 1 and "0.0254x the prior's" in rep.errors[0]
+    assert "not used (the model keeps the prior's value)" in rep.errors[0]
+    paths = campaign_report.write_outputs(camp, str(tmp_path), C)
+    assert sorted(os.path.basename(p) for p in paths)[:2] == ["params.yaml", "summary.json"]
+    written = load_params_file(str(tmp_path / "params.yaml"))["tvc_plant_sim"]["spring_rate"]
+    assert written == prior.spring_rate
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["errors"] == rep.errors
+    assert summary["refused_parameters"]["spring_rate"]["reason"] == rep.errors[0]
+    assert summary["model_after"]["spring_rate"] == prior.spring_rate
+
+
+def test_the_positions_scale_against_the_spring():
+    """Without a velocity channel, a braced run's positions in inches or millimetres show in
+    the load cell against the compression; a detached run (no spring force) says nothing,
+    and a rig whose spring really is that soft passes with its own spring_rate."""
+    t = np.arange(0, 2.0, 2.5e-4)
+    k = 8.40609e6
+    x1 = 5e-5 * np.sin(np.pi * t)       # 0.05 mm: in millimetres still inside the stops
+    x2 = 1e-6 * np.sin(np.pi * t)
+    noise = np.random.default_rng(3).normal(0, 40.0, t.size)
+    braced = {"rig": {"attachment": "braced"}}
+
+    def trace(scale, with_x2=True, force=None, desc=braced):
+        sig = {"actuator_position": x1 * scale, "load_force":
+               k * (x1 - x2) + noise if force is None else force}
+        if with_x2:
+            sig["pendulum_position"] = x2 * scale
+        return Trace(t, sig, desc)
+
+    assert check_trace("m.npz", trace(1.0)) == []
+    for scale, unit in ((1 / 0.0254, "inches"), (1000.0, "millimetres")):
+        found = check_trace("r.npz", trace(scale))
+        assert [f.kind for f in found] == ["implausible_scale"], found
+        assert found[0].severity == "error" and f"look like {unit}" in found[0].message
+    # no pendulum position: x2 = 0 where the description says braced, nothing otherwise
+    assert [f.kind for f in check_trace("r.npz", trace(1 / 0.0254, with_x2=False))] == [
+        "implausible_scale"]
+    assert check_trace("r.npz", trace(1 / 0.0254, with_x2=False, desc={})) == []
+    assert check_trace("r.npz", trace(1 / 0.0254, force=noise)) == []   # detached: no spring
+    soft = 0.0254 * k * (x1 - x2) + 0.0254 * noise
+    assert check_trace("soft.npz", trace(1.0, force=soft)) != []
+    assert check_trace("soft.npz", trace(1.0, force=soft), spring_rate=0.0254 * k) == []
+
+
 def test_unusable_results_exit_non_zero():
     """A NOT USABLE result that nothing superseded makes the campaign fail; one another
     experiment replaced (the overdamped swing's b2 by the load cell's) does not."""
@@ -270,6 +367,65 @@ def test_bootstrap_with_too_few_blocks_is_refused():
     assert np.all(idim_ls(rec, draws=20, block_s=1.0).bootstrap > 0)
     with pytest.raises(AxisError, match="the spread needs 10; use --block-s"):
         idim_ls(rec, draws=20, block_s=1e6)
+    # inf gave an OverflowError traceback, nan "cannot convert float NaN to integer", one
+    # draw a nan std with numpy's warnings
+    for block_s in (np.inf, np.nan, 0.0):
+        with pytest.raises(AxisError, match="give a finite length > 0 s"):
+            idim_ls(rec, draws=20, block_s=block_s)
+    with pytest.raises(AxisError, match="one draw has no spread"):
+        idim_ls(rec, draws=1)
+    assert np.all(np.isnan(idim_ls(rec, draws=0, block_s=np.inf).bootstrap))   # no bootstrap
+
+
+#: Every float option of the suite's command lines: (the command's main, argv, what the one
+#: line must say). argparse's float takes inf and nan.
+FLOAT_OPTIONS = [
+    ("tvc-emps --block-s inf", "tvc_estimator.apps.importing:emps_main",
+     ["x.mat", "--block-s", "inf"], "argument --block-s: 'inf' is not a finite number"),
+    ("tvc-emps --block-s nan", "tvc_estimator.apps.importing:emps_main",
+     ["x.mat", "--block-s=nan"], "argument --block-s: 'nan' is not a finite number"),
+    ("tvc-emps --drive-gain inf", "tvc_estimator.apps.importing:emps_main",
+     ["x.mat", "--drive-gain", "inf"], "argument --drive-gain: 'inf' is not a finite"),
+    ("tvc-emps --force-constant nan", "tvc_estimator.apps.importing:emps_main",
+     ["x.mat", "--force-constant", "nan"], "argument --force-constant: 'nan' is not"),
+    ("tvc-diagnose --block inf", "tvc_estimator.apps.diagnose:main",
+     ["r.npz", "--json", "d.json", "--block", "inf"], "argument --block: 'inf' is not"),
+    ("tvc-diagnose --block -1", "tvc_estimator.apps.diagnose:main",
+     ["r.npz", "--json", "d.json", "--block=-1"], "argument --block: '-1' must be > 0"),
+    ("domain_check --seconds nan", "tvc_estimator.ros.domain_check:main",
+     ["--seconds", "nan"], "argument --seconds: 'nan' is not a finite number"),
+    ("generator --magnitude inf", "tvc_estimator.diagnosis.generator:main",
+     ["--out", "o", "--labels", "l.json", "--magnitude", "inf"],
+     "argument --magnitude: 'inf' is not a finite number"),
+    ("reference_rig --loop-rate inf", "bench.reference_rig.__main__:_parse",
+     ["--out", "o", "--seed", "1", "--loop-rate", "inf"], "argument --loop-rate: 'inf'"),
+    ("reference_rig --jitter -1", "bench.reference_rig.__main__:_parse",
+     ["--out", "o", "--seed", "1", "--jitter=-1"], "argument --jitter: '-1' must be >= 0"),
+]
+
+
+@pytest.mark.parametrize("name,entry,argv,needle", FLOAT_OPTIONS,
+                         ids=[c[0] for c in FLOAT_OPTIONS])
+def test_float_options_refuse_inf_and_nan_in_one_line(tmp_path, capsys, monkeypatch, name,
+                                                      entry, argv, needle):
+    import importlib
+    module, func = entry.split(":")
+    main = getattr(importlib.import_module(module), func)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert exc.value.code == 2 and out == ""
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], lines
+    assert lines[0].endswith("--help)") and not os.listdir(tmp_path)
+
+
+def test_one_bootstrap_draw_is_refused(capsys):
+    """--draws 1 printed a nan std and numpy's warnings, exit 0."""
+    from tvc_estimator.apps import importing
+    rc, out, err = _run(importing.emps_main, ["x.mat", "--draws", "1"], capsys)
+    _assert_one_line(rc, 2, err, "--draws 1: give 0 (no bootstrap) or 2 or more")
 
 
 # ---------------------------------------------------------------------------- tvc-diagnose
@@ -288,10 +444,25 @@ def test_tvc_diagnose_batch_reports_bad_files_and_goes_on(files, tmp_path, capsy
     assert (tmp_path / "diag" / "params_fitted.yaml").exists()
 
 
+def test_tvc_diagnose_names_a_recording_without_inputs_and_goes_on(files, tmp_path, capsys):
+    """"error: recording has no profile and no recorded position_command" named no recording
+    and stopped the whole batch in the re-simulation."""
+    js = tmp_path / "d.json"
+    rc, _, err = _run(diagnose.main, [files["no_inputs"], files["good"], "--json", js,
+                                      "--no-sim", "--quiet"], capsys)
+    assert rc == 1 and len(err) == 1, err
+    assert err[0].startswith(f"error: {files['no_inputs']}: no profile in its description "
+                             "and no recorded position_command"), err
+    assert {w["bag"] for w in json.loads(js.read_text())["located"]} <= {"braced"}
+
+
 @pytest.mark.parametrize("name,needle", [
     ("short", "0.0998 s long"), ("dropped", "the diagnosis needs one sample per control"),
-    ("duplicated", "duplicated sample time"), ("inches", "inches, not metres")],
-    ids=["0.1-s-not-consistent", "dropped-messages", "duplicated-times", "inches"])
+    ("duplicated", "duplicated sample time"), ("inches", "inches, not metres"),
+    # exit 0, `mismatch: asymmetric_friction@actuator_mechanics, unexplained@motor_electrics`
+    ("inches_no_velocity", "0.0254x the model's spring_rate")],
+    ids=["0.1-s-not-consistent", "dropped-messages", "duplicated-times", "inches",
+         "inches-no-velocity"])
 @pytest.mark.slow
 def test_tvc_diagnose_refuses_faulty_recordings(files, tmp_path, capsys, name, needle):
     js = tmp_path / "d.json"
@@ -398,6 +569,138 @@ def test_recover_does_not_take_a_chunk_that_does_not_decode(tmp_path):
     back = read_bag(bag)         # decodes: what was recovered is readable
     n = len(back.signals["actuator_position"][0])
     assert 0 < n < 4000
+
+
+def _first_message(data, chunk):
+    """(offset of the chunk's records, their length, offset and length of its first Message
+    record) of the Chunk record at ``chunk``."""
+    h = chunk + 9
+    (clen,) = struct.unpack_from("<I", data, h + 28)          # compression name (empty)
+    (rlen,) = struct.unpack_from("<Q", data, h + 32 + clen)
+    rs = r = h + 32 + clen + 8
+    while r < rs + rlen:
+        (ln,) = struct.unpack_from("<Q", data, r + 1)
+        if data[r] == 0x05:
+            return rs, rlen, r, ln
+        r += 9 + ln
+    raise AssertionError("no message in the chunk")
+
+
+def _complete_bag(tmp_path, name, edit):
+    """The complete bag of :func:`_bag` (metadata.yaml, summary: rosbags opens it) with its
+    .mcap bytes changed by ``edit(bytearray, chunk offsets)``."""
+    if not (tmp_path / "full").exists():
+        _bag(tmp_path)
+    data = (tmp_path / "full" / "full.mcap").read_bytes()
+    bag = tmp_path / name
+    shutil.copytree(tmp_path / "full", bag)
+    b = bytearray(data)
+    edit(b, _chunks(data))
+    (bag / "full.mcap").write_bytes(bytes(b))
+    return bag
+
+
+def _set_crc(b, chunk):
+    """Give the chunk the CRC of its records, as rosbag2's C++ writer does (rosbags' writes
+    none)."""
+    rs, rlen, _, _ = _first_message(b, chunk)
+    struct.pack_into("<I", b, chunk + 9 + 24, zlib.crc32(bytes(b[rs:rs + rlen])))
+
+
+def test_a_complete_bag_with_a_flipped_bit_is_recovered_not_called_readable(tmp_path):
+    """tvc-bag-recover said "readable as it is; nothing to recover" of a complete bag with a
+    flipped string length (tvc-estimate then: cannot decode) or a flipped data byte in a
+    chunk whose CRC is set (tvc-estimate used the corrupted value, exit 0). Both now show:
+    the reader refuses the bag in one line naming it, the chunk and tvc-bag-recover, and the
+    recovery leaves that chunk out and keeps the rest."""
+    def flip_length(b, c):
+        b[c[1] + 9 + 40 + 9 + 34 + 3] ^= 0x40
+
+    def flip_data(b, c):
+        for chunk in c:
+            _set_crc(b, chunk)
+        _, _, r, ln = _first_message(b, c[1])
+        b[r + 9 + ln - 3] ^= 0x01          # inside the message's last float64
+
+    for name, edit, needle in (("length", flip_length, "cannot decode"),
+                               ("data", flip_data, "fails its CRC")):
+        bag = _complete_bag(tmp_path, name, edit)
+        with pytest.raises(BagError) as err:
+            read_bag(bag)
+        line = str(err.value)
+        assert needle in line and f"tvc-bag-recover {bag}" in line and "\n" not in line
+        if name == "data":
+            assert f"the chunk at byte {_chunks((bag / 'full.mcap').read_bytes())[1]}" in line
+        rec = recover_mod.recover(str(bag))
+        assert rec is not None, f"{name}: called readable as it is"
+        assert "1 damaged chunk(s) left out" in rec.reason and needle.split()[-1] in rec.reason
+        back = read_bag(bag)                    # decodes, and is marked incomplete
+        assert back.info["incomplete"] is True
+        t, x = back.signals["actuator_position"]
+        assert 0 < t.size < 4000 and t[-1] == pytest.approx(3999 * 2.5e-4)   # the rest kept
+        gaps = [f for f in check_recording(back) if f.kind == "gap"]
+        assert gaps, "the chunk left out is a gap the reader flags"
+        assert (tmp_path / f"{name}.broken" / "full.mcap").exists()
+
+
+def test_a_complete_bag_with_correct_crcs_is_readable_as_it_is(tmp_path):
+    """The CRC check itself: every chunk's CRC set and right, nothing is refused."""
+    bag = _complete_bag(tmp_path, "crc", lambda b, c: [_set_crc(b, chunk) for chunk in c])
+    assert read_bag(bag).signals["actuator_position"][0].size == 4000
+    assert recover_mod.recover(str(bag)) is None
+
+
+def test_a_recovered_bag_is_trimmed_to_the_last_instant_all_its_signals_have(tmp_path):
+    """A cut inside a sample's messages left one topic a sample ahead (/tvc/resolver at
+    0.3545 s, the other nine at 0.35425 s): NaN in every other signal there, and tvc-estimate
+    refused the whole run for NaN. The reader trims it, and the cut-short line says so."""
+    from tvc_estimator.recording.reader import load_recording_checked
+    data = _bag(tmp_path)
+    c = _chunks(data)
+    bag = tmp_path / "cut"
+    bag.mkdir()
+    (bag / "cut.mcap").write_bytes(data[:c[2]])
+    assert recover_mod.recover(str(bag)) is not None
+    rec = read_bag(bag)
+    ends = {n: int(s[-1]) for n, s in rec.stamps_ns.items() if len(s)}
+    assert len(set(ends.values())) == 2, ends           # the case: a sample cut in two
+    for base in ("sensor", "grid"):
+        tr, found = load_recording_checked(str(bag), time_base=base)
+        last = {k: v[-1] for k, v in tr.signals.items() if np.isfinite(v).any()}
+        assert all(np.isfinite(v) for v in last.values()), (base, last)
+        assert not [f for f in found if f.kind == "nan"], found
+        cut = [f.message for f in found if f.kind == "cut_short"]
+        assert len(cut) == 1 and "trimmed to t = " in cut[0] and \
+            "the last instant all its signals have" in cut[0], cut
+        assert tr.t[-1] == pytest.approx((min(ends.values()) - min(
+            int(s[0]) for s in rec.stamps_ns.values() if len(s))) * 1e-9)
+
+
+def test_trim_only_a_sample_cut_in_two_of_a_recording_cut_short():
+    from tvc_estimator.recording.reader import trim_partial_end
+    ns = np.arange(100, dtype=np.int64) * 250_000
+
+    def rec(b_end, **info):
+        s = {"actuator_position": ns, "load_force": ns[:b_end]}
+        return Recording("r", signals={k: (v * 1e-9, np.zeros(v.size)) for k, v in s.items()},
+                         stamps_ns=dict(s), info=info)
+
+    r = rec(99, incomplete=True)
+    assert "1 later sample(s) of actuator_position dropped" in trim_partial_end(r)
+    assert r.stamps_ns["actuator_position"][-1] == ns[98]
+    assert trim_partial_end(rec(99)) == ""                        # whole, not described short
+    assert trim_partial_end(rec(99), {"duration": 1.0}) != ""      # 25 ms of the described 1 s
+    assert trim_partial_end(rec(50, incomplete=True)) == ""       # a sensor that stopped early
+
+
+def test_an_unrecovered_truncated_bag_points_to_tvc_bag_recover(tmp_path):
+    _bag(tmp_path)
+    mcap = tmp_path / "full" / "full.mcap"
+    mcap.write_bytes(mcap.read_bytes()[:-5000])       # metadata.yaml kept: the summary cut
+    with pytest.raises(BagError) as err:
+        read_bag(tmp_path / "full")
+    assert "cannot open bag" in str(err.value)
+    assert f"tvc-bag-recover {tmp_path / 'full'} makes it readable" in str(err.value)
 
 
 @pytest.mark.slow

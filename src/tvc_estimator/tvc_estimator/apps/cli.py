@@ -13,7 +13,7 @@ import os
 import sys
 from typing import List, Optional, Sequence
 
-from tvc_common.errors import InvalidParameter, OutputError, RecordingError, fail
+from tvc_common.errors import ArgumentParser, InvalidParameter, OutputError, RecordingError, fail
 from tvc_common.output import StagedOutput, json_safe, output_directory
 from tvc_controller.parameters import ControllerParameters
 from tvc_estimator.apps import demo
@@ -34,7 +34,6 @@ from tvc_estimator.experiments.campaign import (
 from tvc_estimator.experiments.campaign_report import (
     experiment_line,
     parameter_line,
-    unit_suspects,
     unusable_results,
     write_outputs,
 )
@@ -63,7 +62,7 @@ class UsageError(ValueError):
 def model_report_main(argv: Optional[Sequence[str]] = None) -> int:
     """``tvc-model-report``: the paper's model results (resonance, bandwidth, resonant peak,
     margins); see ``tvc-model-report --help``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-model-report",
         description="Reproduce the paper's model results: resonance (eq. 15), closed-loop "
                     "bandwidth, resonant peak without and with DFF, stability margins, and "
@@ -107,7 +106,7 @@ def _not_written(out: str, exc: OSError) -> str:
 # ------------------------------------------------------------------------------------------
 
 def _estimate_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-estimate",
         description="Estimate the model's parameters from recorded experiments (bags or .npz "
                     "traces), the paper's way: masses from design data, friction from the "
@@ -166,9 +165,30 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
         rig = load_models(args.rig, require_plant=True)[0] if args.rig else None
         design = load_design_data(args.design) if args.design else None
         names = load_names(args.mapping)
-        output_directory(args.out)
+        created = not os.path.lexists(args.out)
+        output_directory(args.out)      # before the work: a bad --out is found at once
     except (InvalidParameter, ExperimentError, RecordingError, OutputError) as exc:
         return fail(str(exc))
+    try:
+        return _estimate(args, argv, prior, prior_text, ctrl, rig, design, names)
+    finally:
+        if created:
+            _remove_if_empty(args.out)
+
+
+def _remove_if_empty(out: str) -> None:
+    """Remove the --out directory this run made when nothing went into it (every input
+    refused): an empty directory reads as a run that wrote nothing by mistake."""
+    try:
+        os.rmdir(out)
+    except OSError:        # not empty (outputs, bags of --live), or gone
+        pass
+
+
+def _estimate(args, argv, prior: PlantParameters, prior_text: str,
+              ctrl: ControllerParameters, rig: Optional[PlantParameters], design,
+              names) -> int:
+    """:func:`estimate_main` after its arguments, models and --out are checked."""
     if not args.recordings and not args.live:
         return fail("give recordings (bags, .npz) or --live; see --help")
     recordings = list(args.recordings)
@@ -180,7 +200,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
             return fail(str(exc), 130)
         except Exception as exc:  # a failed run: one line, not a traceback
             return fail(f"live run failed: {' '.join(str(exc).split())}", 1)
-    runs, unreadable = load_runs(recordings, args.mapping)
+    runs, unreadable = load_runs(recordings, args.mapping, prior)
     for line in unreadable:
         print(f"error: {line}", file=sys.stderr)
     if not runs and not design:
@@ -204,7 +224,7 @@ def estimate_main(argv: Optional[Sequence[str]] = None) -> int:
     campaign.provenance["recording_findings"] = flagged.json
     for line in campaign.report.errors:
         print(f"error: {line}", file=sys.stderr)
-    unusable = unusable_results(campaign.report) + unit_suspects(campaign)
+    unusable = unusable_results(campaign.report)
     for line in unusable:
         print(f"error: {line}", file=sys.stderr)
     errors = [*unreadable, *flagged.errors, *campaign.report.errors, *unusable]
@@ -267,7 +287,7 @@ def _live_runs(args, ctrl: ControllerParameters, rig: Optional[PlantParameters])
 def demo_main(argv: Optional[Sequence[str]] = None) -> int:
     """``tvc-demo``: the model report, then the closed-loop demonstration; see
     ``tvc-demo --help``."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tvc-demo",
         description="The main job: model report, then a demonstration of the closed loop "
                     "(position step, sine sweep, hammer impulse), each without and with a "

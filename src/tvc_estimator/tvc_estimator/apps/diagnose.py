@@ -20,7 +20,14 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from tvc_common.batch import BatchError, check_scheduler
-from tvc_common.errors import InvalidParameter, OutputError, UnusableInput, fail
+from tvc_common.errors import (
+    ArgumentParser,
+    InvalidParameter,
+    OutputError,
+    UnusableInput,
+    fail,
+    positive_float,
+)
 from tvc_common.output import (
     StagedOutput,
     atomic_write_bytes,
@@ -41,6 +48,7 @@ from tvc_estimator.apps.report_page import (
 from tvc_estimator.diagnosis.plots import plot
 from tvc_estimator.diagnosis.prepared import READ_OPTIONS
 from tvc_estimator.diagnosis.report import STAGE_SECONDS, Diagnosis, diagnose, write_params
+from tvc_estimator.diagnosis.resimulate import recorded_inputs
 from tvc_estimator.diagnosis.rigid.axis_diagnosis import RigidDiagnosis, diagnose_axis
 from tvc_estimator.diagnosis.rigid.model import (
     MODEL_SECTION,
@@ -193,14 +201,16 @@ def pendulum_progress(paths: Sequence[str], quiet: bool = False) -> Progress:
 def read_pendulum_recordings(paths: Sequence[str], block: float,
                              preloaded: Optional[Dict[str, Trace]] = None,
                              errors: Optional[List[str]] = None,
-                             progress: Optional[Progress] = None
+                             progress: Optional[Progress] = None,
+                             spring_rate: Optional[float] = None
                              ) -> Tuple[List[Tuple[str, Trace]], Dict[str, List[Finding]]]:
     """The recordings as the diagnosis reads them (named uniquely), and their data faults.
 
     A recording that cannot be read, has an ``error`` finding (too short, implausible
-    scale) or is shorter than two held-out blocks is one line in ``errors`` and left out (the
-    others go on); with ``errors`` None the first such raises
-    :class:`~tvc_common.errors.UnusableInput`. ``progress``: told of each recording read."""
+    scale: ``spring_rate`` the model's, default the paper's) or is shorter than two held-out
+    blocks is one line in ``errors`` and left out (the others go on); with ``errors`` None the
+    first such raises :class:`~tvc_common.errors.UnusableInput`. ``progress``: told of each
+    recording read."""
     preloaded = {} if preloaded is None else preloaded
     recs: List[Tuple[str, Trace]] = []
     faults: Dict[str, List[Finding]] = {}
@@ -209,7 +219,7 @@ def read_pendulum_recordings(paths: Sequence[str], block: float,
         if progress is not None:
             progress.start(f"read {path}", work=READ_SECONDS)
         try:
-            tr, found = load_recording_checked(path, **READ_OPTIONS)
+            tr, found = load_recording_checked(path, **READ_OPTIONS, spring_rate=spring_rate)
             preloaded.pop(path, None)
             # an .npz's own time base with holes is off the grid the diagnosis needs (a
             # bag's stamps are read onto it, holes held, and stay data faults)
@@ -218,6 +228,10 @@ def read_pendulum_recordings(paths: Sequence[str], block: float,
                        for f in found if f.severity == "error"
                        or (f.kind == "gap" and f.signal == "t")]
             span = float(tr.t[-1] - tr.t[0]) if len(tr.t) else 0.0
+            if not refused:
+                # nothing says what it was commanded: left out here, not the batch stopped
+                # in the re-simulation
+                recorded_inputs(tr, path)
             if not refused and span < 2 * block:
                 refused.append(f"{path}: {span:.3g} s long; the diagnosis holds out blocks of "
                                f"--block {block:g} s and needs two or more "
@@ -257,7 +271,8 @@ def diagnose_pendulum(paths: Sequence[str], params: Optional[str] = None, *,
     :class:`~tvc_common.errors.UnusableInput` (one line) for input that cannot be used.
     """
     plant, ctrl, ctrl_values = load_models(params, require_plant=True)
-    recs, faults = read_pendulum_recordings(paths, block, preloaded, errors, progress)
+    recs, faults = read_pendulum_recordings(paths, block, preloaded, errors, progress,
+                                            spring_rate=plant.spring_rate)
     if not recs:
         raise UnusableInput("no usable recording" + (" (each said why above)" if errors
                                                       else ""))
@@ -507,7 +522,7 @@ def _write_rigid_set(results: Sequence[RigidResult], out: str, model_source: Opt
 # ------------------------------------------------------------------------------------------
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = ArgumentParser(
         prog="tvc-diagnose",
         description="Compare a simulation model (parameters YAML) with recordings: locate "
                     "the mismatch by subsystem, window, regime and band; name the physics "
@@ -523,7 +538,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", required=True, help="write the contract JSON here")
     ap.add_argument("--out", help="directory for plots, params_fitted.yaml, diagnostics.json, "
                                   "report.html")
-    ap.add_argument("--block", type=float, default=None,
+    ap.add_argument("--block", type=positive_float, default=None,
                     help="held-out block length [s] (default 0.3; rigid axis 1.0)")
     ap.add_argument("--holdout", choices=("blocks", "recordings"), default="blocks")
     ap.add_argument("--max-effects", type=int, default=3)

@@ -14,7 +14,7 @@ import os
 import sys
 from typing import Any, Dict, List, Optional, Sequence
 
-from tvc_common.errors import InvalidParameter, OutputError, UnusableInput, fail
+from tvc_common.errors import ArgumentParser, InvalidParameter, OutputError, UnusableInput, fail
 from tvc_common.output import (
     StagedOutput,
     atomic_write_bytes,
@@ -59,7 +59,7 @@ examples:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = ArgumentParser(
         prog="tvc-validate",
         description="Validate a model on recordings it was not fitted to: simulate it under "
                     "each recording's inputs and print the fit per signal (NRMSE and the "
@@ -202,7 +202,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         try:
             trace = read_recording(path, args.mapping)
             if not path.lower().endswith(SOURCE_EXTENSIONS):
-                refused = [f for f in check_trace(path, trace, time_checks=False)
+                scale = ({"spring_rate": model.plant.spring_rate} if model.plant is not None
+                         else {})
+                refused = [f for f in check_trace(path, trace, time_checks=False, **scale)
                            if f.severity == "error"]
                 if refused:
                     raise UnusableInput(refused[0].message)
