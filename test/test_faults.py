@@ -47,6 +47,10 @@ pytestmark = pytest.mark.ros
 PROFILE = {"kind": "sine", "mode": "position", "offset": 0.00254, "amplitude": 0.00127,
            "frequency": 5.0, "t_start": 0.02}
 DURATION = 0.25
+#: runs with a fault injected at a sim time this process sees on its /clock: long enough
+#: that the fault lands mid-run however far this process's view lags the plant on a
+#: loaded machine (0.9 sim s, about 2 wall s, after AT)
+FAULT_DURATION = 1.0
 #: sim s at which the fault is injected
 AT = 0.1
 PERIOD_NS = 250_000
@@ -54,17 +58,17 @@ HARD_STOP = 0.06          # m, paper.yaml
 DRIVE_CURRENT_LIMIT = 35.0  # A, paper.yaml
 
 
-def _reference():
+def _reference(duration=DURATION):
     plant, ctrl = _params()
-    return simulate(plant, ctrl, Profile.from_spec(PROFILE), DURATION)
+    return simulate(plant, ctrl, Profile.from_spec(PROFILE), duration)
 
 
-def _run(ros_env, **kwargs):
+def _run(ros_env, duration=DURATION, **kwargs):
     """A run whose controller waits for the profile on /tvc/profile (:meth:`_Clock.begin`):
     the plant starts as soon as its peers match, which may be before this process hears it."""
     kwargs.setdefault("plant_parameters", {"resend_timeout": 0.05})
     kwargs.setdefault("controller_parameters", {"wait_for_profile": True})
-    return LockstepRun(PARAMS_FILE, DURATION, bag=ros_env.tmp / "bag",
+    return LockstepRun(PARAMS_FILE, duration, bag=ros_env.tmp / "bag",
                        group=ros_env.group, work_dir=ros_env.tmp / "run", timeout=90, **kwargs)
 
 
@@ -126,30 +130,48 @@ def _signal(run, label, sig):
 #: The controller's command topics published after its voltage: a controller killed
 #: between the two publishes leaves its last answer's commands out (one sample each).
 COMMAND_TOPICS = ("/tvc/current_command", "/tvc/position_command")
+MOTOR_VOLTAGE = "/tvc/motor_voltage"
 
 
-def _whole_bag(rec, n, killed_controller=False):
-    """Every sample 0..n-1 of the run is in the bag, once per stamp, inside the limits
-    (``killed_controller``: the commands of the answer it was killed in may be missing)."""
+def _whole_bag(rec, n, killed_controller_at=None):
+    """Every sample 0..n-1 of the run is in the bag, once per stamp, inside the limits.
+    ``killed_controller_at``: the first sample the restarted controller answered. The
+    answers the killed one had published that had not reached the recorder died with it
+    (in flight, as on any rig): its outputs may lack one block of samples just before that
+    one, never after it, and the recorder reports the block as missing, not silently."""
     x1 = rec.on_grid("actuator_position", PERIOD_NS * 1e-9, n)
     current = rec.on_grid("motor_current", PERIOD_NS * 1e-9, n)
     volts = rec.on_grid("motor_voltage", PERIOD_NS * 1e-9, n)
+    lost = 0
     for name, arr in (("x1", x1), ("I", current), ("V", volts)):
-        assert not np.isnan(arr).any(), f"{name}: {int(np.isnan(arr).sum())} samples missing"
+        gone = np.flatnonzero(np.isnan(arr))
+        if name == "V" and killed_controller_at is not None and gone.size:
+            block = np.arange(killed_controller_at - gone.size, killed_controller_at)
+            assert np.array_equal(gone, block), (gone, killed_controller_at)
+            lost = gone.size
+            continue
+        assert not gone.size, (f"{name}: {gone.size} samples missing, k = {gone[0]}.."
+                               f"{gone[-1]}; {rec.info}")
     missing = dict(rec.info["missing_samples"])
-    if killed_controller:
-        missing = {k: v for k, v in missing.items() if not (k in COMMAND_TOPICS and v <= 1)}
+    if killed_controller_at is not None:
+        # the commands are published after the voltage: one more may be lost
+        assert missing.get("/tvc/motor_voltage", 0) == lost, (lost, rec.info)
+        missing = {k: v for k, v in missing.items()
+                   if not (k in (MOTOR_VOLTAGE, *COMMAND_TOPICS) and v <= lost + 1)}
     assert missing == {}, rec.info
     assert np.max(np.abs(x1)) < HARD_STOP and np.max(np.abs(current)) <= DRIVE_CURRENT_LIMIT
-    return x1, current, volts
+    return lost
 
 
 def _equal_to_reference(rec, ref, upto=None):
+    """max |ROS - in-process| per signal over samples 0..upto-1 (where the bag has them)."""
     n = len(ref.t) if upto is None else upto
     diffs = {}
     for name in ("actuator_position", "motor_current", "motor_voltage"):
         ros = rec.on_grid(name, PERIOD_NS * 1e-9, n)
-        diffs[name] = float(np.max(np.abs(ros - ref.signals[name][:n])))
+        have = ~np.isnan(ros)
+        diffs[name] = float(np.max(np.abs(ros[have] - ref.signals[name][:n][have]),
+                                   initial=0.0))
     return diffs
 
 
@@ -158,10 +180,14 @@ def test_controller_killed_and_restarted(ros_env):
     """SIGKILL to the controller at t = 0.1 s: the plant holds (sim time stands, the sample
     is re-sent, nothing stepped without an answer), then a new controller process with the
     same parameters takes over from the re-sent sample and the run completes. The bag holds
-    every sample, identical to the in-process run up to the kill; the new controller starts
-    from rest (its integrator state is gone), so after it the run is its own."""
-    ref = _reference()
-    run = _run(ros_env)
+    every sample, identical to the in-process run up to the kill, except the killed
+    controller's last answers that were still on their way to the recorder (the plant had
+    them; they die with their writer, and the recorder reports them missing); every answer
+    of the new one is there (it waits for the recorder, ``wait_for_recorder``). The new
+    controller starts from rest (its integrator state is gone), so after it the run is its
+    own."""
+    ref = _reference(FAULT_DURATION)
+    run = _run(ros_env, FAULT_DURATION)
     with ros_env.node_context() as t:
         clock = _Clock(t)
         clock.begin(run)
@@ -179,22 +205,23 @@ def test_controller_killed_and_restarted(ros_env):
     stats = result.plant_stats
     assert stats["completed"] and stats["samples"] == len(ref.t) and stats["resends"] >= 5
     rec = read_bag(result.bag)
-    _whole_bag(rec, len(ref.t), killed_controller=True)
-    diffs = _equal_to_reference(rec, ref, upto=int(k_kill) - 1)
+    lost = _whole_bag(rec, len(ref.t), killed_controller_at=int(k_kill))
+    diffs = _equal_to_reference(rec, ref, upto=int(k_kill))
     # the plant node steps the Python core, the in-process reference the compiled one: the
     # same arithmetic to round-off (test_closed_loop_compiled.py)
     assert max(diffs.values()) < 1e-9, diffs
     print(f"\ncontroller killed at sample {k_kill}: plant moved {moved} ns in 0.6 s, "
           f"{stats['resends']} re-sends, run completed ({stats['samples']} samples), "
-          f"identical to in-process up to the kill: {diffs}")
+          f"identical to in-process up to the kill: {diffs}; {lost} answers of the killed "
+          "controller lost in flight to the recorder (reported missing)")
 
 
 def test_stopped_nodes_change_nothing(ros_env):
     """SIGSTOP to the controller at t = 0.1 s for 0.7 s, SIGCONT, then the same to the plant
     at t = 0.15 s: the lockstep waits (no step while either is stopped) and the run completes
     identical to the in-process run."""
-    ref = _reference()
-    run = _run(ros_env)
+    ref = _reference(FAULT_DURATION)
+    run = _run(ros_env, FAULT_DURATION)
     moved = {}
     with ros_env.node_context() as t:
         clock = _Clock(t)
@@ -226,7 +253,7 @@ def test_plant_killed_mid_run(ros_env):
     beyond what the plant had published. (What was still in flight to the recorder dies with
     the plant, as on a rig whose logger loses its source: how much that is depends on load,
     so it is printed, not bounded.)"""
-    run = _run(ros_env)
+    run = _run(ros_env, FAULT_DURATION)
     with ros_env.node_context() as t:
         clock = _Clock(t)
         clock.begin(run)
@@ -244,11 +271,10 @@ def test_plant_killed_mid_run(ros_env):
     # the last sample may have been cut mid-publication by the kill: the ones before it
     n = int(round(float(np.max(stamps)) / (PERIOD_NS * 1e-9)))
     assert n >= 1, "nothing of the run was recorded"
-    assert n * PERIOD_NS * 1e-9 < DURATION, "the kill did not cut the run short"
+    assert n * PERIOD_NS * 1e-9 < FAULT_DURATION, "the kill did not cut the run short"
     _whole_bag(rec, n)
-    print(f"\nplant killed at sample {k_kill} (this process's clock): {msg}; bag readable, "
-          f"samples 0..{n - 1} all present ({k_kill - n + 1} lost in flight, or more if "
-          "the plant was ahead of this process's clock)")
+    print(f"\nplant killed when this process's /clock showed sample {k_kill} (it lags the "
+          f"plant): {msg}; bag readable, samples 0..{n - 1} all present, no gap")
 
 
 def test_plant_killed_and_restarted(ros_env):
@@ -256,8 +282,8 @@ def test_plant_killed_and_restarted(ros_env):
     (the same run id, the same seeded noise): it starts again at t = 0, the controller resets
     on the stamp 0, and the run completes identical to the in-process run; the recorder
     reports the samples it heard twice as repeated stamps (equal values), none missing."""
-    ref = _reference()
-    run = _run(ros_env)
+    ref = _reference(FAULT_DURATION)
+    run = _run(ros_env, FAULT_DURATION)
     with ros_env.node_context() as t:
         clock = _Clock(t)
         clock.begin(run)
