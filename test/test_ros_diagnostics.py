@@ -8,6 +8,7 @@ localhost discovery, processes ended by id, a wall-clock timeout).
 
 from __future__ import annotations
 
+import json
 import time
 
 import pytest
@@ -37,12 +38,17 @@ def test_a_forced_drive_limit_shows_as_warn_with_its_count(ros_env):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosbags.rosbag2 import Reader
+    from std_msgs.msg import String
 
     sections = load_params_file(str(PARAMS_FILE))
     sections[PLANT_SECTION]["drive_current_limit"] = DRIVE_CURRENT_LIMIT
     params = ros_env.tmp / "tiny_current_limit.yaml"
     write_params_file(str(params), sections)
-    run = LockstepRun(params, DURATION, profile=PROFILE, bag=ros_env.tmp / "bag",
+    # the controller holds its answers until the profile comes, which this process sends
+    # only once its /diagnostics subscription has matched both nodes' publishers: a short
+    # run could otherwise end before this process hears the plant at all
+    run = LockstepRun(params, DURATION, bag=ros_env.tmp / "bag",
+                      controller_parameters={"wait_for_profile": True},
                       group=ros_env.group, work_dir=ros_env.tmp / "run", timeout=45)
     reports = []          # (wall s received, DiagnosticArray)
     t0 = time.monotonic()
@@ -50,10 +56,20 @@ def test_a_forced_drive_limit_shows_as_warn_with_its_count(ros_env):
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-        t.node.create_subscription(DiagnosticArray, "/diagnostics",
-                                   lambda m: reports.append((time.monotonic() - t0, m)), qos)
+        sub = t.node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda m: reports.append((time.monotonic() - t0, m)), qos)
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        pub_profile = t.node.create_publisher(String, "/tvc/profile", latched)
         run.start()
         end = time.monotonic() + 40
+        while sub.get_publisher_count() < 2 or pub_profile.get_subscription_count() < 2:
+            assert time.monotonic() < end and run.group.running("plant"), \
+                "the nodes never matched this process"
+            t.spin_for(0.05)
+        pub_profile.publish(String(data=json.dumps(PROFILE)))
         while run.group.running("plant"):
             assert time.monotonic() < end, "lockstep run hung"
             t.spin_for(0.05)
