@@ -187,10 +187,12 @@ def diagnose(recordings: Sequence[Tuple[str, Trace]], plant, ctrl, block: float 
     if simulate_fit and after_sims and after_sims is not start_sims:
         floors = relation_floors(ctx, gated.plant_after, gated.ctrl_after, after_sims)
     effects += _unexplained(ctx, sel, gated.plant_after, gated.ctrl_after, summaries)
+    linked_by: Dict[str, List[str]] = {}
+    for cand in sel.kept:
+        for p in cand.linked:
+            linked_by.setdefault(p.field, []).append(cand.name)
     gated.fit["updated_parameters"] = final_linear_parameters(
-        lin.parameters, gated.plant_after, shifted,
-        {p.field: [c.name for c in sel.kept if p in c.linked]
-         for c in sel.kept for p in c.linked})
+        lin.parameters, gated.plant_after, shifted, linked_by)
     if lin.shifted and simulate_fit:
         gated.fit["linear_update"] = dict(gated.fit["before"])
         gated.sims["before"] = closed_loop(ctx, plant, ctrl)
